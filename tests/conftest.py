@@ -1,0 +1,63 @@
+"""Shared fixtures: tiny D4RL-layout datasets made from real MuJoCo steps, and
+hypothesis profiles (`HYPOTHESIS_PROFILE=ci` = derandomised, no database)."""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import settings
+
+import common
+
+settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True)
+settings.register_profile("dev", deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
+
+# Tests compare numbers bit for bit; one thread keeps CPU reductions in a fixed order
+# and leaves the second core to whatever else runs.
+torch.set_num_threads(1)
+
+
+def rollout_d4rl(env_name, steps, seed, max_episode_steps=60):
+    """`steps` transitions of a uniform-random policy in the real env, D4RL layout.
+
+    Episodes are cut at `max_episode_steps` (a timeout) so even a short file
+    holds many complete trajectories; terminated -> terminals, truncated -> timeouts."""
+    env = common.make_env(env_name)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    out = {k: [] for k in common.D4RL_KEYS}
+    t, ep = 0, 0
+    low, high = env.action_space.low, env.action_space.high
+    for _ in range(steps):
+        action = rng.uniform(low, high).astype(np.float32)
+        nxt, reward, term, trunc, _ = env.step(action)
+        t += 1
+        trunc = trunc or t >= max_episode_steps
+        for k, v in zip(common.D4RL_KEYS, (obs, action, reward, nxt, term, trunc and not term)):
+            out[k].append(v)
+        obs = nxt
+        if term or trunc:
+            ep += 1
+            obs, _ = env.reset(seed=seed + ep)
+            t = 0
+    env.close()
+    data = {k: np.asarray(v) for k, v in out.items()}
+    data["observations"] = data["observations"].astype(np.float32)
+    data["next_observations"] = data["next_observations"].astype(np.float32)
+    data["actions"] = data["actions"].astype(np.float32)
+    data["rewards"] = data["rewards"].astype(np.float32)
+    return data
+
+
+@pytest.fixture(scope="session")
+def hopper_files(tmp_path_factory):
+    """Two small hopper files in D4RL layout: 'expert' and 'suboptimal' (both random-policy
+    data from the real env; enough for smoke runs, not for learning)."""
+    root = tmp_path_factory.mktemp("data")
+    paths = {}
+    for name, steps, seed in (("expert", 1500, 0), ("suboptimal", 1500, 100)):
+        paths[name] = str(root / f"hopper-{name}.hdf5")
+        common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", steps, seed))
+    return paths
