@@ -207,11 +207,11 @@ def _drop_unknown_successors(data):
     shortcut gets this wrong). Those rows are dropped; the row before each
     becomes the episode's end (a timeout, since its successor is a real state)."""
     obs = np.asarray(data["observations"])
-    ends = np.asarray(data["terminals"], bool).reshape(-1) | np.asarray(data["timeouts"], bool).reshape(-1)
-    ends[-1] = True
-    keep = ~ends
+    flagged = np.asarray(data["terminals"], bool).reshape(-1) | np.asarray(data["timeouts"], bool).reshape(-1)
+    keep = ~flagged
+    keep[-1] = False  # the last row has no successor at all; an unflagged tail stays incomplete
     timeouts = np.asarray(data["timeouts"], bool).reshape(-1).copy()
-    prev = np.flatnonzero(ends) - 1
+    prev = np.flatnonzero(flagged) - 1
     prev = prev[(prev >= 0) & keep[np.maximum(prev, 0)]]
     timeouts[prev] = True
     nxt = np.empty_like(obs)
@@ -285,15 +285,16 @@ def write_d4rl_hdf5(path, data, attrs=None):
 
 
 def _load_minari(dataset_id):
-    """Read a Minari dataset from disk (no download) into D4RL's flat layout."""
-    try:
-        import minari  # noqa: F401  (the optional extra: pip install .[minari])
-    except ImportError:
-        raise UserError("reading minari:<id> datasets needs the optional extra: pip install -e '.[minari]'")
+    """Read a Minari dataset from disk (never downloads) into D4RL's flat layout.
+
+    Minari's on-disk format is plain hdf5 (one `episode_<i>` group per episode,
+    T+1 observations for T steps), so h5py reads it; the `minari` package itself
+    (the optional extra) is only needed to download datasets elsewhere."""
     root = os.environ.get("MINARI_DATASETS_PATH", os.path.join(os.path.expanduser("~"), ".minari", "datasets"))
     path = os.path.join(root, *dataset_id.split("/"), "data", "main_data.hdf5")
     if not os.path.isfile(path):
-        raise UserError(f"minari dataset {dataset_id} is not on disk ({path}); download it elsewhere with `minari download {dataset_id}` and copy it there")
+        raise UserError(f"minari dataset {dataset_id} is not on disk ({path}); download it where there is internet "
+                        f"(pip install minari; minari download {dataset_id}) and copy it there, or set MINARI_DATASETS_PATH")
     import h5py
 
     parts = {k: [] for k in D4RL_KEYS}
@@ -525,8 +526,12 @@ def progress(total, initial, desc, disable=False):
 def save_checkpoint(path, state):
     """Atomic torch.save: a killed run never leaves a half-written checkpoint."""
     tmp = f"{path}.tmp.{os.getpid()}"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def load_checkpoint(path):

@@ -1,0 +1,272 @@
+"""common.py: loaders (D4RL hdf5, Minari), trajectories, statistics, sampling, evaluation."""
+
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+import scipy.stats
+import torch
+from hypothesis import given, strategies as st
+from hypothesis.extra.numpy import arrays
+
+import common
+from conftest import rollout_d4rl
+
+
+@pytest.fixture(scope="module")
+def hopper_data():
+    return rollout_d4rl("hopper", 400, seed=3)
+
+
+def write_raw(path, data, drop=()):
+    with h5py.File(path, "w") as f:
+        for k, v in data.items():
+            if k not in drop:
+                f.create_dataset(k, data=v)
+
+
+# ---------------------------------------------------------------- D4RL layout
+def test_d4rl_roundtrip_uses_stored_next_observations(tmp_path, hopper_data):
+    path = str(tmp_path / "d.hdf5")
+    write_raw(path, hopper_data)
+    with h5py.File(path, "a") as f:  # extra D4RL groups must be tolerated
+        f.create_dataset("infos/qpos", data=np.zeros((len(hopper_data["rewards"]), 6)))
+        f.create_dataset("metadata/policy", data=np.bytes_("sac"))
+    loaded = common.load_dataset("hopper", path)
+    for k in common.D4RL_KEYS:
+        np.testing.assert_array_equal(loaded[k], hopper_data[k].astype(loaded[k].dtype))
+    ends = np.flatnonzero(loaded["terminals"] | loaded["timeouts"])
+    assert len(ends) > 3
+    # at an episode end the successor is the stored one, not the next episode's first state
+    e = ends[0]
+    assert not np.allclose(loaded["next_observations"][e], loaded["observations"][e + 1])
+    np.testing.assert_array_equal(loaded["next_observations"][:e], loaded["observations"][1:e + 1])
+
+
+def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_path, hopper_data):
+    path = str(tmp_path / "d.hdf5")
+    write_raw(path, hopper_data, drop=("next_observations",))
+    loaded = common.load_dataset("hopper", path)
+    n_ends = int((hopper_data["terminals"] | hopper_data["timeouts"]).sum())
+    tail_open = not (hopper_data["terminals"][-1] or hopper_data["timeouts"][-1])
+    assert len(loaded["observations"]) == len(hopper_data["observations"]) - n_ends - tail_open
+    # every remaining transition is a real one: its next state is in the original file right after it
+    orig = hopper_data["observations"]
+    for i in np.random.default_rng(0).choice(len(loaded["observations"]), 50, replace=False):
+        j = int(np.flatnonzero((orig == loaded["observations"][i]).all(1))[0])
+        np.testing.assert_array_equal(loaded["next_observations"][i], orig[j + 1])
+    # the episode count is preserved: each episode now ends one row earlier
+    assert len([t for t in common.split_trajectories(loaded) if t[2]]) == n_ends
+
+
+def test_timeouts_optional(tmp_path, hopper_data):
+    path = str(tmp_path / "d.hdf5")
+    write_raw(path, hopper_data, drop=("timeouts",))
+    loaded = common.load_dataset("hopper", path)
+    assert not loaded["timeouts"].any()
+
+
+def test_write_is_atomic(tmp_path, hopper_data, monkeypatch):
+    path = str(tmp_path / "out.hdf5")
+    calls = {"n": 0}
+    real = h5py.Group.create_dataset
+
+    def failing(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt("simulated kill mid-write")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", failing)
+    with pytest.raises(KeyboardInterrupt):
+        common.write_d4rl_hdf5(path, hopper_data)
+    assert os.listdir(tmp_path) == []  # neither the target nor a temp file is left behind
+    monkeypatch.undo()
+    common.write_d4rl_hdf5(path, hopper_data, attrs={"seed": 3})
+    assert common.load_dataset("hopper", path)["rewards"].shape == hopper_data["rewards"].shape
+
+
+# ---------------------------------------------------------------- Minari layout
+def write_minari(root, dataset_id, episodes):
+    path = os.path.join(root, *dataset_id.split("/"), "data")
+    os.makedirs(path)
+    with h5py.File(os.path.join(path, "main_data.hdf5"), "w") as f:
+        for i, ep in enumerate(episodes):
+            g = f.create_group(f"episode_{i}")
+            for k, v in ep.items():
+                g.create_dataset(k, data=v)
+
+
+def test_minari_reader(tmp_path, monkeypatch, hopper_data):
+    rng = np.random.default_rng(0)
+    eps = []
+    for T, terminated in ((5, True), (7, False)):
+        obs = rng.normal(size=(T + 1, 11)).astype(np.float32)
+        eps.append({"observations": obs, "actions": rng.uniform(-1, 1, (T, 3)).astype(np.float32),
+                    "rewards": rng.normal(size=T), "terminations": np.eye(T)[-1].astype(bool) & terminated,
+                    "truncations": np.eye(T)[-1].astype(bool) & (not terminated)})
+    write_minari(str(tmp_path), "mujoco/hopper/test-v0", eps)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    d = common.load_dataset("hopper", "minari:mujoco/hopper/test-v0")
+    assert len(d["observations"]) == 12
+    np.testing.assert_array_equal(d["next_observations"][:5], eps[0]["observations"][1:])
+    np.testing.assert_array_equal(d["observations"][5:], eps[1]["observations"][:-1])
+    assert d["terminals"].tolist() == [False] * 4 + [True] + [False] * 7
+    assert d["timeouts"].tolist() == [False] * 11 + [True]
+    assert [t[:2] for t in common.split_trajectories(d)] == [(0, 5), (5, 12)]
+
+
+def test_minari_missing_dataset_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    with pytest.raises(common.UserError, match="not on disk"):
+        common.load_dataset("hopper", "minari:mujoco/hopper/expert-v0")
+
+
+# ---------------------------------------------------------------- bad data
+def test_bad_inputs(tmp_path, hopper_data):
+    with pytest.raises(common.UserError, match="unknown env"):
+        common.load_dataset("hoper", "expert")
+    with pytest.raises(common.UserError, match="unknown dataset"):
+        common.load_dataset("hopper", "medium-expertt")
+    with pytest.raises(common.UserError, match="does not exist"):
+        common.load_dataset("hopper", str(tmp_path / "missing.hdf5"))
+    path = str(tmp_path / "d.hdf5")
+    write_raw(path, hopper_data)
+    with pytest.raises(common.UserError, match=r"do not match Walker2d-v5 \(17,\)"):
+        common.load_dataset("walker2d", path)
+    bad = {k: v.copy() for k, v in hopper_data.items()}
+    bad["observations"][[3, 10, 11]] = np.nan
+    bad["actions"][20] = np.inf
+    write_raw(path, bad)
+    with pytest.raises(common.UserError, match="4 of 400 rows contain NaN or inf"):
+        common.load_dataset("hopper", path)
+    write_raw(path, hopper_data)
+    size = os.path.getsize(path)
+    with open(path, "r+b") as f:
+        f.truncate(size // 2)
+    with pytest.raises(common.UserError, match="corrupt or truncated"):
+        common.load_dataset("hopper", path)
+    with open(path, "wb") as f:
+        f.write(b"not an hdf5 file at all")
+    with pytest.raises(common.UserError, match="corrupt or truncated"):
+        common.load_dataset("hopper", path)
+    write_raw(path, hopper_data, drop=("actions",))
+    with pytest.raises(common.UserError, match="missing key.*actions"):
+        common.load_dataset("hopper", path)
+
+
+# ---------------------------------------------------------------- trajectories
+def test_split_trajectories_and_sampling(hopper_data):
+    eps = common.split_trajectories(hopper_data)
+    ends = hopper_data["terminals"] | hopper_data["timeouts"]
+    for s, e, complete in eps:
+        assert ends[s:e - 1].sum() == 0
+        assert ends[e - 1] == complete
+    assert sum(e - s for s, e, _ in eps) == len(ends)
+    n_complete = sum(c for *_, c in eps)
+
+    train, held = common.sample_expert_trajectories(hopper_data, 3, seed=7, num_heldout=2)
+    train2, _ = common.sample_expert_trajectories(hopper_data, 3, seed=7, num_heldout=2)
+    other, _ = common.sample_expert_trajectories(hopper_data, 3, seed=8, num_heldout=2)
+    np.testing.assert_array_equal(train["observations"], train2["observations"])
+    assert not np.array_equal(train["observations"], other["observations"])
+    t_eps, h_eps = common.split_trajectories(train), common.split_trajectories(held)
+    assert len(t_eps) == 3 and all(c for *_, c in t_eps) and len(h_eps) == 2
+    # held-out states never appear in the training trajectories
+    assert not (held["observations"][:, None, :] == train["observations"][None]).all(-1).any()
+    # random, not the first N: over seeds the first trajectory is not always chosen
+    first = hopper_data["observations"][eps[0][0]]
+    picks = [(common.sample_expert_trajectories(hopper_data, 3, s)[0]["observations"] == first).all(1).any() for s in range(10)]
+    assert not all(picks)
+    with pytest.raises(common.UserError, match=f"has {n_complete} complete trajectories, fewer than --num-expert-trajs 999"):
+        common.sample_expert_trajectories(hopper_data, 999, seed=0)
+
+
+def test_obs_stats_combines_datasets():
+    a = {"observations": np.zeros((10, 2), np.float32)}
+    b = {"observations": np.full((30, 2), 4.0, np.float32)}
+    mean, std = common.obs_stats(a, b)
+    np.testing.assert_allclose(mean, [3.0, 3.0])
+    np.testing.assert_allclose(std, np.sqrt(0.25 * 9 + 0.75 * 1) + 1e-3, rtol=1e-6)
+
+
+def test_tensor_sampler_is_on_device_and_seeded(hopper_data):
+    t = common.to_tensors(hopper_data, torch.device("cpu"), *common.obs_stats(hopper_data))
+    assert abs(float(t["observations"].mean())) < 0.2
+    b1 = common.sample_batch(t, 64, torch.Generator().manual_seed(0))
+    b2 = common.sample_batch(t, 64, torch.Generator().manual_seed(0))
+    assert b1["observations"].shape == (64, 11) and b1["actions"].shape == (64, 3)
+    for k in b1:
+        assert torch.equal(b1[k], b2[k])
+    # rows stay aligned: each sampled (s, s') pair is a row of the dataset
+    rows = torch.cat([t["observations"], t["next_observations"]], 1)
+    pairs = torch.cat([b1["observations"], b1["next_observations"]], 1)
+    assert (pairs[:, None, :] == rows[None]).all(-1).any(1).all()
+
+
+# ---------------------------------------------------------------- statistics
+@given(arrays(np.float64, st.integers(1, 60), elements=st.floats(-1e6, 1e6)))
+def test_iqm_equals_scipy_trim_mean(x):
+    assert common.iqm(x) == pytest.approx(scipy.stats.trim_mean(x, 0.25), rel=1e-9, abs=1e-6)
+
+
+def test_normalized_score_d4rl_reference():
+    low, high = common.D4RL_REF["hopper"]
+    np.testing.assert_allclose(common.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)), [0, 100, 50])
+
+
+def test_bootstrap_ci_brackets_the_point():
+    rng = np.random.default_rng(0)
+    seeds = [rng.normal(50, 10, 30) for _ in range(3)]
+    point, lo, hi = common.bootstrap_iqm_ci(seeds, reps=500)
+    assert lo <= point <= hi and hi - lo < 20
+    assert point == pytest.approx(common.iqm(np.concatenate(seeds)))
+
+
+def test_evaluate_runs_episodes_in_parallel():
+    calls = []
+
+    def zero_policy(obs):
+        calls.append(obs.shape[0])
+        return torch.zeros(obs.shape[0], 3)
+
+    out = common.evaluate(zero_policy, "hopper", 3, seed=0, obs_mean=np.zeros(11, np.float32), obs_std=np.ones(11, np.float32), device=torch.device("cpu"))
+    assert out["returns"].shape == (3,) and np.isfinite(out["returns"]).all()
+    assert calls[0] == 3  # one batched call for all live episodes
+    np.testing.assert_allclose(out["d4rl_normalized"], common.normalized_score("hopper", out["returns"], common.D4RL_REF["hopper"]))
+    again = common.evaluate(zero_policy, "hopper", 3, seed=0, obs_mean=np.zeros(11, np.float32), obs_std=np.ones(11, np.float32), device=torch.device("cpu"))
+    np.testing.assert_array_equal(out["returns"], again["returns"])
+
+
+def test_logger_writes_jsonl_and_tensorboard(tmp_path):
+    class A:
+        seed = 1
+
+    log = common.Logger(str(tmp_path / "run"), A())
+    log.log({"losses/x": torch.tensor(1.5), "eval/return": 3}, step=10)
+    log.close()
+    lines = [json.loads(l) for l in open(tmp_path / "run" / "metrics.jsonl")]
+    assert lines == [{"step": 10, "losses/x": 1.5, "eval/return": 3.0}]
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "run"))
+
+
+def test_checkpoint_is_atomic(tmp_path, monkeypatch):
+    path = str(tmp_path / "checkpoint.pt")
+    common.save_checkpoint(path, {"step": 1})
+
+    def killed(obj, f, *a, **k):
+        with open(f, "wb") as fh:
+            fh.write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", killed)
+    with pytest.raises(KeyboardInterrupt):
+        common.save_checkpoint(path, {"step": 2})
+    monkeypatch.undo()
+    assert common.load_checkpoint(path)["step"] == 1
+    with open(path, "wb") as f:
+        f.write(b"garbage")
+    with pytest.raises(common.UserError, match="cannot read checkpoint"):
+        common.load_checkpoint(path)
