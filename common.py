@@ -8,7 +8,9 @@ ensemble shared by irmirl.py and rmirl.py lives at the end of this file.
 """
 
 import argparse
+import hashlib
 import json
+import math
 import os
 import random
 import sys
@@ -16,6 +18,8 @@ import time
 
 import numpy as np
 import torch
+import torch.nn as nn
+import torch.nn.functional as F
 
 ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 BUILTIN_DATASETS = ("expert", "medium", "medium-replay", "medium-expert", "random")
@@ -563,3 +567,277 @@ def check_finite(losses, step):
 
 
 # ===== Dynamics ensemble (irmirl.py, rmirl.py) =====
+# MBPO's probabilistic ensemble (Janner et al. 2019, https://arxiv.org/abs/1906.08253),
+# paper Appendix C "Dynamics model pre-training". The model lives in the run's
+# normalised observation space (obs_stats of expert + suboptimal data), so the
+# rollout stop threshold of 30 is measured in dataset standard deviations.
+LOGVAR_BOUND_WEIGHT = 0.01  # MBPO's penalty on the learned log-variance bounds
+DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 1e-4)  # MBPO's per-layer L2, input layer to output layer
+
+
+class EnsembleLinear(nn.Module):
+    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
+    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+
+    def __init__(self, members, in_features, out_features):
+        super().__init__()
+        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x, members=None):
+        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
+        tensor) evaluates only those members, x then being [len(members), batch, in]."""
+        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        if x.dim() == 2:
+            x = x.expand(weight.shape[0], -1, -1)
+        return torch.baddbmm(bias, x, weight)
+
+
+class DynamicsEnsemble(nn.Module):
+    """Each member predicts a diagonal Gaussian over the standardised change of the
+    normalised observation: z = (s' - s - delta_mean) / delta_std."""
+
+    def __init__(self, obs_dim, act_dim, members=7, elites=5, hidden=200, layers=3):
+        super().__init__()
+        if not 0 < elites <= members:
+            raise UserError(f"--num-elites must be in [1, --num-members={members}], got {elites}")
+        dims = [obs_dim + act_dim] + [hidden] * layers + [2 * obs_dim]
+        if len(dims) - 1 != len(DYNAMICS_WEIGHT_DECAYS):
+            raise ValueError(f"MBPO's weight decays are given for {len(DYNAMICS_WEIGHT_DECAYS) - 1} hidden layers")
+        self.layers = nn.ModuleList(EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
+        self.register_buffer("delta_mean", torch.zeros(obs_dim))
+        self.register_buffer("delta_std", torch.ones(obs_dim))
+        self.register_buffer("elites", torch.arange(elites))
+
+    def forward(self, obs, act, members=None):
+        """-> (mean, logvar) of z, each [members, batch, obs_dim]."""
+        x = torch.cat([obs, act], -1)
+        for layer in self.layers[:-1]:
+            x = F.silu(layer(x, members))
+        mean, logvar = self.layers[-1](x, members).chunk(2, -1)
+        # MBPO's soft bounds: smooth clamps whose limits are learned (and pulled in by the penalty)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+    def param_groups(self):
+        """Adam parameter groups carrying MBPO's per-layer weight decay (L2 on weights, not biases)."""
+        groups = [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(self.layers, DYNAMICS_WEIGHT_DECAYS)]
+        rest = [layer.bias for layer in self.layers] + [self.max_logvar, self.min_logvar]
+        return groups + [{"params": rest, "weight_decay": 0.0}]
+
+    def target(self, obs, next_obs):
+        return (next_obs - obs - self.delta_mean) / self.delta_std
+
+    def next_obs(self, obs, z):
+        return obs + self.delta_mean + self.delta_std * z
+
+    def sample_next(self, obs, act):
+        """One model step: each row goes through one elite, chosen at random. Rows are
+        dealt to the elites in equal shares of a random permutation, so each row costs one
+        member's forward pass instead of all of them."""
+        n, k = obs.shape[0], self.elites.numel()
+        per = -(-n // k)
+        perm = torch.randperm(n, device=obs.device)
+        rows = torch.cat([perm, perm[: per * k - n]])  # pad by repeating rows; their results are dropped
+        mean, logvar = self(obs[rows].view(k, per, -1), act[rows].view(k, per, -1), self.elites)
+        z = (mean + torch.randn_like(mean) * (0.5 * logvar).exp()).reshape(k * per, -1)[:n]
+        out = torch.empty_like(obs)
+        out[perm] = z
+        return self.next_obs(obs, out)
+
+
+def dynamics_nll(mean, logvar, target, max_logvar, min_logvar):
+    """MBPO's training loss: per member, the Gaussian NLL up to constants
+    mean((mu - z)^2 / var + log var) over rows and dims; summed over members;
+    plus 0.01 (sum max_logvar - sum min_logvar) so the soft bounds do not drift apart."""
+    per_member = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean((-2, -1))
+    return per_member.sum() + LOGVAR_BOUND_WEIGHT * (max_logvar.sum() - min_logvar.sum())
+
+
+def elite_log_likelihood(mean, logvar, target, elites):
+    """log M(s'|s,a) of the uniform mixture of the elites, per row: logsumexp over members of
+    the full Gaussian log-density, minus log K. (A float32 mean of exps underflows to log 0 once
+    the member densities drop below e^-100, which an 11- to 17-dim Gaussian reaches easily.)"""
+    mean, logvar = mean[elites], logvar[elites]
+    log_density = -0.5 * ((target - mean).pow(2) * torch.exp(-logvar) + logvar + math.log(2 * math.pi)).sum(-1)
+    return torch.logsumexp(log_density, 0) - math.log(elites.numel())
+
+
+@torch.no_grad()
+def _holdout_mse(model, obs, act, target, chunk=10_000):
+    sq = torch.zeros(model.layers[0].weight.shape[0], device=obs.device)
+    for s in range(0, obs.shape[0], chunk):
+        mean, _ = model(obs[s:s + chunk], act[s:s + chunk])
+        sq += (mean - target[s:s + chunk]).pow(2).mean(-1).sum(-1)
+    return sq / obs.shape[0]
+
+
+def train_dynamics(model, obs, act, next_obs, batch_size=256, lr=1e-3, holdout_ratio=0.2, max_holdout=1000,
+                   patience=5, min_improvement=0.01, max_epochs=None, disable_progress=False):
+    """Supervised pretraining (MBPO): a held-out split (20%, at most 1000 rows) is scored
+    by each member's mean-squared error after every epoch; training stops once `patience`
+    epochs in a row bring no member a relative improvement above `min_improvement`. Each
+    member keeps its best parameters; the `elites` best members are selected. Inputs are
+    normalised observations on the model's device. Returns a dict of diagnostics."""
+    n = obs.shape[0]
+    n_hold = min(int(n * holdout_ratio), max_holdout)
+    if n - n_hold < batch_size:
+        raise UserError(f"only {n} transitions for the dynamics model; need more than {batch_size + n_hold}")
+    perm = torch.randperm(n, device=obs.device)
+    hold, train = perm[:n_hold], perm[n_hold:]
+    delta = next_obs - obs
+    model.delta_mean.copy_(delta[train].mean(0))
+    model.delta_std.copy_(delta[train].std(0).clamp_min(1e-6))
+    target = model.target(obs, next_obs)
+    members = model.layers[0].weight.shape[0]
+    opt = torch.optim.Adam(model.param_groups(), lr=lr, **adam_kwargs(obs.device))
+    per_member = [p for layer in model.layers for p in (layer.weight, layer.bias)]
+    best_mse = _holdout_mse(model, obs[hold], act[hold], target[hold])
+    best_params = [p.detach().clone() for p in per_member]
+    bar = progress(max_epochs, 0, "dynamics pretraining (epochs)", disable_progress)
+    epoch, stale = 0, 0
+    while max_epochs is None or epoch < max_epochs:
+        # every member sees the training rows in its own order (independent shuffles)
+        order = train[torch.argsort(torch.rand(members, train.numel(), device=obs.device), 1)]
+        for s in range(0, train.numel(), batch_size):
+            idx = order[:, s:s + batch_size]
+            mean, logvar = model(obs[idx], act[idx])
+            loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        epoch += 1
+        mse = _holdout_mse(model, obs[hold], act[hold], target[hold])
+        improved = (best_mse - mse) / best_mse > min_improvement
+        with torch.no_grad():
+            for p, best in zip(per_member, best_params):
+                best[improved] = p[improved]
+        best_mse = torch.where(improved, mse, best_mse)
+        stale = 0 if bool(improved.any()) else stale + 1
+        bar.set_postfix(holdout_mse=f"{best_mse.mean().item():.4f}", stale=stale, refresh=False)
+        bar.update(1)
+        if stale >= patience:
+            break
+    bar.close()
+    with torch.no_grad():
+        for p, best in zip(per_member, best_params):
+            p.copy_(best)
+    model.elites.copy_(torch.argsort(best_mse)[: model.elites.numel()])
+    return {"epochs": epoch, "holdout_mse": best_mse.tolist(), "elites": model.elites.tolist(), "train_loss": float(loss)}
+
+
+def termination_fn(env, obs_mean, obs_std):
+    """The real env's termination rule on normalised observations (gymnasium v5, where
+    obs[0] is the torso height and obs[1] its angle), or None for halfcheetah (never ends).
+    Only used with --use-terminals: by default model rollouts ignore terminal flags."""
+    mean, std = torch.as_tensor(obs_mean), torch.as_tensor(obs_std)
+
+    def raw(obs):
+        return obs * std.to(obs.device) + mean.to(obs.device)
+
+    if env == "hopper":
+        def done(obs):
+            o = raw(obs)
+            healthy = (o[:, 0] > 0.7) & (o[:, 1].abs() < 0.2) & (o[:, 1:].abs() < 100).all(-1)
+            return ~healthy
+        return done
+    if env == "walker2d":
+        def done(obs):
+            o = raw(obs)
+            return ~((o[:, 0] > 0.8) & (o[:, 0] < 2.0) & (o[:, 1].abs() < 1.0))
+        return done
+    return None
+
+
+@torch.no_grad()
+def model_rollout(model, policy, start_states, batch_size, horizon, obs_limit=30.0, terminal_fn=None):
+    """Batched branched rollouts of `policy` in the model (MBPO; paper Appendix C, RMIRL).
+
+    A trajectory stops when any coordinate of its next (normalised) observation exceeds
+    `obs_limit` in absolute value; that last step is not stored, its state being a model
+    artefact. With `terminal_fn` it also stops (step stored, flagged) where the real env
+    would terminate. A stopped row restarts from `start_states(n)` at once, so every model
+    step runs a full batch. Returns the stored transitions and the mean trajectory length."""
+    obs = start_states(batch_size)
+    parts = {"observations": [], "actions": [], "next_observations": [], "terminals": []}
+    trajectories = torch.tensor(float(batch_size), device=obs.device)
+    for t in range(horizon):
+        act = policy(obs)
+        nxt = model.sample_next(obs, act)
+        inside = (nxt.abs() <= obs_limit).all(-1)
+        done = terminal_fn(nxt) & inside if terminal_fn is not None else torch.zeros_like(inside)
+        for k, v in zip(parts, (obs, act, nxt, done.float())):
+            parts[k].append(v[inside])
+        stop = ~inside | done
+        if t + 1 < horizon:
+            obs = torch.where(stop[:, None], start_states(batch_size), nxt)
+            trajectories += stop.sum()
+    out = {k: torch.cat(v) for k, v in parts.items()}
+    out["mean_length"] = out["observations"].shape[0] / trajectories
+    return out
+
+
+class TransitionBuffer:
+    """Ring buffer of model transitions on the device (MBPO's model pool): holding
+    `capacity` rows keeps the rollouts of the last few epochs."""
+
+    def __init__(self, capacity, obs_dim, act_dim, device):
+        self.capacity, self.size, self.ptr = capacity, 0, 0
+        self.data = {"observations": torch.zeros(capacity, obs_dim, device=device),
+                     "actions": torch.zeros(capacity, act_dim, device=device),
+                     "next_observations": torch.zeros(capacity, obs_dim, device=device),
+                     "terminals": torch.zeros(capacity, device=device)}
+
+    def add(self, batch):
+        n = min(batch["observations"].shape[0], self.capacity)
+        idx = (self.ptr + torch.arange(n, device=self.data["observations"].device)) % self.capacity
+        for k, v in self.data.items():
+            v[idx] = batch[k][-n:]
+        self.ptr = (self.ptr + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, batch_size, generator=None):
+        idx = torch.randint(0, self.size, (batch_size,), device=self.data["observations"].device, generator=generator)
+        return {k: v[idx] for k, v in self.data.items()}
+
+    def state_dict(self):
+        return {"size": self.size, "ptr": self.ptr, **{k: v[: self.size].clone() for k, v in self.data.items()}}
+
+    def load_state_dict(self, state):
+        self.size, self.ptr = state["size"], state["ptr"]
+        for k, v in self.data.items():
+            v[: self.size] = state[k].to(v.device)
+
+
+def dynamics_fingerprint(config, obs, act, next_obs):
+    """Short hash of the model configuration and of the exact training data (rows and
+    their normalisation), so a cached model is never reused for other data."""
+    h = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode())
+    for t in (obs, act, next_obs):
+        h.update(t.detach().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs):
+    """Load the dynamics model from `path` when it holds one trained on this exact data
+    and configuration; otherwise pretrain it (train_dynamics) and save it there atomically."""
+    fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
+    if os.path.isfile(path):
+        try:
+            saved = torch.load(path, map_location=obs.device, weights_only=True)
+        except Exception as e:
+            raise UserError(f"--dynamics-path {path}: cannot read dynamics model ({str(e).splitlines()[0]}); delete it to retrain")
+        if saved.get("fingerprint") != fingerprint:
+            raise UserError(f"{path} holds a dynamics model trained on other data or settings "
+                            f"({saved.get('config')}); delete it or give another --dynamics-path")
+        model.load_state_dict(saved["state_dict"])
+        return {"loaded": path, **saved["info"]}
+    info = train_dynamics(model, obs, act, next_obs, **train_kwargs)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    save_checkpoint(path, {"format": "offline-irl-dynamics-v1", "fingerprint": fingerprint, "config": config,
+                           "state_dict": model.state_dict(), "info": info})
+    return {"saved": path, **info}
