@@ -14,25 +14,28 @@ entropy, policy updated every 2 steps (twice, to keep one actor step per env
 step), both Q heads in one batched matmul, fused Adam.
 """
 
-import argparse
+import hashlib
 import json
 import os
 import random
+import shutil
 import sys
 import time
+import zlib
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
+import common
+from common import ENV_IDS, UserError, make_env
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 def parse_train_args(argv):
-    p = argparse.ArgumentParser(prog="collect.py train", description="Train a SAC expert and save actor snapshots.")
+    p = common.ArgumentParser(prog="collect.py train", description="Train a SAC expert and save actor snapshots.")
     p.add_argument("--env", choices=sorted(ENV_IDS), required=True, help="environment short name")
     p.add_argument("--seed", type=int, default=1, help="seed of the SAC run")
     p.add_argument("--total-steps", type=int, default=1_000_000, help="environment steps (one update each)")
@@ -125,20 +128,6 @@ class DoubleQ(nn.Module):
         return self.layers[2](x).squeeze(-1)
 
 
-def make_env(env, seed=None):
-    e = gym.make(ENV_IDS[env])
-    if seed is not None:
-        e.reset(seed=seed)
-        e.action_space.seed(seed)
-    return e
-
-
-def save_atomic(obj, path):
-    tmp = f"{path}.tmp.{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def snapshot_payload(actor, env, step, returns):
     return {
         "format": "irl-sac-actor-v1",
@@ -154,11 +143,19 @@ def snapshot_payload(actor, env, step, returns):
 
 
 def load_snapshot(path):
-    """Load a shipped actor snapshot -> (Actor in eval mode, metadata dict)."""
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    sd = payload["state_dict"]
-    actor = Actor(payload["obs_dim"], payload["act_dim"], -np.ones(1), np.ones(1), payload["hidden"])
-    actor.load_state_dict(sd)
+    """Load an actor snapshot -> (Actor in eval mode, metadata dict)."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise UserError(f"snapshot {path} does not exist; re-run `collect.py ship` or restore data/ from git")
+    except Exception as e:  # a truncated zip raises RuntimeError, a foreign pickle UnpicklingError
+        raise UserError(f"snapshot {path} is unreadable ({str(e).splitlines()[0]}); restore it from git")
+    if not isinstance(payload, dict) or payload.get("format") != "irl-sac-actor-v1":
+        raise UserError(f"{path} is not an actor snapshot written by collect.py train")
+    # action_scale/bias are buffers in the state dict; the bounds given here only fix their shape
+    ones = np.ones(payload["act_dim"])
+    actor = Actor(payload["obs_dim"], payload["act_dim"], -ones, ones, payload["hidden"])
+    actor.load_state_dict(payload["state_dict"])
     actor.eval()
     return actor, {k: v for k, v in payload.items() if k != "state_dict"}
 
@@ -319,7 +316,7 @@ def train(args):
         if done_steps % args.snapshot_every == 0:
             returns = evaluate_actor(actor, args.env, args.snapshot_eval_episodes, seed=10_000 + done_steps)
             name = f"step{done_steps:07d}.pt"
-            save_atomic(snapshot_payload(actor, args.env, done_steps, returns), os.path.join(args.run_dir, "snapshots", name))
+            common.save_checkpoint(os.path.join(args.run_dir, "snapshots", name), snapshot_payload(actor, args.env, done_steps, returns))
             manifest.append({"step": done_steps, "file": name, "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns))})
             tmp = manifest_path + ".tmp"
             with open(tmp, "w") as f:
@@ -330,7 +327,8 @@ def train(args):
                   f"({(done_steps - t0_step) / (time.time() - t0):.0f} steps/s)", flush=True)
         if done_steps % args.checkpoint_every == 0 or done_steps == args.total_steps:
             n = min(done_steps, cap)
-            save_atomic(
+            common.save_checkpoint(
+                ckpt_path,
                 {
                     "actor": actor.state_dict(), "qf": qf.state_dict(), "qf_target": qf_target.state_dict(),
                     "q_opt": q_opt.state_dict(), "actor_opt": actor_opt.state_dict(), "alpha_opt": alpha_opt.state_dict(),
@@ -338,7 +336,6 @@ def train(args):
                     "size": n, "step": done_steps, "episode": episode, "manifest": manifest,
                     "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(), "python_rng": random.getstate(),
                 },
-                ckpt_path,
             )
         bar.update(1)
     bar.close()
@@ -346,15 +343,547 @@ def train(args):
     return manifest
 
 
+# ---------------------------------------------------------------- shipped snapshots
+# The repository ships, per env, data/<env>/manifest.json and the actor snapshots it
+# names; an env var (or, in tests, this constant) points elsewhere.
+DATA_ROOT = os.environ.get("OFFLINE_IRL_SNAPSHOTS") or os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
+MANIFEST_FORMAT = "irl-snapshots-v1"
+DATASET_FORMAT = "irl-d4rl-v1"
+DEFAULT_SEED = 0
+DEFAULT_SIZE = 1_000_000
+NUM_ENVS = 16
+RECIPES = {
+    "expert": "1M steps of the expert snapshot, actions sampled from its tanh-Gaussian",
+    "medium": "1M steps of the medium snapshot (first to reach 1/3 of the expert's normalised return), sampled",
+    "medium-replay": "uniform actions for the run's learning_starts steps, then each snapshot up to medium sampled "
+                     "for the env steps of its training interval",
+    "medium-expert": "the medium dataset followed by the expert dataset",
+    "random": "1M steps of uniform random actions",
+}
+
+
+def snapshot_dir(env):
+    return os.path.join(DATA_ROOT, env)
+
+
+def read_manifest(env):
+    """The shipped manifest of `env`, or None when nothing ships for it."""
+    path = os.path.join(snapshot_dir(env), "manifest.json")
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path} is unreadable ({e}); restore it from git or re-run `collect.py ship`")
+    if manifest.get("format") != MANIFEST_FORMAT:
+        raise UserError(f"{path}: format {manifest.get('format')!r} is not {MANIFEST_FORMAT}; re-run `collect.py ship`")
+    return manifest
+
+
+def has_snapshots(env):
+    return read_manifest(env) is not None
+
+
+def reference_returns(env):
+    """(random, expert) mean returns measured when the snapshots were shipped, or None."""
+    manifest = read_manifest(env)
+    if manifest is None:
+        return None
+    ref = manifest["reference"]
+    return ref["random_return_mean"], ref["expert_return_mean"]
+
+
+def _shipped_snapshot(env, file):
+    return load_snapshot(os.path.join(snapshot_dir(env), file))[0]
+
+
+def _seed_stream(seed, name):
+    """Independent, reproducible random stream per (seed, purpose): the medium and
+    expert datasets of one seed do not share start states or noise."""
+    return np.random.SeedSequence([seed, zlib.crc32(name.encode())])
+
+
+# ---------------------------------------------------------------- vectorised rollouts
+class _EpisodeBuffer:
+    """One env's episode in progress, preallocated to the env's time limit."""
+
+    def __init__(self, max_len, obs_dim, act_dim, nq, nv):
+        self.arrays = {
+            "observations": np.zeros((max_len, obs_dim), np.float32),
+            "actions": np.zeros((max_len, act_dim), np.float32),
+            "rewards": np.zeros(max_len, np.float32),
+            "next_observations": np.zeros((max_len, obs_dim), np.float32),
+            "terminals": np.zeros(max_len, bool),
+            "timeouts": np.zeros(max_len, bool),
+            "qpos": np.zeros((max_len, nq), np.float32),
+            "qvel": np.zeros((max_len, nv), np.float32),
+        }
+        self.length = 0
+
+    def take(self):
+        episode = {k: v[: self.length].copy() for k, v in self.arrays.items()}
+        self.length = 0
+        return episode
+
+
+@torch.no_grad()
+def rollout(env, schedule, seed, rows=None, episodes=None, num_envs=NUM_ENVS, deterministic=False,
+            progress=False, desc=None):
+    """Step `num_envs` envs together (one batched actor call per step); return whole episodes.
+
+    `schedule` is [(until_step, policy), ...], until_step increasing, policy an Actor or
+    None for uniform random actions. Env step t, counted over all envs together as in
+    one training run, is taken by the first entry with t < until_step, and by the last
+    entry past its end. Stops once the earliest-started episodes cover `rows`
+    transitions, or after exactly `episodes` episodes. Episodes are returned in the
+    order they started, not finished, so that short episodes are not favoured.
+    Env seeds, uniform actions and the actor's noise all come from `seed`."""
+    rng = np.random.default_rng(seed)
+    noise = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    n = num_envs if episodes is None else min(num_envs, episodes)
+    envs = [make_env(env) for _ in range(n)]
+    space, model = envs[0].action_space, envs[0].unwrapped.model
+    low, high = space.low.astype(np.float32), space.high.astype(np.float32)
+    obs_dim, act_dim = envs[0].observation_space.shape[0], space.shape[0]
+    buffers = [_EpisodeBuffer(envs[0].spec.max_episode_steps, obs_dim, act_dim, model.nq, model.nv) for _ in range(n)]
+    ends = np.array([until for until, _ in schedule])
+    policies = [policy for _, policy in schedule]
+    obs = np.zeros((n, obs_dim))
+    episode_of = [0] * n
+    started, taken = 0, 0
+    finished, out, out_rows = {}, [], 0
+    active = list(range(n))
+
+    def begin(i):
+        nonlocal started
+        obs[i] = envs[i].reset(seed=int(rng.integers(2**31)))[0]
+        episode_of[i] = started
+        started += 1
+
+    for i in range(n):
+        begin(i)
+    bar = common.progress(rows if rows is not None else episodes, 0, desc, disable=not progress)
+    try:
+        while True:
+            idx = np.array(active)
+            which = np.minimum(np.searchsorted(ends, taken + np.arange(len(idx)), side="right"), len(policies) - 1)
+            actions = np.empty((len(idx), act_dim), np.float32)
+            for k in np.unique(which):
+                sel = which == k
+                if policies[k] is None:
+                    actions[sel] = rng.uniform(low, high, size=(int(sel.sum()), act_dim))
+                else:
+                    o = torch.as_tensor(obs[idx[sel]], dtype=torch.float32)
+                    a = policies[k].act(o, True) if deterministic else policies[k].sample(o, generator=noise)[0]
+                    actions[sel] = a.numpy()
+            taken += len(idx)
+            for j, i in enumerate(idx):
+                buf, t = buffers[i], buffers[i].length
+                arr = buf.arrays
+                # D4RL's infos/qpos, infos/qvel describe the state of `observations`,
+                # i.e. before the step changes it
+                arr["qpos"][t] = envs[i].unwrapped.data.qpos
+                arr["qvel"][t] = envs[i].unwrapped.data.qvel
+                next_obs, reward, term, trunc, _ = envs[i].step(actions[j])
+                arr["observations"][t] = obs[i]
+                arr["actions"][t] = actions[j]
+                arr["rewards"][t] = reward
+                arr["next_observations"][t] = next_obs
+                arr["terminals"][t] = term
+                # a step that is both is a real termination: nothing to bootstrap from
+                arr["timeouts"][t] = trunc and not term
+                buf.length += 1
+                obs[i] = next_obs
+                if term or trunc:
+                    finished[episode_of[i]] = buf.take()
+                    if episodes is None or started < episodes:
+                        begin(i)
+                    else:
+                        active.remove(i)
+            while len(out) in finished:
+                out.append(finished.pop(len(out)))
+                out_rows += len(out[-1]["rewards"])
+                bar.update(min(out_rows, rows) - bar.n if rows is not None else 1)
+            if (rows is not None and out_rows >= rows) or (episodes is not None and len(out) == episodes):
+                return out
+    finally:
+        bar.close()
+        for e in envs:
+            e.close()
+
+
+def evaluate_returns(env, policy, episodes, seed, deterministic=False, num_envs=NUM_ENVS):
+    """Returns of `episodes` episodes of `policy` (None = uniform random), vectorised."""
+    eps = rollout(env, [(0, policy)], seed, episodes=episodes, num_envs=num_envs, deterministic=deterministic)
+    return np.array([ep["rewards"].sum(dtype=np.float64) for ep in eps])
+
+
+def _concat(episodes, rows):
+    """Episodes -> one dict of exactly `rows` transitions. The last episode is cut at
+    the budget; flags are only set at true episode ends, so the cut part carries
+    neither and readers treat it as an incomplete trajectory."""
+    return {k: np.concatenate([ep[k] for ep in episodes])[:rows] for k in episodes[0]}
+
+
+# ---------------------------------------------------------------- dataset builder
+def _sha256(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def _plan(env, dataset, manifest, size):
+    """(schedule of snapshot files, transitions) of a rollout recipe (all but medium-expert)."""
+    if dataset == "random":
+        return [(0, None)], size or DEFAULT_SIZE
+    if dataset in ("expert", "medium"):
+        return [(0, manifest[dataset]["file"])], size or DEFAULT_SIZE
+    # medium-replay: as long as the training run was up to the medium snapshot
+    sched = manifest["replay_schedule"]
+    total = sched[-1]["until_step"]
+    rows = size or total
+    # a smaller `size` shrinks every interval alike, so that all snapshots still appear
+    return [(round(entry["until_step"] * rows / total), entry["file"]) for entry in sched], rows
+
+
+def _metadata(env, dataset, manifest, seed, size):
+    """metadata/* of a built file; equal metadata means equal arrays, so a cached file
+    whose metadata matches need not be rebuilt."""
+    if dataset == "medium-expert":
+        medium, expert = (_metadata(env, part, manifest, seed, size) for part in ("medium", "expert"))
+        return dict(medium, dataset=dataset, recipe=RECIPES[dataset], size=medium["size"] + expert["size"],
+                    policy_files=f"{medium['policy_files']},{expert['policy_files']}",
+                    policy_sha256=f"{medium['policy_sha256']},{expert['policy_sha256']}",
+                    policy_steps=np.concatenate([medium["policy_steps"], expert["policy_steps"]]))
+    files, rows = _plan(env, dataset, manifest, size)
+    used = [f for _, f in files if f is not None]
+    steps = {e["file"]: e["step"] for e in manifest["snapshots"]} if manifest else {}
+    return {
+        "format": DATASET_FORMAT, "env_id": ENV_IDS[env], "dataset": dataset, "seed": seed, "size": rows,
+        "size_arg": size or 0, "recipe": RECIPES[dataset], "policy_files": ",".join(used) or "uniform",
+        "policy_steps": np.array([steps[f] for f in used], np.int64),
+        "policy_sha256": ",".join(_sha256(os.path.join(snapshot_dir(env), f))[:16] for f in used),
+    }
+
+
+def _roll_recipe(env, dataset, manifest, seed, size, progress, num_envs):
+    files, rows = _plan(env, dataset, manifest, size)
+    loaded = {f: _shipped_snapshot(env, f) for _, f in files if f is not None}
+    schedule = [(until, loaded.get(f)) for until, f in files]
+    episodes = rollout(env, schedule, _seed_stream(seed, dataset), rows=rows, num_envs=num_envs,
+                       progress=progress, desc=f"{env}-{dataset}")
+    return _concat(episodes, rows)
+
+
+def _cached_matches(path, meta):
+    """True when the file at `path` holds exactly the recipe `meta` describes."""
+    import h5py
+
+    if not os.path.isfile(path):
+        return False
+    try:
+        with h5py.File(path, "r") as f:
+            for k, v in meta.items():
+                stored = f[f"metadata/{k}"][()]
+                if not np.array_equal(stored.decode() if isinstance(stored, bytes) else stored, v):
+                    return False
+    except (OSError, KeyError, ValueError):
+        return False  # unreadable or foreign: rebuild
+    return True
+
+
+def _read_built(path):
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        data = {k: f[k][()] for k in common.D4RL_KEYS}
+        data.update(qpos=f["infos/qpos"][()], qvel=f["infos/qvel"][()])
+    return data
+
+
+def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=True, num_envs=NUM_ENVS):
+    """Build a built-in dataset from the shipped snapshots and write it to `path`.
+
+    Deterministic in `seed`; `size` (transitions per rollout recipe) overrides the
+    recipe's length, for tests. Written atomically in D4RL's hdf5 layout."""
+    if env not in ENV_IDS:
+        raise UserError(f"unknown env {env!r}; choose one of: {', '.join(ENV_IDS)}")
+    if dataset not in common.BUILTIN_DATASETS:
+        raise UserError(f"unknown dataset {dataset!r}; built-in ones are: {', '.join(common.BUILTIN_DATASETS)}")
+    if size is not None and size <= 0:
+        raise UserError(f"--size must be > 0, got {size}")
+    manifest = read_manifest(env)
+    if manifest is None and dataset != "random":
+        raise UserError(f"no policy snapshots for {env} ship in {DATA_ROOT} (only `random` can be built); "
+                        f"ship a trained run with `collect.py ship --env {env} --run-dir ...`")
+    threads = torch.get_num_threads()
+    # one thread: 16x256 matmuls gain nothing from more, and a fixed thread count
+    # keeps the float reductions (hence the arrays) identical from run to run
+    torch.set_num_threads(1)
+    try:
+        if dataset == "medium-expert":
+            parts = []
+            for part in ("medium", "expert"):
+                # `build --all` has just made these two; reading them saves 2M env steps
+                sibling = common.builtin_path(env, part, os.path.dirname(path))
+                if _cached_matches(sibling, _metadata(env, part, manifest, seed, size)):
+                    parts.append(_read_built(sibling))
+                else:
+                    parts.append(_roll_recipe(env, part, manifest, seed, size, progress, num_envs))
+            # the medium half's budget-cut last episode must not run into the first
+            # expert episode: it ends there, as a timeout (its successor is real)
+            parts[0]["timeouts"][-1] |= ~parts[0]["terminals"][-1]
+            data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        else:
+            data = _roll_recipe(env, dataset, manifest, seed, size, progress, num_envs)
+    finally:
+        torch.set_num_threads(threads)
+    infos = {"qpos": data.pop("qpos"), "qvel": data.pop("qvel")}
+    common.write_d4rl_hdf5(path, {**data, "infos": infos, "metadata": _metadata(env, dataset, manifest, seed, size)})
+    return path
+
+
+def dataset_summary(env, path):
+    """The numbers of the README's table for one built file."""
+    data = common.read_d4rl_hdf5(path)
+    returns = common.episode_returns(data)
+    ref = reference_returns(env)
+    summary = {
+        "transitions": len(data["rewards"]), "episodes": len(returns),
+        "return_mean": float(returns.mean()) if len(returns) else float("nan"),
+        "return_min": float(returns.min()) if len(returns) else float("nan"),
+        "return_max": float(returns.max()) if len(returns) else float("nan"),
+    }
+    summary["normalized"] = float(common.normalized_score(env, summary["return_mean"], ref)) if ref else None
+    summary["d4rl_normalized"] = float(common.normalized_score(env, summary["return_mean"], common.D4RL_REF[env]))
+    return summary
+
+
+# ---------------------------------------------------------------- build command
+def parse_build_args(argv):
+    p = common.ArgumentParser(prog="collect.py build", description="Build built-in datasets from the shipped snapshots.")
+    p.add_argument("--env", default=None, help=f"one of {', '.join(ENV_IDS)}")
+    p.add_argument("--dataset", default="all", help=f"one of {', '.join(common.BUILTIN_DATASETS)}, or all")
+    p.add_argument("--all", action="store_true", help="every env and dataset (envs without shipped snapshots: random only)")
+    p.add_argument("--data-dir", default=None, help=f"cache folder (default ${common.DATA_DIR_ENV} or ~/.cache/offline-irl)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the rollouts")
+    p.add_argument("--size", type=int, default=None, help="transitions per recipe instead of the recipe's own (quick looks)")
+    p.add_argument("--num-envs", type=int, default=NUM_ENVS, help="envs stepped together")
+    p.add_argument("--force", action="store_true", help="rebuild even when the cached file matches")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
+    args = p.parse_args(argv)
+    if args.all == (args.env is not None):
+        raise UserError("give either --env NAME (with --dataset) or --all")
+    if args.env is not None and args.env not in ENV_IDS:
+        raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
+    if args.dataset != "all" and args.dataset not in common.BUILTIN_DATASETS:
+        raise UserError(f"unknown dataset {args.dataset!r}; choose one of: {', '.join(common.BUILTIN_DATASETS)}, all")
+    if args.num_envs <= 0 or (args.size is not None and args.size <= 0):
+        raise UserError("--num-envs and --size must be > 0")
+    if args.data_dir is None and (args.seed != DEFAULT_SEED or args.size is not None):
+        # the default cache is what load_dataset reads as *the* built-in dataset
+        raise UserError("--seed/--size other than the defaults need an explicit --data-dir, "
+                        "so they do not replace the built-in datasets in the cache")
+    return args
+
+
+def build_command(args):
+    torch.set_num_threads(1)
+    envs = list(ENV_IDS) if args.all else [args.env]
+    datasets = common.BUILTIN_DATASETS if args.dataset == "all" else (args.dataset,)
+    if not args.all and not has_snapshots(args.env) and datasets != ("random",):
+        raise UserError(f"no policy snapshots for {args.env} ship in {DATA_ROOT}; only `--dataset random` can be built")
+    # medium-expert last: it reads the medium and expert files just built
+    datasets = sorted(datasets, key=lambda d: d == "medium-expert")
+    for env in envs:
+        for dataset in datasets:
+            if dataset != "random" and not has_snapshots(env):
+                print(f"{env}-{dataset}: skipped, no policy snapshots ship for {env}", flush=True)
+                continue
+            path = common.builtin_path(env, dataset, args.data_dir)
+            t0 = time.time()
+            if not args.force and _cached_matches(path, _metadata(env, dataset, read_manifest(env), args.seed, args.size)):
+                how = "cached"
+            else:
+                build_dataset(env, dataset, path, seed=args.seed, size=args.size,
+                              progress=not args.no_progress, num_envs=args.num_envs)
+                how = f"built in {time.time() - t0:.0f} s"
+            s = dataset_summary(env, path)
+            score = "n/a" if s["normalized"] is None else f"{s['normalized']:.1f}"
+            print(f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes, return mean "
+                  f"{s['return_mean']:.1f} min {s['return_min']:.1f} max {s['return_max']:.1f}, normalized {score} "
+                  f"(D4RL ref {s['d4rl_normalized']:.1f}), {path} [{how}]", flush=True)
+
+
+# ---------------------------------------------------------------- ship command
+def parse_ship_args(argv):
+    p = common.ArgumentParser(prog="collect.py ship",
+                              description="Pick the expert and medium snapshots of a training run, measure the "
+                                          "reference returns and copy what the datasets need into data/<env>/.")
+    p.add_argument("--env", required=True, help=f"one of {', '.join(ENV_IDS)}")
+    p.add_argument("--run-dir", required=True, help="folder of a `collect.py train` run (snapshots.json, snapshots/)")
+    p.add_argument("--data-root", default=None, help="where <env>/manifest.json goes (default: the repository's data/)")
+    p.add_argument("--expert-candidates", type=int, default=5, help="the expert is the best of the run's last N snapshots")
+    p.add_argument("--select-episodes", type=int, default=10, help="episodes per snapshot when choosing expert and medium")
+    p.add_argument("--reference-episodes", type=int, default=100, help="episodes of the random and expert references")
+    p.add_argument("--medium-fraction", type=float, default=1 / 3, help="medium = first snapshot at this normalised return")
+    p.add_argument("--max-replay-snapshots", type=int, default=20, help="at most this many snapshots for medium-replay")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the evaluations")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if args.env not in ENV_IDS:
+        raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
+    for name in ("expert_candidates", "select_episodes", "reference_episodes", "max_replay_snapshots"):
+        if getattr(args, name) <= 0:
+            raise UserError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    common.check_range("medium-fraction", args.medium_fraction, 0, 1, low_open=True)
+    return args
+
+
+def _copy_atomic(src, dst):
+    tmp = f"{dst}.tmp.{os.getpid()}"
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def ship(args):
+    torch.set_num_threads(1)
+    run_manifest = os.path.join(args.run_dir, "snapshots.json")
+    if not os.path.isfile(run_manifest):
+        raise UserError(f"{run_manifest} does not exist; --run-dir must be a `collect.py train` run folder")
+    with open(run_manifest) as f:
+        run = json.load(f)
+    if run["env"] != args.env:
+        raise UserError(f"{args.run_dir} trained {run['env']}, not {args.env}")
+    snaps = sorted(run["snapshots"], key=lambda s: s["step"])
+    if not snaps:
+        raise UserError(f"{args.run_dir} has no snapshots yet; wait for the first evaluation")
+    snap_path = lambda s: os.path.join(args.run_dir, "snapshots", s["file"])  # noqa: E731
+    policies, measured = {}, {}
+
+    def measure(snap, episodes, purpose, deterministic=False):
+        key = (snap and snap["file"], episodes, purpose, deterministic)
+        if key in measured:  # the medium scan re-visits expert candidates
+            return measured[key]
+        policy = None
+        if snap is not None:
+            policy = policies.setdefault(snap["file"], load_snapshot(snap_path(snap))[0])
+        returns = evaluate_returns(args.env, policy, episodes, _seed_stream(args.seed, purpose), deterministic)
+        measured[key] = {"return_mean": float(returns.mean()), "return_std": float(returns.std()), "episodes": episodes}
+        return measured[key]
+
+    def say(msg):
+        if not args.no_progress:
+            print(msg, flush=True)
+
+    random_ref = measure(None, args.reference_episodes, "ship/random")
+    say(f"random: {random_ref['return_mean']:.1f} +- {random_ref['return_std']:.1f}")
+    candidates = []
+    for s in snaps[-args.expert_candidates:]:
+        candidates.append({"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")})
+        say(f"expert candidate step {s['step']}: {candidates[-1]['return_mean']:.1f} +- {candidates[-1]['return_std']:.1f}")
+    # the best of the last few, on fresh stochastic episodes: the final snapshot alone
+    # can sit in one of SAC's temporary dips
+    expert = max(candidates, key=lambda c: c["return_mean"])
+    expert_snap = next(s for s in snaps if s["step"] == expert["step"])
+    expert_ref = measure(expert_snap, args.reference_episodes, "ship/expert")
+    expert_det = measure(expert_snap, args.reference_episodes, "ship/expert-deterministic", deterministic=True)
+    say(f"expert step {expert['step']}: stochastic {expert_ref['return_mean']:.1f} +- {expert_ref['return_std']:.1f}, "
+        f"deterministic {expert_det['return_mean']:.1f} +- {expert_det['return_std']:.1f}")
+    low, high = random_ref["return_mean"], expert_ref["return_mean"]
+    if high <= low:
+        raise UserError(f"{args.run_dir}: the best snapshot ({high:.1f}) is no better than random ({low:.1f}); train longer")
+    target = low + args.medium_fraction * (high - low)
+    scan = []
+    for s in snaps:
+        if s["step"] > expert["step"]:
+            break
+        scan.append({"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")})
+        say(f"medium scan step {s['step']}: {scan[-1]['return_mean']:.1f} (target {target:.1f})")
+        if scan[-1]["return_mean"] >= target:
+            break
+    medium = scan[-1]
+
+    up_to_medium = [s for s in snaps if s["step"] <= medium["step"]]
+    stride = -(-len(up_to_medium) // args.max_replay_snapshots)
+    replay = up_to_medium[stride - 1::stride]
+    if not replay or replay[-1]["step"] != medium["step"]:
+        replay.append(up_to_medium[-1])
+    random_until = min(run["learning_starts"], medium["step"])
+    schedule = [{"until_step": random_until, "file": None, "step": 0}]
+    schedule += [{"until_step": s["step"], "file": s["file"], "step": s["step"]} for s in replay if s["step"] > random_until]
+
+    out_dir = os.path.join(args.data_root or DATA_ROOT, args.env)
+    os.makedirs(out_dir, exist_ok=True)
+    shipped = sorted({expert["file"], medium["file"], *(e["file"] for e in schedule if e["file"])})
+    by_file = {s["file"]: s for s in snaps}
+    for file in shipped:
+        _copy_atomic(snap_path(by_file[file]), os.path.join(out_dir, file))
+    manifest = {
+        "format": MANIFEST_FORMAT, "env": args.env, "env_id": ENV_IDS[args.env],
+        "command": args.command,
+        "source": {"run": os.path.basename(os.path.normpath(args.run_dir)), "seed": run["seed"],
+                   "learning_starts": run["learning_starts"], "snapshot_every": run["snapshot_every"],
+                   "last_step": snaps[-1]["step"]},
+        "selection": {"seed": args.seed, "select_episodes": args.select_episodes, "medium_fraction": args.medium_fraction,
+                      "expert_candidates": candidates, "medium_target_return": target, "medium_scan": scan,
+                      "replay_stride_steps": stride * run["snapshot_every"]},
+        "expert": {"file": expert["file"], "step": expert["step"]},
+        "medium": {"file": medium["file"], "step": medium["step"]},
+        "replay_schedule": schedule,
+        # Our normalisation's 100 is the expert as the datasets sample it (stochastic),
+        # i.e. the demonstrations an IRL method imitates; deterministic is kept for context.
+        "reference": {"random_return_mean": low, "random_return_std": random_ref["return_std"],
+                      "random_episodes": args.reference_episodes, "expert_return_mean": high,
+                      "expert_return_std": expert_ref["return_std"], "expert_episodes": args.reference_episodes,
+                      "expert_actions": "stochastic",
+                      "expert_deterministic_return_mean": expert_det["return_mean"],
+                      "expert_deterministic_return_std": expert_det["return_std"]},
+        "snapshots": [{"file": f, "step": by_file[f]["step"], "sha256": _sha256(os.path.join(out_dir, f)),
+                       "train_eval_return_mean": by_file[f]["eval_return_mean"]} for f in shipped],
+    }
+    path = os.path.join(out_dir, "manifest.json")
+    tmp = f"{path}.tmp.{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(manifest, f, indent=1)
+    os.replace(tmp, path)
+    for stale in os.listdir(out_dir):
+        if stale.endswith(".pt") and stale not in shipped:
+            os.remove(os.path.join(out_dir, stale))
+    size_mb = sum(os.path.getsize(os.path.join(out_dir, f)) for f in shipped) / 1e6
+    print(f"{args.env}: expert step {expert['step']} ({high:.1f}), medium step {medium['step']} "
+          f"({medium['return_mean']:.1f}, target {target:.1f}), random {low:.1f}, "
+          f"{len(shipped)} snapshots ({size_mb:.1f} MB) -> {out_dir}", flush=True)
+    return manifest
+
+COMMANDS = {
+    "train": (parse_train_args, train),
+    "ship": (parse_ship_args, ship),
+    "build": (parse_build_args, build_command),
+}
+
+
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] not in ("train", "build"):
-        print("usage: python collect.py {train,build} ...  (see --help of each)", file=sys.stderr)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] not in COMMANDS:
+        print(f"usage: python collect.py {{{','.join(COMMANDS)}}} ...  (see --help of each)", file=sys.stderr)
         return 2
-    if argv[0] == "train":
-        train(parse_train_args(argv[1:]))
-        return 0
-    raise SystemExit("collect.py build: not implemented yet")
+    parse, command = COMMANDS[argv[0]]
+    try:
+        args = parse(argv[1:])
+        args.command = "python collect.py " + " ".join(argv)
+        command(args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; checkpoints and datasets are written atomically, nothing half-written is left", file=sys.stderr)
+        return 130
+    return 0
 
 
 if __name__ == "__main__":
