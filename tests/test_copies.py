@@ -1,0 +1,51 @@
+"""The single-file design copies the actor and critic blocks between scripts on
+purpose; this test keeps the copies identical so they cannot drift (CORL's
+failure mode: four diverging copies of the same helper)."""
+
+import ast
+import importlib.util
+import os
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
+# blocks shared verbatim: the classes and the module constants they read
+SHARED = ["Actor", "Critic", "EnsembleLinear", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]
+
+
+def blocks(script):
+    """Source of each top-level class/assignment named in SHARED, from the file itself."""
+    path = os.path.join(ROOT, f"{script}.py")
+    source = open(path).read()
+    found = {}
+    for node in ast.parse(source).body:
+        names = []
+        if isinstance(node, ast.ClassDef):
+            names = [node.name]
+        elif isinstance(node, ast.Assign):
+            names = [t.id for t in node.targets if isinstance(t, ast.Name)]
+            names += [e.id for t in node.targets if isinstance(t, ast.Tuple) for e in t.elts if isinstance(e, ast.Name)]
+        for name in names:
+            if name in SHARED:
+                found[name] = ast.get_source_segment(source, node)
+    return found
+
+
+PRESENT = [s for s in SCRIPTS if os.path.exists(os.path.join(ROOT, f"{s}.py"))]
+
+
+@pytest.mark.parametrize("block", SHARED)
+def test_shared_blocks_are_identical(block):
+    copies = {s: blocks(s)[block] for s in PRESENT if block in blocks(s)}
+    if len(copies) < 2:
+        pytest.skip(f"{block} exists in fewer than two scripts yet")
+    reference_script, reference = next(iter(copies.items()))
+    for script, source in copies.items():
+        assert source == reference, f"{block} in {script}.py differs from {reference_script}.py; copy it verbatim"
+
+
+def test_every_script_has_an_actor():
+    assert "bc" in PRESENT
+    for s in PRESENT:
+        assert "Actor" in blocks(s), f"{s}.py has no Actor block"
