@@ -1,0 +1,388 @@
+"""collect.py: SAC training + resume, snapshots, shipping, and the built-in dataset builder.
+
+Everything runs on a tiny SAC run trained here (600 steps), shipped into a temporary
+data root, so the tests do not depend on what data/ currently ships."""
+
+import contextlib
+import io
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+import collect
+import common
+
+TRAIN_FLAGS = ["--env", "hopper", "--learning-starts", "200", "--batch-size", "32", "--snapshot-every", "200",
+               "--checkpoint-every", "200", "--snapshot-eval-episodes", "1", "--no-progress"]
+
+
+def run_main(argv):
+    """collect.main in-process -> (exit code, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = collect.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def sac_run(tmp_path_factory):
+    """400 SAC steps, then a resumed run to 600 in the same folder."""
+    run_dir = str(tmp_path_factory.mktemp("sac") / "hopper-s1")
+    rc, first_out, _ = run_main(["train", *TRAIN_FLAGS, "--total-steps", "400", "--run-dir", run_dir])
+    assert rc == 0
+    first_ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    with open(os.path.join(run_dir, "snapshots", "step0000400.pt"), "rb") as f:
+        snapshot_400 = f.read()
+    rc, resumed_out, _ = run_main(["train", *TRAIN_FLAGS, "--total-steps", "600", "--run-dir", run_dir])
+    assert rc == 0
+    return {"dir": run_dir, "first_ckpt": first_ckpt, "snapshot_400": snapshot_400, "resumed_out": resumed_out}
+
+
+@pytest.fixture(scope="module")
+def shipped_root(sac_run, tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("data_root"))
+    rc, out, err = run_main(["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", root,
+                             "--expert-candidates", "2", "--select-episodes", "2", "--reference-episodes", "5",
+                             "--no-progress"])
+    assert rc == 0, err
+    return root
+
+
+@pytest.fixture
+def shipped(shipped_root, monkeypatch):
+    """collect.py reads its snapshots from the tiny shipped run."""
+    monkeypatch.setattr(collect, "DATA_ROOT", shipped_root)
+    return shipped_root
+
+
+def build(tmp_path, dataset, seed=0, size=2000, name=None, **kw):
+    path = str(tmp_path / (name or f"hopper-{dataset}-s{seed}.hdf5"))
+    collect.build_dataset("hopper", dataset, path, seed=seed, size=size, progress=False, **kw)
+    return path
+
+
+def read_all(path):
+    with h5py.File(path, "r") as f:
+        return {k: f[k][()] for k in (*common.D4RL_KEYS, "infos/qpos", "infos/qvel")}
+
+
+def read_meta(path, key):
+    with h5py.File(path, "r") as f:
+        v = f[f"metadata/{key}"][()]
+    return v.decode() if isinstance(v, bytes) else v
+
+
+# ---------------------------------------------------------------- training, snapshots
+def test_train_writes_snapshots_and_resumes_from_checkpoint(sac_run):
+    run_dir = sac_run["dir"]
+    assert "resumed" in sac_run["resumed_out"] and "at step 400" in sac_run["resumed_out"]
+    with open(os.path.join(run_dir, "snapshots.json")) as f:
+        manifest = json.load(f)
+    assert [s["step"] for s in manifest["snapshots"]] == [200, 400, 600]
+    assert manifest["learning_starts"] == 200
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert ckpt["step"] == 600 and ckpt["size"] == 600
+    # the resumed run continued the first run's replay buffer instead of starting over
+    for k, v in sac_run["first_ckpt"]["buffer"].items():
+        assert torch.equal(ckpt["buffer"][k][:400], v)
+    # and left the first run's snapshots untouched
+    with open(os.path.join(run_dir, "snapshots", "step0000400.pt"), "rb") as f:
+        assert f.read() == sac_run["snapshot_400"]
+    # training changed the actor after the resume
+    first_w = sac_run["first_ckpt"]["actor"]["net.0.weight"]
+    assert not torch.equal(ckpt["actor"]["net.0.weight"], first_w)
+
+
+def test_snapshot_loads_the_actor_that_was_trained(sac_run):
+    actor, meta = collect.load_snapshot(os.path.join(sac_run["dir"], "snapshots", "step0000600.pt"))
+    assert meta["step"] == 600 and meta["env_id"] == "Hopper-v5" and len(meta["eval_returns"]) == 1
+    ckpt = torch.load(os.path.join(sac_run["dir"], "checkpoint.pt"), weights_only=False)
+    reference = collect.Actor(11, 3, -np.ones(3), np.ones(3))
+    reference.load_state_dict(ckpt["actor"])
+    obs = torch.randn(7, 11, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for a, b in zip(actor(obs), reference(obs)):
+            assert torch.equal(a, b)
+
+
+def test_load_snapshot_rejects_missing_and_foreign_files(tmp_path):
+    with pytest.raises(common.UserError, match="does not exist"):
+        collect.load_snapshot(str(tmp_path / "nope.pt"))
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    with pytest.raises(common.UserError, match="not an actor snapshot"):
+        collect.load_snapshot(str(tmp_path / "other.pt"))
+    (tmp_path / "cut.pt").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(common.UserError, match="unreadable"):
+        collect.load_snapshot(str(tmp_path / "cut.pt"))
+
+
+# ---------------------------------------------------------------- ship
+def test_ship_picks_expert_and_medium_and_stores_references(shipped):
+    with open(os.path.join(shipped, "hopper", "manifest.json")) as f:
+        m = json.load(f)
+    sel = m["selection"]
+    best = max(sel["expert_candidates"], key=lambda c: c["return_mean"])
+    assert m["expert"]["step"] == best["step"]
+    assert [c["step"] for c in sel["expert_candidates"]] == [400, 600]  # the last two snapshots
+    ref = m["reference"]
+    assert ref["random_episodes"] == ref["expert_episodes"] == 5 and ref["expert_actions"] == "stochastic"
+    target = ref["random_return_mean"] + (ref["expert_return_mean"] - ref["random_return_mean"]) / 3
+    assert sel["medium_target_return"] == pytest.approx(target)
+    # medium = the first snapshot of the scan to reach the target (or the expert itself)
+    scan = sel["medium_scan"]
+    assert m["medium"]["step"] == scan[-1]["step"] <= m["expert"]["step"]
+    assert all(s["return_mean"] < target for s in scan[:-1])
+    assert scan[-1]["return_mean"] >= target or scan[-1]["step"] == m["expert"]["step"]
+    # replay: uniform actions for learning_starts steps, then snapshots in training order up to medium
+    sched = m["replay_schedule"]
+    assert sched[0] == {"until_step": 200, "file": None, "step": 0}
+    assert [e["until_step"] for e in sched] == sorted({e["until_step"] for e in sched})
+    assert sched[-1]["until_step"] == m["medium"]["step"]
+    for s in m["snapshots"]:
+        path = os.path.join(shipped, "hopper", s["file"])
+        assert collect._sha256(path) == s["sha256"]
+    shipped_files = sorted(f for f in os.listdir(os.path.join(shipped, "hopper")) if f.endswith(".pt"))
+    needed = {m["expert"]["file"], m["medium"]["file"], *(e["file"] for e in sched if e["file"])}
+    assert shipped_files == sorted(needed)
+    assert collect.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
+    assert common.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
+
+
+def test_ship_replay_stride_keeps_at_most_the_requested_snapshots(sac_run, tmp_path):
+    rc, _, err = run_main(["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path),
+                           "--expert-candidates", "1", "--select-episodes", "1", "--reference-episodes", "2",
+                           "--medium-fraction", "1", "--max-replay-snapshots", "1", "--no-progress"])
+    assert rc == 0, err
+    with open(tmp_path / "hopper" / "manifest.json") as f:
+        m = json.load(f)
+    medium_after_random_phase = [m["medium"]["file"]] if m["medium"]["step"] > 200 else []
+    assert [e["file"] for e in m["replay_schedule"]] == [None, *medium_after_random_phase]
+
+
+# ---------------------------------------------------------------- builder
+def episode_bounds(data):
+    return [(s, e) for s, e, _ in common.split_trajectories(data)]
+
+
+def test_built_dataset_has_d4rl_layout_and_episode_boundaries(shipped, tmp_path):
+    path = build(tmp_path, "medium")
+    data = common.read_d4rl_hdf5(path)
+    raw = read_all(path)
+    assert len(raw["observations"]) == 2000
+    assert raw["observations"].dtype == np.float32 and raw["terminals"].dtype == bool
+    assert raw["infos/qpos"].shape == (2000, 6) and raw["infos/qvel"].shape == (2000, 6)
+    assert not (raw["terminals"] & raw["timeouts"]).any()
+    episodes = common.split_trajectories(data)
+    assert len(episodes) > 3 and all(ok for _, _, ok in episodes[:-1])
+    # the budget-cut last episode carries no flag: it does not count as complete
+    assert not episodes[-1][2] and not (data["terminals"][-1] or data["timeouts"][-1])
+    obs, nxt = data["observations"], data["next_observations"]
+    for s, e in episode_bounds(data):
+        assert np.array_equal(nxt[s:e - 1], obs[s + 1:e])  # inside an episode: the successor is the next row
+        if e < len(obs):
+            assert not np.array_equal(nxt[e - 1], obs[e])  # across an episode end: a fresh reset state
+    assert read_meta(path, "env_id") == "Hopper-v5" and read_meta(path, "seed") == 0
+    assert read_meta(path, "dataset") == "medium" and read_meta(path, "size") == 2000
+
+
+def test_built_transitions_replay_in_the_real_env(shipped, tmp_path):
+    """Restoring infos/qpos, infos/qvel and stepping the recorded action reproduces
+    next_observations, the reward and the terminal flag: the flags are the env's."""
+    data = read_all(build(tmp_path, "expert", size=1500))
+    env = common.make_env("hopper")
+    env.reset(seed=0)
+    sim = env.unwrapped
+    rows = np.concatenate([np.flatnonzero(data["terminals"]), np.arange(0, 1500, 97)])
+    assert data["terminals"].any()
+    for i in rows:
+        sim.set_state(data["infos/qpos"][i].astype(np.float64), data["infos/qvel"][i].astype(np.float64))
+        assert np.allclose(sim._get_obs(), data["observations"][i], atol=1e-5)
+        nxt, reward, term, _, _ = sim.step(data["actions"][i])
+        assert np.allclose(nxt, data["next_observations"][i], atol=1e-3)
+        assert reward == pytest.approx(data["rewards"][i], abs=1e-3)
+        assert term == data["terminals"][i]
+    env.close()
+
+
+def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatch):
+    import gymnasium as gym
+
+    monkeypatch.setattr(collect, "make_env", lambda env: gym.make(common.ENV_IDS[env], max_episode_steps=40))
+    data = common.read_d4rl_hdf5(build(tmp_path, "expert", size=1000))
+    assert data["timeouts"].any()
+    for s, e, ok in common.split_trajectories(data):
+        if ok:
+            assert data["timeouts"][e - 1] == (e - s == 40 and not data["terminals"][e - 1])
+        assert not (data["terminals"][s:e - 1] | data["timeouts"][s:e - 1]).any()
+
+
+def test_builder_is_deterministic_in_the_seed(shipped, tmp_path):
+    a = read_all(build(tmp_path, "medium-replay", seed=3, size=1500, name="a.hdf5"))
+    b = read_all(build(tmp_path, "medium-replay", seed=3, size=1500, name="b.hdf5"))
+    c = read_all(build(tmp_path, "medium-replay", seed=4, size=1500, name="c.hdf5"))
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert not np.array_equal(a["observations"], c["observations"])
+    assert not np.array_equal(a["actions"], c["actions"])
+
+
+class ConstantPolicy:
+    """Stands in for an Actor: always the same action, to see which policy acted where."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def _actions(self, obs):
+        return torch.full((obs.shape[0], 3), self.value)
+
+    def sample(self, obs, generator=None):
+        return self._actions(obs), None
+
+    def act(self, obs, deterministic):
+        return self._actions(obs)
+
+
+def test_rollout_switches_policy_at_the_schedules_env_step():
+    # one env: rows are in step order, so the switch must land exactly at step 150
+    eps = collect.rollout("hopper", [(150, ConstantPolicy(0.5)), (10**9, ConstantPolicy(-0.5))],
+                          seed=np.random.SeedSequence(0), rows=400, num_envs=1)
+    actions = collect._concat(eps, 400)["actions"]
+    assert (actions[:150] == 0.5).all() and (actions[150:] == -0.5).all()
+
+
+def test_rollout_episode_mode_runs_exactly_that_many_episodes():
+    returns = collect.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
+    again = collect.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
+    assert returns.shape == (5,) and np.array_equal(returns, again)
+
+
+def test_medium_replay_follows_the_shipped_schedule(shipped, tmp_path):
+    with open(os.path.join(shipped, "hopper", "manifest.json")) as f:
+        m = json.load(f)
+    path = build(tmp_path, "medium-replay", size=None)
+    data = common.read_d4rl_hdf5(path)
+    # without --size it is as long as the training run up to the medium snapshot
+    assert len(data["observations"]) == m["medium"]["step"]
+    assert list(read_meta(path, "policy_steps")) == [e["step"] for e in m["replay_schedule"] if e["file"]]
+
+
+def test_medium_expert_is_medium_then_expert(shipped, tmp_path, monkeypatch):
+    (tmp_path / "alone").mkdir()
+    both = read_all(build(tmp_path / "alone", "medium-expert", size=800))  # nothing cached: rolls out both halves
+    medium = read_all(build(tmp_path, "medium", name="hopper-medium-v1.hdf5", size=800))
+    expert = read_all(build(tmp_path, "expert", name="hopper-expert-v1.hdf5", size=800))
+    # the medium half's cut last episode is closed by a timeout so it cannot merge with the first expert one
+    medium["timeouts"][-1] |= not medium["terminals"][-1]
+    for k in both:
+        assert np.array_equal(both[k], np.concatenate([medium[k], expert[k]])), k
+    # with the two halves cached next to it, medium-expert reads them instead of rolling out
+    monkeypatch.setattr(collect, "rollout", lambda *a, **kw: pytest.fail("rolled out although cached"))
+    again = read_all(build(tmp_path, "medium-expert", name="hopper-medium-expert-v1.hdf5", size=800))
+    for k in both:
+        assert np.array_equal(both[k], again[k]), k
+
+
+def test_random_dataset_needs_no_snapshots(tmp_path, monkeypatch):
+    monkeypatch.setattr(collect, "DATA_ROOT", str(tmp_path / "empty"))
+    data = common.read_d4rl_hdf5(build(tmp_path, "random", size=500))
+    assert np.abs(data["actions"]).max() <= 1 and len(data["actions"]) == 500
+
+
+def test_interrupted_write_leaves_no_file(shipped, tmp_path, monkeypatch):
+    path = tmp_path / "hopper-expert-v1.hdf5"
+    real = h5py.Group.create_dataset
+    calls = []
+
+    def dies_on_the_third_array(self, *a, **kw):
+        calls.append(a[0])
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # as if the user hit Ctrl-C mid-write
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", dies_on_the_third_array)
+    with pytest.raises(KeyboardInterrupt):
+        collect.build_dataset("hopper", "expert", str(path), size=300, progress=False)
+    assert len(calls) == 3
+    assert os.listdir(tmp_path) == []  # neither the target nor a temp file
+
+
+def test_interrupted_rollout_leaves_no_file_and_exits_130(shipped, tmp_path, monkeypatch):
+    def interrupt(*a, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(collect, "_concat", interrupt)
+    rc, _, err = run_main(["build", "--env", "hopper", "--dataset", "expert", "--size", "300",
+                           "--data-dir", str(tmp_path), "--no-progress"])
+    assert rc == 130 and "interrupted" in err
+    assert os.listdir(tmp_path) == []
+
+
+def test_load_dataset_builds_on_first_use_then_reads_the_cache(shipped, tmp_path, monkeypatch):
+    monkeypatch.setattr(collect, "DEFAULT_SIZE", 1200)
+    first = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
+    assert os.path.isfile(common.builtin_path("hopper", "expert", str(tmp_path)))
+    assert len(first["observations"]) == 1200
+    monkeypatch.setattr(collect, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached"))
+    second = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
+    for k in first:
+        assert np.array_equal(first[k], second[k])
+
+
+def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
+    argv = ["build", "--env", "hopper", "--dataset", "random", "--size", "600", "--data-dir", str(tmp_path), "--no-progress"]
+    rc, out, err = run_main(argv)
+    assert rc == 0, err
+    path = common.builtin_path("hopper", "random", str(tmp_path))
+    s = collect.dataset_summary("hopper", path)
+    assert f"hopper-random: 600 transitions, {s['episodes']} episodes" in out and path in out and "built in" in out
+    assert f"normalized {s['normalized']:.1f}" in out
+    rc, out, _ = run_main(argv)
+    assert rc == 0 and "[cached]" in out
+    # another seed is another dataset: rebuilt, not read from the cache
+    rc, out, _ = run_main(argv + ["--seed", "5"])
+    assert rc == 0 and "built in" in out and read_meta(path, "seed") == 5
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["build", "--env", "nope"], "unknown env 'nope'; choose one of: hopper, halfcheetah, walker2d"),
+    (["build", "--env", "hopper", "--dataset", "huge"], "unknown dataset 'huge'"),
+    (["build", "--env", "walker2d", "--dataset", "medium"], "no policy snapshots for walker2d"),
+    (["build", "--env", "hopper", "--size", "10"], "need an explicit --data-dir"),
+    (["build"], "give either --env NAME"),
+    (["ship", "--env", "hopper", "--run-dir", "/no/such/run"], "does not exist; --run-dir must be"),
+    (["ship", "--env", "hopper", "--run-dir", ".", "--medium-fraction", "0"], "--medium-fraction must be in (0, 1]"),
+    (["train", "--env", "cartpole"], "invalid choice: 'cartpole'"),
+])
+def test_bad_input_is_one_line_error(argv, message, shipped, capsys):
+    try:
+        rc = collect.main(argv)
+    except SystemExit as e:  # argparse's own errors exit directly
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and err.count("\n") == 1, err
+
+
+def test_load_dataset_without_snapshots_says_what_to_do(tmp_path, monkeypatch):
+    monkeypatch.setattr(collect, "DATA_ROOT", str(tmp_path / "empty"))
+    with pytest.raises(common.UserError, match="no policy snapshots for walker2d ship"):
+        common.load_dataset("walker2d", "expert", data_dir=str(tmp_path))
+    assert not os.listdir(tmp_path)
+
+
+# ---------------------------------------------------------------- the repository's own snapshots
+@pytest.mark.slow
+@pytest.mark.parametrize("env", list(common.ENV_IDS))
+def test_shipped_expert_still_reaches_its_recorded_return(env):
+    manifest = collect.read_manifest(env)
+    if manifest is None:
+        pytest.skip(f"no snapshots ship for {env} yet")
+    ref = manifest["reference"]
+    actor = collect._shipped_snapshot(env, manifest["expert"]["file"])
+    returns = collect.evaluate_returns(env, actor, episodes=5, seed=np.random.SeedSequence([12345]))
+    # 5 episodes: allow 4 standard errors of the recorded spread, plus 5% for env/library drift
+    tolerance = 4 * ref["expert_return_std"] / np.sqrt(5) + 0.05 * abs(ref["expert_return_mean"])
+    assert abs(returns.mean() - ref["expert_return_mean"]) <= tolerance, returns
