@@ -636,14 +636,15 @@ class DynamicsEnsemble(nn.Module):
         return obs + self.delta_mean + self.delta_std * z
 
     def sample_next(self, obs, act):
-        """One model step: each row goes through one elite, chosen at random. Rows are
-        dealt to the elites in equal shares of a random permutation, so each row costs one
-        member's forward pass instead of all of them."""
+        """One model step: each row goes through one elite, chosen uniformly at random.
+        A random permutation deals the rows to the elites (in a random order) in shares of
+        ceil(n / K), so each row costs one member's forward pass instead of all of them."""
         n, k = obs.shape[0], self.elites.numel()
         per = -(-n // k)
         perm = torch.randperm(n, device=obs.device)
         rows = torch.cat([perm, perm[: per * k - n]])  # pad by repeating rows; their results are dropped
-        mean, logvar = self(obs[rows].view(k, per, -1), act[rows].view(k, per, -1), self.elites)
+        members = self.elites[torch.randperm(k, device=obs.device)]  # the short last share lands on a random elite
+        mean, logvar = self(obs[rows].view(k, per, -1), act[rows].view(k, per, -1), members)
         z = (mean + torch.randn_like(mean) * (0.5 * logvar).exp()).reshape(k * per, -1)[:n]
         out = torch.empty_like(obs)
         out[perm] = z
@@ -727,7 +728,7 @@ def train_dynamics(model, obs, act, next_obs, batch_size=256, lr=1e-3, holdout_r
         for p, best in zip(per_member, best_params):
             p.copy_(best)
     model.elites.copy_(torch.argsort(best_mse)[: model.elites.numel()])
-    return {"epochs": epoch, "holdout_mse": best_mse.tolist(), "elites": model.elites.tolist(), "train_loss": float(loss)}
+    return {"epochs": epoch, "holdout_mse": best_mse.tolist(), "elites": model.elites.tolist(), "train_loss": loss.item()}
 
 
 def termination_fn(env, obs_mean, obs_std):
@@ -822,10 +823,10 @@ def dynamics_fingerprint(config, obs, act, next_obs):
     return h.hexdigest()[:16]
 
 
-def pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs):
+def pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs, fingerprint=None):
     """Load the dynamics model from `path` when it holds one trained on this exact data
     and configuration; otherwise pretrain it (train_dynamics) and save it there atomically."""
-    fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
+    fingerprint = fingerprint or dynamics_fingerprint(config, obs, act, next_obs)
     if os.path.isfile(path):
         try:
             saved = torch.load(path, map_location=obs.device, weights_only=True)

@@ -1,0 +1,257 @@
+"""common.py's dynamics ensemble: batched layer, losses, rollouts, pretraining, cache."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.stats
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings, strategies as st
+
+import common
+from conftest import rollout_d4rl
+
+
+# ---------------------------------------------------------------- batched layer
+@given(members=st.integers(1, 5), batch=st.integers(1, 9), n_in=st.integers(1, 7), n_out=st.integers(1, 6), seed=st.integers(0, 1000))
+@settings(max_examples=25)
+def test_ensemble_layer_equals_loop_of_independent_linear_layers(members, batch, n_in, n_out, seed):
+    torch.manual_seed(seed)
+    layer = common.EnsembleLinear(members, n_in, n_out).double()
+    x = torch.randn(members, batch, n_in, dtype=torch.float64)
+    shared = torch.randn(batch, n_in, dtype=torch.float64)
+    out, out_shared = layer(x), layer(shared)
+    for m in range(members):
+        w, b = layer.weight[m].T, layer.bias[m, 0]  # member m as an nn.Linear would store it
+        torch.testing.assert_close(out[m], F.linear(x[m], w, b), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(out_shared[m], F.linear(shared, w, b), rtol=1e-12, atol=1e-12)
+    chosen = torch.tensor([members - 1, 0])[:members]
+    sub = layer(x[: len(chosen)], chosen)
+    for j, m in enumerate(chosen.tolist()):
+        torch.testing.assert_close(sub[j], F.linear(x[j], layer.weight[m].T, layer.bias[m, 0]), rtol=1e-12, atol=1e-12)
+
+
+def test_members_are_independent():
+    torch.manual_seed(0)
+    model = common.DynamicsEnsemble(4, 2, members=3, elites=2)
+    obs, act = torch.randn(5, 4), torch.randn(5, 2)
+    mean, logvar = model(obs, act)
+    assert mean.shape == logvar.shape == (3, 5, 4)
+    mean[1].sum().backward()
+    grads = [model.layers[0].weight.grad[m].abs().sum().item() for m in range(3)]
+    assert grads[1] > 0 and grads[0] == grads[2] == 0
+
+
+def test_log_variance_stays_inside_the_learned_soft_bounds():
+    model = common.DynamicsEnsemble(3, 1, members=2, elites=1)
+    with torch.no_grad():
+        model.layers[-1].bias[0, 0, 3:] = 1e4   # raw log-variance far above max_logvar
+        model.layers[-1].bias[1, 0, 3:] = -1e4  # and far below min_logvar
+    _, logvar = model(torch.zeros(4, 3), torch.zeros(4, 1))
+    assert torch.isfinite(logvar).all()
+    # the two softplus clamps are soft: the upper one can be passed by softplus(-(max - min)) ~ 3e-5
+    assert (logvar <= model.max_logvar + 1e-4).all() and (logvar >= model.min_logvar - 1e-6).all()
+    torch.testing.assert_close(logvar[0], model.max_logvar.detach().expand(4, 3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(logvar[1], model.min_logvar.detach().expand(4, 3), atol=1e-4, rtol=0)
+
+
+def test_per_layer_weight_decay_groups():
+    model = common.DynamicsEnsemble(3, 1, members=2, elites=1)
+    groups = model.param_groups()
+    assert [g["weight_decay"] for g in groups] == [*common.DYNAMICS_WEIGHT_DECAYS, 0.0]
+    grouped = [p for g in groups for p in g["params"]]
+    assert len(grouped) == len(list(model.parameters())) and {id(p) for p in grouped} == {id(p) for p in model.parameters()}
+
+
+# ---------------------------------------------------------------- losses
+def test_dynamics_nll_hand_computed():
+    # member 0: (1 - 0)^2 * e^0 + 0 = 1; member 1: 0 + log 2; bound penalty 0.01 * (0.5 - (-10))
+    mean = torch.tensor([[[1.0]], [[0.0]]], dtype=torch.float64)
+    logvar = torch.tensor([[[0.0]], [[math.log(2)]]], dtype=torch.float64)
+    target = torch.zeros(2, 1, 1, dtype=torch.float64)
+    nll = common.dynamics_nll(mean, logvar, target, torch.tensor([0.5], dtype=torch.float64), torch.tensor([-10.0], dtype=torch.float64))
+    assert nll.item() == pytest.approx(1 + math.log(2) + 0.105, rel=1e-12)
+
+
+@given(seed=st.integers(0, 10_000), spread=st.floats(0.1, 30.0))
+@settings(max_examples=30)
+def test_elite_mixture_log_likelihood_equals_float64_reference(seed, spread):
+    rng = np.random.default_rng(seed)
+    members, batch, dim = 6, 5, 11
+    mean = rng.normal(0, spread, (members, batch, dim))
+    logvar = rng.uniform(-6, 1, (members, batch, dim))
+    target = rng.normal(0, spread, (batch, dim))
+    elites = np.sort(rng.choice(members, 4, replace=False))
+    # reference: float64 log of the mean of the elites' densities, via scipy
+    log_density = scipy.stats.norm.logpdf(target[None], mean[elites], np.exp(0.5 * logvar[elites])).sum(-1)
+    shift = log_density.max(0)
+    reference = np.log(np.exp(log_density - shift).mean(0)) + shift
+    got = common.elite_log_likelihood(torch.tensor(mean, dtype=torch.float32), torch.tensor(logvar, dtype=torch.float32),
+                                      torch.tensor(target, dtype=torch.float32), torch.tensor(elites))
+    np.testing.assert_allclose(got.numpy(), reference, rtol=2e-5, atol=2e-3)
+
+
+def test_mixture_log_likelihood_survives_where_float32_mean_of_exps_underflows():
+    torch.manual_seed(0)
+    mean = torch.zeros(3, 4, 11)
+    logvar = torch.full((3, 4, 11), -4.0)
+    target = torch.full((4, 11), 3.0)  # ~ -1800 nats per member: exp underflows in float32 and float64
+    elites = torch.tensor([0, 2])
+    naive = torch.log(torch.exp(-0.5 * ((target - mean[elites]) ** 2 * torch.exp(-logvar[elites]) + logvar[elites]
+                                        + math.log(2 * math.pi)).sum(-1)).mean(0))
+    assert torch.isinf(naive).all()  # what this function must not do
+    got = common.elite_log_likelihood(mean, logvar, target, elites)
+    expected = -0.5 * 11 * (9 * math.exp(4.0) - 4.0 + math.log(2 * math.pi))  # identical members: log K cancels
+    torch.testing.assert_close(got, torch.full((4,), expected), rtol=1e-6, atol=0)
+
+
+def test_non_elites_do_not_enter_the_mixture():
+    mean = torch.zeros(3, 2, 1)
+    mean[1] = 5.0  # the non-elite member sits right on the target
+    logvar = torch.zeros(3, 2, 1)
+    target = torch.full((2, 1), 5.0)
+    got = common.elite_log_likelihood(mean, logvar, target, torch.tensor([0, 2]))
+    torch.testing.assert_close(got, torch.full((2,), -12.5 - 0.5 * math.log(2 * math.pi)))
+
+
+# ---------------------------------------------------------------- model steps and rollouts
+def constant_step_model(obs_dim, act_dim, step, members=3, elites=2):
+    """A real ensemble whose weights are set so that every member moves the state by
+    `step` with (numerically) no noise: next = obs + step."""
+    model = common.DynamicsEnsemble(obs_dim, act_dim, members=members, elites=elites)
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.weight.zero_()
+            layer.bias.zero_()
+        model.layers[-1].bias[:, 0, :obs_dim] = torch.as_tensor(step, dtype=torch.float32)
+        model.min_logvar.fill_(-40.0)
+        model.layers[-1].bias[:, 0, obs_dim:] = -40.0
+    return model
+
+
+def test_sample_next_sends_each_row_through_one_elite_in_equal_shares():
+    torch.manual_seed(1)
+    model = common.DynamicsEnsemble(2, 1, members=4, elites=3)
+    with torch.no_grad():
+        model.min_logvar.fill_(-40.0)
+        model.layers[-1].bias[:, 0, 2:] = -60.0  # noise ~ e^-20: each sample is its member's mean
+    model.elites.copy_(torch.tensor([3, 0, 2]))
+    obs, act = torch.randn(10, 2), torch.randn(10, 1)
+    mean, _ = model(obs, act)
+    nxt = model.sample_next(obs, act)
+    which = []
+    for i in range(10):
+        dist = [(model.next_obs(obs[i], mean[m, i]) - nxt[i]).abs().max().item() for m in range(4)]
+        which.append(int(np.argmin(dist)))
+        assert min(dist) < 1e-5
+    counts = np.bincount(which, minlength=4)
+    assert counts[1] == 0 and sorted(counts[[0, 2, 3]].tolist()) == [2, 4, 4]  # 10 rows in shares of ceil(10/3)
+
+
+def test_rollouts_stop_at_the_obs_limit_and_refill():
+    model = constant_step_model(2, 1, [7.0, 0.0])
+    starts = []
+
+    def start_states(n):
+        starts.append(n)
+        return torch.zeros(n, 2)
+
+    out = common.model_rollout(model, lambda o: torch.zeros(o.shape[0], 1), start_states, batch_size=6, horizon=10, obs_limit=30.0)
+    # 0 -> 7 -> 14 -> 21 -> 28 are kept; the step to 35 crosses the limit: dropped, row restarts at 0
+    assert out["next_observations"].abs().max().item() <= 30.0
+    torch.testing.assert_close(torch.unique(out["next_observations"][:, 0]), torch.tensor([7.0, 14.0, 21.0, 28.0]))
+    assert out["observations"].shape[0] == 6 * 8  # two trajectories of 4 stored steps per row
+    assert out["mean_length"].item() == pytest.approx(4.0)  # 48 transitions / (6 + 6 restarts)
+    assert not out["terminals"].any()
+
+
+def test_rollout_terminal_flags_only_when_asked():
+    model = constant_step_model(2, 1, [0.0, 1.0])
+    policy = lambda o: torch.zeros(o.shape[0], 1)  # noqa: E731
+    free = common.model_rollout(model, policy, lambda n: torch.zeros(n, 2), 4, 5)
+    assert free["observations"].shape[0] == 20 and free["mean_length"].item() == 5
+    done = common.model_rollout(model, policy, lambda n: torch.zeros(n, 2), 4, 5, terminal_fn=lambda o: o[:, 1] >= 2)
+    # steps to 1 and 2 are stored, the second flagged terminal; then the row restarts
+    assert done["observations"].shape[0] == 4 * 2 + 4 * 2 + 4 * 1
+    assert done["terminals"].sum().item() == 8
+
+
+@pytest.mark.parametrize("env", ["hopper", "walker2d"])
+def test_termination_fn_matches_the_real_env(env):
+    data = rollout_d4rl(env, 400, seed=7, max_episode_steps=1000)
+    assert data["terminals"].sum() >= 3
+    mean = data["observations"].mean(0)
+    std = data["observations"].std(0) + 1e-3
+    fn = common.termination_fn(env, mean, std)
+    flags = fn(torch.as_tensor((data["next_observations"] - mean) / std))
+    np.testing.assert_array_equal(flags.numpy(), data["terminals"])
+    assert common.termination_fn("halfcheetah", mean, std) is None
+
+
+def test_transition_buffer_keeps_the_latest_rows():
+    buf = common.TransitionBuffer(5, 1, 1, torch.device("cpu"))
+
+    def batch(lo, hi):
+        x = torch.arange(lo, hi, dtype=torch.float32)[:, None]
+        return {"observations": x, "actions": x, "next_observations": x, "terminals": x[:, 0] * 0}
+
+    buf.add(batch(0, 3))
+    buf.add(batch(3, 7))
+    assert buf.size == 5 and sorted(buf.data["observations"][:, 0].tolist()) == [2, 3, 4, 5, 6]
+    buf.add(batch(7, 20))  # more than the capacity at once: the last 5
+    assert sorted(buf.data["observations"][:, 0].tolist()) == [15, 16, 17, 18, 19]
+    other = common.TransitionBuffer(5, 1, 1, torch.device("cpu"))
+    other.load_state_dict(buf.state_dict())
+    assert torch.equal(other.data["observations"], buf.data["observations"]) and other.ptr == buf.ptr
+    assert set(buf.sample(50)["observations"][:, 0].tolist()) <= set(range(15, 20))
+
+
+# ---------------------------------------------------------------- pretraining and cache
+def linear_system(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    obs, act = torch.randn(n, 3, generator=g), torch.rand(n, 2, generator=g) * 2 - 1
+    nxt = obs + 0.3 * act @ torch.tensor([[1.0, 0.0, -1.0], [0.5, 0.5, 0.0]]) + 0.01 * torch.randn(n, 3, generator=g)
+    return obs, act, nxt
+
+
+def test_pretraining_learns_stops_early_and_picks_the_best_members():
+    torch.manual_seed(0)
+    obs, act, nxt = linear_system(1500, 0)
+    model = common.DynamicsEnsemble(3, 2, members=4, elites=2)
+    info = common.train_dynamics(model, obs, act, nxt, batch_size=128, patience=2, min_improvement=0.5, max_epochs=50,
+                                 disable_progress=True)
+    # a 50% relative-gain requirement cannot be met for long: stops well before the cap
+    assert 2 < info["epochs"] < 50
+    mse = np.array(info["holdout_mse"])
+    assert set(info["elites"]) == set(np.argsort(mse)[:2].tolist())
+    assert mse.max() < 0.5  # the standardised delta has unit variance: the model explains most of it
+    torch.testing.assert_close(model.delta_mean, (nxt - obs)[:].mean(0), atol=0.05, rtol=0)
+
+
+def test_pretrained_dynamics_cache_roundtrip_and_mismatch(tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    obs, act, nxt = linear_system(600, 1)
+    config = {"env": "toy", "members": 3}
+    kwargs = {"batch_size": 128, "max_epochs": 2, "disable_progress": True}
+    path = str(tmp_path / "dyn.pt")
+    trained = common.DynamicsEnsemble(3, 2, members=3, elites=2)
+    info = common.pretrained_dynamics(path, trained, obs, act, nxt, config, kwargs)
+    assert info["saved"] == path
+
+    def no_training(*a, **k):
+        raise AssertionError("a cached model must not be retrained")
+
+    monkeypatch.setattr(common, "train_dynamics", no_training)
+    loaded = common.DynamicsEnsemble(3, 2, members=3, elites=2)
+    assert common.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)["loaded"] == path
+    for (k, v), w in zip(trained.state_dict().items(), loaded.state_dict().values()):
+        assert torch.equal(v, w), k
+    with pytest.raises(common.UserError, match="trained on other data or settings"):
+        common.pretrained_dynamics(path, loaded, obs + 1, act, nxt, config, kwargs)
+    with pytest.raises(common.UserError, match="trained on other data or settings"):
+        common.pretrained_dynamics(path, loaded, obs, act, nxt, {**config, "members": 4}, kwargs)
+    with open(path, "wb") as f:
+        f.write(b"not a torch file")
+    with pytest.raises(common.UserError, match="cannot read dynamics model"):
+        common.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)
