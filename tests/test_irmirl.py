@@ -1,0 +1,427 @@
+"""irmirl.py: the loss math of eq. 11-16, golden values, networks, and in-process smoke runs.
+
+Golden values (tests/golden/irmirl.json) are regenerated, after a deliberate change
+of the math, with:
+
+    REGENERATE_GOLDEN=1 pytest tests/test_irmirl.py -k golden
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings, strategies as st
+
+import common
+import irmirl
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GOLDEN = os.path.join(ROOT, "tests", "golden", "irmirl.json")
+f64 = torch.float64
+
+
+# ---------------------------------------------------------------- TD regulariser (eq. 11)
+@given(v=st.lists(st.floats(-100, 100), min_size=1, max_size=8), data=st.data(),
+       gamma=st.floats(0.5, 0.999), beta=st.floats(0.01, 10))
+@settings(max_examples=50)
+def test_td_regulariser_is_zero_iff_q_equals_gamma_v(v, data, gamma, beta):
+    v = torch.tensor(v, dtype=f64)
+    offsets = data.draw(st.lists(st.sampled_from([0.0, 0.0, 0.001, -0.5, 3.0]), min_size=len(v), max_size=len(v)))
+    q = (gamma * v + torch.tensor(offsets, dtype=f64))[None]
+    loss = irmirl.td_regulariser(q, v, gamma, beta).item()
+    if all(o == 0 for o in offsets):
+        assert loss == 0.0
+    else:
+        assert loss > 0.0
+
+
+@given(seed=st.integers(0, 1000), b1=st.floats(0, 5), b2=st.floats(0, 5))
+@settings(max_examples=30)
+def test_td_regulariser_is_linear_in_beta(seed, b1, b2):
+    g = torch.Generator().manual_seed(seed)
+    q, v = torch.randn(2, 7, generator=g, dtype=f64), torch.randn(7, generator=g, dtype=f64)
+    td = lambda beta: irmirl.td_regulariser(q, v, 0.99, beta)  # noqa: E731
+    torch.testing.assert_close(td(b1 + b2), td(b1) + td(b2), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(td(3 * b1), 3 * td(b1), rtol=1e-12, atol=1e-12)
+    assert td(0.0).item() == 0.0
+
+
+def test_td_regulariser_hand_computed():
+    # head 0 residuals 1 - 0.9*0.5 = 0.55 and 2 - 0.9 = 1.1 -> mean square 0.75625
+    # head 1 residuals -0.45 and -0.9 -> 0.50625; mean over heads 0.63125; times beta 0.5
+    q = torch.tensor([[1.0, 2.0], [0.0, 0.0]], dtype=f64)
+    v = torch.tensor([0.5, 1.0], dtype=f64)
+    assert irmirl.td_regulariser(q, v, 0.9, 0.5).item() == pytest.approx(0.315625, rel=1e-14)
+
+
+def tiny_setup(seed=0, obs_dim=3, act_dim=2, n=6, heads=2):
+    torch.manual_seed(seed)
+    actor = irmirl.Actor(obs_dim, act_dim).double()
+    critic = irmirl.Critic(obs_dim, act_dim, heads).double()
+    target = irmirl.Critic(obs_dim, act_dim, heads).double()
+
+    def batch():
+        return {"observations": torch.randn(n, obs_dim, dtype=f64), "actions": torch.rand(n, act_dim, dtype=f64) * 2 - 1,
+                "next_observations": torch.randn(n, obs_dim, dtype=f64), "terminals": (torch.rand(n) < 0.3).double()}
+
+    return actor, critic, target, batch(), batch(), batch
+
+
+def tiny_args(*extra):
+    return irmirl.parse_args(["--env", "hopper", *extra])
+
+
+def test_without_td_weight_the_critic_loss_is_the_implicit_bc_contrast():
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    args = tiny_args("--td-weight", "0", "--gp-weight", "0")
+    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, args)
+    q_e = critic(expert["observations"], expert["actions"])
+    q_l = critic(rollout["observations"], rollout["actions"])
+    contrast = -(q_e.mean() - q_l.mean())
+    torch.testing.assert_close(terms["critic_total"], contrast, rtol=1e-14, atol=0)
+    assert terms["td"].item() == 0.0
+    grads = torch.autograd.grad(terms["critic_total"], list(critic.parameters()))
+    expected = torch.autograd.grad(contrast, list(critic.parameters()))
+    for g, e in zip(grads, expected):
+        torch.testing.assert_close(g, e, rtol=1e-12, atol=1e-14)
+
+
+def test_td_term_uses_a_dmix_batch_and_no_gradient_through_v():
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    args = tiny_args("--gp-weight", "0")
+    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, args)
+    # the gradient reaches the online critic only; the target and the actor are constants here
+    terms["critic_total"].backward()
+    assert all(p.grad is None for p in list(target.parameters()) + list(actor.parameters()))
+    assert all(p.grad is not None for p in critic.parameters())
+
+
+# ---------------------------------------------------------------- eq. 16: contrast with a mixture learner
+@given(k=st.integers(1, 7), seed=st.integers(0, 100))
+@settings(max_examples=20)
+def test_contrast_with_delta_mixture_learner_decomposes(k, seed):
+    n = 8
+    actor, critic, _, expert, subopt, _ = tiny_setup(seed, n=n)
+    delta = k / n
+    s_e, s_s = expert["observations"], subopt["observations"]
+    with torch.no_grad():
+        a_pi_e, a_pi_s = actor.sample(s_e)[0], actor.sample(s_s)[0]
+        q_e = critic(s_e, expert["actions"])
+        # learner d_M^pi = delta d^E(s) + (1 - delta) d^S(s), actions from the policy
+        q_learner = critic(torch.cat([s_e[:k], s_s[: n - k]]), torch.cat([a_pi_e[:k], a_pi_s[: n - k]]))
+        expert_state_term = irmirl.contrastive_loss(q_e, critic(s_e[:k], a_pi_e[:k]))
+        subopt_term = irmirl.contrastive_loss(q_e, critic(s_s[: n - k], a_pi_s[: n - k]))
+        lhs = irmirl.contrastive_loss(q_e, q_learner)
+    torch.testing.assert_close(lhs, delta * expert_state_term + (1 - delta) * subopt_term, rtol=1e-12, atol=1e-12)
+
+
+@given(seed=st.integers(0, 1000), alpha=st.floats(0.05, 2.0))
+@settings(max_examples=30)
+def test_expert_state_term_is_behaviour_cloning_for_a_softmax_policy(seed, alpha):
+    g = torch.Generator().manual_seed(seed)
+    n_states, n_actions, n = 5, 4, 12
+    q_table = torch.randn(n_states, n_actions, generator=g, dtype=f64) * 3
+    log_pi = torch.log_softmax(q_table / alpha, -1)  # pi ∝ exp(Q / alpha)
+    # V(s) = E_{a~pi}[Q(s,a) - alpha log pi(a|s)], the exact expectation over the discrete actions
+    v = (log_pi.exp() * irmirl.soft_value(q_table, log_pi, alpha)).sum(-1)
+    torch.testing.assert_close(v, alpha * torch.logsumexp(q_table / alpha, -1), rtol=1e-12, atol=1e-12)
+    s = torch.randint(0, n_states, (n,), generator=g)
+    a = torch.randint(0, n_actions, (n,), generator=g)
+    expert_state_term = -irmirl.contrastive_loss(q_table[s, a][None], v[s][None])  # E_E[Q(s,a)] - E_{s~E}[V(s)]
+    torch.testing.assert_close(expert_state_term, alpha * log_pi[s, a].mean(), rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------- eq. 15: REINFORCE with baseline
+A = torch.tensor([[1.0, 0.3, 0.0], [0.3, -0.5, 0.2], [0.0, 0.2, 2.0]], dtype=f64)
+C = torch.tensor([0.2, -0.4, 1.0], dtype=f64)
+MU = [0.5, -1.0, 0.3]
+SIGMA = [0.8, 1.2, 0.5]
+GAMMA = 0.99
+
+
+def quadratic(x):
+    return ((x @ A) * x).sum(-1) + x @ C
+
+
+def reinforce_gradient(baseline, n=400_000, seed=0):
+    """Estimate of grad_(mu, sigma) E_{s'~N(mu, sigma)}[gamma f(s')] through the ensemble's
+    own log-likelihood (one Gaussian member) and irmirl's surrogate. Also returns the
+    per-sample gradient contributions, for the standard error."""
+    mu = torch.tensor(MU, dtype=f64, requires_grad=True)
+    sigma = torch.tensor(SIGMA, dtype=f64, requires_grad=True)
+    g = torch.Generator().manual_seed(seed)
+    s_next = (mu + sigma * torch.randn(n, 3, generator=g, dtype=f64)).detach()
+    logvar = (2 * sigma.log()).expand(1, n, 3)
+    log_m = common.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
+    advantage = irmirl.model_advantage(quadratic(s_next), baseline, GAMMA)
+    grad = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, advantage), (mu, sigma))
+    score_mu = (s_next - mu) / sigma ** 2
+    score_sigma = (s_next - mu) ** 2 / sigma ** 3 - 1 / sigma
+    per_sample = torch.cat([advantage[:, None] * score_mu, advantage[:, None] * score_sigma], 1).detach()
+    return torch.cat(grad), per_sample.std(0) / math.sqrt(n)
+
+
+def analytic_gradient():
+    # E[x^T A x + c^T x] = mu^T A mu + sum_i A_ii sigma_i^2 + c^T mu
+    mu, sigma = torch.tensor(MU, dtype=f64), torch.tensor(SIGMA, dtype=f64)
+    return GAMMA * torch.cat([(A + A.T) @ mu + C, 2 * torch.diagonal(A) * sigma])
+
+
+@pytest.mark.parametrize("baseline", [0.0, 4.0, -25.0, "per-row"])
+def test_reinforce_with_baseline_matches_the_analytic_gradient(baseline):
+    if baseline == "per-row":
+        # b(s, a) varies across rows but not with s' (here: any function of the row index)
+        baseline = torch.linspace(-3, 9, 400_000, dtype=f64)
+    estimate, standard_error = reinforce_gradient(baseline)
+    error = (estimate - analytic_gradient()).abs()
+    # stated tolerance: 0.06 absolute on gradient entries of size 0.3-3, and within 5 standard errors
+    assert (error < 0.06).all(), (estimate, analytic_gradient())
+    assert (error < 5 * standard_error).all(), (error, standard_error)
+
+
+def test_baseline_changes_the_variance_not_the_expectation():
+    with_b, se_b = reinforce_gradient(20.0)
+    without_b, se_0 = reinforce_gradient(0.0)
+    # same samples: the difference is b * mean(grad log M(s')), zero in expectation
+    assert ((with_b - without_b).abs() < 5 * torch.sqrt(se_b ** 2 + se_0 ** 2)).all()
+    assert (se_b > 2 * se_0).all()  # a baseline far from E[f] only adds variance
+
+
+def test_normalised_advantage_is_standardised_and_clipped():
+    adv = torch.cat([torch.zeros(99), torch.tensor([1000.0])])
+    out = irmirl.normalise_advantage(adv, clip=3.0)
+    assert out.max().item() == 3.0 and out.min().item() > -3.0
+    out = irmirl.normalise_advantage(torch.randn(1000) * 50 + 7, clip=100.0)
+    assert abs(out.mean().item()) < 1e-5 and abs(out.std().item() - 1) < 1e-4
+
+
+# ---------------------------------------------------------------- networks and helpers
+def test_critic_heads_are_independent_mlps_in_one_batched_matmul():
+    torch.manual_seed(0)
+    critic = irmirl.Critic(3, 2, heads=2).double()
+    obs, act = torch.randn(5, 3, dtype=f64), torch.randn(5, 2, dtype=f64)
+    q = critic(obs, act)
+    assert q.shape == (2, 5)
+    for h in range(2):
+        x = torch.cat([obs, act], -1)
+        for i, layer in enumerate(critic.layers):
+            x = F.linear(x, layer.weight[h].T, layer.bias[h, 0])
+            x = F.silu(x) if i < len(critic.layers) - 1 else x
+        torch.testing.assert_close(q[h], x[:, 0], rtol=1e-12, atol=1e-12)
+    assert (irmirl.Critic(3, 2, zero_init_last=True)(obs.float(), act.float()) == 0).all()
+
+
+def test_critic_gradient_norm_is_per_head():
+    torch.manual_seed(0)
+    critic = irmirl.Critic(3, 2, heads=2).double()
+    obs, act = torch.randn(4, 3, dtype=f64), torch.randn(4, 2, dtype=f64)
+    norm = irmirl.critic_grad_inf_norm(critic, obs, act)
+    for h in range(2):
+        o, a = obs.clone().requires_grad_(), act.clone().requires_grad_()
+        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a))  # rows are independent
+        torch.testing.assert_close(norm[h], torch.cat([go, ga], 1).abs().amax(1), rtol=1e-12, atol=1e-12)
+    assert norm.requires_grad  # the penalty can be minimised through it
+    assert irmirl.hinge_gradient_penalty(torch.tensor([0.5, 2.0, 4.0]), 1.0).item() == pytest.approx((1 + 9) / 3)
+
+
+def test_critic_lr_cosine_schedule():
+    args = tiny_args("--critic-lr", "3e-4", "--critic-lr-min", "1e-5", "--critic-lr-anneal-epochs", "300")
+    t = 300 * 1000
+    assert irmirl.critic_lr(0, args) == pytest.approx(3e-4)
+    assert irmirl.critic_lr(t // 2, args) == pytest.approx((3e-4 + 1e-5) / 2)
+    assert irmirl.critic_lr(t, args) == pytest.approx(1e-5) and irmirl.critic_lr(10 * t, args) == pytest.approx(1e-5)
+    lrs = [irmirl.critic_lr(s, args) for s in range(0, t, 1000)]
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.5, 1.0])
+def test_rollout_start_states_follow_the_expert_ratio(ratio):
+    torch.manual_seed(0)
+    expert, subopt = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
+    starts = irmirl.mixed_start_states(expert, subopt, 20_000, ratio)
+    frac = (starts[:, 0] > 0).double().mean().item()
+    assert frac == pytest.approx(ratio, abs=0.015)
+
+
+# ---------------------------------------------------------------- golden float64 values
+def golden_values():
+    """Every loss term of irmirl.py on a tiny fixed float64 batch."""
+    values = {}
+    actor, critic, target, expert, rollout, batch = tiny_setup(seed=0)
+    td_batch = (batch(), batch())
+    for name, extra, td in (("paper", [], None), ("release", ["--bc-weight", "1", "--separate-td-batch"], td_batch),
+                            ("terminals", ["--use-terminals"], None)):
+        torch.manual_seed(1)
+        args = tiny_args("--gp-target", "0.005", *extra)
+        terms, diag = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, args, td)
+        values.update({f"critic_{name}/{k}": v.item() for k, v in {**terms, **diag}.items()})
+    torch.manual_seed(2)
+    loss, entropy = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args())
+    values.update({"actor/loss": loss.item(), "actor/entropy": entropy.item()})
+    torch.manual_seed(3)
+    dynamics = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    dynamics.elites.copy_(torch.tensor([2, 0]))
+    terms, next_obs = irmirl.adversarial_loss_terms(dynamics, actor, critic, rollout["observations"], expert, tiny_args())
+    values.update({f"model/{k}": v.item() for k, v in terms.items()})
+    values["model/next_obs_sum"] = next_obs.sum().item()
+    mean, logvar = dynamics(expert["observations"], expert["actions"])
+    target_z = dynamics.target(expert["observations"], expert["next_observations"])
+    values["model/elite_log_likelihood"] = common.elite_log_likelihood(mean, logvar, target_z, dynamics.elites).sum().item()
+    return values
+
+
+def test_golden_values():
+    values = golden_values()
+    if os.environ.get("REGENERATE_GOLDEN"):
+        os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
+        with open(GOLDEN, "w") as f:
+            json.dump({"regenerate": "REGENERATE_GOLDEN=1 pytest tests/test_irmirl.py -k golden", "torch": torch.__version__,
+                       "values": values}, f, indent=1, sort_keys=True)
+    with open(GOLDEN) as f:
+        golden = json.load(f)["values"]
+    assert set(values) == set(golden)
+    for k, v in golden.items():
+        assert values[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+    assert golden["critic_release/implicit_bc"] != 0 and golden["critic_paper/gradient_penalty"] > 0
+
+
+# ---------------------------------------------------------------- in-process smoke runs
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")  # pretrained dynamics shared by the runs below
+
+
+def smoke_args(files, out, cache, *extra):
+    return irmirl.parse_args([
+        "--env", "hopper", "--dataset", files["suboptimal"], "--expert-dataset", files["expert"], "--num-expert-trajs", "10",
+        "--total-steps", "40", "--steps-per-epoch", "20", "--eval-every", "20", "--log-every", "20", "--eval-episodes", "1",
+        "--final-eval-episodes", "2", "--batch-size", "32", "--gp-batch-size", "8", "--gp-target", "0.01",
+        "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10", "--adv-every", "20",
+        "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2", "--threads", "1", "--no-progress",
+        "--out", str(out), "--data-dir", str(cache), *extra])
+
+
+METRICS = ("losses/contrastive", "losses/td", "losses/critic_total", "losses/actor", "losses/model_nll", "losses/adversarial",
+           "values/q_expert", "values/q_rollout", "values/implicit_reward_expert", "values/implicit_reward_rollout",
+           "rollout/mean_length", "charts/updates_per_second", "eval/return", "eval/normalized_score",
+           "eval/d4rl_normalized_score", "diagnostics/reward_correlation")
+
+
+def run_dir(out):
+    (name,) = os.listdir(out)
+    return os.path.join(out, name)
+
+
+def test_smoke_default_flags_logs_every_term(hopper_files, tmp_path, cache_dir):
+    metrics = irmirl.main(smoke_args(hopper_files, tmp_path / "runs", cache_dir, "--save-model"))
+    for key in METRICS + ("losses/gradient_penalty",):
+        assert np.isfinite(metrics[key]), key
+    assert metrics["losses/gradient_penalty"] > 0  # the tiny hinge target keeps it active
+    d = run_dir(tmp_path / "runs")
+    assert {"metrics.jsonl", "checkpoint.pt", "model.pt", "args.json"} <= set(os.listdir(d))
+    logged = [json.loads(line) for line in open(os.path.join(d, "metrics.jsonl"))]
+    assert [r["step"] for r in logged if "eval/return" in r] == [20, 40]
+    assert os.listdir(cache_dir / "dynamics")  # pretrained once, cached for the next runs
+
+
+@pytest.mark.parametrize("name,extra", [
+    ("no TD term", ["--td-weight", "0"]),
+    ("rollouts from suboptimal states only", ["--expert-ratio", "0"]),
+    ("rollouts from expert states only", ["--expert-ratio", "1"]),
+    ("no gradient penalty", ["--gp-weight", "0"]),
+    ("single Q", ["--num-q", "1"]),
+    ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--critic-grad-clip", "1000",
+                         "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4"]),
+])
+def test_smoke_non_default_branches(hopper_files, tmp_path, cache_dir, name, extra):
+    metrics = irmirl.main(smoke_args(hopper_files, tmp_path, cache_dir, "--total-steps", "20", *extra))
+    for key in METRICS:
+        assert np.isfinite(metrics[key]), (name, key)
+    if "--td-weight" in extra:
+        assert metrics["losses/td"] == 0.0
+    if "--gp-weight" in extra:
+        assert "losses/gradient_penalty" not in metrics
+    if "--bc-weight" in extra:
+        assert np.isfinite(metrics["losses/implicit_bc"])
+    ckpt = torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)
+    assert ckpt["critic"]["layers.0.weight"].shape[0] == (1 if "--num-q" in extra else 2)
+
+
+def test_same_seed_same_metrics(hopper_files, tmp_path, cache_dir):
+    a = irmirl.main(smoke_args(hopper_files, tmp_path / "a", cache_dir, "--total-steps", "20"))
+    b = irmirl.main(smoke_args(hopper_files, tmp_path / "b", cache_dir, "--total-steps", "20"))
+    for m in (a, b):
+        m.pop("charts/updates_per_second")
+    assert a == b
+
+
+def test_resume_equals_uninterrupted(hopper_files, tmp_path, cache_dir):
+    extra = ("--checkpoint-every", "20", "--eval-every", "40")
+    irmirl.main(smoke_args(hopper_files, tmp_path / "full", cache_dir, *extra))
+    irmirl.main(smoke_args(hopper_files, tmp_path / "half", cache_dir, "--total-steps", "20", *extra))
+    ckpt = os.path.join(run_dir(tmp_path / "half"), "checkpoint.pt")
+    irmirl.main(smoke_args(hopper_files, tmp_path / "half", cache_dir, "--resume", ckpt, *extra))
+    full = torch.load(os.path.join(run_dir(tmp_path / "full"), "checkpoint.pt"), weights_only=False)
+    half = torch.load(ckpt, weights_only=False)
+    assert full["step"] == half["step"] == 40
+    for part in ("actor", "critic", "critic_target", "dynamics", "buffer"):
+        for k, v in full[part].items():
+            same = torch.equal(v, half[part][k]) if torch.is_tensor(v) else v == half[part][k]
+            assert same, (part, k)
+
+
+def test_dynamics_path_is_loaded_not_retrained(hopper_files, tmp_path, cache_dir, monkeypatch, capsys):
+    path = str(tmp_path / "model.pt")
+    irmirl.main(smoke_args(hopper_files, tmp_path / "a", cache_dir, "--total-steps", "10", "--dynamics-path", path))
+    assert f"saved to {path}" in capsys.readouterr().out
+
+    def no_training(*a, **k):
+        raise AssertionError("retrained a cached dynamics model")
+
+    monkeypatch.setattr(common, "train_dynamics", no_training)
+    irmirl.main(smoke_args(hopper_files, tmp_path / "b", cache_dir, "--total-steps", "10", "--dynamics-path", path))
+    assert f"loaded {path}" in capsys.readouterr().out
+
+
+def test_benchmark_writes_nothing(hopper_files, tmp_path, cache_dir):
+    metrics = irmirl.main(smoke_args(hopper_files, tmp_path / "runs", cache_dir, "--benchmark", "30"))
+    assert metrics["charts/updates_per_second"] > 0
+    assert not os.path.exists(tmp_path / "runs")
+
+
+def test_non_finite_loss_stops_with_its_name(hopper_files, tmp_path, cache_dir, monkeypatch):
+    # a constant NaN: the logged term is non-finite while the gradients stay finite
+    monkeypatch.setattr(irmirl, "td_regulariser", lambda q, v, gamma, beta: torch.tensor(float("nan")))
+    with pytest.raises(common.UserError, match="loss losses/td became non-finite at step 20"):
+        irmirl.main(smoke_args(hopper_files, tmp_path, cache_dir, "--checkpoint-every", "10"))
+    # the last good checkpoint (step 10) is kept
+    assert torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)["step"] == 10
+
+
+# ---------------------------------------------------------------- bad input
+@pytest.mark.parametrize("flags,message", [
+    (["--expert-ratio", "1.5"], "--expert-ratio must be in [0, 1], got 1.5"),
+    (["--td-weight", "-1"], "--td-weight must be in [0, inf], got -1.0"),
+    (["--total-steps", "0"], "--total-steps must be > 0"),
+    (["--gp-batch-size", "999"], "--gp-batch-size must be in [1, 256], got 999"),
+    (["--num-elites", "8"], "--num-elites must be in [1, 7], got 8"),
+    (["--rollout-length", "0"], "--rollout-length must be in (0, inf], got 0"),
+])
+def test_bad_flags_are_clear_errors(flags, message):
+    with pytest.raises(common.UserError) as e:
+        irmirl.parse_args(["--env", "hopper", *flags])
+    assert message in str(e.value)
+
+
+def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "irmirl.py"), "--expert-ratio", "2", "--out", str(tmp_path)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip() == "error: --expert-ratio must be in [0, 1], got 2.0"
+    assert os.listdir(tmp_path) == []
