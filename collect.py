@@ -5,8 +5,11 @@ impossible offline. This script rebuilds datasets of the same kind from small
 policy snapshots that the repository ships (see README, "Data").
 
     python collect.py train --env hopper            # hours; checkpoints and resumes
+    python collect.py ship --env hopper --run-dir runs/collect/hopper-s1   # -> data/hopper/
     python collect.py build --env hopper --dataset medium-replay
-    python collect.py build --all
+    python collect.py build --all                   # all 15 into the cache (~5 min per 1M steps)
+
+Recipes and choices: docs/data.md.
 
 SAC follows CleanRL's `sac_continuous_action.py` (Haarnoja et al. 2018,
 https://arxiv.org/abs/1812.05905): 2x256 ReLU MLPs, batch 256, auto-tuned
@@ -671,6 +674,7 @@ def parse_build_args(argv):
     p.add_argument("--num-envs", type=int, default=NUM_ENVS, help="envs stepped together")
     p.add_argument("--force", action="store_true", help="rebuild even when the cached file matches")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
+    p.add_argument("--table", action="store_true", help="end with the README's markdown table of what was built")
     args = p.parse_args(argv)
     if args.all == (args.env is not None):
         raise UserError("give either --env NAME (with --dataset) or --all")
@@ -695,6 +699,7 @@ def build_command(args):
         raise UserError(f"no policy snapshots for {args.env} ship in {DATA_ROOT}; only `--dataset random` can be built")
     # medium-expert last: it reads the medium and expert files just built
     datasets = sorted(datasets, key=lambda d: d == "medium-expert")
+    rows = []
     for env in envs:
         for dataset in datasets:
             if dataset != "random" and not has_snapshots(env):
@@ -713,6 +718,15 @@ def build_command(args):
             print(f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes, return mean "
                   f"{s['return_mean']:.1f} min {s['return_min']:.1f} max {s['return_max']:.1f}, normalized {score} "
                   f"(D4RL ref {s['d4rl_normalized']:.1f}), {path} [{how}]", flush=True)
+            rows.append((env, dataset, s, score))
+    if args.table:
+        print("\n| env | dataset | transitions | episodes | mean return | normalized | D4RL-normalized | random / expert ref |")
+        print("|---|---|---:|---:|---:|---:|---:|---|")
+        for env, dataset, s, score in rows:
+            ref = reference_returns(env)
+            refs = "n/a" if ref is None else f"{ref[0]:.1f} / {ref[1]:.1f}"
+            print(f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | {s['return_mean']:.1f} | {score} "
+                  f"| {s['d4rl_normalized']:.1f} | {refs} |")
 
 
 # ---------------------------------------------------------------- ship command

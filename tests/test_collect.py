@@ -340,8 +340,11 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     s = collect.dataset_summary("hopper", path)
     assert f"hopper-random: 600 transitions, {s['episodes']} episodes" in out and path in out and "built in" in out
     assert f"normalized {s['normalized']:.1f}" in out
-    rc, out, _ = run_main(argv)
+    rc, out, _ = run_main(argv + ["--table"])
     assert rc == 0 and "[cached]" in out
+    low, high = collect.reference_returns("hopper")
+    assert f"| hopper | random | 600 | {s['episodes']} | {s['return_mean']:.1f} | {s['normalized']:.1f} " in out
+    assert out.rstrip().endswith(f"| {low:.1f} / {high:.1f} |")
     # another seed is another dataset: rebuilt, not read from the cache
     rc, out, _ = run_main(argv + ["--seed", "5"])
     assert rc == 0 and "built in" in out and read_meta(path, "seed") == 5
