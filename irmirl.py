@@ -401,8 +401,10 @@ def main(args):
         path = args.dynamics_path or os.path.join(common.data_dir(args.data_dir), "dynamics", f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt")
         train_kwargs = {"batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
                         "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress}
-        dynamics_info = common.pretrained_dynamics(path, dynamics, model_data["observations"], model_data["actions"],
-                                                   model_data["next_observations"], config, train_kwargs, fingerprint)
+        # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            dynamics_info = common.pretrained_dynamics(path, dynamics, model_data["observations"], model_data["actions"],
+                                                       model_data["next_observations"], config, train_kwargs, fingerprint)
         print(f"dynamics: {'loaded ' + dynamics_info['loaded'] if 'loaded' in dynamics_info else 'pretrained, saved to ' + dynamics_info['saved']} "
               f"(elites {dynamics_info['elites']}, {dynamics_info['epochs']} epochs)")
 
@@ -503,9 +505,24 @@ def main(args):
         for step in range(1, args.benchmark + 1):
             train_step(step)
         ups = args.benchmark / (time.time() - t)
+        # where the time goes: each phase alone, amortised over its period
+        t = time.time()
+        for step in range(1, 51):
+            update(step)
+        per_update = (time.time() - t) / 50
+        t = time.time()
+        refresh_rollouts()
+        per_rollout = time.time() - t
+        t = time.time()
+        adversarial_update()
+        per_adversarial = time.time() - t
         print(f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-              f"({args.threads} threads, {device.type}; rollouts every {args.rollout_every}, adversarial every {args.adv_every})")
-        return {"charts/updates_per_second": ups}
+              f"({args.threads} threads, {device.type}; rollouts every {args.rollout_every}, adversarial every {args.adv_every})\n"
+              f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = {1000 * per_rollout / args.rollout_every:.1f} ms/step; "
+              f"adversarial phase {per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step")
+        return {"charts/updates_per_second": ups, "benchmark/update_ms": 1000 * per_update,
+                "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
+                "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every}
 
     start_step = 0
     if ckpt is not None:

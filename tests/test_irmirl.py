@@ -353,9 +353,10 @@ def test_smoke_non_default_branches(hopper_files, tmp_path, cache_dir, name, ext
     assert ckpt["critic"]["layers.0.weight"].shape[0] == (1 if "--num-q" in extra else 2)
 
 
-def test_same_seed_same_metrics(hopper_files, tmp_path, cache_dir):
-    a = irmirl.main(smoke_args(hopper_files, tmp_path / "a", cache_dir, "--total-steps", "20"))
-    b = irmirl.main(smoke_args(hopper_files, tmp_path / "b", cache_dir, "--total-steps", "20"))
+def test_same_seed_same_metrics(hopper_files, tmp_path):
+    # the first run pretrains the dynamics model, the second loads it: same numbers all the same
+    a = irmirl.main(smoke_args(hopper_files, tmp_path / "a", tmp_path / "cache", "--total-steps", "20"))
+    b = irmirl.main(smoke_args(hopper_files, tmp_path / "b", tmp_path / "cache", "--total-steps", "20"))
     for m in (a, b):
         m.pop("charts/updates_per_second")
     assert a == b
