@@ -531,8 +531,11 @@ def _concat(episodes, rows):
 
 # ---------------------------------------------------------------- dataset builder
 def _sha256(path):
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
+    try:
+        with open(path, "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+    except FileNotFoundError:
+        raise UserError(f"snapshot {path} does not exist; re-run `collect.py ship` or restore data/ from git")
 
 
 def _plan(env, dataset, manifest, size):

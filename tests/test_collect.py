@@ -376,6 +376,19 @@ def test_load_dataset_without_snapshots_says_what_to_do(tmp_path, monkeypatch):
     assert not os.listdir(tmp_path)
 
 
+def test_missing_shipped_snapshot_is_a_clear_error(shipped, tmp_path, monkeypatch):
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(shipped, root)
+    manifest = collect.read_manifest("hopper")
+    os.remove(root / "hopper" / manifest["expert"]["file"])
+    monkeypatch.setattr(collect, "DATA_ROOT", str(root))
+    with pytest.raises(common.UserError, match="does not exist; re-run `collect.py ship` or restore data/ from git"):
+        build(tmp_path, "expert", size=100)
+    assert not (tmp_path / "hopper-expert-s0.hdf5").exists()
+
+
 # ---------------------------------------------------------------- the repository's own snapshots
 @pytest.mark.slow
 @pytest.mark.parametrize("env", list(common.ENV_IDS))
