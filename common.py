@@ -173,7 +173,8 @@ def _build_builtin(env, dataset, path):
     except ImportError as e:  # pragma: no cover - collect.py ships with the repo
         raise UserError(f"built-in datasets need collect.py next to common.py ({e})")
     builder = getattr(collect, "build_dataset", None)
-    if builder is None or not collect.has_snapshots(env):
+    # `random` needs no policy, so it builds for every env
+    if builder is None or (dataset != "random" and not collect.has_snapshots(env)):
         raise UserError(
             f"built-in dataset {env}-{dataset} is not built yet and no policy snapshots for {env} ship in data/; "
             f"pass a D4RL-layout file with --dataset/--expert-dataset PATH.hdf5 (see README, Data)")

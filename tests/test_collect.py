@@ -288,7 +288,8 @@ def test_medium_expert_is_medium_then_expert(shipped, tmp_path, monkeypatch):
 
 def test_random_dataset_needs_no_snapshots(tmp_path, monkeypatch):
     monkeypatch.setattr(collect, "DATA_ROOT", str(tmp_path / "empty"))
-    data = common.read_d4rl_hdf5(build(tmp_path, "random", size=500))
+    monkeypatch.setattr(collect, "DEFAULT_SIZE", 500)
+    data = common.load_dataset("walker2d", "random", data_dir=str(tmp_path))
     assert np.abs(data["actions"]).max() <= 1 and len(data["actions"]) == 500
 
 
