@@ -1,7 +1,7 @@
 """i-RMIRL: implicit-reward robust model-based offline IRL (the paper's method).
 
 Paper: "Implicit vs. Explicit Offline Inverse Reinforcement Learning: A Credit
-Assignment Perspective", https://openreview.net/forum?id=X3YuA7z2iX (eq. 3 and
+Assignment Perspective" (eq. 3 and
 10-16, Algorithm 1, Appendix C, Table 2). One critic Q carries the reward
 implicitly, R = Q - gamma V(s'): it is pushed up on 10 expert trajectories and
 down on rollouts of the policy in a learned dynamics ensemble (preference
