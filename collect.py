@@ -321,10 +321,8 @@ def train(args):
             name = f"step{done_steps:07d}.pt"
             common.save_checkpoint(os.path.join(args.run_dir, "snapshots", name), snapshot_payload(actor, args.env, done_steps, returns))
             manifest.append({"step": done_steps, "file": name, "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns))})
-            tmp = manifest_path + ".tmp"
-            with open(tmp, "w") as f:
+            with common.atomic_write(manifest_path) as tmp, open(tmp, "w") as f:
                 json.dump({"env": args.env, "seed": args.seed, "snapshot_every": args.snapshot_every, "learning_starts": args.learning_starts, "snapshots": manifest}, f, indent=1)
-            os.replace(tmp, manifest_path)
             writer.add_scalar("eval/return", float(np.mean(returns)), done_steps)
             print(f"step {done_steps}: eval return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
                   f"({(done_steps - t0_step) / (time.time() - t0):.0f} steps/s)", flush=True)
@@ -758,13 +756,8 @@ def parse_ship_args(argv):
 
 
 def _copy_atomic(src, dst):
-    tmp = f"{dst}.tmp.{os.getpid()}"
-    try:
+    with common.atomic_write(dst) as tmp:
         shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def ship(args):
@@ -864,10 +857,8 @@ def ship(args):
                        "train_eval_return_mean": by_file[f]["eval_return_mean"]} for f in shipped],
     }
     path = os.path.join(out_dir, "manifest.json")
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
+    with common.atomic_write(path) as tmp, open(tmp, "w") as f:
         json.dump(manifest, f, indent=1)
-    os.replace(tmp, path)
     for stale in os.listdir(out_dir):
         if stale.endswith(".pt") and stale not in shipped:
             os.remove(os.path.join(out_dir, stale))

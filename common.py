@@ -8,6 +8,7 @@ ensemble shared by irmirl.py and rmirl.py lives at the end of this file.
 """
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -124,6 +125,19 @@ def get_device(name="auto"):
 def adam_kwargs(device):
     """Fused Adam (one kernel for all parameters) on CPU and CUDA; foreach elsewhere."""
     return {"fused": True} if device.type in ("cpu", "cuda") else {"foreach": True}
+
+
+@contextlib.contextmanager
+def atomic_write(path):
+    """Yield a temporary path beside `path`; it replaces `path` only if the block
+    finishes, so a killed or failed write never leaves a file that looks complete."""
+    tmp = f"{path}.tmp.{os.getpid()}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 # ---------------------------------------------------------------- data
@@ -272,21 +286,15 @@ def write_d4rl_hdf5(path, data, attrs=None):
     import h5py
 
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    try:
-        with h5py.File(tmp, "w") as f:
-            for k, v in data.items():
-                if isinstance(v, dict):
-                    for kk, vv in v.items():
-                        f.create_dataset(f"{k}/{kk}", data=vv)
-                else:
-                    f.create_dataset(k, data=v, compression="gzip" if np.asarray(v).size > 10_000 else None)
-            for k, v in (attrs or {}).items():
-                f.attrs[k] = v
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
+        for k, v in data.items():
+            if isinstance(v, dict):
+                for kk, vv in v.items():
+                    f.create_dataset(f"{k}/{kk}", data=vv)
+            else:
+                f.create_dataset(k, data=v, compression="gzip" if np.asarray(v).size > 10_000 else None)
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
 
 
 def _load_minari(dataset_id):
@@ -530,13 +538,8 @@ def progress(total, initial, desc, disable=False):
 
 def save_checkpoint(path, state):
     """Atomic torch.save: a killed run never leaves a half-written checkpoint."""
-    tmp = f"{path}.tmp.{os.getpid()}"
-    try:
+    with atomic_write(path) as tmp:
         torch.save(state, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def load_checkpoint(path):
