@@ -102,26 +102,11 @@ class Actor(nn.Module):
         return self.sample(obs)[0]
 
 
-class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul."""
-
-    def __init__(self, members, in_features, out_features):
-        super().__init__()
-        bound = 1 / np.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x):  # x: [members, batch, in] or [batch, in] (broadcast to all members)
-        if x.dim() == 2:
-            x = x.expand(self.weight.shape[0], *x.shape)
-        return torch.baddbmm(self.bias, x, self.weight)
-
-
 class DoubleQ(nn.Module):
     def __init__(self, obs_dim, act_dim, hidden=256):
         super().__init__()
         self.layers = nn.ModuleList(
-            [EnsembleLinear(2, obs_dim + act_dim, hidden), EnsembleLinear(2, hidden, hidden), EnsembleLinear(2, hidden, 1)]
+            [common.EnsembleLinear(2, obs_dim + act_dim, hidden), common.EnsembleLinear(2, hidden, hidden), common.EnsembleLinear(2, hidden, 1)]
         )
 
     def forward(self, obs, act):  # -> [2, batch]

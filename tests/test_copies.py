@@ -11,7 +11,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
 # blocks shared verbatim: the classes and the module constants they read
-SHARED = ["Actor", "Critic", "EnsembleLinear", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]
+SHARED = ["Actor", "Critic", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]  # EnsembleLinear lives in common.py
 
 
 def blocks(script):
