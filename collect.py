@@ -581,6 +581,24 @@ def _cached_matches(path, meta):
     return True
 
 
+def built_is_current(env, dataset, path):
+    """False when the cached built file at `path` was made from snapshots or a recipe
+    that no longer ship (data/ was re-shipped), so that load_dataset rebuilds it
+    instead of silently training on stale data. The file's own seed and size count
+    as its identity: a cache built with `build --seed 5` is current, not stale."""
+    import h5py
+
+    manifest = read_manifest(env)
+    if manifest is None and dataset != "random":
+        return True  # no snapshots to compare with: the cached file is all there is
+    try:
+        with h5py.File(path, "r") as f:
+            seed, size = int(f["metadata/seed"][()]), int(f["metadata/size_arg"][()])
+    except (OSError, KeyError, ValueError):
+        return True  # not one of ours: read_d4rl_hdf5 and check_dataset judge it
+    return _cached_matches(path, _metadata(env, dataset, manifest, seed, size or None))
+
+
 def _read_built(path):
     import h5py
 
@@ -724,6 +742,10 @@ def parse_ship_args(argv):
     p.add_argument("--run-dir", required=True, help="folder of a `collect.py train` run (snapshots.json, snapshots/)")
     p.add_argument("--data-root", default=None, help="where <env>/manifest.json goes (default: the repository's data/)")
     p.add_argument("--expert-candidates", type=int, default=5, help="the expert is the best of the run's last N snapshots")
+    p.add_argument("--expert-step", type=int, default=None,
+                   help="pin the expert to the snapshot of this training step (recorded in the manifest's command)")
+    p.add_argument("--reference-actions", choices=["deterministic", "stochastic"], default="deterministic",
+                   help="how the expert acts for the normalised score's 100 (SAC experts are rated deterministically)")
     p.add_argument("--select-episodes", type=int, default=10, help="episodes per snapshot when choosing expert and medium")
     p.add_argument("--reference-episodes", type=int, default=100, help="episodes of the random and expert references")
     p.add_argument("--medium-fraction", type=float, default=1 / 3, help="medium = first snapshot at this normalised return")
@@ -777,8 +799,15 @@ def ship(args):
 
     random_ref = measure(None, args.reference_episodes, "ship/random")
     say(f"random: {random_ref['return_mean']:.1f} +- {random_ref['return_std']:.1f}")
+    if args.expert_step is None:
+        candidate_snaps = snaps[-args.expert_candidates:]
+    else:
+        candidate_snaps = [s for s in snaps if s["step"] == args.expert_step]
+        if not candidate_snaps:
+            raise UserError(f"--expert-step {args.expert_step}: {args.run_dir} has no snapshot of that step (it has "
+                            f"steps {snaps[0]['step']}..{snaps[-1]['step']} every {run['snapshot_every']})")
     candidates = []
-    for s in snaps[-args.expert_candidates:]:
+    for s in candidate_snaps:
         candidates.append({"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")})
         say(f"expert candidate step {s['step']}: {candidates[-1]['return_mean']:.1f} +- {candidates[-1]['return_std']:.1f}")
     # the best of the last few, on fresh stochastic episodes: the final snapshot alone
@@ -789,7 +818,8 @@ def ship(args):
     expert_det = measure(expert_snap, args.reference_episodes, "ship/expert-deterministic", deterministic=True)
     say(f"expert step {expert['step']}: stochastic {expert_ref['return_mean']:.1f} +- {expert_ref['return_std']:.1f}, "
         f"deterministic {expert_det['return_mean']:.1f} +- {expert_det['return_std']:.1f}")
-    low, high = random_ref["return_mean"], expert_ref["return_mean"]
+    reference = expert_det if args.reference_actions == "deterministic" else expert_ref
+    low, high = random_ref["return_mean"], reference["return_mean"]
     if high <= low:
         raise UserError(f"{args.run_dir}: the best snapshot ({high:.1f}) is no better than random ({low:.1f}); train longer")
     target = low + args.medium_fraction * (high - low)
@@ -802,6 +832,10 @@ def ship(args):
         if scan[-1]["return_mean"] >= target:
             break
     medium = scan[-1]
+    # "about 1/3": SAC's returns jump (hopper: 856 at 50k, 2173 at 60k against a target
+    # of 1053), so the snapshot just before the first to reach the target wins when closer
+    if len(scan) > 1 and abs(scan[-2]["return_mean"] - target) < abs(medium["return_mean"] - target):
+        medium = scan[-2]
 
     up_to_medium = [s for s in snaps if s["step"] <= medium["step"]]
     stride = -(-len(up_to_medium) // args.max_replay_snapshots)
@@ -830,14 +864,17 @@ def ship(args):
         "expert": {"file": expert["file"], "step": expert["step"]},
         "medium": {"file": medium["file"], "step": medium["step"]},
         "replay_schedule": schedule,
-        # Our normalisation's 100 is the expert as the datasets sample it (stochastic),
-        # i.e. the demonstrations an IRL method imitates; deterministic is kept for context.
+        # By default our normalisation's 100 is the expert acting deterministically, as
+        # SAC experts (and D4RL's REF_MAX) are rated; the datasets sample its actions,
+        # so the expert dataset itself scores below 100 when noise makes it fall.
         "reference": {"random_return_mean": low, "random_return_std": random_ref["return_std"],
                       "random_episodes": args.reference_episodes, "expert_return_mean": high,
-                      "expert_return_std": expert_ref["return_std"], "expert_episodes": args.reference_episodes,
-                      "expert_actions": "stochastic",
+                      "expert_return_std": reference["return_std"], "expert_episodes": args.reference_episodes,
+                      "expert_actions": args.reference_actions,
                       "expert_deterministic_return_mean": expert_det["return_mean"],
-                      "expert_deterministic_return_std": expert_det["return_std"]},
+                      "expert_deterministic_return_std": expert_det["return_std"],
+                      "expert_stochastic_return_mean": expert_ref["return_mean"],
+                      "expert_stochastic_return_std": expert_ref["return_std"]},
         "snapshots": [{"file": f, "step": by_file[f]["step"], "sha256": _sha256(os.path.join(out_dir, f)),
                        "train_eval_return_mean": by_file[f]["eval_return_mean"]} for f in shipped],
     }

@@ -168,6 +168,9 @@ def load_dataset(env, dataset, data_dir=None):
         path = builtin_path(env, dataset, data_dir)
         if not os.path.exists(path):
             _build_builtin(env, dataset, path)
+        elif not _builtin_is_current(env, dataset, path):
+            print(f"{path} was built from snapshots that no longer ship; rebuilding it", file=sys.stderr, flush=True)
+            _build_builtin(env, dataset, path)
         data = read_d4rl_hdf5(path)
         source = path
     elif dataset.endswith((".hdf5", ".h5")) or os.path.sep in dataset:
@@ -179,6 +182,14 @@ def load_dataset(env, dataset, data_dir=None):
         raise UserError(f"unknown dataset {dataset!r}; use a built-in name ({', '.join(BUILTIN_DATASETS)}), a .hdf5 path, or minari:<id>")
     check_dataset(data, env, source)
     return data
+
+
+def _builtin_is_current(env, dataset, path):
+    try:
+        import collect
+    except ImportError:  # pragma: no cover - collect.py ships with the repo
+        return True
+    return collect.built_is_current(env, dataset, path)
 
 
 def _build_builtin(env, dataset, path):

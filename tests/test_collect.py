@@ -129,14 +129,20 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     assert m["expert"]["step"] == best["step"]
     assert [c["step"] for c in sel["expert_candidates"]] == [400, 600]  # the last two snapshots
     ref = m["reference"]
-    assert ref["random_episodes"] == ref["expert_episodes"] == 5 and ref["expert_actions"] == "stochastic"
+    assert ref["random_episodes"] == ref["expert_episodes"] == 5 and ref["expert_actions"] == "deterministic"
+    # the default 100 is the expert acting deterministically; the sampled return is kept beside it
+    assert ref["expert_return_mean"] == ref["expert_deterministic_return_mean"]
+    assert "expert_stochastic_return_mean" in ref
     target = ref["random_return_mean"] + (ref["expert_return_mean"] - ref["random_return_mean"]) / 3
     assert sel["medium_target_return"] == pytest.approx(target)
-    # medium = the first snapshot of the scan to reach the target (or the expert itself)
+    # the scan stops at the first snapshot to reach the target (or at the expert itself);
+    # medium is that one or the one before it, whichever is closer to the target
     scan = sel["medium_scan"]
-    assert m["medium"]["step"] == scan[-1]["step"] <= m["expert"]["step"]
+    assert scan[-1]["step"] <= m["expert"]["step"]
     assert all(s["return_mean"] < target for s in scan[:-1])
     assert scan[-1]["return_mean"] >= target or scan[-1]["step"] == m["expert"]["step"]
+    closest = min(scan[-2:], key=lambda s: abs(s["return_mean"] - target))
+    assert m["medium"]["step"] == closest["step"]
     # replay: uniform actions for learning_starts steps, then snapshots in training order up to medium
     sched = m["replay_schedule"]
     assert sched[0] == {"until_step": 200, "file": None, "step": 0}
@@ -150,6 +156,49 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     assert shipped_files == sorted(needed)
     assert collect.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
     assert common.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
+
+
+def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(sac_run, tmp_path):
+    rc, _, err = run_main(["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path),
+                           "--expert-step", "400", "--reference-actions", "stochastic", "--select-episodes", "1",
+                           "--reference-episodes", "2", "--no-progress"])
+    assert rc == 0, err
+    with open(tmp_path / "hopper" / "manifest.json") as f:
+        m = json.load(f)
+    assert m["expert"]["step"] == 400 and [c["step"] for c in m["selection"]["expert_candidates"]] == [400]
+    ref = m["reference"]
+    assert ref["expert_actions"] == "stochastic" and ref["expert_return_mean"] == ref["expert_stochastic_return_mean"]
+    assert "--expert-step 400" in m["command"]
+
+
+def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(collect, "DEFAULT_SIZE", 600)
+    cache = str(tmp_path / "cache")
+    common.load_dataset("hopper", "expert", data_dir=cache)
+    path = common.builtin_path("hopper", "expert", cache)
+    old_expert = read_meta(path, "policy_files")
+    assert collect.built_is_current("hopper", "expert", path)
+    # re-ship: the expert is now another snapshot of the same run
+    root = tmp_path / "root"
+    shutil.copytree(shipped, root)
+    with open(root / "hopper" / "manifest.json") as f:
+        m = json.load(f)
+    other = next(s for s in m["snapshots"] if s["file"] != old_expert)
+    m["expert"] = {"file": other["file"], "step": other["step"]}
+    with open(root / "hopper" / "manifest.json", "w") as f:
+        json.dump(m, f)
+    monkeypatch.setattr(collect, "DATA_ROOT", str(root))
+    assert not collect.built_is_current("hopper", "expert", path)
+    common.load_dataset("hopper", "expert", data_dir=cache)
+    assert read_meta(path, "policy_files") == other["file"]
+    assert collect.built_is_current("hopper", "expert", path)
+    # another seed under the cache name is that seed's dataset, not a stale one
+    collect.build_dataset("hopper", "expert", path, seed=5, progress=False)
+    monkeypatch.setattr(collect, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt a current file"))
+    common.load_dataset("hopper", "expert", data_dir=cache)
+    assert read_meta(path, "seed") == 5
 
 
 def test_ship_replay_stride_keeps_at_most_the_requested_snapshots(sac_run, tmp_path):
@@ -359,9 +408,11 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     (["build"], "give either --env NAME"),
     (["ship", "--env", "hopper", "--run-dir", "/no/such/run"], "does not exist; --run-dir must be"),
     (["ship", "--env", "hopper", "--run-dir", ".", "--medium-fraction", "0"], "--medium-fraction must be in (0, 1]"),
+    (["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-step", "450"], "--expert-step 450: "),
     (["train", "--env", "cartpole"], "invalid choice: 'cartpole'"),
 ])
-def test_bad_input_is_one_line_error(argv, message, shipped, capsys):
+def test_bad_input_is_one_line_error(argv, message, shipped, sac_run, capsys):
+    argv = [sac_run["dir"] if a == "SAC_RUN" else a for a in argv]
     try:
         rc = collect.main(argv)
     except SystemExit as e:  # argparse's own errors exit directly
@@ -399,7 +450,8 @@ def test_shipped_expert_still_reaches_its_recorded_return(env):
         pytest.skip(f"no snapshots ship for {env} yet")
     ref = manifest["reference"]
     actor = collect._shipped_snapshot(env, manifest["expert"]["file"])
-    returns = collect.evaluate_returns(env, actor, episodes=5, seed=np.random.SeedSequence([12345]))
+    returns = collect.evaluate_returns(env, actor, episodes=5, seed=np.random.SeedSequence([12345]),
+                                       deterministic=ref["expert_actions"] == "deterministic")
     # 5 episodes: allow 4 standard errors of the recorded spread, plus 5% for env/library drift
     tolerance = 4 * ref["expert_return_std"] / np.sqrt(5) + 0.05 * abs(ref["expert_return_mean"])
     assert abs(returns.mean() - ref["expert_return_mean"]) <= tolerance, returns
