@@ -646,7 +646,13 @@ def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=Tru
     finally:
         torch.set_num_threads(threads)
     infos = {"qpos": data.pop("qpos"), "qvel": data.pop("qvel")}
-    common.write_d4rl_hdf5(path, {**data, "infos": infos, "metadata": _metadata(env, dataset, manifest, seed, size)})
+    metadata = _metadata(env, dataset, manifest, seed, size)
+    ref = reference_returns(env)
+    if ref is not None:
+        # the normalisation travels with the file, as Minari's does; not part of the
+        # file's identity (_metadata), since re-measured references leave the arrays alone
+        metadata.update(ref_min_score=ref[0], ref_max_score=ref[1])
+    common.write_d4rl_hdf5(path, {**data, "infos": infos, "metadata": metadata})
     return path
 
 

@@ -374,7 +374,10 @@ def test_interrupted_rollout_leaves_no_file_and_exits_130(shipped, tmp_path, mon
 def test_load_dataset_builds_on_first_use_then_reads_the_cache(shipped, tmp_path, monkeypatch):
     monkeypatch.setattr(collect, "DEFAULT_SIZE", 1200)
     first = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
-    assert os.path.isfile(common.builtin_path("hopper", "expert", str(tmp_path)))
+    path = common.builtin_path("hopper", "expert", str(tmp_path))
+    assert os.path.isfile(path)
+    # the file carries its normalisation (Minari's key names)
+    assert (read_meta(path, "ref_min_score"), read_meta(path, "ref_max_score")) == collect.reference_returns("hopper")
     assert len(first["observations"]) == 1200
     monkeypatch.setattr(collect, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached"))
     second = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
