@@ -414,11 +414,37 @@ def sample_batch(tensors, batch_size, generator=None, keys=("observations", "act
 
 
 # ---------------------------------------------------------------- environment, evaluation
+_MUJOCO_WARNINGS_ROUTED = False
+
+
+def _route_mujoco_warnings():
+    """gymnasium's HalfCheetah XML uses `settotalmass`, which MuJoCo 3 deprecates. Its
+    C handler prints that notice to stderr for every env made (16 per vectorised
+    build or evaluation) and appends it to MUJOCO_LOG.TXT in the user's working
+    directory. That notice is dropped; every other MuJoCo warning becomes a Python
+    RuntimeWarning, so nothing else is hidden."""
+    global _MUJOCO_WARNINGS_ROUTED
+    if _MUJOCO_WARNINGS_ROUTED:
+        return
+    import warnings
+
+    import mujoco
+
+    def handler(message):
+        if "settotalmass" not in message:
+            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+    if hasattr(mujoco, "set_mju_user_warning"):
+        mujoco.set_mju_user_warning(handler)
+    _MUJOCO_WARNINGS_ROUTED = handler  # keeps the callback alive
+
+
 def make_env(env, seed=None):
     import gymnasium as gym
 
     if env not in ENV_IDS:
         raise UserError(f"unknown env {env!r}; choose one of: {', '.join(ENV_IDS)}")
+    _route_mujoco_warnings()
     e = gym.make(ENV_IDS[env])
     if seed is not None:
         e.reset(seed=seed)

@@ -270,3 +270,18 @@ def test_checkpoint_is_atomic(tmp_path, monkeypatch):
         f.write(b"garbage")
     with pytest.raises(common.UserError, match="cannot read checkpoint"):
         common.load_checkpoint(path)
+
+
+def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
+    """The deprecation notice of HalfCheetah's XML is neither printed nor logged to the
+    working directory; a fresh process, since the handler is process-wide."""
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = "import common; e = common.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": repo})
+    assert out.returncode == 0, out.stderr
+    assert "settotalmass" not in out.stderr + out.stdout
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
