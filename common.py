@@ -168,7 +168,7 @@ def load_dataset(env, dataset, data_dir=None):
         path = builtin_path(env, dataset, data_dir)
         if not os.path.exists(path):
             _build_builtin(env, dataset, path)
-        elif not _builtin_is_current(env, dataset, path):
+        elif not _collect().built_is_current(env, dataset, path):
             print(f"{path} was built from snapshots that no longer ship; rebuilding it", file=sys.stderr, flush=True)
             _build_builtin(env, dataset, path)
         data = read_d4rl_hdf5(path)
@@ -184,26 +184,23 @@ def load_dataset(env, dataset, data_dir=None):
     return data
 
 
-def _builtin_is_current(env, dataset, path):
-    try:
-        import collect
-    except ImportError:  # pragma: no cover - collect.py ships with the repo
-        return True
-    return collect.built_is_current(env, dataset, path)
-
-
-def _build_builtin(env, dataset, path):
+def _collect():
+    """collect.py builds the built-in datasets; imported late, since it imports this module."""
     try:
         import collect
     except ImportError as e:  # pragma: no cover - collect.py ships with the repo
         raise UserError(f"built-in datasets need collect.py next to common.py ({e})")
-    builder = getattr(collect, "build_dataset", None)
+    return collect
+
+
+def _build_builtin(env, dataset, path):
+    collect = _collect()
     # `random` needs no policy, so it builds for every env
-    if builder is None or (dataset != "random" and not collect.has_snapshots(env)):
+    if dataset != "random" and not collect.has_snapshots(env):
         raise UserError(
             f"built-in dataset {env}-{dataset} is not built yet and no policy snapshots for {env} ship in data/; "
             f"pass a D4RL-layout file with --dataset/--expert-dataset PATH.hdf5 (see README, Data)")
-    builder(env, dataset, path)
+    collect.build_dataset(env, dataset, path)
 
 
 def read_d4rl_hdf5(path):
@@ -414,7 +411,7 @@ def sample_batch(tensors, batch_size, generator=None, keys=("observations", "act
 
 
 # ---------------------------------------------------------------- environment, evaluation
-_MUJOCO_WARNINGS_ROUTED = False
+_mujoco_warning_handler = None  # set once; also keeps the callback alive for MuJoCo
 
 
 def _route_mujoco_warnings():
@@ -423,8 +420,8 @@ def _route_mujoco_warnings():
     build or evaluation) and appends it to MUJOCO_LOG.TXT in the user's working
     directory. That notice is dropped; every other MuJoCo warning becomes a Python
     RuntimeWarning, so nothing else is hidden."""
-    global _MUJOCO_WARNINGS_ROUTED
-    if _MUJOCO_WARNINGS_ROUTED:
+    global _mujoco_warning_handler
+    if _mujoco_warning_handler is not None:
         return
     import warnings
 
@@ -436,7 +433,7 @@ def _route_mujoco_warnings():
 
     if hasattr(mujoco, "set_mju_user_warning"):
         mujoco.set_mju_user_warning(handler)
-    _MUJOCO_WARNINGS_ROUTED = handler  # keeps the callback alive
+    _mujoco_warning_handler = handler
 
 
 def make_env(env, seed=None):
