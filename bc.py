@@ -97,7 +97,9 @@ def main(args):
 
     # ---- data: N random complete expert trajectories + held-out ones for validation
     expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
-    expert, heldout = common.sample_expert_trajectories(expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset)
+    expert, heldout = common.sample_expert_trajectories(
+        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+    )
     obs_mean, obs_std = common.obs_stats(expert)
     expert_t = common.to_tensors(expert, device, obs_mean, obs_std)
     heldout_t = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
@@ -120,9 +122,19 @@ def main(args):
     checkpoint_every = args.checkpoint_every or args.eval_every
 
     def checkpoint(step):
-        common.save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), {
-            "actor": actor.state_dict(), "actor_opt": actor_opt.state_dict(), "generator": generator.get_state(),
-            "rng": common.rng_state(), "step": step, "obs_mean": obs_mean, "obs_std": obs_std, "args": vars(args)})
+        common.save_checkpoint(
+            os.path.join(run_dir, "checkpoint.pt"),
+            {
+                "actor": actor.state_dict(),
+                "actor_opt": actor_opt.state_dict(),
+                "generator": generator.get_state(),
+                "rng": common.rng_state(),
+                "step": step,
+                "obs_mean": obs_mean,
+                "obs_std": obs_std,
+                "args": vars(args),
+            },
+        )
 
     def evaluate(episodes, step):
         actor.eval()
@@ -147,17 +159,27 @@ def main(args):
             period = args.log_every if step % args.log_every == 0 else step % args.log_every
             train_loss = loss_sum / period
             common.check_finite({"losses/bc_nll": train_loss}, step)
-            metrics = {"losses/bc_nll": train_loss.item(),
-                       "charts/updates_per_second": (step - t0_step) / (time.time() - t0)}
+            metrics = {
+                "losses/bc_nll": train_loss.item(),
+                "charts/updates_per_second": (step - t0_step) / (time.time() - t0),
+            }
             if heldout_t is not None:
                 with torch.no_grad():
-                    metrics["losses/heldout_bc_nll"] = bc_loss(actor, heldout_t["observations"], heldout_t["actions"]).item()
+                    metrics["losses/heldout_bc_nll"] = bc_loss(
+                        actor, heldout_t["observations"], heldout_t["actions"]
+                    ).item()
             logger.log(metrics, step)
             loss_sum.zero_()
         if step % args.eval_every == 0 and step != args.total_steps:
             result = evaluate(args.eval_episodes, step)
-            logger.log({"eval/return": result["returns"].mean(), "eval/normalized_score": common.iqm(result["normalized"]),
-                        "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"])}, step)
+            logger.log(
+                {
+                    "eval/return": result["returns"].mean(),
+                    "eval/normalized_score": common.iqm(result["normalized"]),
+                    "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"]),
+                },
+                step,
+            )
             bar.set_postfix(score=f"{common.iqm(result['normalized']):.1f}", refresh=False)
         if step % checkpoint_every == 0 or step == args.total_steps:
             checkpoint(step)
@@ -166,17 +188,23 @@ def main(args):
 
     # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
     result = evaluate(args.final_eval_episodes, args.total_steps)
-    final = {**metrics,
-             "eval/return": float(result["returns"].mean()),
-             "eval/normalized_score": common.iqm(result["normalized"]),
-             "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"])}
+    final = {
+        **metrics,
+        "eval/return": float(result["returns"].mean()),
+        "eval/normalized_score": common.iqm(result["normalized"]),
+        "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"]),
+    }
     logger.log(final, args.total_steps)
     logger.close()
     if args.save_model:
-        common.save_checkpoint(os.path.join(run_dir, "model.pt"), {
-            "actor": actor.state_dict(), "obs_mean": obs_mean, "obs_std": obs_std, "args": vars(args)})
-    print(f"bc {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
-          f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}")
+        common.save_checkpoint(
+            os.path.join(run_dir, "model.pt"),
+            {"actor": actor.state_dict(), "obs_mean": obs_mean, "obs_std": obs_std, "args": vars(args)},
+        )
+    print(
+        f"bc {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
+        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+    )
     return final
 
 

@@ -51,7 +51,9 @@ def parse_train_args(argv):
     p.add_argument("--q-lr", type=float, default=1e-3, help="critic learning rate")
     p.add_argument("--policy-frequency", type=int, default=2, help="actor update period (delayed, TD3-style)")
     p.add_argument("--snapshot-every", type=int, default=10_000, help="save + evaluate an actor snapshot every N steps")
-    p.add_argument("--snapshot-eval-episodes", type=int, default=5, help="deterministic episodes per snapshot evaluation")
+    p.add_argument(
+        "--snapshot-eval-episodes", type=int, default=5, help="deterministic episodes per snapshot evaluation"
+    )
     p.add_argument("--checkpoint-every", type=int, default=50_000, help="write the resumable checkpoint every N steps")
     p.add_argument("--run-dir", default=None, help="where snapshots/checkpoint go (default runs/collect/<env>-s<seed>)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 = best for 2x256 nets)")
@@ -106,7 +108,11 @@ class DoubleQ(nn.Module):
     def __init__(self, obs_dim, act_dim, hidden=256):
         super().__init__()
         self.layers = nn.ModuleList(
-            [common.EnsembleLinear(2, obs_dim + act_dim, hidden), common.EnsembleLinear(2, hidden, hidden), common.EnsembleLinear(2, hidden, 1)]
+            [
+                common.EnsembleLinear(2, obs_dim + act_dim, hidden),
+                common.EnsembleLinear(2, hidden, hidden),
+                common.EnsembleLinear(2, hidden, 1),
+            ]
         )
 
     def forward(self, obs, act):  # -> [2, batch]
@@ -227,10 +233,12 @@ def train(args):
     from tqdm import tqdm
 
     writer = SummaryWriter(os.path.join(args.run_dir, "tb"))
-    bar = tqdm(total=args.total_steps, initial=start_step, disable=args.no_progress, desc=f"SAC {args.env}", smoothing=0.05)
+    bar = tqdm(
+        total=args.total_steps, initial=start_step, disable=args.no_progress, desc=f"SAC {args.env}", smoothing=0.05
+    )
     ep_return, ep_len = 0.0, 0
     t0, t0_step = time.time(), start_step
-    actor_params, q_params, q_target_params = list(actor.parameters()), list(qf.parameters()), list(qf_target.parameters())
+    q_params, q_target_params = list(qf.parameters()), list(qf_target.parameters())
 
     for step in range(start_step, args.total_steps):
         if step < args.learning_starts:
@@ -304,23 +312,55 @@ def train(args):
         if done_steps % args.snapshot_every == 0:
             returns = evaluate_actor(actor, args.env, args.snapshot_eval_episodes, seed=10_000 + done_steps)
             name = f"step{done_steps:07d}.pt"
-            common.save_checkpoint(os.path.join(args.run_dir, "snapshots", name), snapshot_payload(actor, args.env, done_steps, returns))
-            manifest.append({"step": done_steps, "file": name, "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns))})
+            common.save_checkpoint(
+                os.path.join(args.run_dir, "snapshots", name), snapshot_payload(actor, args.env, done_steps, returns)
+            )
+            manifest.append(
+                {
+                    "step": done_steps,
+                    "file": name,
+                    "eval_return_mean": float(np.mean(returns)),
+                    "eval_return_std": float(np.std(returns)),
+                }
+            )
             with common.atomic_write(manifest_path) as tmp, open(tmp, "w") as f:
-                json.dump({"env": args.env, "seed": args.seed, "snapshot_every": args.snapshot_every, "learning_starts": args.learning_starts, "snapshots": manifest}, f, indent=1)
+                json.dump(
+                    {
+                        "env": args.env,
+                        "seed": args.seed,
+                        "snapshot_every": args.snapshot_every,
+                        "learning_starts": args.learning_starts,
+                        "snapshots": manifest,
+                    },
+                    f,
+                    indent=1,
+                )
             writer.add_scalar("eval/return", float(np.mean(returns)), done_steps)
-            print(f"step {done_steps}: eval return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
-                  f"({(done_steps - t0_step) / (time.time() - t0):.0f} steps/s)", flush=True)
+            print(
+                f"step {done_steps}: eval return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
+                f"({(done_steps - t0_step) / (time.time() - t0):.0f} steps/s)",
+                flush=True,
+            )
         if done_steps % args.checkpoint_every == 0 or done_steps == args.total_steps:
             n = min(done_steps, cap)
             common.save_checkpoint(
                 ckpt_path,
                 {
-                    "actor": actor.state_dict(), "qf": qf.state_dict(), "qf_target": qf_target.state_dict(),
-                    "q_opt": q_opt.state_dict(), "actor_opt": actor_opt.state_dict(), "alpha_opt": alpha_opt.state_dict(),
-                    "log_alpha": log_alpha.detach().clone(), "buffer": {k: v[:n].clone() for k, v in buf.items()},
-                    "size": n, "step": done_steps, "episode": episode, "manifest": manifest,
-                    "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(), "python_rng": random.getstate(),
+                    "actor": actor.state_dict(),
+                    "qf": qf.state_dict(),
+                    "qf_target": qf_target.state_dict(),
+                    "q_opt": q_opt.state_dict(),
+                    "actor_opt": actor_opt.state_dict(),
+                    "alpha_opt": alpha_opt.state_dict(),
+                    "log_alpha": log_alpha.detach().clone(),
+                    "buffer": {k: v[:n].clone() for k, v in buf.items()},
+                    "size": n,
+                    "step": done_steps,
+                    "episode": episode,
+                    "manifest": manifest,
+                    "torch_rng": torch.get_rng_state(),
+                    "numpy_rng": np.random.get_state(),
+                    "python_rng": random.getstate(),
                 },
             )
         bar.update(1)
@@ -342,7 +382,7 @@ RECIPES = {
     "expert": "1M steps of the expert snapshot, actions sampled from its tanh-Gaussian",
     "medium": "1M steps of the medium snapshot (first to reach 1/3 of the expert's normalised return), sampled",
     "medium-replay": "uniform actions for the run's learning_starts steps, then each snapshot up to medium sampled "
-                     "for the env steps of its training interval",
+    "for the env steps of its training interval",
     "medium-expert": "the medium dataset followed by the expert dataset",
     "random": "1M steps of uniform random actions",
 }
@@ -414,8 +454,9 @@ class _EpisodeBuffer:
 
 
 @torch.no_grad()
-def rollout(env, schedule, seed, rows=None, episodes=None, num_envs=NUM_ENVS, deterministic=False,
-            progress=False, desc=None):
+def rollout(
+    env, schedule, seed, rows=None, episodes=None, num_envs=NUM_ENVS, deterministic=False, progress=False, desc=None
+):
     """Step `num_envs` envs together (one batched actor call per step); return whole episodes.
 
     `schedule` is [(until_step, policy), ...], until_step increasing, policy an Actor or
@@ -540,16 +581,27 @@ def _metadata(env, dataset, manifest, seed, size):
     whose metadata matches need not be rebuilt."""
     if dataset == "medium-expert":
         medium, expert = (_metadata(env, part, manifest, seed, size) for part in ("medium", "expert"))
-        return dict(medium, dataset=dataset, recipe=RECIPES[dataset], size=medium["size"] + expert["size"],
-                    policy_files=f"{medium['policy_files']},{expert['policy_files']}",
-                    policy_sha256=f"{medium['policy_sha256']},{expert['policy_sha256']}",
-                    policy_steps=np.concatenate([medium["policy_steps"], expert["policy_steps"]]))
+        return dict(
+            medium,
+            dataset=dataset,
+            recipe=RECIPES[dataset],
+            size=medium["size"] + expert["size"],
+            policy_files=f"{medium['policy_files']},{expert['policy_files']}",
+            policy_sha256=f"{medium['policy_sha256']},{expert['policy_sha256']}",
+            policy_steps=np.concatenate([medium["policy_steps"], expert["policy_steps"]]),
+        )
     files, rows = _plan(env, dataset, manifest, size)
     used = [f for _, f in files if f is not None]
     steps = {e["file"]: e["step"] for e in manifest["snapshots"]} if manifest else {}
     return {
-        "format": DATASET_FORMAT, "env_id": ENV_IDS[env], "dataset": dataset, "seed": seed, "size": rows,
-        "size_arg": size or 0, "recipe": RECIPES[dataset], "policy_files": ",".join(used) or "uniform",
+        "format": DATASET_FORMAT,
+        "env_id": ENV_IDS[env],
+        "dataset": dataset,
+        "seed": seed,
+        "size": rows,
+        "size_arg": size or 0,
+        "recipe": RECIPES[dataset],
+        "policy_files": ",".join(used) or "uniform",
         "policy_steps": np.array([steps[f] for f in used], np.int64),
         "policy_sha256": ",".join(_sha256(os.path.join(snapshot_dir(env), f))[:16] for f in used),
     }
@@ -559,8 +611,15 @@ def _roll_recipe(env, dataset, manifest, seed, size, progress, num_envs):
     files, rows = _plan(env, dataset, manifest, size)
     loaded = {f: _shipped_snapshot(env, f) for _, f in files if f is not None}
     schedule = [(until, loaded.get(f)) for until, f in files]
-    episodes = rollout(env, schedule, _seed_stream(seed, dataset), rows=rows, num_envs=num_envs,
-                       progress=progress, desc=f"{env}-{dataset}")
+    episodes = rollout(
+        env,
+        schedule,
+        _seed_stream(seed, dataset),
+        rows=rows,
+        num_envs=num_envs,
+        progress=progress,
+        desc=f"{env}-{dataset}",
+    )
     return _concat(episodes, rows)
 
 
@@ -621,8 +680,10 @@ def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=Tru
         raise UserError(f"--size must be > 0, got {size}")
     manifest = read_manifest(env)
     if manifest is None and dataset != "random":
-        raise UserError(f"no policy snapshots for {env} ship in {DATA_ROOT} (only `random` can be built); "
-                        f"ship a trained run with `collect.py ship --env {env} --run-dir ...`")
+        raise UserError(
+            f"no policy snapshots for {env} ship in {DATA_ROOT} (only `random` can be built); "
+            f"ship a trained run with `collect.py ship --env {env} --run-dir ...`"
+        )
     threads = torch.get_num_threads()
     # one thread: 16x256 matmuls gain nothing from more, and a fixed thread count
     # keeps the float reductions (hence the arrays) identical from run to run
@@ -662,7 +723,8 @@ def dataset_summary(env, path):
     returns = common.episode_returns(data)
     ref = reference_returns(env)
     summary = {
-        "transitions": len(data["rewards"]), "episodes": len(returns),
+        "transitions": len(data["rewards"]),
+        "episodes": len(returns),
         "return_mean": float(returns.mean()) if len(returns) else float("nan"),
         "return_min": float(returns.min()) if len(returns) else float("nan"),
         "return_max": float(returns.max()) if len(returns) else float("nan"),
@@ -674,13 +736,21 @@ def dataset_summary(env, path):
 
 # ---------------------------------------------------------------- build command
 def parse_build_args(argv):
-    p = common.ArgumentParser(prog="collect.py build", description="Build built-in datasets from the shipped snapshots.")
+    p = common.ArgumentParser(
+        prog="collect.py build", description="Build built-in datasets from the shipped snapshots."
+    )
     p.add_argument("--env", default=None, help=f"one of {', '.join(ENV_IDS)}")
     p.add_argument("--dataset", default="all", help=f"one of {', '.join(common.BUILTIN_DATASETS)}, or all")
-    p.add_argument("--all", action="store_true", help="every env and dataset (envs without shipped snapshots: random only)")
-    p.add_argument("--data-dir", default=None, help=f"cache folder (default ${common.DATA_DIR_ENV} or ~/.cache/offline-irl)")
+    p.add_argument(
+        "--all", action="store_true", help="every env and dataset (envs without shipped snapshots: random only)"
+    )
+    p.add_argument(
+        "--data-dir", default=None, help=f"cache folder (default ${common.DATA_DIR_ENV} or ~/.cache/offline-irl)"
+    )
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the rollouts")
-    p.add_argument("--size", type=int, default=None, help="transitions per recipe instead of the recipe's own (quick looks)")
+    p.add_argument(
+        "--size", type=int, default=None, help="transitions per recipe instead of the recipe's own (quick looks)"
+    )
     p.add_argument("--num-envs", type=int, default=NUM_ENVS, help="envs stepped together")
     p.add_argument("--force", action="store_true", help="rebuild even when the cached file matches")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
@@ -696,8 +766,10 @@ def parse_build_args(argv):
         raise UserError("--num-envs and --size must be > 0")
     if args.data_dir is None and (args.seed != DEFAULT_SEED or args.size is not None):
         # the default cache is what load_dataset reads as *the* built-in dataset
-        raise UserError("--seed/--size other than the defaults need an explicit --data-dir, "
-                        "so they do not replace the built-in datasets in the cache")
+        raise UserError(
+            "--seed/--size other than the defaults need an explicit --data-dir, "
+            "so they do not replace the built-in datasets in the cache"
+        )
     return args
 
 
@@ -717,44 +789,77 @@ def build_command(args):
                 continue
             path = common.builtin_path(env, dataset, args.data_dir)
             t0 = time.time()
-            if not args.force and _cached_matches(path, _metadata(env, dataset, read_manifest(env), args.seed, args.size)):
+            if not args.force and _cached_matches(
+                path, _metadata(env, dataset, read_manifest(env), args.seed, args.size)
+            ):
                 how = "cached"
             else:
-                build_dataset(env, dataset, path, seed=args.seed, size=args.size,
-                              progress=not args.no_progress, num_envs=args.num_envs)
+                build_dataset(
+                    env,
+                    dataset,
+                    path,
+                    seed=args.seed,
+                    size=args.size,
+                    progress=not args.no_progress,
+                    num_envs=args.num_envs,
+                )
                 how = f"built in {time.time() - t0:.0f} s"
             s = dataset_summary(env, path)
             score = "n/a" if s["normalized"] is None else f"{s['normalized']:.1f}"
-            print(f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes, return mean "
-                  f"{s['return_mean']:.1f} min {s['return_min']:.1f} max {s['return_max']:.1f}, normalized {score} "
-                  f"(D4RL ref {s['d4rl_normalized']:.1f}), {path} [{how}]", flush=True)
+            print(
+                f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes, return mean "
+                f"{s['return_mean']:.1f} min {s['return_min']:.1f} max {s['return_max']:.1f}, normalized {score} "
+                f"(D4RL ref {s['d4rl_normalized']:.1f}), {path} [{how}]",
+                flush=True,
+            )
             rows.append((env, dataset, s, score))
     if args.table:
-        print("\n| env | dataset | transitions | episodes | mean return | normalized | D4RL-normalized | random / expert ref |")
+        print(
+            "\n| env | dataset | transitions | episodes | mean return | normalized | D4RL-normalized "
+            "| random / expert ref |"
+        )
         print("|---|---|---:|---:|---:|---:|---:|---|")
         for env, dataset, s, score in rows:
             ref = reference_returns(env)
             refs = "n/a" if ref is None else f"{ref[0]:.1f} / {ref[1]:.1f}"
-            print(f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | {s['return_mean']:.1f} | {score} "
-                  f"| {s['d4rl_normalized']:.1f} | {refs} |")
+            print(
+                f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | {s['return_mean']:.1f} | {score} "
+                f"| {s['d4rl_normalized']:.1f} | {refs} |"
+            )
 
 
 # ---------------------------------------------------------------- ship command
 def parse_ship_args(argv):
-    p = common.ArgumentParser(prog="collect.py ship",
-                              description="Pick the expert and medium snapshots of a training run, measure the "
-                                          "reference returns and copy what the datasets need into data/<env>/.")
+    p = common.ArgumentParser(
+        prog="collect.py ship",
+        description="Pick the expert and medium snapshots of a training run, measure the "
+        "reference returns and copy what the datasets need into data/<env>/.",
+    )
     p.add_argument("--env", required=True, help=f"one of {', '.join(ENV_IDS)}")
     p.add_argument("--run-dir", required=True, help="folder of a `collect.py train` run (snapshots.json, snapshots/)")
     p.add_argument("--data-root", default=None, help="where <env>/manifest.json goes (default: the repository's data/)")
-    p.add_argument("--expert-candidates", type=int, default=5, help="the expert is the best of the run's last N snapshots")
-    p.add_argument("--expert-step", type=int, default=None,
-                   help="pin the expert to the snapshot of this training step (recorded in the manifest's command)")
-    p.add_argument("--reference-actions", choices=["deterministic", "stochastic"], default="deterministic",
-                   help="how the expert acts for the normalised score's 100 (SAC experts are rated deterministically)")
-    p.add_argument("--select-episodes", type=int, default=10, help="episodes per snapshot when choosing expert and medium")
+    p.add_argument(
+        "--expert-candidates", type=int, default=5, help="the expert is the best of the run's last N snapshots"
+    )
+    p.add_argument(
+        "--expert-step",
+        type=int,
+        default=None,
+        help="pin the expert to the snapshot of this training step (recorded in the manifest's command)",
+    )
+    p.add_argument(
+        "--reference-actions",
+        choices=["deterministic", "stochastic"],
+        default="deterministic",
+        help="how the expert acts for the normalised score's 100 (SAC experts are rated deterministically)",
+    )
+    p.add_argument(
+        "--select-episodes", type=int, default=10, help="episodes per snapshot when choosing expert and medium"
+    )
     p.add_argument("--reference-episodes", type=int, default=100, help="episodes of the random and expert references")
-    p.add_argument("--medium-fraction", type=float, default=1 / 3, help="medium = first snapshot at this normalised return")
+    p.add_argument(
+        "--medium-fraction", type=float, default=1 / 3, help="medium = first snapshot at this normalised return"
+    )
     p.add_argument("--max-replay-snapshots", type=int, default=20, help="at most this many snapshots for medium-replay")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the evaluations")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -806,34 +911,47 @@ def ship(args):
     random_ref = measure(None, args.reference_episodes, "ship/random")
     say(f"random: {random_ref['return_mean']:.1f} +- {random_ref['return_std']:.1f}")
     if args.expert_step is None:
-        candidate_snaps = snaps[-args.expert_candidates:]
+        candidate_snaps = snaps[-args.expert_candidates :]
     else:
         candidate_snaps = [s for s in snaps if s["step"] == args.expert_step]
         if not candidate_snaps:
-            raise UserError(f"--expert-step {args.expert_step}: {args.run_dir} has no snapshot of that step (it has "
-                            f"steps {snaps[0]['step']}..{snaps[-1]['step']} every {run['snapshot_every']})")
+            raise UserError(
+                f"--expert-step {args.expert_step}: {args.run_dir} has no snapshot of that step (it has "
+                f"steps {snaps[0]['step']}..{snaps[-1]['step']} every {run['snapshot_every']})"
+            )
     candidates = []
     for s in candidate_snaps:
-        candidates.append({"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")})
-        say(f"expert candidate step {s['step']}: {candidates[-1]['return_mean']:.1f} +- {candidates[-1]['return_std']:.1f}")
+        candidates.append(
+            {"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")}
+        )
+        say(
+            f"expert candidate step {s['step']}: "
+            f"{candidates[-1]['return_mean']:.1f} +- {candidates[-1]['return_std']:.1f}"
+        )
     # the best of the last few, on fresh stochastic episodes: the final snapshot alone
     # can sit in one of SAC's temporary dips
     expert = max(candidates, key=lambda c: c["return_mean"])
     expert_snap = next(s for s in snaps if s["step"] == expert["step"])
     expert_ref = measure(expert_snap, args.reference_episodes, "ship/expert")
     expert_det = measure(expert_snap, args.reference_episodes, "ship/expert-deterministic", deterministic=True)
-    say(f"expert step {expert['step']}: stochastic {expert_ref['return_mean']:.1f} +- {expert_ref['return_std']:.1f}, "
-        f"deterministic {expert_det['return_mean']:.1f} +- {expert_det['return_std']:.1f}")
+    say(
+        f"expert step {expert['step']}: stochastic {expert_ref['return_mean']:.1f} +- {expert_ref['return_std']:.1f}, "
+        f"deterministic {expert_det['return_mean']:.1f} +- {expert_det['return_std']:.1f}"
+    )
     reference = expert_det if args.reference_actions == "deterministic" else expert_ref
     low, high = random_ref["return_mean"], reference["return_mean"]
     if high <= low:
-        raise UserError(f"{args.run_dir}: the best snapshot ({high:.1f}) is no better than random ({low:.1f}); train longer")
+        raise UserError(
+            f"{args.run_dir}: the best snapshot ({high:.1f}) is no better than random ({low:.1f}); train longer"
+        )
     target = low + args.medium_fraction * (high - low)
     scan = []
     for s in snaps:
         if s["step"] > expert["step"]:
             break
-        scan.append({"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")})
+        scan.append(
+            {"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")}
+        )
         say(f"medium scan step {s['step']}: {scan[-1]['return_mean']:.1f} (target {target:.1f})")
         if scan[-1]["return_mean"] >= target:
             break
@@ -845,12 +963,14 @@ def ship(args):
 
     up_to_medium = [s for s in snaps if s["step"] <= medium["step"]]
     stride = -(-len(up_to_medium) // args.max_replay_snapshots)
-    replay = up_to_medium[stride - 1::stride]
+    replay = up_to_medium[stride - 1 :: stride]
     if not replay or replay[-1]["step"] != medium["step"]:
         replay.append(up_to_medium[-1])
     random_until = min(run["learning_starts"], medium["step"])
     schedule = [{"until_step": random_until, "file": None, "step": 0}]
-    schedule += [{"until_step": s["step"], "file": s["file"], "step": s["step"]} for s in replay if s["step"] > random_until]
+    schedule += [
+        {"until_step": s["step"], "file": s["file"], "step": s["step"]} for s in replay if s["step"] > random_until
+    ]
 
     out_dir = os.path.join(args.data_root or DATA_ROOT, args.env)
     os.makedirs(out_dir, exist_ok=True)
@@ -859,30 +979,54 @@ def ship(args):
     for file in shipped:
         _copy_atomic(snap_path(by_file[file]), os.path.join(out_dir, file))
     manifest = {
-        "format": MANIFEST_FORMAT, "env": args.env, "env_id": ENV_IDS[args.env],
+        "format": MANIFEST_FORMAT,
+        "env": args.env,
+        "env_id": ENV_IDS[args.env],
         "command": args.command,
-        "source": {"run": os.path.basename(os.path.normpath(args.run_dir)), "seed": run["seed"],
-                   "learning_starts": run["learning_starts"], "snapshot_every": run["snapshot_every"],
-                   "last_step": snaps[-1]["step"]},
-        "selection": {"seed": args.seed, "select_episodes": args.select_episodes, "medium_fraction": args.medium_fraction,
-                      "expert_candidates": candidates, "medium_target_return": target, "medium_scan": scan,
-                      "replay_stride_steps": stride * run["snapshot_every"]},
+        "source": {
+            "run": os.path.basename(os.path.normpath(args.run_dir)),
+            "seed": run["seed"],
+            "learning_starts": run["learning_starts"],
+            "snapshot_every": run["snapshot_every"],
+            "last_step": snaps[-1]["step"],
+        },
+        "selection": {
+            "seed": args.seed,
+            "select_episodes": args.select_episodes,
+            "medium_fraction": args.medium_fraction,
+            "expert_candidates": candidates,
+            "medium_target_return": target,
+            "medium_scan": scan,
+            "replay_stride_steps": stride * run["snapshot_every"],
+        },
         "expert": {"file": expert["file"], "step": expert["step"]},
         "medium": {"file": medium["file"], "step": medium["step"]},
         "replay_schedule": schedule,
         # By default our normalisation's 100 is the expert acting deterministically, as
         # SAC experts (and D4RL's REF_MAX) are rated; the datasets sample its actions,
         # so the expert dataset itself scores below 100 when noise makes it fall.
-        "reference": {"random_return_mean": low, "random_return_std": random_ref["return_std"],
-                      "random_episodes": args.reference_episodes, "expert_return_mean": high,
-                      "expert_return_std": reference["return_std"], "expert_episodes": args.reference_episodes,
-                      "expert_actions": args.reference_actions,
-                      "expert_deterministic_return_mean": expert_det["return_mean"],
-                      "expert_deterministic_return_std": expert_det["return_std"],
-                      "expert_stochastic_return_mean": expert_ref["return_mean"],
-                      "expert_stochastic_return_std": expert_ref["return_std"]},
-        "snapshots": [{"file": f, "step": by_file[f]["step"], "sha256": _sha256(os.path.join(out_dir, f)),
-                       "train_eval_return_mean": by_file[f]["eval_return_mean"]} for f in shipped],
+        "reference": {
+            "random_return_mean": low,
+            "random_return_std": random_ref["return_std"],
+            "random_episodes": args.reference_episodes,
+            "expert_return_mean": high,
+            "expert_return_std": reference["return_std"],
+            "expert_episodes": args.reference_episodes,
+            "expert_actions": args.reference_actions,
+            "expert_deterministic_return_mean": expert_det["return_mean"],
+            "expert_deterministic_return_std": expert_det["return_std"],
+            "expert_stochastic_return_mean": expert_ref["return_mean"],
+            "expert_stochastic_return_std": expert_ref["return_std"],
+        },
+        "snapshots": [
+            {
+                "file": f,
+                "step": by_file[f]["step"],
+                "sha256": _sha256(os.path.join(out_dir, f)),
+                "train_eval_return_mean": by_file[f]["eval_return_mean"],
+            }
+            for f in shipped
+        ],
     }
     path = os.path.join(out_dir, "manifest.json")
     with common.atomic_write(path) as tmp, open(tmp, "w") as f:
@@ -891,10 +1035,14 @@ def ship(args):
         if stale.endswith(".pt") and stale not in shipped:
             os.remove(os.path.join(out_dir, stale))
     size_mb = sum(os.path.getsize(os.path.join(out_dir, f)) for f in shipped) / 1e6
-    print(f"{args.env}: expert step {expert['step']} ({high:.1f}), medium step {medium['step']} "
-          f"({medium['return_mean']:.1f}, target {target:.1f}), random {low:.1f}, "
-          f"{len(shipped)} snapshots ({size_mb:.1f} MB) -> {out_dir}", flush=True)
+    print(
+        f"{args.env}: expert step {expert['step']} ({high:.1f}), medium step {medium['step']} "
+        f"({medium['return_mean']:.1f}, target {target:.1f}), random {low:.1f}, "
+        f"{len(shipped)} snapshots ({size_mb:.1f} MB) -> {out_dir}",
+        flush=True,
+    )
     return manifest
+
 
 COMMANDS = {
     "train": (parse_train_args, train),
@@ -917,7 +1065,10 @@ def main(argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted; checkpoints and datasets are written atomically, nothing half-written is left", file=sys.stderr)
+        print(
+            "interrupted; checkpoints and datasets are written atomically, nothing half-written is left",
+            file=sys.stderr,
+        )
         return 130
     return 0
 

@@ -60,22 +60,48 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every, dataset="
     """The shared flag vocabulary: same names and meanings in all five scripts."""
     g = parser.add_argument_group("shared")
     g.add_argument("--env", default="hopper", help=f"one of {', '.join(ENV_IDS)}")
-    g.add_argument("--dataset", default=dataset,
-                   help="suboptimal dataset: a built-in name (" + ", ".join(BUILTIN_DATASETS) + "), a D4RL-layout .hdf5 path, or minari:<id>")
-    g.add_argument("--expert-dataset", default="expert", help="where expert trajectories come from (same forms as --dataset)")
-    g.add_argument("--num-expert-trajs", type=int, default=num_expert_trajs, help="complete expert trajectories used for training, drawn at random with --seed")
+    g.add_argument(
+        "--dataset",
+        default=dataset,
+        help="suboptimal dataset: a built-in name ("
+        + ", ".join(BUILTIN_DATASETS)
+        + "), a D4RL-layout .hdf5 path, or minari:<id>",
+    )
+    g.add_argument(
+        "--expert-dataset", default="expert", help="where expert trajectories come from (same forms as --dataset)"
+    )
+    g.add_argument(
+        "--num-expert-trajs",
+        type=int,
+        default=num_expert_trajs,
+        help="complete expert trajectories used for training, drawn at random with --seed",
+    )
     g.add_argument("--seed", type=int, default=1, help="seed of everything: data selection, networks, evaluation")
     g.add_argument("--total-steps", type=int, default=total_steps, help="gradient steps of the policy")
     g.add_argument("--eval-every", type=int, default=eval_every, help="evaluate in the real environment every N steps")
     g.add_argument("--eval-episodes", type=int, default=10, help="episodes per periodic evaluation")
-    g.add_argument("--final-eval-episodes", type=int, default=30, help="episodes of the final evaluation (IQM is reported over them)")
+    g.add_argument(
+        "--final-eval-episodes",
+        type=int,
+        default=30,
+        help="episodes of the final evaluation (IQM is reported over them)",
+    )
     g.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto = cuda when available")
     g.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    g.add_argument("--data-dir", default=None, help=f"cache of built-in datasets (default ${DATA_DIR_ENV} or ~/.cache/offline-irl)")
+    g.add_argument(
+        "--data-dir", default=None, help=f"cache of built-in datasets (default ${DATA_DIR_ENV} or ~/.cache/offline-irl)"
+    )
     g.add_argument("--out", default="runs", help="runs are written to <out>/<script>-<env>-<dataset>-s<seed>-<time>")
-    g.add_argument("--save-model", action="store_true", help="save the final model (+ observation stats) to the run folder")
+    g.add_argument(
+        "--save-model", action="store_true", help="save the final model (+ observation stats) to the run folder"
+    )
     g.add_argument("--resume", default=None, help="path of a checkpoint.pt to continue from")
-    g.add_argument("--checkpoint-every", type=int, default=None, help="write checkpoint.pt every N steps (default: every evaluation)")
+    g.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=None,
+        help="write checkpoint.pt every N steps (default: every evaluation)",
+    )
     g.add_argument("--track", action="store_true", help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
     return parser
@@ -162,7 +188,7 @@ def load_dataset(env, dataset, data_dir=None):
     if env not in ENV_IDS:
         raise UserError(f"unknown env {env!r}; choose one of: {', '.join(ENV_IDS)}")
     if dataset.startswith("minari:"):
-        data = _load_minari(dataset[len("minari:"):])
+        data = _load_minari(dataset[len("minari:") :])
         source = dataset
     elif dataset in BUILTIN_DATASETS:
         path = builtin_path(env, dataset, data_dir)
@@ -175,11 +201,17 @@ def load_dataset(env, dataset, data_dir=None):
         source = path
     elif dataset.endswith((".hdf5", ".h5")) or os.path.sep in dataset:
         if not os.path.isfile(dataset):
-            raise UserError(f"dataset file {dataset} does not exist; give a D4RL-layout .hdf5 path or a built-in name ({', '.join(BUILTIN_DATASETS)})")
+            raise UserError(
+                f"dataset file {dataset} does not exist; give a D4RL-layout .hdf5 path "
+                f"or a built-in name ({', '.join(BUILTIN_DATASETS)})"
+            )
         data = read_d4rl_hdf5(dataset)
         source = dataset
     else:
-        raise UserError(f"unknown dataset {dataset!r}; use a built-in name ({', '.join(BUILTIN_DATASETS)}), a .hdf5 path, or minari:<id>")
+        raise UserError(
+            f"unknown dataset {dataset!r}; use a built-in name ({', '.join(BUILTIN_DATASETS)}), "
+            "a .hdf5 path, or minari:<id>"
+        )
     check_dataset(data, env, source)
     return data
 
@@ -199,7 +231,8 @@ def _build_builtin(env, dataset, path):
     if dataset != "random" and not collect.has_snapshots(env):
         raise UserError(
             f"built-in dataset {env}-{dataset} is not built yet and no policy snapshots for {env} ship in data/; "
-            f"pass a D4RL-layout file with --dataset/--expert-dataset PATH.hdf5 (see README, Data)")
+            f"pass a D4RL-layout file with --dataset/--expert-dataset PATH.hdf5 (see README, Data)"
+        )
     collect.build_dataset(env, dataset, path)
 
 
@@ -222,7 +255,9 @@ def read_d4rl_hdf5(path):
     except UserError:
         raise
     except (OSError, KeyError, ValueError) as e:
-        raise UserError(f"{path}: corrupt or truncated hdf5 file ({str(e).splitlines()[0]}); delete it and rebuild or re-download")
+        raise UserError(
+            f"{path}: corrupt or truncated hdf5 file ({str(e).splitlines()[0]}); delete it and rebuild or re-download"
+        )
     if not has_next:
         data = _drop_unknown_successors(data)
     return _canonical(data)
@@ -271,11 +306,19 @@ def check_dataset(data, env, source):
     if data["observations"].shape[1:] != (obs_dim,) or data["actions"].shape[1:] != (act_dim,):
         raise UserError(
             f"{source}: observation/action dims {data['observations'].shape[1:]}/{data['actions'].shape[1:]} "
-            f"do not match {ENV_IDS[env]} ({obs_dim},)/({act_dim},); is --env right?")
-    bad = ~(np.isfinite(data["observations"]).all(1) & np.isfinite(data["actions"]).all(1)
-            & np.isfinite(data["next_observations"]).all(1) & np.isfinite(data["rewards"]))
+            f"do not match {ENV_IDS[env]} ({obs_dim},)/({act_dim},); is --env right?"
+        )
+    bad = ~(
+        np.isfinite(data["observations"]).all(1)
+        & np.isfinite(data["actions"]).all(1)
+        & np.isfinite(data["next_observations"]).all(1)
+        & np.isfinite(data["rewards"])
+    )
     if bad.any():
-        raise UserError(f"{source}: {int(bad.sum())} of {n} rows contain NaN or inf; clean the file (first bad row {int(np.flatnonzero(bad)[0])})")
+        raise UserError(
+            f"{source}: {int(bad.sum())} of {n} rows contain NaN or inf; "
+            f"clean the file (first bad row {int(np.flatnonzero(bad)[0])})"
+        )
 
 
 _DIMS = {}
@@ -314,8 +357,10 @@ def _load_minari(dataset_id):
     root = os.environ.get("MINARI_DATASETS_PATH", os.path.join(os.path.expanduser("~"), ".minari", "datasets"))
     path = os.path.join(root, *dataset_id.split("/"), "data", "main_data.hdf5")
     if not os.path.isfile(path):
-        raise UserError(f"minari dataset {dataset_id} is not on disk ({path}); download it where there is internet "
-                        f"(pip install minari; minari download {dataset_id}) and copy it there, or set MINARI_DATASETS_PATH")
+        raise UserError(
+            f"minari dataset {dataset_id} is not on disk ({path}); download it where there is internet "
+            f"(pip install minari; minari download {dataset_id}) and copy it there, or set MINARI_DATASETS_PATH"
+        )
     import h5py
 
     parts = {k: [] for k in D4RL_KEYS}
@@ -329,7 +374,7 @@ def _load_minari(dataset_id):
                 term = ep["terminations"][()].astype(bool)
                 trunc = ep["truncations"][()].astype(bool)
                 parts["observations"].append(obs[:T])
-                parts["next_observations"].append(obs[1:T + 1])
+                parts["next_observations"].append(obs[1 : T + 1])
                 parts["actions"].append(ep["actions"][()])
                 parts["rewards"].append(ep["rewards"][()])
                 parts["terminals"].append(term)
@@ -367,7 +412,9 @@ def sample_expert_trajectories(data, num_trajs, seed, num_heldout=None, source="
     and a disjoint held-out set (default: up to 10 of the remaining) for validation."""
     complete = [(s, e) for s, e, ok in split_trajectories(data) if ok]
     if len(complete) < num_trajs:
-        raise UserError(f"{source} has {len(complete)} complete trajectories, fewer than --num-expert-trajs {num_trajs}")
+        raise UserError(
+            f"{source} has {len(complete)} complete trajectories, fewer than --num-expert-trajs {num_trajs}"
+        )
     order = np.random.default_rng(seed).permutation(len(complete))
     chosen = [complete[i] for i in order[:num_trajs]]
     rest = [complete[i] for i in order[num_trajs:]]
@@ -507,7 +554,7 @@ def iqm(x):
     scipy.stats.trim_mean(x, 0.25) computes it."""
     x = np.sort(np.asarray(x, np.float64).reshape(-1))
     cut = int(0.25 * len(x))
-    return float(x[cut:len(x) - cut].mean())
+    return float(x[cut : len(x) - cut].mean())
 
 
 def bootstrap_iqm_ci(scores_per_seed, reps=2000, alpha=0.05, seed=0):
@@ -584,8 +631,12 @@ def load_checkpoint(path):
 
 
 def rng_state():
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
+    return {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
 
 
 def set_rng_state(state):
@@ -600,8 +651,10 @@ def check_finite(losses, step):
     """Stop with a message naming the loss and the step; called every log period."""
     for name, value in losses.items():
         if not torch.isfinite(value).all():
-            raise UserError(f"loss {name} became non-finite at step {step}; stopping, the last checkpoint is kept "
-                            f"(try a lower learning rate or another seed)")
+            raise UserError(
+                f"loss {name} became non-finite at step {step}; stopping, the last checkpoint is kept "
+                f"(try a lower learning rate or another seed)"
+            )
 
 
 # ===== Dynamics ensemble (irmirl.py, rmirl.py) =====
@@ -663,7 +716,9 @@ class DynamicsEnsemble(nn.Module):
 
     def param_groups(self):
         """Adam parameter groups carrying MBPO's per-layer weight decay (L2 on weights, not biases)."""
-        groups = [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(self.layers, DYNAMICS_WEIGHT_DECAYS)]
+        groups = [
+            {"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(self.layers, DYNAMICS_WEIGHT_DECAYS)
+        ]
         rest = [layer.bias for layer in self.layers] + [self.max_logvar, self.min_logvar]
         return groups + [{"params": rest, "weight_decay": 0.0}]
 
@@ -710,13 +765,25 @@ def elite_log_likelihood(mean, logvar, target, elites):
 def _holdout_mse(model, obs, act, target, chunk=10_000):
     sq = torch.zeros(model.layers[0].weight.shape[0], device=obs.device)
     for s in range(0, obs.shape[0], chunk):
-        mean, _ = model(obs[s:s + chunk], act[s:s + chunk])
-        sq += (mean - target[s:s + chunk]).pow(2).mean(-1).sum(-1)
+        mean, _ = model(obs[s : s + chunk], act[s : s + chunk])
+        sq += (mean - target[s : s + chunk]).pow(2).mean(-1).sum(-1)
     return sq / obs.shape[0]
 
 
-def train_dynamics(model, obs, act, next_obs, batch_size=256, lr=1e-3, holdout_ratio=0.2, max_holdout=1000,
-                   patience=5, min_improvement=0.01, max_epochs=None, disable_progress=False):
+def train_dynamics(
+    model,
+    obs,
+    act,
+    next_obs,
+    batch_size=256,
+    lr=1e-3,
+    holdout_ratio=0.2,
+    max_holdout=1000,
+    patience=5,
+    min_improvement=0.01,
+    max_epochs=None,
+    disable_progress=False,
+):
     """Supervised pretraining (MBPO): a held-out split (20%, at most 1000 rows) is scored
     by each member's mean-squared error after every epoch; training stops once `patience`
     epochs in a row bring no member a relative improvement above `min_improvement`. Each
@@ -743,7 +810,7 @@ def train_dynamics(model, obs, act, next_obs, batch_size=256, lr=1e-3, holdout_r
         # every member sees the training rows in its own order (independent shuffles)
         order = train[torch.argsort(torch.rand(members, train.numel(), device=obs.device), 1)]
         for s in range(0, train.numel(), batch_size):
-            idx = order[:, s:s + batch_size]
+            idx = order[:, s : s + batch_size]
             mean, logvar = model(obs[idx], act[idx])
             loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar)
             opt.zero_grad(set_to_none=True)
@@ -766,7 +833,12 @@ def train_dynamics(model, obs, act, next_obs, batch_size=256, lr=1e-3, holdout_r
         for p, best in zip(per_member, best_params):
             p.copy_(best)
     model.elites.copy_(torch.argsort(best_mse)[: model.elites.numel()])
-    return {"epochs": epoch, "holdout_mse": best_mse.tolist(), "elites": model.elites.tolist(), "train_loss": loss.item()}
+    return {
+        "epochs": epoch,
+        "holdout_mse": best_mse.tolist(),
+        "elites": model.elites.tolist(),
+        "train_loss": loss.item(),
+    }
 
 
 def termination_fn(env, obs_mean, obs_std):
@@ -779,15 +851,19 @@ def termination_fn(env, obs_mean, obs_std):
         return obs * std.to(obs.device) + mean.to(obs.device)
 
     if env == "hopper":
+
         def done(obs):
             o = raw(obs)
             healthy = (o[:, 0] > 0.7) & (o[:, 1].abs() < 0.2) & (o[:, 1:].abs() < 100).all(-1)
             return ~healthy
+
         return done
     if env == "walker2d":
+
         def done(obs):
             o = raw(obs)
             return ~((o[:, 0] > 0.8) & (o[:, 0] < 2.0) & (o[:, 1].abs() < 1.0))
+
         return done
     return None
 
@@ -826,10 +902,12 @@ class TransitionBuffer:
 
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.capacity, self.size, self.ptr = capacity, 0, 0
-        self.data = {"observations": torch.zeros(capacity, obs_dim, device=device),
-                     "actions": torch.zeros(capacity, act_dim, device=device),
-                     "next_observations": torch.zeros(capacity, obs_dim, device=device),
-                     "terminals": torch.zeros(capacity, device=device)}
+        self.data = {
+            "observations": torch.zeros(capacity, obs_dim, device=device),
+            "actions": torch.zeros(capacity, act_dim, device=device),
+            "next_observations": torch.zeros(capacity, obs_dim, device=device),
+            "terminals": torch.zeros(capacity, device=device),
+        }
 
     def add(self, batch):
         n = min(batch["observations"].shape[0], self.capacity)
@@ -869,14 +947,26 @@ def pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs, f
         try:
             saved = torch.load(path, map_location=obs.device, weights_only=True)
         except Exception as e:
-            raise UserError(f"--dynamics-path {path}: cannot read dynamics model ({str(e).splitlines()[0]}); delete it to retrain")
+            raise UserError(
+                f"--dynamics-path {path}: cannot read dynamics model ({str(e).splitlines()[0]}); delete it to retrain"
+            )
         if saved.get("fingerprint") != fingerprint:
-            raise UserError(f"{path} holds a dynamics model trained on other data or settings "
-                            f"({saved.get('config')}); delete it or give another --dynamics-path")
+            raise UserError(
+                f"{path} holds a dynamics model trained on other data or settings "
+                f"({saved.get('config')}); delete it or give another --dynamics-path"
+            )
         model.load_state_dict(saved["state_dict"])
         return {"loaded": path, **saved["info"]}
     info = train_dynamics(model, obs, act, next_obs, **train_kwargs)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    save_checkpoint(path, {"format": "offline-irl-dynamics-v1", "fingerprint": fingerprint, "config": config,
-                           "state_dict": model.state_dict(), "info": info})
+    save_checkpoint(
+        path,
+        {
+            "format": "offline-irl-dynamics-v1",
+            "fingerprint": fingerprint,
+            "config": config,
+            "state_dict": model.state_dict(),
+            "info": info,
+        },
+    )
     return {"saved": path, **info}

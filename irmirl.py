@@ -35,29 +35,70 @@ def parse_args(argv=None):
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(p, total_steps=1_000_000, num_expert_trajs=10, eval_every=10_000, dataset="medium-replay")
     g = p.add_argument_group("i-RMIRL (defaults: paper Table 2)")
-    g.add_argument("--expert-ratio", type=float, default=0.5, help="kappa: fraction of model rollouts started from expert states (Fig. 2 ablation)")
-    g.add_argument("--td-weight", type=float, default=0.5, help="beta: weight of the TD regulariser (Fig. 2 ablation; 0 = implicit BC)")
+    g.add_argument(
+        "--expert-ratio",
+        type=float,
+        default=0.5,
+        help="kappa: fraction of model rollouts started from expert states (Fig. 2 ablation)",
+    )
+    g.add_argument(
+        "--td-weight",
+        type=float,
+        default=0.5,
+        help="beta: weight of the TD regulariser (Fig. 2 ablation; 0 = implicit BC)",
+    )
     g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
     g.add_argument("--tau", type=float, default=5e-3, help="Polyak rate of the target critic")
     g.add_argument("--alpha", type=float, default=0.1, help="fixed SAC temperature")
     g.add_argument("--batch-size", type=int, default=256, help="expert pairs and rollout pairs per critic step (each)")
     g.add_argument("--actor-lr", type=float, default=3e-4, help="Adam learning rate of the policy")
     g.add_argument("--critic-lr", type=float, default=3e-4, help="initial critic learning rate")
-    g.add_argument("--critic-lr-min", type=float, default=1e-5, help="critic learning rate at the end of the cosine annealing")
-    g.add_argument("--critic-lr-anneal-epochs", type=int, default=300, help="epochs of cosine annealing (Table 2: critic warmup epochs)")
-    g.add_argument("--steps-per-epoch", type=int, default=1000, help="gradient steps per epoch (1000 epochs x 1000 steps)")
-    g.add_argument("--num-q", type=int, default=2, choices=[1, 2], help="Q heads: 2 = double Q (min for targets), 1 = single Q")
-    g.add_argument("--q-clip", type=float, default=1000.0, help="critic values are clipped to [-q-clip, q-clip] (Appendix C)")
-    g.add_argument("--gp-weight", type=float, default=10.0, help="weight of the hinge gradient penalty on the critic (0 = off)")
-    g.add_argument("--gp-target", type=float, default=None, help="hinge target of ||grad_(s,a) Q||_inf (default: 600 hopper/halfcheetah, 100 walker2d)")
-    g.add_argument("--gp-batch-size", type=int, default=64, help="rollout pairs on which the gradient penalty is evaluated each step")
+    g.add_argument(
+        "--critic-lr-min", type=float, default=1e-5, help="critic learning rate at the end of the cosine annealing"
+    )
+    g.add_argument(
+        "--critic-lr-anneal-epochs",
+        type=int,
+        default=300,
+        help="epochs of cosine annealing (Table 2: critic warmup epochs)",
+    )
+    g.add_argument(
+        "--steps-per-epoch", type=int, default=1000, help="gradient steps per epoch (1000 epochs x 1000 steps)"
+    )
+    g.add_argument(
+        "--num-q", type=int, default=2, choices=[1, 2], help="Q heads: 2 = double Q (min for targets), 1 = single Q"
+    )
+    g.add_argument(
+        "--q-clip", type=float, default=1000.0, help="critic values are clipped to [-q-clip, q-clip] (Appendix C)"
+    )
+    g.add_argument(
+        "--gp-weight", type=float, default=10.0, help="weight of the hinge gradient penalty on the critic (0 = off)"
+    )
+    g.add_argument(
+        "--gp-target",
+        type=float,
+        default=None,
+        help="hinge target of ||grad_(s,a) Q||_inf (default: 600 hopper/halfcheetah, 100 walker2d)",
+    )
+    g.add_argument(
+        "--gp-batch-size",
+        type=int,
+        default=64,
+        help="rollout pairs on which the gradient penalty is evaluated each step",
+    )
     g = p.add_argument_group("model rollouts (Table 2)")
     g.add_argument("--rollout-batch-size", type=int, default=5000, help="start states per rollout refresh")
     g.add_argument("--rollout-length", type=int, default=20, help="model steps per rollout")
     g.add_argument("--rollout-every", type=int, default=250, help="refresh the rollout buffer every N steps")
     g.add_argument("--model-retain-epochs", type=int, default=5, help="epochs of rollouts the buffer keeps")
-    g.add_argument("--obs-limit", type=float, default=30.0, help="stop a rollout once any normalised |obs| exceeds this")
-    g.add_argument("--use-terminals", action="store_true", help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
+    g.add_argument(
+        "--obs-limit", type=float, default=30.0, help="stop a rollout once any normalised |obs| exceeds this"
+    )
+    g.add_argument(
+        "--use-terminals",
+        action="store_true",
+        help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)",
+    )
     g = p.add_argument_group("dynamics ensemble (Table 2, Appendix C)")
     g.add_argument("--num-members", type=int, default=7, help="ensemble members")
     g.add_argument("--num-elites", type=int, default=5, help="members kept by held-out error")
@@ -65,24 +106,59 @@ def parse_args(argv=None):
     g.add_argument("--adv-steps", type=int, default=50, help="gradient steps per adversarial update (release: 100)")
     g.add_argument("--adv-batch-size", type=int, default=256, help="adversarial rollout batch (and model-NLL batch)")
     g.add_argument("--adv-weight", type=float, default=0.05, help="1/lambda: weight of the adversarial REINFORCE term")
-    g.add_argument("--adv-clip", type=float, default=10.0, help="normalised advantages are clipped to [-adv-clip, adv-clip]")
+    g.add_argument(
+        "--adv-clip", type=float, default=10.0, help="normalised advantages are clipped to [-adv-clip, adv-clip]"
+    )
     g.add_argument("--dynamics-lr", type=float, default=1e-4, help="Adam learning rate of the adversarial model update")
-    g.add_argument("--dynamics-path", default=None, help="load the pretrained ensemble from this file, or pretrain and save it there")
-    g.add_argument("--dynamics-pretrain-lr", type=float, default=1e-3, help="Adam learning rate of supervised pretraining (MBPO)")
+    g.add_argument(
+        "--dynamics-path",
+        default=None,
+        help="load the pretrained ensemble from this file, or pretrain and save it there",
+    )
+    g.add_argument(
+        "--dynamics-pretrain-lr", type=float, default=1e-3, help="Adam learning rate of supervised pretraining (MBPO)"
+    )
     g.add_argument("--dynamics-batch-size", type=int, default=256, help="pretraining minibatch per member")
-    g.add_argument("--dynamics-patience", type=int, default=5, help="stop pretraining after N epochs without a >1%% held-out gain")
-    g.add_argument("--dynamics-max-epochs", type=int, default=None, help="cap on pretraining epochs (default: until early stopping)")
-    g.add_argument("--no-dynamics-expert-data", dest="dynamics_expert_data", action="store_false",
-                   help="train the model on suboptimal data only (Appendix C adds the expert trajectories)")
-    g.add_argument("--max-suboptimal", type=int, default=1_000_000, help="at most this many suboptimal transitions (random subset)")
+    g.add_argument(
+        "--dynamics-patience", type=int, default=5, help="stop pretraining after N epochs without a >1%% held-out gain"
+    )
+    g.add_argument(
+        "--dynamics-max-epochs",
+        type=int,
+        default=None,
+        help="cap on pretraining epochs (default: until early stopping)",
+    )
+    g.add_argument(
+        "--no-dynamics-expert-data",
+        dest="dynamics_expert_data",
+        action="store_false",
+        help="train the model on suboptimal data only (Appendix C adds the expert trajectories)",
+    )
+    g.add_argument(
+        "--max-suboptimal", type=int, default=1_000_000, help="at most this many suboptimal transitions (random subset)"
+    )
     g = p.add_argument_group("authors' release, not in the paper text (see docs/irmirl.md)")
-    g.add_argument("--bc-weight", type=float, default=0.0, help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)")
-    g.add_argument("--separate-td-batch", action="store_true", help="TD term on its own batch of batch-size/2 expert + batch-size/2 rollout pairs (release)")
+    g.add_argument(
+        "--bc-weight",
+        type=float,
+        default=0.0,
+        help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)",
+    )
+    g.add_argument(
+        "--separate-td-batch",
+        action="store_true",
+        help="TD term on its own batch of batch-size/2 expert + batch-size/2 rollout pairs (release)",
+    )
     g.add_argument("--zero-init-critic", action="store_true", help="last critic layer initialised to zero (release)")
     g.add_argument("--critic-grad-clip", type=float, default=None, help="clip the critic gradient norm (release: 1000)")
     g = p.add_argument_group("run")
     g.add_argument("--log-every", type=int, default=1000, help="log losses every N steps (the only host sync)")
-    g.add_argument("--benchmark", type=int, default=0, help="time N full training steps (untrained model, no files written) and exit")
+    g.add_argument(
+        "--benchmark",
+        type=int,
+        default=0,
+        help="time N full training steps (untrained model, no files written) and exit",
+    )
     args = p.parse_args(argv)
     common.check_common_args(args)
     common.check_range("expert-ratio", args.expert_ratio, 0, 1)
@@ -91,10 +167,29 @@ def parse_args(argv=None):
     common.check_range("tau", args.tau, 0, 1, low_open=True)
     for name in ("alpha", "gp-weight", "adv-weight", "bc-weight", "adv-steps", "benchmark"):
         common.check_range(name, getattr(args, name.replace("-", "_")), 0)
-    for name in ("actor-lr", "critic-lr", "critic-lr-min", "dynamics-lr", "dynamics-pretrain-lr", "q-clip", "obs-limit", "adv-clip",
-                 "critic-lr-anneal-epochs", "steps-per-epoch", "rollout-batch-size", "rollout-length", "rollout-every",
-                 "model-retain-epochs", "num-members", "adv-every", "adv-batch-size", "dynamics-batch-size",
-                 "dynamics-patience", "max-suboptimal", "log-every"):
+    for name in (
+        "actor-lr",
+        "critic-lr",
+        "critic-lr-min",
+        "dynamics-lr",
+        "dynamics-pretrain-lr",
+        "q-clip",
+        "obs-limit",
+        "adv-clip",
+        "critic-lr-anneal-epochs",
+        "steps-per-epoch",
+        "rollout-batch-size",
+        "rollout-length",
+        "rollout-every",
+        "model-retain-epochs",
+        "num-members",
+        "adv-every",
+        "adv-batch-size",
+        "dynamics-batch-size",
+        "dynamics-patience",
+        "max-suboptimal",
+        "log-every",
+    ):
         common.check_range(name, getattr(args, name.replace("-", "_")), 0, low_open=True)
     common.check_range("batch-size", args.batch_size, 2)
     common.check_range("gp-batch-size", args.gp_batch_size, 1, args.batch_size)
@@ -254,7 +349,10 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     if td_batch is None:
         # a D^mix = D^E U rollouts minibatch of --batch-size rows: the first halves of the
         # contrastive batches, so the TD term needs no extra critic forward
-        td_batch = ({k: v[: n_expert // 2] for k, v in expert.items()}, {k: v[: n_rollout // 2] for k, v in rollout.items()})
+        td_batch = (
+            {k: v[: n_expert // 2] for k, v in expert.items()},
+            {k: v[: n_rollout // 2] for k, v in rollout.items()},
+        )
         separate = False
     else:
         separate = True  # the release: its own expert + rollout rows, one more slice of the forward
@@ -268,35 +366,46 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
         v_next = soft_value(q_next, logp[:n_td], args.alpha)
         if args.use_terminals:
             v_next = v_next * (1 - torch.cat([b["terminals"] for b in td_batch]))
-    obs = [expert["observations"], rollout["observations"]] + ([b["observations"] for b in td_batch] if separate else [])
+    obs = [expert["observations"], rollout["observations"]] + (
+        [b["observations"] for b in td_batch] if separate else []
+    )
     act = [expert["actions"], rollout["actions"]] + ([b["actions"] for b in td_batch] if separate else [])
     q = critic(torch.cat(obs + [bc_obs]), torch.cat(act + [actions[n_td:]])).clamp(-args.q_clip, args.q_clip)
-    q_expert, q_rollout = q[:, :n_expert], q[:, n_expert:n_expert + n_rollout]
+    q_expert, q_rollout = q[:, :n_expert], q[:, n_expert : n_expert + n_rollout]
     if separate:
-        q_td = q[:, n_expert + n_rollout:n_expert + n_rollout + n_td]
+        q_td = q[:, n_expert + n_rollout : n_expert + n_rollout + n_td]
     else:
-        q_td = torch.cat([q_expert[:, :n_td_expert], q_rollout[:, :n_td - n_td_expert]], 1)
+        q_td = torch.cat([q_expert[:, :n_td_expert], q_rollout[:, : n_td - n_td_expert]], 1)
 
-    terms = {"contrastive": contrastive_loss(q_expert, q_rollout),
-             "td": td_regulariser(q_td, v_next, args.gamma, args.td_weight)}
+    terms = {
+        "contrastive": contrastive_loss(q_expert, q_rollout),
+        "td": td_regulariser(q_td, v_next, args.gamma, args.td_weight),
+    }
     total = terms["contrastive"] + terms["td"]
     if args.bc_weight > 0:
-        terms["implicit_bc"] = contrastive_loss(q_expert, q[:, q.shape[1] - bc_obs.shape[0]:])
+        terms["implicit_bc"] = contrastive_loss(q_expert, q[:, q.shape[1] - bc_obs.shape[0] :])
         total = total + args.bc_weight * terms["implicit_bc"]
     diagnostics = {}
     if args.gp_weight > 0:
         # double backward costs about six forward passes per row, so it runs on a slice of
         # the learner rows only: IBC penalises its counter-examples, here the rollout pairs
-        norm = critic_grad_inf_norm(critic, rollout["observations"][: args.gp_batch_size], rollout["actions"][: args.gp_batch_size])
+        norm = critic_grad_inf_norm(
+            critic, rollout["observations"][: args.gp_batch_size], rollout["actions"][: args.gp_batch_size]
+        )
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
         total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()
     terms["critic_total"] = total
     with torch.no_grad():
         reward = implicit_reward(q_td, v_next, args.gamma)
-        diagnostics.update({"values/q_expert": q_expert.mean(), "values/q_rollout": q_rollout.mean(),
-                            "values/implicit_reward_expert": reward[:, :n_td_expert].mean(),
-                            "values/implicit_reward_rollout": reward[:, n_td_expert:].mean()})
+        diagnostics.update(
+            {
+                "values/q_expert": q_expert.mean(),
+                "values/q_rollout": q_rollout.mean(),
+                "values/implicit_reward_expert": reward[:, :n_td_expert].mean(),
+                "values/implicit_reward_rollout": reward[:, n_td_expert:].mean(),
+            }
+        )
     return terms, diagnostics
 
 
@@ -323,15 +432,21 @@ def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn
         z = mean[member, rows] + torch.randn_like(obs) * (0.5 * logvar[member, rows]).exp()
         next_obs = dynamics.next_obs(obs, z)
         next_act = actor.sample(next_obs)[0]
-        q_now, q_next = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).clamp(
-            -args.q_clip, args.q_clip).min(0).values.split(n)
+        q_now, q_next = (
+            critic(torch.cat([obs, next_obs]), torch.cat([act, next_act]))
+            .clamp(-args.q_clip, args.q_clip)
+            .min(0)
+            .values.split(n)
+        )
         if terminal_fn is not None:
             q_next = q_next * (~terminal_fn(next_obs)).float()
         advantage = normalise_advantage(model_advantage(q_next, q_now, args.gamma), args.adv_clip)
     log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, dynamics.elites)
     target = dynamics.target(data["observations"], data["next_observations"])
-    terms = {"adversarial": args.adv_weight * reinforce_surrogate(log_m, advantage),
-             "model_nll": common.dynamics_nll(mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar)}
+    terms = {
+        "adversarial": args.adv_weight * reinforce_surrogate(log_m, advantage),
+        "model_nll": common.dynamics_nll(mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar),
+    }
     return terms, next_obs
 
 
@@ -352,10 +467,14 @@ def main(args):
 
     # ---- data: 10 random expert trajectories (+ held-out ones), suboptimal data (<= 1M rows)
     expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
-    expert, heldout = common.sample_expert_trajectories(expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset)
+    expert, heldout = common.sample_expert_trajectories(
+        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+    )
     subopt = common.load_dataset(args.env, args.dataset, args.data_dir)
     if len(subopt["observations"]) > args.max_suboptimal:
-        keep = np.sort(np.random.default_rng(args.seed).choice(len(subopt["observations"]), args.max_suboptimal, replace=False))
+        keep = np.sort(
+            np.random.default_rng(args.seed).choice(len(subopt["observations"]), args.max_suboptimal, replace=False)
+        )
         subopt = common.select(subopt, keep)
     obs_mean, obs_std = common.obs_stats(expert, subopt)
     expert_t = common.to_tensors(expert, device, obs_mean, obs_std)
@@ -378,7 +497,12 @@ def main(args):
     dynamics_opt = torch.optim.Adam(dynamics.param_groups(), lr=args.dynamics_lr, **adam)
     generator = torch.Generator(device=device).manual_seed(args.seed)
     # MBPO's model pool: rollouts of the last --model-retain-epochs epochs
-    capacity = args.model_retain_epochs * math.ceil(args.steps_per_epoch / args.rollout_every) * args.rollout_batch_size * args.rollout_length
+    capacity = (
+        args.model_retain_epochs
+        * math.ceil(args.steps_per_epoch / args.rollout_every)
+        * args.rollout_batch_size
+        * args.rollout_length
+    )
     buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
 
     # ---- dynamics pretraining, cached per (env, dataset, seed, data, settings)
@@ -392,28 +516,63 @@ def main(args):
         dynamics.delta_mean.copy_(delta.mean(0))
         dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
     else:
-        config = {"env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset, "seed": args.seed,
-                  "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
-                  "lr": args.dynamics_pretrain_lr, "batch_size": args.dynamics_batch_size,
-                  "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs}
-        fingerprint = common.dynamics_fingerprint(config, model_data["observations"], model_data["actions"], model_data["next_observations"])
+        config = {
+            "env": args.env,
+            "dataset": args.dataset,
+            "expert_dataset": args.expert_dataset,
+            "seed": args.seed,
+            "num_expert_trajs": args.num_expert_trajs,
+            "members": args.num_members,
+            "elites": args.num_elites,
+            "lr": args.dynamics_pretrain_lr,
+            "batch_size": args.dynamics_batch_size,
+            "patience": args.dynamics_patience,
+            "max_epochs": args.dynamics_max_epochs,
+        }
+        fingerprint = common.dynamics_fingerprint(
+            config, model_data["observations"], model_data["actions"], model_data["next_observations"]
+        )
         tag = os.path.splitext(os.path.basename(args.dataset))[0].replace(":", "_").replace("/", "_")
-        path = args.dynamics_path or os.path.join(common.data_dir(args.data_dir), "dynamics", f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt")
-        train_kwargs = {"batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
-                        "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress}
+        path = args.dynamics_path or os.path.join(
+            common.data_dir(args.data_dir), "dynamics", f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt"
+        )
+        train_kwargs = {
+            "batch_size": args.dynamics_batch_size,
+            "lr": args.dynamics_pretrain_lr,
+            "patience": args.dynamics_patience,
+            "max_epochs": args.dynamics_max_epochs,
+            "disable_progress": args.no_progress,
+        }
         # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
         with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-            dynamics_info = common.pretrained_dynamics(path, dynamics, model_data["observations"], model_data["actions"],
-                                                       model_data["next_observations"], config, train_kwargs, fingerprint)
-        print(f"dynamics: {'loaded ' + dynamics_info['loaded'] if 'loaded' in dynamics_info else 'pretrained, saved to ' + dynamics_info['saved']} "
-              f"(elites {dynamics_info['elites']}, {dynamics_info['epochs']} epochs)")
+            dynamics_info = common.pretrained_dynamics(
+                path,
+                dynamics,
+                model_data["observations"],
+                model_data["actions"],
+                model_data["next_observations"],
+                config,
+                train_kwargs,
+                fingerprint,
+            )
+        print(
+            f"dynamics: {'loaded ' + dynamics_info['loaded'] if 'loaded' in dynamics_info else 'pretrained, saved to ' + dynamics_info['saved']} "
+            f"(elites {dynamics_info['elites']}, {dynamics_info['epochs']} epochs)"
+        )
 
     def start_states(n):
         return mixed_start_states(expert_t["observations"], subopt_t["observations"], n, args.expert_ratio)
 
     def refresh_rollouts():
-        rollout = common.model_rollout(dynamics, lambda o: actor.sample(o)[0], start_states, args.rollout_batch_size,
-                                       args.rollout_length, args.obs_limit, terminal_fn)
+        rollout = common.model_rollout(
+            dynamics,
+            lambda o: actor.sample(o)[0],
+            start_states,
+            args.rollout_batch_size,
+            args.rollout_length,
+            args.obs_limit,
+            terminal_fn,
+        )
         buffer.add(rollout)
         return rollout["mean_length"]
 
@@ -466,8 +625,12 @@ def main(args):
         actor_opt.step()
         with torch.no_grad():
             torch._foreach_lerp_(target_params, critic_params, args.tau)
-        return {**{f"losses/{k}": v.detach() for k, v in terms.items()}, "losses/actor": loss_pi.detach(),
-                "charts/entropy": entropy, **diagnostics}
+        return {
+            **{f"losses/{k}": v.detach() for k, v in terms.items()},
+            "losses/actor": loss_pi.detach(),
+            "charts/entropy": entropy,
+            **diagnostics,
+        }
 
     # per-step metrics are summed on the device; the host reads them every --log-every steps
     acc = {"names": None, "sums": None, "count": 0, "extra": {}, "t0": time.time(), "t0_step": 0}
@@ -491,8 +654,13 @@ def main(args):
         common.check_finite(values, step)
         logged = {k: float(v) for k, v in values.items()}
         now = time.time()
-        logged.update({"rollout/buffer_size": buffer.size, "charts/critic_lr": critic_lr(step, args),
-                       "charts/updates_per_second": (step - acc["t0_step"]) / (now - acc["t0"])})
+        logged.update(
+            {
+                "rollout/buffer_size": buffer.size,
+                "charts/critic_lr": critic_lr(step, args),
+                "charts/updates_per_second": (step - acc["t0_step"]) / (now - acc["t0"]),
+            }
+        )
         acc["sums"].zero_()
         acc.update(count=0, t0=now, t0_step=step)
         return logged
@@ -516,18 +684,30 @@ def main(args):
         t = time.time()
         adversarial_update()
         per_adversarial = time.time() - t
-        print(f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-              f"({args.threads} threads, {device.type}; rollouts every {args.rollout_every}, adversarial every {args.adv_every})\n"
-              f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = {1000 * per_rollout / args.rollout_every:.1f} ms/step; "
-              f"adversarial phase {per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step")
-        return {"charts/updates_per_second": ups, "benchmark/update_ms": 1000 * per_update,
-                "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
-                "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every}
+        print(
+            f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
+            f"({args.threads} threads, {device.type}; rollouts every {args.rollout_every}, adversarial every {args.adv_every})\n"
+            f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = {1000 * per_rollout / args.rollout_every:.1f} ms/step; "
+            f"adversarial phase {per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step"
+        )
+        return {
+            "charts/updates_per_second": ups,
+            "benchmark/update_ms": 1000 * per_update,
+            "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
+            "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every,
+        }
 
     start_step = 0
     if ckpt is not None:
-        for module, key in ((actor, "actor"), (critic, "critic"), (critic_target, "critic_target"), (actor_opt, "actor_opt"),
-                            (critic_opt, "critic_opt"), (dynamics_opt, "dynamics_opt"), (buffer, "buffer")):
+        for module, key in (
+            (actor, "actor"),
+            (critic, "critic"),
+            (critic_target, "critic_target"),
+            (actor_opt, "actor_opt"),
+            (critic_opt, "critic_opt"),
+            (dynamics_opt, "dynamics_opt"),
+            (buffer, "buffer"),
+        ):
             module.load_state_dict(ckpt[key])
         generator.set_state(ckpt["generator"])
         common.set_rng_state(ckpt["rng"])
@@ -535,16 +715,37 @@ def main(args):
     run_dir = common.run_dir_for(args, "irmirl")
     logger = common.Logger(run_dir, args, args.track)
     if dynamics_info:
-        logger.log({"dynamics/pretrain_epochs": dynamics_info["epochs"],
-                    "dynamics/holdout_mse_elites": float(np.mean(np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]]))}, 0)
+        logger.log(
+            {
+                "dynamics/pretrain_epochs": dynamics_info["epochs"],
+                "dynamics/holdout_mse_elites": float(
+                    np.mean(np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]])
+                ),
+            },
+            0,
+        )
     checkpoint_every = args.checkpoint_every or args.eval_every
 
     def checkpoint(step):
-        common.save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), {
-            "actor": actor.state_dict(), "critic": critic.state_dict(), "critic_target": critic_target.state_dict(),
-            "dynamics": dynamics.state_dict(), "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
-            "dynamics_opt": dynamics_opt.state_dict(), "buffer": buffer.state_dict(), "generator": generator.get_state(),
-            "rng": common.rng_state(), "step": step, "obs_mean": obs_mean, "obs_std": obs_std, "args": vars(args)})
+        common.save_checkpoint(
+            os.path.join(run_dir, "checkpoint.pt"),
+            {
+                "actor": actor.state_dict(),
+                "critic": critic.state_dict(),
+                "critic_target": critic_target.state_dict(),
+                "dynamics": dynamics.state_dict(),
+                "actor_opt": actor_opt.state_dict(),
+                "critic_opt": critic_opt.state_dict(),
+                "dynamics_opt": dynamics_opt.state_dict(),
+                "buffer": buffer.state_dict(),
+                "generator": generator.get_state(),
+                "rng": common.rng_state(),
+                "step": step,
+                "obs_mean": obs_mean,
+                "obs_std": obs_std,
+                "args": vars(args),
+            },
+        )
 
     @torch.no_grad()
     def reward_correlation():
@@ -552,19 +753,26 @@ def main(args):
         reward min_h Q - gamma V(s') with the dataset reward on held-out expert trajectories
         plus up to 10k suboptimal transitions."""
         parts = ([heldout_t] if heldout_t is not None else []) + [{k: v[:10_000] for k, v in subopt_t.items()}]
-        data = {k: torch.cat([p[k] for p in parts]) for k in ("observations", "actions", "next_observations", "rewards")}
+        data = {
+            k: torch.cat([p[k] for p in parts]) for k in ("observations", "actions", "next_observations", "rewards")
+        }
         next_act, logp = actor.sample(data["next_observations"])
         v_next = soft_value(critic_target(data["next_observations"], next_act).min(0).values, logp, args.alpha)
         q = critic(data["observations"], data["actions"]).min(0).values
-        return float(np.corrcoef(implicit_reward(q, v_next, args.gamma).cpu().numpy(), data["rewards"].cpu().numpy())[0, 1])
+        return float(
+            np.corrcoef(implicit_reward(q, v_next, args.gamma).cpu().numpy(), data["rewards"].cpu().numpy())[0, 1]
+        )
 
     def evaluate(episodes, step):
         actor.eval()
         result = common.evaluate(actor.act, args.env, episodes, args.seed * 1000 + step, obs_mean, obs_std, device)
         actor.train()
-        return {"eval/return": float(result["returns"].mean()), "eval/normalized_score": common.iqm(result["normalized"]),
-                "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"]),
-                "diagnostics/reward_correlation": reward_correlation()}
+        return {
+            "eval/return": float(result["returns"].mean()),
+            "eval/normalized_score": common.iqm(result["normalized"]),
+            "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"]),
+            "diagnostics/reward_correlation": reward_correlation(),
+        }
 
     bar = common.progress(args.total_steps, start_step, f"irmirl {args.env}", args.no_progress)
     acc.update(t0=time.time(), t0_step=start_step)
@@ -588,11 +796,21 @@ def main(args):
     logger.log(final, args.total_steps)
     logger.close()
     if args.save_model:
-        common.save_checkpoint(os.path.join(run_dir, "model.pt"), {
-            "actor": actor.state_dict(), "critic": critic.state_dict(), "dynamics": dynamics.state_dict(),
-            "obs_mean": obs_mean, "obs_std": obs_std, "args": vars(args)})
-    print(f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
-          f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}")
+        common.save_checkpoint(
+            os.path.join(run_dir, "model.pt"),
+            {
+                "actor": actor.state_dict(),
+                "critic": critic.state_dict(),
+                "dynamics": dynamics.state_dict(),
+                "obs_mean": obs_mean,
+                "obs_std": obs_std,
+                "args": vars(args),
+            },
+        )
+    print(
+        f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
+        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+    )
     return final
 
 

@@ -49,7 +49,9 @@ def main(argv=None):
 
     groups = defaultdict(list)
     for i, run in enumerate(args.runs):
-        groups[args.label[i] if args.label else os.path.basename(os.path.normpath(run))].append(read_curve(run, args.metric))
+        groups[args.label[i] if args.label else os.path.basename(os.path.normpath(run))].append(
+            read_curve(run, args.metric)
+        )
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
     for label, curves in groups.items():
         steps = sorted(set.intersection(*[{s for s, _ in c} for c in curves]))

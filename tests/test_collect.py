@@ -16,8 +16,21 @@ import torch
 import collect
 import common
 
-TRAIN_FLAGS = ["--env", "hopper", "--learning-starts", "200", "--batch-size", "32", "--snapshot-every", "200",
-               "--checkpoint-every", "200", "--snapshot-eval-episodes", "1", "--no-progress"]
+TRAIN_FLAGS = [
+    "--env",
+    "hopper",
+    "--learning-starts",
+    "200",
+    "--batch-size",
+    "32",
+    "--snapshot-every",
+    "200",
+    "--checkpoint-every",
+    "200",
+    "--snapshot-eval-episodes",
+    "1",
+    "--no-progress",
+]
 
 
 def run_main(argv):
@@ -45,9 +58,24 @@ def sac_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def shipped_root(sac_run, tmp_path_factory):
     root = str(tmp_path_factory.mktemp("data_root"))
-    rc, out, err = run_main(["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", root,
-                             "--expert-candidates", "2", "--select-episodes", "2", "--reference-episodes", "5",
-                             "--no-progress"])
+    rc, out, err = run_main(
+        [
+            "ship",
+            "--env",
+            "hopper",
+            "--run-dir",
+            sac_run["dir"],
+            "--data-root",
+            root,
+            "--expert-candidates",
+            "2",
+            "--select-episodes",
+            "2",
+            "--reference-episodes",
+            "5",
+            "--no-progress",
+        ]
+    )
     assert rc == 0, err
     return root
 
@@ -159,9 +187,26 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
 
 
 def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(sac_run, tmp_path):
-    rc, _, err = run_main(["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path),
-                           "--expert-step", "400", "--reference-actions", "stochastic", "--select-episodes", "1",
-                           "--reference-episodes", "2", "--no-progress"])
+    rc, _, err = run_main(
+        [
+            "ship",
+            "--env",
+            "hopper",
+            "--run-dir",
+            sac_run["dir"],
+            "--data-root",
+            str(tmp_path),
+            "--expert-step",
+            "400",
+            "--reference-actions",
+            "stochastic",
+            "--select-episodes",
+            "1",
+            "--reference-episodes",
+            "2",
+            "--no-progress",
+        ]
+    )
     assert rc == 0, err
     with open(tmp_path / "hopper" / "manifest.json") as f:
         m = json.load(f)
@@ -202,9 +247,28 @@ def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, mo
 
 
 def test_ship_replay_stride_keeps_at_most_the_requested_snapshots(sac_run, tmp_path):
-    rc, _, err = run_main(["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path),
-                           "--expert-candidates", "1", "--select-episodes", "1", "--reference-episodes", "2",
-                           "--medium-fraction", "1", "--max-replay-snapshots", "1", "--no-progress"])
+    rc, _, err = run_main(
+        [
+            "ship",
+            "--env",
+            "hopper",
+            "--run-dir",
+            sac_run["dir"],
+            "--data-root",
+            str(tmp_path),
+            "--expert-candidates",
+            "1",
+            "--select-episodes",
+            "1",
+            "--reference-episodes",
+            "2",
+            "--medium-fraction",
+            "1",
+            "--max-replay-snapshots",
+            "1",
+            "--no-progress",
+        ]
+    )
     assert rc == 0, err
     with open(tmp_path / "hopper" / "manifest.json") as f:
         m = json.load(f)
@@ -231,7 +295,7 @@ def test_built_dataset_has_d4rl_layout_and_episode_boundaries(shipped, tmp_path)
     assert not episodes[-1][2] and not (data["terminals"][-1] or data["timeouts"][-1])
     obs, nxt = data["observations"], data["next_observations"]
     for s, e in episode_bounds(data):
-        assert np.array_equal(nxt[s:e - 1], obs[s + 1:e])  # inside an episode: the successor is the next row
+        assert np.array_equal(nxt[s : e - 1], obs[s + 1 : e])  # inside an episode: the successor is the next row
         if e < len(obs):
             assert not np.array_equal(nxt[e - 1], obs[e])  # across an episode end: a fresh reset state
     assert read_meta(path, "env_id") == "Hopper-v5" and read_meta(path, "seed") == 0
@@ -266,7 +330,7 @@ def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatc
     for s, e, ok in common.split_trajectories(data):
         if ok:
             assert data["timeouts"][e - 1] == (e - s == 40 and not data["terminals"][e - 1])
-        assert not (data["terminals"][s:e - 1] | data["timeouts"][s:e - 1]).any()
+        assert not (data["terminals"][s : e - 1] | data["timeouts"][s : e - 1]).any()
 
 
 def test_builder_is_deterministic_in_the_seed(shipped, tmp_path):
@@ -297,8 +361,13 @@ class ConstantPolicy:
 
 def test_rollout_switches_policy_at_the_schedules_env_step():
     # one env: rows are in step order, so the switch must land exactly at step 150
-    eps = collect.rollout("hopper", [(150, ConstantPolicy(0.5)), (10**9, ConstantPolicy(-0.5))],
-                          seed=np.random.SeedSequence(0), rows=400, num_envs=1)
+    eps = collect.rollout(
+        "hopper",
+        [(150, ConstantPolicy(0.5)), (10**9, ConstantPolicy(-0.5))],
+        seed=np.random.SeedSequence(0),
+        rows=400,
+        num_envs=1,
+    )
     actions = collect._concat(eps, 400)["actions"]
     assert (actions[:150] == 0.5).all() and (actions[150:] == -0.5).all()
 
@@ -365,8 +434,20 @@ def test_interrupted_rollout_leaves_no_file_and_exits_130(shipped, tmp_path, mon
         raise KeyboardInterrupt
 
     monkeypatch.setattr(collect, "_concat", interrupt)
-    rc, _, err = run_main(["build", "--env", "hopper", "--dataset", "expert", "--size", "300",
-                           "--data-dir", str(tmp_path), "--no-progress"])
+    rc, _, err = run_main(
+        [
+            "build",
+            "--env",
+            "hopper",
+            "--dataset",
+            "expert",
+            "--size",
+            "300",
+            "--data-dir",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
     assert rc == 130 and "interrupted" in err
     assert os.listdir(tmp_path) == []
 
@@ -386,7 +467,18 @@ def test_load_dataset_builds_on_first_use_then_reads_the_cache(shipped, tmp_path
 
 
 def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
-    argv = ["build", "--env", "hopper", "--dataset", "random", "--size", "600", "--data-dir", str(tmp_path), "--no-progress"]
+    argv = [
+        "build",
+        "--env",
+        "hopper",
+        "--dataset",
+        "random",
+        "--size",
+        "600",
+        "--data-dir",
+        str(tmp_path),
+        "--no-progress",
+    ]
     rc, out, err = run_main(argv)
     assert rc == 0, err
     path = common.builtin_path("hopper", "random", str(tmp_path))
@@ -403,17 +495,23 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     assert rc == 0 and "built in" in out and read_meta(path, "seed") == 5
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["build", "--env", "nope"], "unknown env 'nope'; choose one of: hopper, halfcheetah, walker2d"),
-    (["build", "--env", "hopper", "--dataset", "huge"], "unknown dataset 'huge'"),
-    (["build", "--env", "walker2d", "--dataset", "medium"], "no policy snapshots for walker2d"),
-    (["build", "--env", "hopper", "--size", "10"], "need an explicit --data-dir"),
-    (["build"], "give either --env NAME"),
-    (["ship", "--env", "hopper", "--run-dir", "/no/such/run"], "does not exist; --run-dir must be"),
-    (["ship", "--env", "hopper", "--run-dir", ".", "--medium-fraction", "0"], "--medium-fraction must be in (0, 1]"),
-    (["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-step", "450"], "--expert-step 450: "),
-    (["train", "--env", "cartpole"], "invalid choice: 'cartpole'"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["build", "--env", "nope"], "unknown env 'nope'; choose one of: hopper, halfcheetah, walker2d"),
+        (["build", "--env", "hopper", "--dataset", "huge"], "unknown dataset 'huge'"),
+        (["build", "--env", "walker2d", "--dataset", "medium"], "no policy snapshots for walker2d"),
+        (["build", "--env", "hopper", "--size", "10"], "need an explicit --data-dir"),
+        (["build"], "give either --env NAME"),
+        (["ship", "--env", "hopper", "--run-dir", "/no/such/run"], "does not exist; --run-dir must be"),
+        (
+            ["ship", "--env", "hopper", "--run-dir", ".", "--medium-fraction", "0"],
+            "--medium-fraction must be in (0, 1]",
+        ),
+        (["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-step", "450"], "--expert-step 450: "),
+        (["train", "--env", "cartpole"], "invalid choice: 'cartpole'"),
+    ],
+)
 def test_bad_input_is_one_line_error(argv, message, shipped, sac_run, capsys):
     argv = [sac_run["dir"] if a == "SAC_RUN" else a for a in argv]
     try:
@@ -453,8 +551,13 @@ def test_shipped_expert_still_reaches_its_recorded_return(env):
         pytest.skip(f"no snapshots ship for {env} yet")
     ref = manifest["reference"]
     actor = collect._shipped_snapshot(env, manifest["expert"]["file"])
-    returns = collect.evaluate_returns(env, actor, episodes=5, seed=np.random.SeedSequence([12345]),
-                                       deterministic=ref["expert_actions"] == "deterministic")
+    returns = collect.evaluate_returns(
+        env,
+        actor,
+        episodes=5,
+        seed=np.random.SeedSequence([12345]),
+        deterministic=ref["expert_actions"] == "deterministic",
+    )
     # 5 episodes: allow 4 standard errors of the recorded spread, plus 5% for env/library drift.
     # The median, because a rare fall is not a regression: the halfcheetah expert flipped
     # in 1 of 32 deterministic episodes (4115 against ~9300-10200), which moves a 5-episode

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import scipy.stats
 import torch
-from hypothesis import given, strategies as st
+from conftest import rollout_d4rl
+from hypothesis import given
+from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import common
-from conftest import rollout_d4rl
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def test_d4rl_roundtrip_uses_stored_next_observations(tmp_path, hopper_data):
     # at an episode end the successor is the stored one, not the next episode's first state
     e = ends[0]
     assert not np.allclose(loaded["next_observations"][e], loaded["observations"][e + 1])
-    np.testing.assert_array_equal(loaded["next_observations"][:e], loaded["observations"][1:e + 1])
+    np.testing.assert_array_equal(loaded["next_observations"][:e], loaded["observations"][1 : e + 1])
 
 
 def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_path, hopper_data):
@@ -104,9 +105,15 @@ def test_minari_reader(tmp_path, monkeypatch, hopper_data):
     eps = []
     for T, terminated in ((5, True), (7, False)):
         obs = rng.normal(size=(T + 1, 11)).astype(np.float32)
-        eps.append({"observations": obs, "actions": rng.uniform(-1, 1, (T, 3)).astype(np.float32),
-                    "rewards": rng.normal(size=T), "terminations": np.eye(T)[-1].astype(bool) & terminated,
-                    "truncations": np.eye(T)[-1].astype(bool) & (not terminated)})
+        eps.append(
+            {
+                "observations": obs,
+                "actions": rng.uniform(-1, 1, (T, 3)).astype(np.float32),
+                "rewards": rng.normal(size=T),
+                "terminations": np.eye(T)[-1].astype(bool) & terminated,
+                "truncations": np.eye(T)[-1].astype(bool) & (not terminated),
+            }
+        )
     write_minari(str(tmp_path), "mujoco/hopper/test-v0", eps)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     d = common.load_dataset("hopper", "minari:mujoco/hopper/test-v0")
@@ -162,7 +169,7 @@ def test_split_trajectories_and_sampling(hopper_data):
     eps = common.split_trajectories(hopper_data)
     ends = hopper_data["terminals"] | hopper_data["timeouts"]
     for s, e, complete in eps:
-        assert ends[s:e - 1].sum() == 0
+        assert ends[s : e - 1].sum() == 0
         assert ends[e - 1] == complete
     assert sum(e - s for s, e, _ in eps) == len(ends)
     n_complete = sum(c for *_, c in eps)
@@ -178,9 +185,14 @@ def test_split_trajectories_and_sampling(hopper_data):
     assert not (held["observations"][:, None, :] == train["observations"][None]).all(-1).any()
     # random, not the first N: over seeds the first trajectory is not always chosen
     first = hopper_data["observations"][eps[0][0]]
-    picks = [(common.sample_expert_trajectories(hopper_data, 3, s)[0]["observations"] == first).all(1).any() for s in range(10)]
+    picks = [
+        (common.sample_expert_trajectories(hopper_data, 3, s)[0]["observations"] == first).all(1).any()
+        for s in range(10)
+    ]
     assert not all(picks)
-    with pytest.raises(common.UserError, match=f"has {n_complete} complete trajectories, fewer than --num-expert-trajs 999"):
+    with pytest.raises(
+        common.UserError, match=f"has {n_complete} complete trajectories, fewer than --num-expert-trajs 999"
+    ):
         common.sample_expert_trajectories(hopper_data, 999, seed=0)
 
 
@@ -214,7 +226,9 @@ def test_iqm_equals_scipy_trim_mean(x):
 
 def test_normalized_score_d4rl_reference():
     low, high = common.D4RL_REF["hopper"]
-    np.testing.assert_allclose(common.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)), [0, 100, 50])
+    np.testing.assert_allclose(
+        common.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)), [0, 100, 50]
+    )
 
 
 def test_bootstrap_ci_brackets_the_point():
@@ -232,11 +246,29 @@ def test_evaluate_runs_episodes_in_parallel():
         calls.append(obs.shape[0])
         return torch.zeros(obs.shape[0], 3)
 
-    out = common.evaluate(zero_policy, "hopper", 3, seed=0, obs_mean=np.zeros(11, np.float32), obs_std=np.ones(11, np.float32), device=torch.device("cpu"))
+    out = common.evaluate(
+        zero_policy,
+        "hopper",
+        3,
+        seed=0,
+        obs_mean=np.zeros(11, np.float32),
+        obs_std=np.ones(11, np.float32),
+        device=torch.device("cpu"),
+    )
     assert out["returns"].shape == (3,) and np.isfinite(out["returns"]).all()
     assert calls[0] == 3  # one batched call for all live episodes
-    np.testing.assert_allclose(out["d4rl_normalized"], common.normalized_score("hopper", out["returns"], common.D4RL_REF["hopper"]))
-    again = common.evaluate(zero_policy, "hopper", 3, seed=0, obs_mean=np.zeros(11, np.float32), obs_std=np.ones(11, np.float32), device=torch.device("cpu"))
+    np.testing.assert_allclose(
+        out["d4rl_normalized"], common.normalized_score("hopper", out["returns"], common.D4RL_REF["hopper"])
+    )
+    again = common.evaluate(
+        zero_policy,
+        "hopper",
+        3,
+        seed=0,
+        obs_mean=np.zeros(11, np.float32),
+        obs_std=np.ones(11, np.float32),
+        device=torch.device("cpu"),
+    )
     np.testing.assert_array_equal(out["returns"], again["returns"])
 
 
@@ -247,7 +279,7 @@ def test_logger_writes_jsonl_and_tensorboard(tmp_path):
     log = common.Logger(str(tmp_path / "run"), A())
     log.log({"losses/x": torch.tensor(1.5), "eval/return": 3}, step=10)
     log.close()
-    lines = [json.loads(l) for l in open(tmp_path / "run" / "metrics.jsonl")]
+    lines = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
     assert lines == [{"step": 10, "losses/x": 1.5, "eval/return": 3.0}]
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "run"))
 
@@ -280,8 +312,13 @@ def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     code = "import common; e = common.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": repo})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": repo},
+    )
     assert out.returncode == 0, out.stderr
     assert "settotalmass" not in out.stderr + out.stdout
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()

@@ -3,7 +3,6 @@ purpose; this test keeps the copies identical so they cannot drift (CORL's
 failure mode: four diverging copies of the same helper)."""
 
 import ast
-import importlib.util
 import os
 
 import pytest

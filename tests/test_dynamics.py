@@ -7,14 +7,21 @@ import pytest
 import scipy.stats
 import torch
 import torch.nn.functional as F
-from hypothesis import given, settings, strategies as st
+from conftest import rollout_d4rl
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import common
-from conftest import rollout_d4rl
 
 
 # ---------------------------------------------------------------- batched layer
-@given(members=st.integers(1, 5), batch=st.integers(1, 9), n_in=st.integers(1, 7), n_out=st.integers(1, 6), seed=st.integers(0, 1000))
+@given(
+    members=st.integers(1, 5),
+    batch=st.integers(1, 9),
+    n_in=st.integers(1, 7),
+    n_out=st.integers(1, 6),
+    seed=st.integers(0, 1000),
+)
 @settings(max_examples=25)
 def test_ensemble_layer_equals_loop_of_independent_linear_layers(members, batch, n_in, n_out, seed):
     torch.manual_seed(seed)
@@ -46,7 +53,7 @@ def test_members_are_independent():
 def test_log_variance_stays_inside_the_learned_soft_bounds():
     model = common.DynamicsEnsemble(3, 1, members=2, elites=1)
     with torch.no_grad():
-        model.layers[-1].bias[0, 0, 3:] = 1e4   # raw log-variance far above max_logvar
+        model.layers[-1].bias[0, 0, 3:] = 1e4  # raw log-variance far above max_logvar
         model.layers[-1].bias[1, 0, 3:] = -1e4  # and far below min_logvar
     _, logvar = model(torch.zeros(4, 3), torch.zeros(4, 1))
     assert torch.isfinite(logvar).all()
@@ -61,7 +68,9 @@ def test_per_layer_weight_decay_groups():
     groups = model.param_groups()
     assert [g["weight_decay"] for g in groups] == [*common.DYNAMICS_WEIGHT_DECAYS, 0.0]
     grouped = [p for g in groups for p in g["params"]]
-    assert len(grouped) == len(list(model.parameters())) and {id(p) for p in grouped} == {id(p) for p in model.parameters()}
+    assert len(grouped) == len(list(model.parameters())) and {id(p) for p in grouped} == {
+        id(p) for p in model.parameters()
+    }
 
 
 # ---------------------------------------------------------------- losses
@@ -70,7 +79,9 @@ def test_dynamics_nll_hand_computed():
     mean = torch.tensor([[[1.0]], [[0.0]]], dtype=torch.float64)
     logvar = torch.tensor([[[0.0]], [[math.log(2)]]], dtype=torch.float64)
     target = torch.zeros(2, 1, 1, dtype=torch.float64)
-    nll = common.dynamics_nll(mean, logvar, target, torch.tensor([0.5], dtype=torch.float64), torch.tensor([-10.0], dtype=torch.float64))
+    nll = common.dynamics_nll(
+        mean, logvar, target, torch.tensor([0.5], dtype=torch.float64), torch.tensor([-10.0], dtype=torch.float64)
+    )
     assert nll.item() == pytest.approx(1 + math.log(2) + 0.105, rel=1e-12)
 
 
@@ -87,8 +98,12 @@ def test_elite_mixture_log_likelihood_equals_float64_reference(seed, spread):
     log_density = scipy.stats.norm.logpdf(target[None], mean[elites], np.exp(0.5 * logvar[elites])).sum(-1)
     shift = log_density.max(0)
     reference = np.log(np.exp(log_density - shift).mean(0)) + shift
-    got = common.elite_log_likelihood(torch.tensor(mean, dtype=torch.float32), torch.tensor(logvar, dtype=torch.float32),
-                                      torch.tensor(target, dtype=torch.float32), torch.tensor(elites))
+    got = common.elite_log_likelihood(
+        torch.tensor(mean, dtype=torch.float32),
+        torch.tensor(logvar, dtype=torch.float32),
+        torch.tensor(target, dtype=torch.float32),
+        torch.tensor(elites),
+    )
     np.testing.assert_allclose(got.numpy(), reference, rtol=2e-5, atol=2e-3)
 
 
@@ -98,8 +113,14 @@ def test_mixture_log_likelihood_survives_where_float32_mean_of_exps_underflows()
     logvar = torch.full((3, 4, 11), -4.0)
     target = torch.full((4, 11), 3.0)  # ~ -1800 nats per member: exp underflows in float32 and float64
     elites = torch.tensor([0, 2])
-    naive = torch.log(torch.exp(-0.5 * ((target - mean[elites]) ** 2 * torch.exp(-logvar[elites]) + logvar[elites]
-                                        + math.log(2 * math.pi)).sum(-1)).mean(0))
+    naive = torch.log(
+        torch.exp(
+            -0.5
+            * ((target - mean[elites]) ** 2 * torch.exp(-logvar[elites]) + logvar[elites] + math.log(2 * math.pi)).sum(
+                -1
+            )
+        ).mean(0)
+    )
     assert torch.isinf(naive).all()  # what this function must not do
     got = common.elite_log_likelihood(mean, logvar, target, elites)
     expected = -0.5 * 11 * (9 * math.exp(4.0) - 4.0 + math.log(2 * math.pi))  # identical members: log K cancels
@@ -157,7 +178,9 @@ def test_rollouts_stop_at_the_obs_limit_and_refill():
         starts.append(n)
         return torch.zeros(n, 2)
 
-    out = common.model_rollout(model, lambda o: torch.zeros(o.shape[0], 1), start_states, batch_size=6, horizon=10, obs_limit=30.0)
+    out = common.model_rollout(
+        model, lambda o: torch.zeros(o.shape[0], 1), start_states, batch_size=6, horizon=10, obs_limit=30.0
+    )
     # 0 -> 7 -> 14 -> 21 -> 28 are kept; the step to 35 crosses the limit: dropped, row restarts at 0
     assert out["next_observations"].abs().max().item() <= 30.0
     torch.testing.assert_close(torch.unique(out["next_observations"][:, 0]), torch.tensor([7.0, 14.0, 21.0, 28.0]))
@@ -219,8 +242,9 @@ def test_pretraining_learns_stops_early_and_picks_the_best_members():
     torch.manual_seed(0)
     obs, act, nxt = linear_system(1500, 0)
     model = common.DynamicsEnsemble(3, 2, members=4, elites=2)
-    info = common.train_dynamics(model, obs, act, nxt, batch_size=128, patience=2, min_improvement=0.5, max_epochs=50,
-                                 disable_progress=True)
+    info = common.train_dynamics(
+        model, obs, act, nxt, batch_size=128, patience=2, min_improvement=0.5, max_epochs=50, disable_progress=True
+    )
     # a 50% relative-gain requirement cannot be met for long: stops well before the cap
     assert 2 < info["epochs"] < 50
     mse = np.array(info["holdout_mse"])

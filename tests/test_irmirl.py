@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import common
 import irmirl
@@ -27,8 +28,12 @@ f64 = torch.float64
 
 
 # ---------------------------------------------------------------- TD regulariser (eq. 11)
-@given(v=st.lists(st.floats(-100, 100), min_size=1, max_size=8), data=st.data(),
-       gamma=st.floats(0.5, 0.999), beta=st.floats(0.01, 10))
+@given(
+    v=st.lists(st.floats(-100, 100), min_size=1, max_size=8),
+    data=st.data(),
+    gamma=st.floats(0.5, 0.999),
+    beta=st.floats(0.01, 10),
+)
 @settings(max_examples=50)
 def test_td_regulariser_is_zero_iff_q_equals_gamma_v(v, data, gamma, beta):
     v = torch.tensor(v, dtype=f64)
@@ -67,8 +72,12 @@ def tiny_setup(seed=0, obs_dim=3, act_dim=2, n=6, heads=2):
     target = irmirl.Critic(obs_dim, act_dim, heads).double()
 
     def batch():
-        return {"observations": torch.randn(n, obs_dim, dtype=f64), "actions": torch.rand(n, act_dim, dtype=f64) * 2 - 1,
-                "next_observations": torch.randn(n, obs_dim, dtype=f64), "terminals": (torch.rand(n) < 0.3).double()}
+        return {
+            "observations": torch.randn(n, obs_dim, dtype=f64),
+            "actions": torch.rand(n, act_dim, dtype=f64) * 2 - 1,
+            "next_observations": torch.randn(n, obs_dim, dtype=f64),
+            "terminals": (torch.rand(n) < 0.3).double(),
+        }
 
     return actor, critic, target, batch(), batch(), batch
 
@@ -161,8 +170,8 @@ def reinforce_gradient(baseline, n=400_000, seed=0):
     log_m = common.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
     advantage = irmirl.model_advantage(quadratic(s_next), baseline, GAMMA)
     grad = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, advantage), (mu, sigma))
-    score_mu = (s_next - mu) / sigma ** 2
-    score_sigma = (s_next - mu) ** 2 / sigma ** 3 - 1 / sigma
+    score_mu = (s_next - mu) / sigma**2
+    score_sigma = (s_next - mu) ** 2 / sigma**3 - 1 / sigma
     per_sample = torch.cat([advantage[:, None] * score_mu, advantage[:, None] * score_sigma], 1).detach()
     return torch.cat(grad), per_sample.std(0) / math.sqrt(n)
 
@@ -189,7 +198,7 @@ def test_baseline_changes_the_variance_not_the_expectation():
     with_b, se_b = reinforce_gradient(20.0)
     without_b, se_0 = reinforce_gradient(0.0)
     # same samples: the difference is b * mean(grad log M(s')), zero in expectation
-    assert ((with_b - without_b).abs() < 5 * torch.sqrt(se_b ** 2 + se_0 ** 2)).all()
+    assert ((with_b - without_b).abs() < 5 * torch.sqrt(se_b**2 + se_0**2)).all()
     assert (se_b > 2 * se_0).all()  # a baseline far from E[f] only adds variance
 
 
@@ -255,8 +264,11 @@ def golden_values():
     values = {}
     actor, critic, target, expert, rollout, batch = tiny_setup(seed=0)
     td_batch = (batch(), batch())
-    for name, extra, td in (("paper", [], None), ("release", ["--bc-weight", "1", "--separate-td-batch"], td_batch),
-                            ("terminals", ["--use-terminals"], None)):
+    for name, extra, td in (
+        ("paper", [], None),
+        ("release", ["--bc-weight", "1", "--separate-td-batch"], td_batch),
+        ("terminals", ["--use-terminals"], None),
+    ):
         torch.manual_seed(1)
         args = tiny_args("--gp-target", "0.005", *extra)
         terms, diag = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, args, td)
@@ -267,12 +279,16 @@ def golden_values():
     torch.manual_seed(3)
     dynamics = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
     dynamics.elites.copy_(torch.tensor([2, 0]))
-    terms, next_obs = irmirl.adversarial_loss_terms(dynamics, actor, critic, rollout["observations"], expert, tiny_args())
+    terms, next_obs = irmirl.adversarial_loss_terms(
+        dynamics, actor, critic, rollout["observations"], expert, tiny_args()
+    )
     values.update({f"model/{k}": v.item() for k, v in terms.items()})
     values["model/next_obs_sum"] = next_obs.sum().item()
     mean, logvar = dynamics(expert["observations"], expert["actions"])
     target_z = dynamics.target(expert["observations"], expert["next_observations"])
-    values["model/elite_log_likelihood"] = common.elite_log_likelihood(mean, logvar, target_z, dynamics.elites).sum().item()
+    values["model/elite_log_likelihood"] = (
+        common.elite_log_likelihood(mean, logvar, target_z, dynamics.elites).sum().item()
+    )
     return values
 
 
@@ -281,8 +297,16 @@ def test_golden_values():
     if os.environ.get("REGENERATE_GOLDEN"):
         os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
         with open(GOLDEN, "w") as f:
-            json.dump({"regenerate": "REGENERATE_GOLDEN=1 pytest tests/test_irmirl.py -k golden", "torch": torch.__version__,
-                       "values": values}, f, indent=1, sort_keys=True)
+            json.dump(
+                {
+                    "regenerate": "REGENERATE_GOLDEN=1 pytest tests/test_irmirl.py -k golden",
+                    "torch": torch.__version__,
+                    "values": values,
+                },
+                f,
+                indent=1,
+                sort_keys=True,
+            )
     with open(GOLDEN) as f:
         golden = json.load(f)["values"]
     assert set(values) == set(golden)
@@ -298,19 +322,78 @@ def cache_dir(tmp_path_factory):
 
 
 def smoke_args(files, out, cache, *extra):
-    return irmirl.parse_args([
-        "--env", "hopper", "--dataset", files["suboptimal"], "--expert-dataset", files["expert"], "--num-expert-trajs", "10",
-        "--total-steps", "40", "--steps-per-epoch", "20", "--eval-every", "20", "--log-every", "20", "--eval-episodes", "1",
-        "--final-eval-episodes", "2", "--batch-size", "32", "--gp-batch-size", "8", "--gp-target", "0.01",
-        "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10", "--adv-every", "20",
-        "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2", "--threads", "1", "--no-progress",
-        "--out", str(out), "--data-dir", str(cache), *extra])
+    return irmirl.parse_args(
+        [
+            "--env",
+            "hopper",
+            "--dataset",
+            files["suboptimal"],
+            "--expert-dataset",
+            files["expert"],
+            "--num-expert-trajs",
+            "10",
+            "--total-steps",
+            "40",
+            "--steps-per-epoch",
+            "20",
+            "--eval-every",
+            "20",
+            "--log-every",
+            "20",
+            "--eval-episodes",
+            "1",
+            "--final-eval-episodes",
+            "2",
+            "--batch-size",
+            "32",
+            "--gp-batch-size",
+            "8",
+            "--gp-target",
+            "0.01",
+            "--rollout-batch-size",
+            "64",
+            "--rollout-length",
+            "3",
+            "--rollout-every",
+            "10",
+            "--adv-every",
+            "20",
+            "--adv-steps",
+            "3",
+            "--adv-batch-size",
+            "32",
+            "--dynamics-max-epochs",
+            "2",
+            "--threads",
+            "1",
+            "--no-progress",
+            "--out",
+            str(out),
+            "--data-dir",
+            str(cache),
+            *extra,
+        ]
+    )
 
 
-METRICS = ("losses/contrastive", "losses/td", "losses/critic_total", "losses/actor", "losses/model_nll", "losses/adversarial",
-           "values/q_expert", "values/q_rollout", "values/implicit_reward_expert", "values/implicit_reward_rollout",
-           "rollout/mean_length", "charts/updates_per_second", "eval/return", "eval/normalized_score",
-           "eval/d4rl_normalized_score", "diagnostics/reward_correlation")
+METRICS = (
+    "losses/contrastive",
+    "losses/td",
+    "losses/critic_total",
+    "losses/actor",
+    "losses/model_nll",
+    "losses/adversarial",
+    "values/q_expert",
+    "values/q_rollout",
+    "values/implicit_reward_expert",
+    "values/implicit_reward_rollout",
+    "rollout/mean_length",
+    "charts/updates_per_second",
+    "eval/return",
+    "eval/normalized_score",
+    "eval/d4rl_normalized_score",
+    "diagnostics/reward_correlation",
+)
 
 
 def run_dir(out):
@@ -330,15 +413,31 @@ def test_smoke_default_flags_logs_every_term(hopper_files, tmp_path, cache_dir):
     assert os.listdir(cache_dir / "dynamics")  # pretrained once, cached for the next runs
 
 
-@pytest.mark.parametrize("name,extra", [
-    ("no TD term", ["--td-weight", "0"]),
-    ("rollouts from suboptimal states only", ["--expert-ratio", "0"]),
-    ("rollouts from expert states only", ["--expert-ratio", "1"]),
-    ("no gradient penalty", ["--gp-weight", "0"]),
-    ("single Q", ["--num-q", "1"]),
-    ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--critic-grad-clip", "1000",
-                         "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4"]),
-])
+@pytest.mark.parametrize(
+    "name,extra",
+    [
+        ("no TD term", ["--td-weight", "0"]),
+        ("rollouts from suboptimal states only", ["--expert-ratio", "0"]),
+        ("rollouts from expert states only", ["--expert-ratio", "1"]),
+        ("no gradient penalty", ["--gp-weight", "0"]),
+        ("single Q", ["--num-q", "1"]),
+        (
+            "release options",
+            [
+                "--bc-weight",
+                "1",
+                "--separate-td-batch",
+                "--zero-init-critic",
+                "--critic-grad-clip",
+                "1000",
+                "--use-terminals",
+                "--no-dynamics-expert-data",
+                "--adv-steps",
+                "4",
+            ],
+        ),
+    ],
+)
 def test_smoke_non_default_branches(hopper_files, tmp_path, cache_dir, name, extra):
     metrics = irmirl.main(smoke_args(hopper_files, tmp_path, cache_dir, "--total-steps", "20", *extra))
     for key in METRICS:
@@ -406,14 +505,17 @@ def test_non_finite_loss_stops_with_its_name(hopper_files, tmp_path, cache_dir, 
 
 
 # ---------------------------------------------------------------- bad input
-@pytest.mark.parametrize("flags,message", [
-    (["--expert-ratio", "1.5"], "--expert-ratio must be in [0, 1], got 1.5"),
-    (["--td-weight", "-1"], "--td-weight must be in [0, inf], got -1.0"),
-    (["--total-steps", "0"], "--total-steps must be > 0"),
-    (["--gp-batch-size", "999"], "--gp-batch-size must be in [1, 256], got 999"),
-    (["--num-elites", "8"], "--num-elites must be in [1, 7], got 8"),
-    (["--rollout-length", "0"], "--rollout-length must be in (0, inf], got 0"),
-])
+@pytest.mark.parametrize(
+    "flags,message",
+    [
+        (["--expert-ratio", "1.5"], "--expert-ratio must be in [0, 1], got 1.5"),
+        (["--td-weight", "-1"], "--td-weight must be in [0, inf], got -1.0"),
+        (["--total-steps", "0"], "--total-steps must be > 0"),
+        (["--gp-batch-size", "999"], "--gp-batch-size must be in [1, 256], got 999"),
+        (["--num-elites", "8"], "--num-elites must be in [1, 7], got 8"),
+        (["--rollout-length", "0"], "--rollout-length must be in (0, inf], got 0"),
+    ],
+)
 def test_bad_flags_are_clear_errors(flags, message):
     with pytest.raises(common.UserError) as e:
         irmirl.parse_args(["--env", "hopper", *flags])
@@ -421,8 +523,13 @@ def test_bad_flags_are_clear_errors(flags, message):
 
 
 def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "irmirl.py"), "--expert-ratio", "2", "--out", str(tmp_path)],
-                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    r = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "irmirl.py"), "--expert-ratio", "2", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert r.returncode == 2
     assert r.stderr.strip() == "error: --expert-ratio must be in [0, 1], got 2.0"
     assert os.listdir(tmp_path) == []
