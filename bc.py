@@ -7,11 +7,13 @@ Learning: A Credit Assignment Perspective", Appendix C and D: BC is trained for
 
     python bc.py --env hopper
     python bc.py --env hopper --expert-dataset path/to/hopper_expert.hdf5 --total-steps 2000 --eval-episodes 2
+    python bc.py --env hopper --benchmark 2000     # updates/s, nothing written
 """
 
 import math
 import os
 import time
+from types import SimpleNamespace
 
 import torch
 import torch.nn as nn
@@ -22,17 +24,11 @@ import common
 
 def parse_args(argv=None):
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
-    common.add_common_args(p, total_steps=200_000, num_expert_trajs=20, eval_every=10_000, dataset="medium-replay")
-    g = p.add_argument_group("bc")
-    g.add_argument("--batch-size", type=int, default=256, help="expert (s, a) pairs per step")
-    g.add_argument("--actor-lr", type=float, default=3e-4, help="Adam learning rate of the policy")
-    g.add_argument("--log-every", type=int, default=1000, help="log losses every N steps (the only host sync)")
-    args = p.parse_args(argv)
-    common.check_common_args(args)
-    common.check_range("batch-size", args.batch_size, 0, low_open=True)
-    common.check_range("actor-lr", args.actor_lr, 0, low_open=True)
-    common.check_range("log-every", args.log_every, 0, low_open=True)
-    return args
+    common.add_common_args(p, total_steps=200_000, num_expert_trajs=20)
+    g = p.add_argument_group("bc (paper Appendix C)")
+    g.add_argument("--batch-size", type=common.POSITIVE_INT, default=256, help="expert (s, a) pairs per step")
+    g.add_argument("--actor-lr", type=common.POSITIVE_FLOAT, default=3e-4, help="Adam learning rate of the policy")
+    return p.parse_args(argv)
 
 
 # ---------------------------------------------------------------- loss
@@ -90,122 +86,111 @@ class Actor(nn.Module):
 
 
 # ---------------------------------------------------------------- training
-def main(args):
+def setup(args):
+    """Data, policy and optimiser of a run; shared by main and benchmark."""
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-
-    # ---- data: N random complete expert trajectories + held-out ones for validation
+    # N random complete expert trajectories + held-out ones for validation
     expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
     expert, heldout = common.sample_expert_trajectories(
         expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
     )
     obs_mean, obs_std = common.obs_stats(expert)
-    expert_t = common.to_tensors(expert, device, obs_mean, obs_std)
-    heldout_t = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
-    obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]
+    actor = Actor(expert["observations"].shape[1], expert["actions"].shape[1]).to(device)
+    return SimpleNamespace(
+        device=device,
+        obs_mean=obs_mean,
+        obs_std=obs_std,
+        expert=common.to_tensors(expert, device, obs_mean, obs_std),
+        heldout=common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None,
+        actor=actor,
+        actor_opt=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **common.adam_kwargs(device)),
+        generator=torch.Generator(device=device).manual_seed(args.seed),
+    )
 
-    actor = Actor(obs_dim, act_dim).to(device)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **common.adam_kwargs(device))
-    generator = torch.Generator(device=device).manual_seed(args.seed)
 
-    start_step = 0
-    if args.resume:
-        ckpt = common.load_checkpoint(args.resume)
-        actor.load_state_dict(ckpt["actor"])
-        actor_opt.load_state_dict(ckpt["actor_opt"])
-        generator.set_state(ckpt["generator"])
-        common.set_rng_state(ckpt["rng"])
-        start_step = ckpt["step"]
+def update(run, args):
+    """One maximum-likelihood step on a batch of expert pairs."""
+    batch = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations", "actions"))
+    loss = bc_loss(run.actor, batch["observations"], batch["actions"])
+    run.actor_opt.zero_grad(set_to_none=True)
+    loss.backward()
+    run.actor_opt.step()
+    return {"losses/bc_nll": loss.detach()}
+
+
+def main(args):
+    if args.benchmark:
+        return benchmark(args)
+    run = setup(args)
+    modules = {"actor": run.actor, "actor_opt": run.actor_opt}
+    start_step = common.load_training_state(args.resume, modules, run.generator) if args.resume else 0
     run_dir = common.run_dir_for(args, "bc", dataset=args.expert_dataset)
     logger = common.Logger(run_dir, args, args.track)
     checkpoint_every = args.checkpoint_every or args.eval_every
 
-    def checkpoint(step):
-        common.save_checkpoint(
-            os.path.join(run_dir, "checkpoint.pt"),
-            {
-                "actor": actor.state_dict(),
-                "actor_opt": actor_opt.state_dict(),
-                "generator": generator.get_state(),
-                "rng": common.rng_state(),
-                "step": step,
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
-                "args": vars(args),
-            },
-        )
-
-    def evaluate(episodes, step):
-        actor.eval()
-        result = common.evaluate(actor.act, args.env, episodes, args.seed * 1000 + step, obs_mean, obs_std, device)
-        actor.train()
-        return result
-
     # ---- training loop: losses stay on the device; the host syncs once per log period
     bar = common.progress(args.total_steps, start_step, f"bc {args.env}", args.no_progress)
-    loss_sum = torch.zeros((), device=device)
-    t0, t0_step = time.time(), start_step
-    metrics = {}
+    means, logged = common.RunningMeans(start_step), {}
     for step in range(start_step + 1, args.total_steps + 1):
-        batch = common.sample_batch(expert_t, args.batch_size, generator, keys=("observations", "actions"))
-        loss = bc_loss(actor, batch["observations"], batch["actions"])
-        actor_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        actor_opt.step()
-        loss_sum += loss.detach()
-
+        means.add(update(run, args))
         if step % args.log_every == 0 or step == args.total_steps:
-            period = args.log_every if step % args.log_every == 0 else step % args.log_every
-            train_loss = loss_sum / period
-            common.check_finite({"losses/bc_nll": train_loss}, step)
-            metrics = {
-                "losses/bc_nll": train_loss.item(),
-                "charts/updates_per_second": (step - t0_step) / (time.time() - t0),
-            }
-            if heldout_t is not None:
+            logged = means.flush(step)
+            if run.heldout is not None:
                 with torch.no_grad():
-                    metrics["losses/heldout_bc_nll"] = bc_loss(
-                        actor, heldout_t["observations"], heldout_t["actions"]
-                    ).item()
-            logger.log(metrics, step)
-            loss_sum.zero_()
+                    heldout_nll = bc_loss(run.actor, run.heldout["observations"], run.heldout["actions"])
+                logged["losses/heldout_bc_nll"] = heldout_nll.item()
+            logger.log(logged, step)
         if step % args.eval_every == 0 and step != args.total_steps:
-            result = evaluate(args.eval_episodes, step)
-            logger.log(
-                {
-                    "eval/return": result["returns"].mean(),
-                    "eval/normalized_score": common.iqm(result["normalized"]),
-                    "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"]),
-                },
-                step,
+            result = common.evaluate_policy(
+                run.actor.act, args, args.eval_episodes, step, run.obs_mean, run.obs_std, run.device
             )
-            bar.set_postfix(score=f"{common.iqm(result['normalized']):.1f}", refresh=False)
+            logger.log(result, step)
+            bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
         if step % checkpoint_every == 0 or step == args.total_steps:
-            checkpoint(step)
+            common.save_training_state(
+                os.path.join(run_dir, "checkpoint.pt"),
+                step,
+                modules,
+                run.generator,
+                obs_mean=run.obs_mean,
+                obs_std=run.obs_std,
+                args=vars(args),
+            )
         bar.update(1)
     bar.close()
 
     # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    result = evaluate(args.final_eval_episodes, args.total_steps)
-    final = {
-        **metrics,
-        "eval/return": float(result["returns"].mean()),
-        "eval/normalized_score": common.iqm(result["normalized"]),
-        "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"]),
-    }
+    final = logged | common.evaluate_policy(
+        run.actor.act, args, args.final_eval_episodes, args.total_steps, run.obs_mean, run.obs_std, run.device
+    )
     logger.log(final, args.total_steps)
     logger.close()
     if args.save_model:
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
-            {"actor": actor.state_dict(), "obs_mean": obs_mean, "obs_std": obs_std, "args": vars(args)},
+            {"actor": run.actor.state_dict(), "obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)},
         )
     print(
         f"bc {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
         f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
     )
     return final
+
+
+def benchmark(args):
+    """--benchmark N: updates/s of N training steps after a warm-up; writes nothing."""
+    run = setup(args)
+    for _ in range(50):  # warm-up: allocator, thread pool
+        update(run, args)
+    start = time.perf_counter()
+    for _ in range(args.benchmark):
+        metrics = update(run, args)
+    metrics["losses/bc_nll"].item()  # wait for queued device work before stopping the clock
+    ups = args.benchmark / (time.perf_counter() - start)
+    print(f"bc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} threads, {run.device}")
+    return {"charts/updates_per_second": ups}
 
 
 if __name__ == "__main__":

@@ -1,23 +1,23 @@
 """i-RMIRL: implicit-reward robust model-based offline IRL (the paper's method).
 
 Paper: "Implicit vs. Explicit Offline Inverse Reinforcement Learning: A Credit
-Assignment Perspective" (eq. 3 and
-10-16, Algorithm 1, Appendix C, Table 2). One critic Q carries the reward
-implicitly, R = Q - gamma V(s'): it is pushed up on 10 expert trajectories and
-down on rollouts of the policy in a learned dynamics ensemble (preference
-learning), and TD-regularised towards gamma V(s') (credit assignment). The
-ensemble is trained adversarially against Q as in RMIRL (Wei et al. 2023).
-Docs: docs/irmirl.md.
+Assignment Perspective" (eq. 3 and 10-16, Algorithm 1, Appendix C, Table 2). One
+critic Q carries the reward implicitly, R = Q - gamma V(s'): it is pushed up on 10
+expert trajectories and down on rollouts of the policy in a learned dynamics ensemble
+(preference learning), and TD-regularised towards gamma V(s') (credit assignment).
+The ensemble is trained adversarially against Q as in RMIRL (Wei et al. 2023).
+Docs: docs/irmirl.md. Read `main` top to bottom: its loop is Algorithm 1, line by line.
 
     python irmirl.py --env hopper --td-weight 0.5 --expert-ratio 0.5
     python irmirl.py --env hopper --total-steps 5000 --eval-episodes 2
-    python irmirl.py --env hopper --benchmark 2000      # updates/s of the full loop
+    python irmirl.py --env hopper --benchmark 2000      # updates/s of the full loop, nothing written
 """
 
 import copy
 import math
 import os
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -32,174 +32,87 @@ GP_TARGETS = {"hopper": 600.0, "halfcheetah": 600.0, "walker2d": 100.0}
 
 
 def parse_args(argv=None):
+    # fmt: off
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
-    common.add_common_args(p, total_steps=1_000_000, num_expert_trajs=10, eval_every=10_000, dataset="medium-replay")
+    common.add_common_args(p, total_steps=1_000_000, num_expert_trajs=10)
+    positive_int, positive, non_negative = common.POSITIVE_INT, common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
     g = p.add_argument_group("i-RMIRL (defaults: paper Table 2)")
-    g.add_argument(
-        "--expert-ratio",
-        type=float,
-        default=0.5,
-        help="kappa: fraction of model rollouts started from expert states (Fig. 2 ablation)",
-    )
-    g.add_argument(
-        "--td-weight",
-        type=float,
-        default=0.5,
-        help="beta: weight of the TD regulariser (Fig. 2 ablation; 0 = implicit BC)",
-    )
-    g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
-    g.add_argument("--tau", type=float, default=5e-3, help="Polyak rate of the target critic")
-    g.add_argument("--alpha", type=float, default=0.1, help="fixed SAC temperature")
-    g.add_argument("--batch-size", type=int, default=256, help="expert pairs and rollout pairs per critic step (each)")
-    g.add_argument("--actor-lr", type=float, default=3e-4, help="Adam learning rate of the policy")
-    g.add_argument("--critic-lr", type=float, default=3e-4, help="initial critic learning rate")
-    g.add_argument(
-        "--critic-lr-min", type=float, default=1e-5, help="critic learning rate at the end of the cosine annealing"
-    )
-    g.add_argument(
-        "--critic-lr-anneal-epochs",
-        type=int,
-        default=300,
-        help="epochs of cosine annealing (Table 2: critic warmup epochs)",
-    )
-    g.add_argument(
-        "--steps-per-epoch", type=int, default=1000, help="gradient steps per epoch (1000 epochs x 1000 steps)"
-    )
-    g.add_argument(
-        "--num-q", type=int, default=2, choices=[1, 2], help="Q heads: 2 = double Q (min for targets), 1 = single Q"
-    )
-    g.add_argument(
-        "--q-clip", type=float, default=1000.0, help="critic values are clipped to [-q-clip, q-clip] (Appendix C)"
-    )
-    g.add_argument(
-        "--gp-weight", type=float, default=10.0, help="weight of the hinge gradient penalty on the critic (0 = off)"
-    )
-    g.add_argument(
-        "--gp-target",
-        type=float,
-        default=None,
-        help="hinge target of ||grad_(s,a) Q||_inf (default: 600 hopper/halfcheetah, 100 walker2d)",
-    )
-    g.add_argument(
-        "--gp-batch-size",
-        type=int,
-        default=64,
-        help="rollout pairs on which the gradient penalty is evaluated each step",
-    )
+    g.add_argument("--expert-ratio", type=common.UNIT_FLOAT, default=0.5,
+                   help="kappa: share of model rollouts started from expert states (Fig. 2 ablation)")
+    g.add_argument("--td-weight", type=non_negative, default=0.5,
+                   help="beta: weight of the TD regulariser (Fig. 2 ablation; 0 = implicit BC)")
+    g.add_argument("--gamma", type=common.OPEN_UNIT_FLOAT, default=0.99, help="discount factor")
+    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3, help="Polyak rate of the target critic")
+    g.add_argument("--alpha", type=non_negative, default=0.1, help="fixed SAC temperature")
+    g.add_argument("--batch-size", type=common.ranged(int, 2), default=256,
+                   help="expert pairs and rollout pairs per critic step (each)")
+    g.add_argument("--actor-lr", type=positive, default=3e-4, help="Adam learning rate of the policy")
+    g.add_argument("--critic-lr", type=positive, default=3e-4, help="initial critic learning rate")
+    g.add_argument("--critic-lr-min", type=positive, default=1e-5, help="critic learning rate after the annealing")
+    g.add_argument("--critic-lr-anneal-epochs", type=positive_int, default=300,
+                   help="epochs of cosine annealing (Table 2: critic warmup epochs)")
+    g.add_argument("--steps-per-epoch", type=positive_int, default=1000,
+                   help="gradient steps per epoch (1000 epochs x 1000 steps)")
+    g.add_argument("--num-q", type=int, default=2, choices=[1, 2],
+                   help="Q heads: 2 = double Q (min for targets), 1 = single Q")
+    g.add_argument("--q-clip", type=positive, default=1000.0,
+                   help="critic values are clipped to [-q-clip, q-clip] (Appendix C)")
+    g.add_argument("--gp-weight", type=non_negative, default=10.0,
+                   help="weight of the hinge gradient penalty on the critic (0 = off)")
+    g.add_argument("--gp-target", type=positive, default=None,
+                   help="hinge target of ||grad_(s,a) Q||_inf (default: 600 hopper/halfcheetah, 100 walker2d)")
+    g.add_argument("--gp-batch-size", type=positive_int, default=64,
+                   help="rollout pairs on which the gradient penalty is evaluated each step")
     g = p.add_argument_group("model rollouts (Table 2)")
-    g.add_argument("--rollout-batch-size", type=int, default=5000, help="start states per rollout refresh")
-    g.add_argument("--rollout-length", type=int, default=20, help="model steps per rollout")
-    g.add_argument("--rollout-every", type=int, default=250, help="refresh the rollout buffer every N steps")
-    g.add_argument("--model-retain-epochs", type=int, default=5, help="epochs of rollouts the buffer keeps")
-    g.add_argument(
-        "--obs-limit", type=float, default=30.0, help="stop a rollout once any normalised |obs| exceeds this"
-    )
-    g.add_argument(
-        "--use-terminals",
-        action="store_true",
-        help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)",
-    )
+    g.add_argument("--rollout-batch-size", type=positive_int, default=5000, help="start states per rollout refresh")
+    g.add_argument("--rollout-length", type=positive_int, default=20, help="model steps per rollout")
+    g.add_argument("--rollout-every", type=positive_int, default=250, help="refresh the rollout buffer every N steps")
+    g.add_argument("--model-retain-epochs", type=positive_int, default=5, help="epochs of rollouts the buffer keeps")
+    g.add_argument("--obs-limit", type=positive, default=30.0, help="stop a rollout once any normalised |obs| > this")
+    g.add_argument("--use-terminals", action="store_true",
+                   help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
     g = p.add_argument_group("dynamics ensemble (Table 2, Appendix C)")
-    g.add_argument("--num-members", type=int, default=7, help="ensemble members")
-    g.add_argument("--num-elites", type=int, default=5, help="members kept by held-out error")
-    g.add_argument("--adv-every", type=int, default=1000, help="adversarial model update every N steps")
-    g.add_argument("--adv-steps", type=int, default=50, help="gradient steps per adversarial update (release: 100)")
-    g.add_argument("--adv-batch-size", type=int, default=256, help="adversarial rollout batch (and model-NLL batch)")
-    g.add_argument("--adv-weight", type=float, default=0.05, help="1/lambda: weight of the adversarial REINFORCE term")
-    g.add_argument(
-        "--adv-clip", type=float, default=10.0, help="normalised advantages are clipped to [-adv-clip, adv-clip]"
-    )
-    g.add_argument("--dynamics-lr", type=float, default=1e-4, help="Adam learning rate of the adversarial model update")
-    g.add_argument(
-        "--dynamics-path",
-        default=None,
-        help="load the pretrained ensemble from this file, or pretrain and save it there",
-    )
-    g.add_argument(
-        "--dynamics-pretrain-lr", type=float, default=1e-3, help="Adam learning rate of supervised pretraining (MBPO)"
-    )
-    g.add_argument("--dynamics-batch-size", type=int, default=256, help="pretraining minibatch per member")
-    g.add_argument(
-        "--dynamics-patience", type=int, default=5, help="stop pretraining after N epochs without a >1%% held-out gain"
-    )
-    g.add_argument(
-        "--dynamics-max-epochs",
-        type=int,
-        default=None,
-        help="cap on pretraining epochs (default: until early stopping)",
-    )
-    g.add_argument(
-        "--no-dynamics-expert-data",
-        dest="dynamics_expert_data",
-        action="store_false",
-        help="train the model on suboptimal data only (Appendix C adds the expert trajectories)",
-    )
-    g.add_argument(
-        "--max-suboptimal", type=int, default=1_000_000, help="at most this many suboptimal transitions (random subset)"
-    )
+    g.add_argument("--num-members", type=positive_int, default=7, help="ensemble members")
+    g.add_argument("--num-elites", type=positive_int, default=5, help="members kept by held-out error")
+    g.add_argument("--adv-every", type=positive_int, default=1000, help="adversarial model update every N steps")
+    g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=50,
+                   help="gradient steps per adversarial update (release: 100)")
+    g.add_argument("--adv-batch-size", type=positive_int, default=256,
+                   help="adversarial rollout batch (and model-NLL batch)")
+    g.add_argument("--adv-weight", type=non_negative, default=0.05,
+                   help="1/lambda: weight of the adversarial REINFORCE term")
+    g.add_argument("--adv-clip", type=positive, default=10.0,
+                   help="normalised advantages are clipped to [-adv-clip, adv-clip]")
+    g.add_argument("--dynamics-lr", type=positive, default=1e-4, help="Adam learning rate of the adversarial update")
+    g.add_argument("--dynamics-path", default=None,
+                   help="load the pretrained ensemble from this file, or pretrain and save it there")
+    g.add_argument("--dynamics-pretrain-lr", type=positive, default=1e-3,
+                   help="Adam learning rate of supervised pretraining (MBPO)")
+    g.add_argument("--dynamics-batch-size", type=positive_int, default=256, help="pretraining minibatch per member")
+    g.add_argument("--dynamics-patience", type=positive_int, default=5,
+                   help="stop pretraining after N epochs without a >1%% held-out gain")
+    g.add_argument("--dynamics-max-epochs", type=positive_int, default=None,
+                   help="cap on pretraining epochs (default: until early stopping)")
+    g.add_argument("--no-dynamics-expert-data", dest="dynamics_expert_data", action="store_false",
+                   help="train the model on suboptimal data only (Appendix C adds the expert trajectories)")
+    g.add_argument("--max-suboptimal", type=positive_int, default=1_000_000,
+                   help="at most this many suboptimal transitions (random subset)")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/irmirl.md)")
-    g.add_argument(
-        "--bc-weight",
-        type=float,
-        default=0.0,
-        help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)",
-    )
-    g.add_argument(
-        "--separate-td-batch",
-        action="store_true",
-        help="TD term on its own batch of batch-size/2 expert + batch-size/2 rollout pairs (release)",
-    )
+    g.add_argument("--bc-weight", type=non_negative, default=0.0,
+                   help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)")
+    g.add_argument("--separate-td-batch", action="store_true",
+                   help="TD term on its own batch of batch-size/2 expert + batch-size/2 rollout pairs (release)")
     g.add_argument("--zero-init-critic", action="store_true", help="last critic layer initialised to zero (release)")
-    g.add_argument("--critic-grad-clip", type=float, default=None, help="clip the critic gradient norm (release: 1000)")
-    g = p.add_argument_group("run")
-    g.add_argument("--log-every", type=int, default=1000, help="log losses every N steps (the only host sync)")
-    g.add_argument(
-        "--benchmark",
-        type=int,
-        default=0,
-        help="time N full training steps (untrained model, no files written) and exit",
-    )
+    g.add_argument("--critic-grad-clip", type=positive, default=None, help="critic gradient-norm clip (release: 1000)")
+    # fmt: on
     args = p.parse_args(argv)
-    common.check_common_args(args)
-    common.check_range("expert-ratio", args.expert_ratio, 0, 1)
-    common.check_range("td-weight", args.td_weight, 0)
-    common.check_range("gamma", args.gamma, 0, 1, low_open=True)
-    common.check_range("tau", args.tau, 0, 1, low_open=True)
-    for name in ("alpha", "gp-weight", "adv-weight", "bc-weight", "adv-steps", "benchmark"):
-        common.check_range(name, getattr(args, name.replace("-", "_")), 0)
-    for name in (
-        "actor-lr",
-        "critic-lr",
-        "critic-lr-min",
-        "dynamics-lr",
-        "dynamics-pretrain-lr",
-        "q-clip",
-        "obs-limit",
-        "adv-clip",
-        "critic-lr-anneal-epochs",
-        "steps-per-epoch",
-        "rollout-batch-size",
-        "rollout-length",
-        "rollout-every",
-        "model-retain-epochs",
-        "num-members",
-        "adv-every",
-        "adv-batch-size",
-        "dynamics-batch-size",
-        "dynamics-patience",
-        "max-suboptimal",
-        "log-every",
-    ):
-        common.check_range(name, getattr(args, name.replace("-", "_")), 0, low_open=True)
-    common.check_range("batch-size", args.batch_size, 2)
-    common.check_range("gp-batch-size", args.gp_batch_size, 1, args.batch_size)
-    common.check_range("num-elites", args.num_elites, 1, args.num_members)
-    for name in ("gp-target", "critic-grad-clip", "dynamics-max-epochs"):
-        if getattr(args, name.replace("-", "_")) is not None:
-            common.check_range(name, getattr(args, name.replace("-", "_")), 0, low_open=True)
+    if args.gp_batch_size > args.batch_size:
+        p.error(f"--gp-batch-size must be at most --batch-size ({args.batch_size}), got {args.gp_batch_size}")
+    if args.num_elites > args.num_members:
+        p.error(f"--num-elites must be at most --num-members ({args.num_members}), got {args.num_elites}")
     if args.gp_target is None:
         args.gp_target = GP_TARGETS[args.env]
-    return args
+    return args  # fmt: skip
 
 
 # ---------------------------------------------------------------- losses (eq. 3, 10-16)
@@ -308,14 +221,33 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
+class EnsembleLinear(nn.Module):
+    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
+    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+
+    def __init__(self, members, in_features, out_features):
+        super().__init__()
+        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x, members=None):
+        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
+        tensor) evaluates only those members, x then being [len(members), batch, in]."""
+        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        if x.dim() == 2:
+            x = x.expand(weight.shape[0], -1, -1)
+        return torch.baddbmm(bias, x, weight)
+
+
 class Critic(nn.Module):
     """`heads` independent Q(s, a) networks, 3x256 SiLU, evaluated together: one batched
-    matmul per layer (common.EnsembleLinear, one member per head). Output [heads, batch]."""
+    matmul per layer (EnsembleLinear, one member per head). Output [heads, batch]."""
 
     def __init__(self, obs_dim, act_dim, heads=2, hidden=256, layers=3, zero_init_last=False):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
-        self.layers = nn.ModuleList(common.EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.layers = nn.ModuleList(EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:]))
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
             nn.init.zeros_(self.layers[-1].bias)
@@ -342,40 +274,37 @@ def critic_grad_inf_norm(critic, obs, act):
 # ---------------------------------------------------------------- objectives on batches
 def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_batch=None):
     """Eq. 13 (negated), every term separately, from ONE critic forward over the rows
-    [expert | rollout | separate TD batch | expert states with policy actions] and ONE
+    [expert | rollout | separate TD rows | expert states with policy actions] and ONE
     actor + target-critic forward for V(s'). Batches are dicts of normalised tensors;
     `terminals` is read only with --use-terminals. Returns (terms, diagnostics)."""
     n_expert, n_rollout = expert["observations"].shape[0], rollout["observations"].shape[0]
-    if td_batch is None:
+    separate = td_batch is not None  # the release: TD on its own expert + rollout rows
+    if not separate:
         # a D^mix = D^E U rollouts minibatch of --batch-size rows: the first halves of the
         # contrastive batches, so the TD term needs no extra critic forward
         td_batch = (
             {k: v[: n_expert // 2] for k, v in expert.items()},
             {k: v[: n_rollout // 2] for k, v in rollout.items()},
         )
-        separate = False
-    else:
-        separate = True  # the release: its own expert + rollout rows, one more slice of the forward
-    n_td_expert = td_batch[0]["observations"].shape[0]
-    td_next = torch.cat([b["next_observations"] for b in td_batch])
-    n_td = td_next.shape[0]
-    bc_obs = expert["observations"][: n_expert // 2] if args.bc_weight > 0 else expert["observations"][:0]
+    td_expert, td_rollout = td_batch
+    n_td_expert, n_td_rollout = td_expert["observations"].shape[0], td_rollout["observations"].shape[0]
+    td_next = torch.cat([td_expert["next_observations"], td_rollout["next_observations"]])
+    bc_obs = expert["observations"][: n_expert // 2 if args.bc_weight > 0 else 0]
     with torch.no_grad():
+        # one actor forward: a' ~ pi(.|s') for V(s'), and the BC term's policy actions
         actions, logp = actor.sample(torch.cat([td_next, bc_obs]))
-        q_next = critic_target(td_next, actions[:n_td]).clamp(-args.q_clip, args.q_clip).min(0).values
-        v_next = soft_value(q_next, logp[:n_td], args.alpha)
+        next_actions, bc_actions = actions.split([td_next.shape[0], bc_obs.shape[0]])
+        q_next = critic_target(td_next, next_actions).clamp(-args.q_clip, args.q_clip).min(0).values
+        v_next = soft_value(q_next, logp[: td_next.shape[0]], args.alpha)
         if args.use_terminals:
-            v_next = v_next * (1 - torch.cat([b["terminals"] for b in td_batch]))
-    obs = [expert["observations"], rollout["observations"]] + (
-        [b["observations"] for b in td_batch] if separate else []
-    )
-    act = [expert["actions"], rollout["actions"]] + ([b["actions"] for b in td_batch] if separate else [])
-    q = critic(torch.cat(obs + [bc_obs]), torch.cat(act + [actions[n_td:]])).clamp(-args.q_clip, args.q_clip)
-    q_expert, q_rollout = q[:, :n_expert], q[:, n_expert : n_expert + n_rollout]
-    if separate:
-        q_td = q[:, n_expert + n_rollout : n_expert + n_rollout + n_td]
-    else:
-        q_td = torch.cat([q_expert[:, :n_td_expert], q_rollout[:, : n_td - n_td_expert]], 1)
+            v_next = v_next * (1 - torch.cat([td_expert["terminals"], td_rollout["terminals"]]))
+    td_rows = [td_expert, td_rollout] if separate else []
+    obs = torch.cat([expert["observations"], rollout["observations"], *(b["observations"] for b in td_rows), bc_obs])
+    act = torch.cat([expert["actions"], rollout["actions"], *(b["actions"] for b in td_rows), bc_actions])
+    q = critic(obs, act).clamp(-args.q_clip, args.q_clip)
+    n_td_rows = n_td_expert + n_td_rollout if separate else 0
+    q_expert, q_rollout, q_td_rows, q_bc = q.split([n_expert, n_rollout, n_td_rows, bc_obs.shape[0]], dim=1)
+    q_td = q_td_rows if separate else torch.cat([q_expert[:, :n_td_expert], q_rollout[:, :n_td_rollout]], 1)
 
     terms = {
         "contrastive": contrastive_loss(q_expert, q_rollout),
@@ -383,7 +312,7 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     }
     total = terms["contrastive"] + terms["td"]
     if args.bc_weight > 0:
-        terms["implicit_bc"] = contrastive_loss(q_expert, q[:, q.shape[1] - bc_obs.shape[0] :])
+        terms["implicit_bc"] = contrastive_loss(q_expert, q_bc)
         total = total + args.bc_weight * terms["implicit_bc"]
     diagnostics = {}
     if args.gp_weight > 0:
@@ -406,7 +335,7 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
                 "values/implicit_reward_rollout": reward[:, n_td_expert:].mean(),
             }
         )
-    return terms, diagnostics
+    return terms, diagnostics  # fmt: skip
 
 
 def policy_loss_terms(actor, critic, obs, args):
@@ -432,22 +361,15 @@ def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn
         z = mean[member, rows] + torch.randn_like(obs) * (0.5 * logvar[member, rows]).exp()
         next_obs = dynamics.next_obs(obs, z)
         next_act = actor.sample(next_obs)[0]
-        q_now, q_next = (
-            critic(torch.cat([obs, next_obs]), torch.cat([act, next_act]))
-            .clamp(-args.q_clip, args.q_clip)
-            .min(0)
-            .values.split(n)
-        )
+        q = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).clamp(-args.q_clip, args.q_clip)
+        q_now, q_next = q.min(0).values.split(n)
         if terminal_fn is not None:
             q_next = q_next * (~terminal_fn(next_obs)).float()
         advantage = normalise_advantage(model_advantage(q_next, q_now, args.gamma), args.adv_clip)
     log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, dynamics.elites)
     target = dynamics.target(data["observations"], data["next_observations"])
-    terms = {
-        "adversarial": args.adv_weight * reinforce_surrogate(log_m, advantage),
-        "model_nll": common.dynamics_nll(mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar),
-    }
-    return terms, next_obs
+    nll = common.dynamics_nll(mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar)
+    return {"adversarial": args.adv_weight * reinforce_surrogate(log_m, advantage), "model_nll": nll}, next_obs
 
 
 def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio):
@@ -459,351 +381,248 @@ def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio):
     return torch.where(from_expert[:, None], e, s)
 
 
-# ---------------------------------------------------------------- training
-def main(args):
+# ---------------------------------------------------------------- the phases of Algorithm 1
+BATCH_KEYS = ("observations", "actions", "next_observations", "terminals")
+
+
+def setup(args):
+    """Data, networks, optimisers and the rollout buffer of a run (shared by main and benchmark).
+    The dynamics ensemble is created here untrained; main pretrains or loads it."""
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-
-    # ---- data: 10 random expert trajectories (+ held-out ones), suboptimal data (<= 1M rows)
+    # 10 random full expert trajectories (+ held-out ones), the suboptimal data (<= 1M rows)
     expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
     expert, heldout = common.sample_expert_trajectories(
         expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
     )
     subopt = common.load_dataset(args.env, args.dataset, args.data_dir)
     if len(subopt["observations"]) > args.max_suboptimal:
-        keep = np.sort(
-            np.random.default_rng(args.seed).choice(len(subopt["observations"]), args.max_suboptimal, replace=False)
-        )
-        subopt = common.select(subopt, keep)
+        rng = np.random.default_rng(args.seed)
+        subopt = common.select(subopt, np.sort(rng.choice(len(subopt["observations"]), args.max_suboptimal, False)))
     obs_mean, obs_std = common.obs_stats(expert, subopt)
-    expert_t = common.to_tensors(expert, device, obs_mean, obs_std)
-    subopt_t = common.to_tensors(subopt, device, obs_mean, obs_std)
-    heldout_t = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
+    run = SimpleNamespace(device=device, obs_mean=obs_mean, obs_std=obs_std)
+    run.expert = common.to_tensors(expert, device, obs_mean, obs_std)
+    run.subopt = common.to_tensors(subopt, device, obs_mean, obs_std)
+    run.heldout = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
     # D^ES: what the dynamics model is fitted to (Appendix C adds the expert trajectories)
-    sources = (expert_t, subopt_t) if args.dynamics_expert_data else (subopt_t,)
-    model_data = {k: torch.cat([s[k] for s in sources]) for k in ("observations", "actions", "next_observations")}
+    sources = (run.expert, run.subopt) if args.dynamics_expert_data else (run.subopt,)
+    run.model_data = {k: torch.cat([s[k] for s in sources]) for k in ("observations", "actions", "next_observations")}
     obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]
-    terminal_fn = common.termination_fn(args.env, obs_mean, obs_std) if args.use_terminals else None
+    run.terminal_fn = common.termination_fn(args.env, obs_mean, obs_std) if args.use_terminals else None
 
-    # ---- networks
-    actor = Actor(obs_dim, act_dim).to(device)
-    critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(device)
-    critic_target = copy.deepcopy(critic).requires_grad_(False)
-    dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
+    run.actor = Actor(obs_dim, act_dim).to(device)
+    run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(device)
+    run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
+    run.dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
     adam = common.adam_kwargs(device)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, **adam)
-    dynamics_opt = torch.optim.Adam(dynamics.param_groups(), lr=args.dynamics_lr, **adam)
-    generator = torch.Generator(device=device).manual_seed(args.seed)
+    run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
+    run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
+    run.dynamics_opt = torch.optim.Adam(run.dynamics.param_groups(), lr=args.dynamics_lr, **adam)
+    run.critic_params, run.target_params = list(run.critic.parameters()), list(run.critic_target.parameters())
+    run.actor_params = list(run.actor.parameters())
+    run.generator = torch.Generator(device=device).manual_seed(args.seed)
     # MBPO's model pool: rollouts of the last --model-retain-epochs epochs
-    capacity = (
-        args.model_retain_epochs
-        * math.ceil(args.steps_per_epoch / args.rollout_every)
-        * args.rollout_batch_size
-        * args.rollout_length
-    )
-    buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
+    refreshes_per_epoch = math.ceil(args.steps_per_epoch / args.rollout_every)
+    capacity = args.model_retain_epochs * refreshes_per_epoch * args.rollout_batch_size * args.rollout_length
+    run.rollout_buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
+    return run
 
-    # ---- dynamics pretraining, cached per (env, dataset, seed, data, settings)
-    ckpt = common.load_checkpoint(args.resume) if args.resume else None
-    dynamics_info = {}
-    if ckpt is not None:
-        dynamics.load_state_dict(ckpt["dynamics"])
-    elif args.benchmark:
-        # throughput does not depend on what the model has learnt: skip the one-off pretraining
-        delta = model_data["next_observations"] - model_data["observations"]
-        dynamics.delta_mean.copy_(delta.mean(0))
-        dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
-    else:
-        config = {
-            "env": args.env,
-            "dataset": args.dataset,
-            "expert_dataset": args.expert_dataset,
-            "seed": args.seed,
-            "num_expert_trajs": args.num_expert_trajs,
-            "members": args.num_members,
-            "elites": args.num_elites,
-            "lr": args.dynamics_pretrain_lr,
-            "batch_size": args.dynamics_batch_size,
-            "patience": args.dynamics_patience,
-            "max_epochs": args.dynamics_max_epochs,
-        }
-        fingerprint = common.dynamics_fingerprint(
-            config, model_data["observations"], model_data["actions"], model_data["next_observations"]
+
+def pretrain_dynamics(run, args):
+    """Supervised MBPO pretraining on D^ES, cached per (env, dataset, seed, data, settings):
+    a second run with the same data and flags loads the model at once."""
+    data = run.model_data
+    config = {
+        "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset, "seed": args.seed,
+        "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
+        "lr": args.dynamics_pretrain_lr, "batch_size": args.dynamics_batch_size,
+        "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
+    }  # fmt: skip
+    fingerprint = common.dynamics_fingerprint(config, data["observations"], data["actions"], data["next_observations"])
+    tag = os.path.splitext(os.path.basename(args.dataset))[0].replace(":", "_").replace("/", "_")
+    name = f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt"
+    path = args.dynamics_path or os.path.join(common.data_dir(args.data_dir), "dynamics", name)
+    train_kwargs = {
+        "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
+        "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress,
+    }  # fmt: skip
+    # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
+    with torch.random.fork_rng(devices=[run.device] if run.device.type == "cuda" else []):
+        info = common.pretrained_dynamics(
+            path, run.dynamics, data["observations"], data["actions"], data["next_observations"],
+            config, train_kwargs, fingerprint,
+        )  # fmt: skip
+    how = f"loaded {info['loaded']}" if "loaded" in info else f"pretrained, saved to {info['saved']}"
+    print(f"dynamics: {how} (elites {info['elites']}, {info['epochs']} epochs)")
+    return info
+
+
+def start_states(run, args, n):
+    return mixed_start_states(run.expert["observations"], run.subopt["observations"], n, args.expert_ratio)
+
+
+def refresh_rollouts(run, args):
+    """Algorithm 1 line 2: --rollout-batch-size model rollouts of pi from D^ES_kappa, added to the buffer."""
+    rollout = common.model_rollout(
+        run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
+        args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
+    )  # fmt: skip
+    run.rollout_buffer.add(rollout)
+    return rollout["mean_length"]
+
+
+def sample_batches(run, args):
+    """Algorithm 1 lines 3-4: expert pairs from D^E, learner pairs from the rollout buffer
+    (and the release's separate TD batch, when asked)."""
+    expert = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)
+    rollout = run.rollout_buffer.sample(args.batch_size, run.generator)
+    td_batch = None
+    if args.separate_td_batch:
+        half = args.batch_size // 2
+        td_batch = (
+            common.sample_batch(run.expert, half, run.generator, BATCH_KEYS),
+            run.rollout_buffer.sample(half, run.generator),
         )
-        tag = os.path.splitext(os.path.basename(args.dataset))[0].replace(":", "_").replace("/", "_")
-        path = args.dynamics_path or os.path.join(
-            common.data_dir(args.data_dir), "dynamics", f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt"
-        )
-        train_kwargs = {
-            "batch_size": args.dynamics_batch_size,
-            "lr": args.dynamics_pretrain_lr,
-            "patience": args.dynamics_patience,
-            "max_epochs": args.dynamics_max_epochs,
-            "disable_progress": args.no_progress,
-        }
-        # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
-        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-            dynamics_info = common.pretrained_dynamics(
-                path,
-                dynamics,
-                model_data["observations"],
-                model_data["actions"],
-                model_data["next_observations"],
-                config,
-                train_kwargs,
-                fingerprint,
-            )
-        print(
-            f"dynamics: {'loaded ' + dynamics_info['loaded'] if 'loaded' in dynamics_info else 'pretrained, saved to ' + dynamics_info['saved']} "
-            f"(elites {dynamics_info['elites']}, {dynamics_info['epochs']} epochs)"
-        )
+    return expert, rollout, td_batch  # fmt: skip
 
-    def start_states(n):
-        return mixed_start_states(expert_t["observations"], subopt_t["observations"], n, args.expert_ratio)
 
-    def refresh_rollouts():
-        rollout = common.model_rollout(
-            dynamics,
-            lambda o: actor.sample(o)[0],
-            start_states,
-            args.rollout_batch_size,
-            args.rollout_length,
-            args.obs_limit,
-            terminal_fn,
-        )
-        buffer.add(rollout)
-        return rollout["mean_length"]
+def optimizer_step(optimizer, loss, params, max_grad_norm=None):
+    """zero_grad, backward into `params` only, optional gradient-norm clip, step."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward(inputs=params)
+    if max_grad_norm is not None:
+        torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+    optimizer.step()
 
-    def adversarial_update():
-        """Algorithm 1 lines 6-8: a few model steps on eq. 14 along branched rollouts that
-        restart (from D^ES_kappa) on the obs limit, on termination, or after --rollout-length steps."""
-        obs = start_states(args.adv_batch_size)
-        age = torch.zeros(args.adv_batch_size, device=device)
-        sums = torch.zeros(2, device=device)
-        for _ in range(args.adv_steps):
-            data = common.sample_batch(model_data, args.adv_batch_size, generator)
-            terms, next_obs = adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn)
-            dynamics_opt.zero_grad(set_to_none=True)
-            (terms["adversarial"] + terms["model_nll"]).backward()
-            dynamics_opt.step()
-            sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach()])
-            age += 1
-            restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)
-            if terminal_fn is not None:
-                restart |= terminal_fn(next_obs)
-            obs = torch.where(restart[:, None], start_states(args.adv_batch_size), next_obs)
-            age = torch.where(restart, torch.zeros_like(age), age)
-        return sums / max(args.adv_steps, 1)
 
-    critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
-    actor_params = list(actor.parameters())
+def adversarial_phase(run, args):
+    """Algorithm 1 lines 6-8: --adv-steps model steps on eq. 14 along branched rollouts that
+    restart (from D^ES_kappa) on the obs limit, on termination, or after --rollout-length steps.
+    Returns the mean (adversarial, model NLL) losses as a device tensor."""
+    obs = start_states(run, args, args.adv_batch_size)
+    age = torch.zeros(args.adv_batch_size, device=run.device)
+    sums = torch.zeros(2, device=run.device)
+    params = [p for group in run.dynamics_opt.param_groups for p in group["params"]]
+    for _ in range(args.adv_steps):
+        data = common.sample_batch(run.model_data, args.adv_batch_size, run.generator)
+        terms, next_obs = adversarial_loss_terms(run.dynamics, run.actor, run.critic, obs, data, args, run.terminal_fn)
+        optimizer_step(run.dynamics_opt, terms["adversarial"] + terms["model_nll"], params)
+        sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach()])
+        age += 1
+        restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)
+        if run.terminal_fn is not None:
+            restart |= run.terminal_fn(next_obs)
+        obs = torch.where(restart[:, None], start_states(run, args, args.adv_batch_size), next_obs)
+        age = torch.where(restart, torch.zeros_like(age), age)
+    return sums / max(args.adv_steps, 1)
+
+
+@torch.no_grad()
+def reward_correlation(run, args):
+    """Diagnostic only (rewards are never trained on): Pearson correlation of the implicit
+    reward min_h Q - gamma V(s') with the dataset reward on held-out expert trajectories
+    plus up to 10k suboptimal transitions."""
+    parts = ([run.heldout] if run.heldout is not None else []) + [{k: v[:10_000] for k, v in run.subopt.items()}]
+    data = {k: torch.cat([p[k] for p in parts]) for k in ("observations", "actions", "next_observations", "rewards")}
+    next_act, logp = run.actor.sample(data["next_observations"])
+    v_next = soft_value(run.critic_target(data["next_observations"], next_act).min(0).values, logp, args.alpha)
+    reward = implicit_reward(run.critic(data["observations"], data["actions"]).min(0).values, v_next, args.gamma)
+    return float(np.corrcoef(reward.cpu().numpy(), data["rewards"].cpu().numpy())[0, 1])
+
+
+def evaluate(run, args, episodes, step):
+    metrics = common.evaluate_policy(run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device)
+    return metrics | {"diagnostics/reward_correlation": reward_correlation(run, args)}
+
+
+def train_step(run, args, step, means):
+    """One iteration of Algorithm 1, its lines in order; per-step metrics go to `means`
+    (common.RunningMeans) without a host sync. main and benchmark both run this."""
+    # line 2: roll out pi in the model from D^ES_kappa into the rollout buffer
+    if (step - 1) % args.rollout_every == 0 or run.rollout_buffer.size == 0:
+        means.latest["rollout/mean_length"] = refresh_rollouts(run, args)
+    # lines 3-4: expert pairs from D^E, learner pairs from the rollout buffer
+    expert, rollout, td_batch = sample_batches(run, args)
+    # line 5, critic: one gradient step on eq. 13 (negated), cosine-annealed learning rate
+    for group in run.critic_opt.param_groups:
+        group["lr"] = critic_lr(step, args)
+    terms, diagnostics = critic_loss_terms(run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch)
+    optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.critic_grad_clip)
+    # line 5, actor: SAC's policy step against the updated critic, on expert and rollout states
     half = args.batch_size // 2
-    keys = ("observations", "actions", "next_observations", "terminals")
+    policy_obs = torch.cat([expert["observations"][:half], rollout["observations"][:half]])
+    loss_actor, entropy = policy_loss_terms(run.actor, run.critic, policy_obs, args)
+    optimizer_step(run.actor_opt, loss_actor, run.actor_params)  # no gradient into the critic's weights
+    # line 5, target critic: Polyak averaging with rate tau
+    with torch.no_grad():
+        torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)
+    # lines 6-8: every --adv-every steps, a few adversarial model steps on eq. 14 (REINFORCE of eq. 15)
+    if step % args.adv_every == 0 and args.adv_steps > 0:
+        adversarial, model_nll = adversarial_phase(run, args)
+        means.latest.update({"losses/adversarial": adversarial, "losses/model_nll": model_nll})
+    losses = {f"losses/{k}": v for k, v in terms.items()} | {"losses/actor": loss_actor}
+    means.add(losses | {"charts/entropy": entropy} | diagnostics)
 
-    def update(step):
-        """One step of Algorithm 1 (lines 3-5): critic on eq. 13, then SAC actor, then target."""
-        expert_b = common.sample_batch(expert_t, args.batch_size, generator, keys)
-        rollout_b = buffer.sample(args.batch_size, generator)
-        td_batch = None
-        if args.separate_td_batch:
-            td_batch = (common.sample_batch(expert_t, half, generator, keys), buffer.sample(half, generator))
-        for group in critic_opt.param_groups:
-            group["lr"] = critic_lr(step, args)
-        terms, diagnostics = critic_loss_terms(critic, critic_target, actor, expert_b, rollout_b, args, td_batch)
-        critic_opt.zero_grad(set_to_none=True)
-        terms["critic_total"].backward()
-        if args.critic_grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_(critic_params, args.critic_grad_clip, foreach=True)
-        critic_opt.step()
 
-        policy_obs = torch.cat([expert_b["observations"][:half], rollout_b["observations"][:half]])
-        loss_pi, entropy = policy_loss_terms(actor, critic, policy_obs, args)
-        actor_opt.zero_grad(set_to_none=True)
-        loss_pi.backward(inputs=actor_params)  # no gradients into the critic's weights
-        actor_opt.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(target_params, critic_params, args.tau)
-        return {
-            **{f"losses/{k}": v.detach() for k, v in terms.items()},
-            "losses/actor": loss_pi.detach(),
-            "charts/entropy": entropy,
-            **diagnostics,
-        }
-
-    # per-step metrics are summed on the device; the host reads them every --log-every steps
-    acc = {"names": None, "sums": None, "count": 0, "extra": {}, "t0": time.time(), "t0_step": 0}
-
-    def train_step(step):
-        """Algorithm 1 with its schedules: rollout refresh, update, adversarial model phase."""
-        if (step - 1) % args.rollout_every == 0 or buffer.size == 0:
-            acc["extra"]["rollout/mean_length"] = refresh_rollouts()
-        metrics = update(step)
-        if acc["names"] is None:
-            acc["names"] = list(metrics)
-            acc["sums"] = torch.zeros(len(metrics), device=device)
-        acc["sums"] += torch.stack([metrics[k] for k in acc["names"]])
-        acc["count"] += 1
-        if step % args.adv_every == 0 and args.adv_steps > 0:
-            adv = adversarial_update()
-            acc["extra"]["losses/adversarial"], acc["extra"]["losses/model_nll"] = adv[0], adv[1]
-
-    def flush(step):
-        values = dict(zip(acc["names"], (acc["sums"] / acc["count"]).unbind()), **acc["extra"])
-        common.check_finite(values, step)
-        logged = {k: float(v) for k, v in values.items()}
-        now = time.time()
-        logged.update(
-            {
-                "rollout/buffer_size": buffer.size,
-                "charts/critic_lr": critic_lr(step, args),
-                "charts/updates_per_second": (step - acc["t0_step"]) / (now - acc["t0"]),
-            }
-        )
-        acc["sums"].zero_()
-        acc.update(count=0, t0=now, t0_step=step)
-        return logged
-
-    # ---- benchmark: updates/s of the full default loop (rollouts and adversarial phases included)
+# ---------------------------------------------------------------- training
+def main(args):
+    """Setup, dynamics pretraining (Appendix C), then Algorithm 1 (train_step) with
+    logging, evaluation and checkpoints."""
     if args.benchmark:
-        for step in range(1, 51):  # warm-up: first rollout, allocator, thread pool
-            train_step(step)
-        t = time.time()
-        for step in range(1, args.benchmark + 1):
-            train_step(step)
-        ups = args.benchmark / (time.time() - t)
-        # where the time goes: each phase alone, amortised over its period
-        t = time.time()
-        for step in range(1, 51):
-            update(step)
-        per_update = (time.time() - t) / 50
-        t = time.time()
-        refresh_rollouts()
-        per_rollout = time.time() - t
-        t = time.time()
-        adversarial_update()
-        per_adversarial = time.time() - t
-        print(
-            f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-            f"({args.threads} threads, {device.type}; rollouts every {args.rollout_every}, adversarial every {args.adv_every})\n"
-            f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = {1000 * per_rollout / args.rollout_every:.1f} ms/step; "
-            f"adversarial phase {per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step"
-        )
-        return {
-            "charts/updates_per_second": ups,
-            "benchmark/update_ms": 1000 * per_update,
-            "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
-            "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every,
-        }
-
-    start_step = 0
-    if ckpt is not None:
-        for module, key in (
-            (actor, "actor"),
-            (critic, "critic"),
-            (critic_target, "critic_target"),
-            (actor_opt, "actor_opt"),
-            (critic_opt, "critic_opt"),
-            (dynamics_opt, "dynamics_opt"),
-            (buffer, "buffer"),
-        ):
-            module.load_state_dict(ckpt[key])
-        generator.set_state(ckpt["generator"])
-        common.set_rng_state(ckpt["rng"])
-        start_step = ckpt["step"]
+        return benchmark(args)
+    run = setup(args)
+    modules = {
+        "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target, "dynamics": run.dynamics,
+        "actor_opt": run.actor_opt, "critic_opt": run.critic_opt, "dynamics_opt": run.dynamics_opt,
+        "rollout_buffer": run.rollout_buffer,
+    }  # fmt: skip
+    start_step, dynamics_info = 0, None
+    if args.resume:
+        start_step = common.load_training_state(args.resume, modules, run.generator)
+    else:
+        dynamics_info = pretrain_dynamics(run, args)
     run_dir = common.run_dir_for(args, "irmirl")
     logger = common.Logger(run_dir, args, args.track)
     if dynamics_info:
-        logger.log(
-            {
-                "dynamics/pretrain_epochs": dynamics_info["epochs"],
-                "dynamics/holdout_mse_elites": float(
-                    np.mean(np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]])
-                ),
-            },
-            0,
-        )
+        elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
+        logger.log({"dynamics/pretrain_epochs": dynamics_info["epochs"], "dynamics/holdout_mse_elites": elites_mse}, 0)
     checkpoint_every = args.checkpoint_every or args.eval_every
-
-    def checkpoint(step):
-        common.save_checkpoint(
-            os.path.join(run_dir, "checkpoint.pt"),
-            {
-                "actor": actor.state_dict(),
-                "critic": critic.state_dict(),
-                "critic_target": critic_target.state_dict(),
-                "dynamics": dynamics.state_dict(),
-                "actor_opt": actor_opt.state_dict(),
-                "critic_opt": critic_opt.state_dict(),
-                "dynamics_opt": dynamics_opt.state_dict(),
-                "buffer": buffer.state_dict(),
-                "generator": generator.get_state(),
-                "rng": common.rng_state(),
-                "step": step,
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
-                "args": vars(args),
-            },
-        )
-
-    @torch.no_grad()
-    def reward_correlation():
-        """Diagnostic only (rewards are never trained on): Pearson correlation of the implicit
-        reward min_h Q - gamma V(s') with the dataset reward on held-out expert trajectories
-        plus up to 10k suboptimal transitions."""
-        parts = ([heldout_t] if heldout_t is not None else []) + [{k: v[:10_000] for k, v in subopt_t.items()}]
-        data = {
-            k: torch.cat([p[k] for p in parts]) for k in ("observations", "actions", "next_observations", "rewards")
-        }
-        next_act, logp = actor.sample(data["next_observations"])
-        v_next = soft_value(critic_target(data["next_observations"], next_act).min(0).values, logp, args.alpha)
-        q = critic(data["observations"], data["actions"]).min(0).values
-        return float(
-            np.corrcoef(implicit_reward(q, v_next, args.gamma).cpu().numpy(), data["rewards"].cpu().numpy())[0, 1]
-        )
-
-    def evaluate(episodes, step):
-        actor.eval()
-        result = common.evaluate(actor.act, args.env, episodes, args.seed * 1000 + step, obs_mean, obs_std, device)
-        actor.train()
-        return {
-            "eval/return": float(result["returns"].mean()),
-            "eval/normalized_score": common.iqm(result["normalized"]),
-            "eval/d4rl_normalized_score": common.iqm(result["d4rl_normalized"]),
-            "diagnostics/reward_correlation": reward_correlation(),
-        }
+    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
 
     bar = common.progress(args.total_steps, start_step, f"irmirl {args.env}", args.no_progress)
-    acc.update(t0=time.time(), t0_step=start_step)
-    last = {}
+    means, logged = common.RunningMeans(start_step), {}
     for step in range(start_step + 1, args.total_steps + 1):
-        train_step(step)
+        train_step(run, args, step, means)  # Algorithm 1, lines 2-8
+        # one host sync per log period, then evaluation and checkpoint
         if step % args.log_every == 0 or step == args.total_steps:
-            last = flush(step)
-            logger.log(last, step)
+            logged = means.flush(step) | {
+                "rollout/buffer_size": run.rollout_buffer.size,
+                "charts/critic_lr": critic_lr(step, args),
+            }
+            logger.log(logged, step)
         if step % args.eval_every == 0 and step != args.total_steps:
-            result = evaluate(args.eval_episodes, step)
+            result = evaluate(run, args, args.eval_episodes, step)
             logger.log(result, step)
             bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
         if step % checkpoint_every == 0 or step == args.total_steps:
-            checkpoint(step)
+            common.save_training_state(os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved)
         bar.update(1)
     bar.close()
 
     # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = {**last, **evaluate(args.final_eval_episodes, args.total_steps)}
+    final = logged | evaluate(run, args, args.final_eval_episodes, args.total_steps)
     logger.log(final, args.total_steps)
     logger.close()
     if args.save_model:
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
             {
-                "actor": actor.state_dict(),
-                "critic": critic.state_dict(),
-                "dynamics": dynamics.state_dict(),
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
+                "actor": run.actor.state_dict(),
+                "critic": run.critic.state_dict(),
+                "dynamics": run.dynamics.state_dict(),
+                "obs_mean": run.obs_mean,
+                "obs_std": run.obs_std,
                 "args": vars(args),
             },
         )
@@ -811,7 +630,53 @@ def main(args):
         f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
         f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
     )
-    return final
+    return final  # fmt: skip
+
+
+def benchmark(args):
+    """--benchmark N: updates/s of N iterations of Algorithm 1 (train_step: rollout refreshes
+    and adversarial phases included, at their periods) after a 50-step warm-up, then the
+    time of the two periodic phases alone (the rest of a step is the update). The model is
+    untrained: throughput does not depend on what it has learnt, so the one-off pretraining
+    is skipped. Nothing is written."""
+    run = setup(args)
+    delta = run.model_data["next_observations"] - run.model_data["observations"]
+    run.dynamics.delta_mean.copy_(delta.mean(0))
+    run.dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
+    means = common.RunningMeans(0)
+
+    def timed(fn, *fn_args):
+        start = time.perf_counter()
+        out = fn(*fn_args)
+        if run.device.type == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter() - start, out
+
+    def loop(first, last):
+        for step in range(first, last + 1):
+            train_step(run, args, step, means)
+        means.flush(last)  # waits for the queued device work
+
+    timed(loop, 1, 50)  # warm-up: first rollout, allocator, thread pool
+    seconds, _ = timed(loop, 1, args.benchmark)
+    ups = args.benchmark / seconds
+    # where the time goes: each phase alone, amortised over its period
+    per_rollout = timed(refresh_rollouts, run, args)[0]
+    per_adversarial = timed(adversarial_phase, run, args)[0]
+    per_update = 1 / ups - per_rollout / args.rollout_every - per_adversarial / args.adv_every  # the rest of a step
+    print(
+        f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps ({args.threads} threads, "
+        f"{run.device}; rollouts every {args.rollout_every}, adversarial every {args.adv_every})\n"
+        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s "
+        f"= {1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase {per_adversarial:.2f} s "
+        f"= {1000 * per_adversarial / args.adv_every:.1f} ms/step"
+    )
+    return {
+        "charts/updates_per_second": ups,
+        "benchmark/update_ms": 1000 * per_update,
+        "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
+        "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every,
+    }
 
 
 if __name__ == "__main__":

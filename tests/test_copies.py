@@ -10,12 +10,12 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
 # blocks shared verbatim: the classes and the module constants they read
-SHARED = ["Actor", "Critic", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]  # EnsembleLinear lives in common.py
+SHARED = ["Actor", "Critic", "EnsembleLinear", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]
 
 
 def blocks(script):
     """Source of each top-level class/assignment named in SHARED, from the file itself."""
-    path = os.path.join(ROOT, f"{script}.py")
+    path = os.path.join(ROOT, f"{script}.py")  # script may also be "common"
     source = open(path).read()
     found = {}
     for node in ast.parse(source).body:
@@ -48,3 +48,11 @@ def test_every_script_has_an_actor():
     assert "bc" in PRESENT
     for s in PRESENT:
         assert "Actor" in blocks(s), f"{s}.py has no Actor block"
+
+
+def test_the_critics_batched_layer_is_the_dynamics_ensembles_layer():
+    """A script's EnsembleLinear (its critic's layer) is common.py's, copied so the script is whole."""
+    reference = blocks("common")["EnsembleLinear"]
+    for s in PRESENT:
+        if "EnsembleLinear" in blocks(s):
+            assert blocks(s)["EnsembleLinear"] == reference, f"EnsembleLinear in {s}.py differs from common.py's"

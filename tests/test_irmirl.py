@@ -9,8 +9,6 @@ of the math, with:
 import json
 import math
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -18,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_scripts import argv
 
 import common
 import irmirl
@@ -315,85 +314,27 @@ def test_golden_values():
     assert golden["critic_release/implicit_bc"] != 0 and golden["critic_paper/gradient_penalty"] > 0
 
 
-# ---------------------------------------------------------------- in-process smoke runs
+# ---------------------------------------------------------------- script-specific runs
+# (smoke, determinism, resume, bad shared flags, benchmark: tests/test_scripts.py, for every script)
+TINY_FLAGS = [
+    "--steps-per-epoch", "20", "--batch-size", "32", "--gp-batch-size", "8", "--gp-target", "0.01",
+    "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10", "--adv-every", "20",
+    "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2",
+]  # fmt: skip
+METRICS = (
+    "losses/contrastive", "losses/td", "losses/critic_total", "losses/actor", "losses/model_nll",
+    "losses/adversarial", "values/q_expert", "values/q_rollout", "values/implicit_reward_expert",
+    "values/implicit_reward_rollout", "rollout/mean_length", "diagnostics/reward_correlation",
+)  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def cache_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("cache")  # pretrained dynamics shared by the runs below
 
 
 def smoke_args(files, out, cache, *extra):
-    return irmirl.parse_args(
-        [
-            "--env",
-            "hopper",
-            "--dataset",
-            files["suboptimal"],
-            "--expert-dataset",
-            files["expert"],
-            "--num-expert-trajs",
-            "10",
-            "--total-steps",
-            "40",
-            "--steps-per-epoch",
-            "20",
-            "--eval-every",
-            "20",
-            "--log-every",
-            "20",
-            "--eval-episodes",
-            "1",
-            "--final-eval-episodes",
-            "2",
-            "--batch-size",
-            "32",
-            "--gp-batch-size",
-            "8",
-            "--gp-target",
-            "0.01",
-            "--rollout-batch-size",
-            "64",
-            "--rollout-length",
-            "3",
-            "--rollout-every",
-            "10",
-            "--adv-every",
-            "20",
-            "--adv-steps",
-            "3",
-            "--adv-batch-size",
-            "32",
-            "--dynamics-max-epochs",
-            "2",
-            "--threads",
-            "1",
-            "--no-progress",
-            "--out",
-            str(out),
-            "--data-dir",
-            str(cache),
-            *extra,
-        ]
-    )
-
-
-METRICS = (
-    "losses/contrastive",
-    "losses/td",
-    "losses/critic_total",
-    "losses/actor",
-    "losses/model_nll",
-    "losses/adversarial",
-    "values/q_expert",
-    "values/q_rollout",
-    "values/implicit_reward_expert",
-    "values/implicit_reward_rollout",
-    "rollout/mean_length",
-    "charts/updates_per_second",
-    "eval/return",
-    "eval/normalized_score",
-    "eval/d4rl_normalized_score",
-    "diagnostics/reward_correlation",
-)
+    return irmirl.parse_args(argv("irmirl", files, out, cache, *extra))
 
 
 def run_dir(out):
@@ -402,42 +343,25 @@ def run_dir(out):
 
 
 def test_smoke_default_flags_logs_every_term(hopper_files, tmp_path, cache_dir):
-    metrics = irmirl.main(smoke_args(hopper_files, tmp_path / "runs", cache_dir, "--save-model"))
+    metrics = irmirl.main(smoke_args(hopper_files, tmp_path / "runs", cache_dir))
     for key in METRICS + ("losses/gradient_penalty",):
         assert np.isfinite(metrics[key]), key
     assert metrics["losses/gradient_penalty"] > 0  # the tiny hinge target keeps it active
-    d = run_dir(tmp_path / "runs")
-    assert {"metrics.jsonl", "checkpoint.pt", "model.pt", "args.json"} <= set(os.listdir(d))
-    logged = [json.loads(line) for line in open(os.path.join(d, "metrics.jsonl"))]
-    assert [r["step"] for r in logged if "eval/return" in r] == [20, 40]
     assert os.listdir(cache_dir / "dynamics")  # pretrained once, cached for the next runs
 
 
-@pytest.mark.parametrize(
-    "name,extra",
-    [
-        ("no TD term", ["--td-weight", "0"]),
-        ("rollouts from suboptimal states only", ["--expert-ratio", "0"]),
-        ("rollouts from expert states only", ["--expert-ratio", "1"]),
-        ("no gradient penalty", ["--gp-weight", "0"]),
-        ("single Q", ["--num-q", "1"]),
-        (
-            "release options",
-            [
-                "--bc-weight",
-                "1",
-                "--separate-td-batch",
-                "--zero-init-critic",
-                "--critic-grad-clip",
-                "1000",
-                "--use-terminals",
-                "--no-dynamics-expert-data",
-                "--adv-steps",
-                "4",
-            ],
-        ),
-    ],
-)
+SMOKE_BRANCHES = [
+    ("no TD term", ["--td-weight", "0"]),
+    ("rollouts from suboptimal states only", ["--expert-ratio", "0"]),
+    ("rollouts from expert states only", ["--expert-ratio", "1"]),
+    ("no gradient penalty", ["--gp-weight", "0"]),
+    ("single Q", ["--num-q", "1"]),
+    ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--critic-grad-clip", "1000",
+                         "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4"]),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name,extra", SMOKE_BRANCHES, ids=[name for name, _ in SMOKE_BRANCHES])
 def test_smoke_non_default_branches(hopper_files, tmp_path, cache_dir, name, extra):
     metrics = irmirl.main(smoke_args(hopper_files, tmp_path, cache_dir, "--total-steps", "20", *extra))
     for key in METRICS:
@@ -450,30 +374,6 @@ def test_smoke_non_default_branches(hopper_files, tmp_path, cache_dir, name, ext
         assert np.isfinite(metrics["losses/implicit_bc"])
     ckpt = torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)
     assert ckpt["critic"]["layers.0.weight"].shape[0] == (1 if "--num-q" in extra else 2)
-
-
-def test_same_seed_same_metrics(hopper_files, tmp_path):
-    # the first run pretrains the dynamics model, the second loads it: same numbers all the same
-    a = irmirl.main(smoke_args(hopper_files, tmp_path / "a", tmp_path / "cache", "--total-steps", "20"))
-    b = irmirl.main(smoke_args(hopper_files, tmp_path / "b", tmp_path / "cache", "--total-steps", "20"))
-    for m in (a, b):
-        m.pop("charts/updates_per_second")
-    assert a == b
-
-
-def test_resume_equals_uninterrupted(hopper_files, tmp_path, cache_dir):
-    extra = ("--checkpoint-every", "20", "--eval-every", "40")
-    irmirl.main(smoke_args(hopper_files, tmp_path / "full", cache_dir, *extra))
-    irmirl.main(smoke_args(hopper_files, tmp_path / "half", cache_dir, "--total-steps", "20", *extra))
-    ckpt = os.path.join(run_dir(tmp_path / "half"), "checkpoint.pt")
-    irmirl.main(smoke_args(hopper_files, tmp_path / "half", cache_dir, "--resume", ckpt, *extra))
-    full = torch.load(os.path.join(run_dir(tmp_path / "full"), "checkpoint.pt"), weights_only=False)
-    half = torch.load(ckpt, weights_only=False)
-    assert full["step"] == half["step"] == 40
-    for part in ("actor", "critic", "critic_target", "dynamics", "buffer"):
-        for k, v in full[part].items():
-            same = torch.equal(v, half[part][k]) if torch.is_tensor(v) else v == half[part][k]
-            assert same, (part, k)
 
 
 def test_dynamics_path_is_loaded_not_retrained(hopper_files, tmp_path, cache_dir, monkeypatch, capsys):
@@ -489,10 +389,18 @@ def test_dynamics_path_is_loaded_not_retrained(hopper_files, tmp_path, cache_dir
     assert f"loaded {path}" in capsys.readouterr().out
 
 
-def test_benchmark_writes_nothing(hopper_files, tmp_path, cache_dir):
-    metrics = irmirl.main(smoke_args(hopper_files, tmp_path / "runs", cache_dir, "--benchmark", "30"))
-    assert metrics["charts/updates_per_second"] > 0
-    assert not os.path.exists(tmp_path / "runs")
+def test_benchmark_runs_the_training_steps_of_main(hopper_files, tmp_path, cache_dir, monkeypatch):
+    """--benchmark times train_step, the same Algorithm 1 iteration main runs, with its
+    rollout refreshes and adversarial phases at their periods."""
+    calls = []
+    for phase in ("train_step", "refresh_rollouts", "adversarial_phase"):
+        original = getattr(irmirl, phase)
+        monkeypatch.setattr(irmirl, phase, lambda *a, _f=original, _n=phase, **k: calls.append(_n) or _f(*a, **k))
+    irmirl.main(smoke_args(hopper_files, tmp_path / "b", cache_dir, "--benchmark", "40"))
+    # 50 warm-up + 40 timed steps, then one refresh and one adversarial phase alone
+    assert calls.count("train_step") == 90
+    assert calls.count("refresh_rollouts") == 5 + 4 + 1  # every 10 steps of each loop
+    assert calls.count("adversarial_phase") == 2 + 2 + 1  # every 20 steps
 
 
 def test_non_finite_loss_stops_with_its_name(hopper_files, tmp_path, cache_dir, monkeypatch):
@@ -505,31 +413,21 @@ def test_non_finite_loss_stops_with_its_name(hopper_files, tmp_path, cache_dir, 
 
 
 # ---------------------------------------------------------------- bad input
-@pytest.mark.parametrize(
-    "flags,message",
-    [
-        (["--expert-ratio", "1.5"], "--expert-ratio must be in [0, 1], got 1.5"),
-        (["--td-weight", "-1"], "--td-weight must be in [0, inf], got -1.0"),
-        (["--total-steps", "0"], "--total-steps must be > 0"),
-        (["--gp-batch-size", "999"], "--gp-batch-size must be in [1, 256], got 999"),
-        (["--num-elites", "8"], "--num-elites must be in [1, 7], got 8"),
-        (["--rollout-length", "0"], "--rollout-length must be in (0, inf], got 0"),
-    ],
-)
-def test_bad_flags_are_clear_errors(flags, message):
-    with pytest.raises(common.UserError) as e:
+BAD_FLAGS = [
+    (["--expert-ratio", "1.5"], "--expert-ratio must be in [0, 1], got 1.5"),
+    (["--td-weight", "-1"], "--td-weight must be in [0, inf], got -1.0"),
+    (["--gp-batch-size", "999"], "--gp-batch-size must be at most --batch-size (256), got 999"),
+    (["--num-elites", "8"], "--num-elites must be at most --num-members (7), got 8"),
+    (["--rollout-length", "0"], "--rollout-length must be in (0, inf], got 0"),
+    (["--gamma", "0"], "--gamma must be in (0, 1], got 0.0"),
+    (["--num-q", "3"], "invalid choice: 3"),
+]
+
+
+@pytest.mark.parametrize("flags,message", BAD_FLAGS, ids=[" ".join(f) for f, _ in BAD_FLAGS])
+def test_bad_flags_are_clear_one_line_errors(flags, message, capsys):
+    with pytest.raises(SystemExit) as e:
         irmirl.parse_args(["--env", "hopper", *flags])
-    assert message in str(e.value)
-
-
-def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
-    r = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "irmirl.py"), "--expert-ratio", "2", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
-    assert r.returncode == 2
-    assert r.stderr.strip() == "error: --expert-ratio must be in [0, 1], got 2.0"
-    assert os.listdir(tmp_path) == []
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err

@@ -1,0 +1,212 @@
+"""The script contract: one parametrised file over every algorithm script present.
+
+Every script (bc.py, irmirl.py, rmirl.py, recoil.py, ibc.py) is picked up as soon as
+it exists and must pass all of these. A script's own file `tests/test_<script>.py`
+holds only its math and golden values, plus `TINY_FLAGS`: the script-specific flags
+that make a run of a few dozen steps take seconds (small batches, short rollouts).
+"""
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import common
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ALGORITHMS = ("bc", "irmirl", "rmirl", "recoil", "ibc")
+PRESENT = [name for name in ALGORITHMS if os.path.exists(os.path.join(ROOT, f"{name}.py"))]
+
+# The shared flag vocabulary (SPEC): the same names in every script, the same defaults, or
+# the paper's per-algorithm value where it differs (Appendix C: 10 expert trajectories for
+# the model-based methods, 20 for the others; training lengths of Table 2 / Appendix C).
+SHARED_FLAGS = {
+    "env": "hopper",
+    "dataset": "medium-replay",
+    "expert_dataset": "expert",
+    "num_expert_trajs": {"irmirl": 10, "rmirl": 10, "recoil": 20, "ibc": 20, "bc": 20},
+    "seed": 1,
+    "total_steps": {"irmirl": 1_000_000, "rmirl": 1_000_000, "recoil": 500_000, "ibc": 500_000, "bc": 200_000},
+    "eval_every": 10_000,
+    "eval_episodes": 10,
+    "final_eval_episodes": 30,
+    "device": "auto",
+    "threads": 2,
+    "data_dir": None,
+    "out": "runs",
+    "save_model": False,
+    "resume": None,
+    "checkpoint_every": None,
+    "log_every": 1000,
+    "benchmark": 0,
+    "track": False,
+    "no_progress": False,
+}
+COMMON_METRICS = ("eval/return", "eval/normalized_score", "eval/d4rl_normalized_score", "charts/updates_per_second")
+
+
+def script(name):
+    return importlib.import_module(name)
+
+
+def tiny_flags(name):
+    """The script's own speed flags, from tests/test_<name>.py (TINY_FLAGS)."""
+    module = importlib.import_module(f"test_{name}")
+    assert hasattr(module, "TINY_FLAGS"), f"tests/test_{name}.py must define TINY_FLAGS (flags for a seconds-long run)"
+    return list(module.TINY_FLAGS)
+
+
+def argv(name, files, out, cache, *extra):
+    return [
+        "--env", "hopper", "--dataset", files["suboptimal"], "--expert-dataset", files["expert"],
+        "--num-expert-trajs", "10", "--total-steps", "40", "--eval-every", "20", "--log-every", "20",
+        "--eval-episodes", "1", "--final-eval-episodes", "2", "--threads", "1", "--no-progress",
+        "--out", str(out), "--data-dir", str(cache), *tiny_flags(name), *extra,
+    ]  # fmt: skip
+
+
+def run(name, files, out, cache, *extra):
+    module = script(name)
+    return module.main(module.parse_args(argv(name, files, out, cache, *extra)))
+
+
+def only_run_dir(out):
+    (folder,) = os.listdir(out)
+    return os.path.join(out, folder)
+
+
+def assert_same_state(a, b, path="checkpoint"):
+    """Bit-identical nested state: tensors with torch.equal, everything else with ==."""
+    if torch.is_tensor(a):
+        assert torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b), path
+    elif isinstance(a, dict):
+        assert set(a) == set(b), (path, set(a) ^ set(b))
+        for k in a:
+            assert_same_state(a[k], b[k], f"{path}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_state(x, y, f"{path}[{i}]")
+    elif isinstance(a, np.ndarray):
+        assert np.array_equal(a, b), path
+    else:
+        assert a == b, path
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """Data cache shared by the runs of this file (irmirl's pretrained dynamics land here once)."""
+    return tmp_path_factory.mktemp("cache")
+
+
+def test_every_algorithm_script_is_covered():
+    assert {"bc", "irmirl"} <= set(PRESENT)
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_shared_flags_have_one_name_and_default(name):
+    args = vars(script(name).parse_args([]))
+    for flag, default in SHARED_FLAGS.items():
+        assert flag in args, f"{name}.py lacks the shared flag --{flag.replace('_', '-')}"
+        expected = default[name] if isinstance(default, dict) else default
+        assert args[flag] == expected, (name, flag, args[flag], expected)
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tmp_path, cache):
+    metrics = run(name, hopper_files, tmp_path, cache, "--save-model")
+    losses = {k: v for k, v in metrics.items() if k.startswith("losses/")}
+    assert losses, f"{name}.main returned no losses/... metric"
+    for key, value in {**losses, **{k: metrics[k] for k in COMMON_METRICS}}.items():
+        assert np.isfinite(value), (name, key, value)
+    assert metrics["charts/updates_per_second"] > 0
+    folder = only_run_dir(tmp_path)
+    assert {"metrics.jsonl", "checkpoint.pt", "model.pt", "args.json"} <= set(os.listdir(folder))
+    logged = [json.loads(line) for line in open(os.path.join(folder, "metrics.jsonl"))]
+    assert [r["step"] for r in logged if "eval/return" in r] == [20, 40]
+    assert all(np.isfinite(v) for r in logged for v in r.values())
+    model = torch.load(os.path.join(folder, "model.pt"), weights_only=False)
+    assert model["obs_mean"].shape == (11,) and model["obs_std"].shape == (11,) and "actor" in model
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_same_seed_same_metrics(name, hopper_files, tmp_path):
+    # a fresh cache: the first run pretrains what it pretrains, the second loads it
+    cache = tmp_path / "cache"
+    a = run(name, hopper_files, tmp_path / "a", cache, "--total-steps", "20")
+    b = run(name, hopper_files, tmp_path / "b", cache, "--total-steps", "20")
+    c = run(name, hopper_files, tmp_path / "c", cache, "--total-steps", "20", "--seed", "2")
+    for m in (a, b, c):
+        m.pop("charts/updates_per_second")
+    assert a == b
+    assert any(a[k] != c[k] for k in a if k.startswith("losses/")), "--seed changes nothing"
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_resume_is_bit_identical_to_an_uninterrupted_run(name, hopper_files, tmp_path, cache):
+    extra = ("--checkpoint-every", "20", "--eval-every", "40")
+    run(name, hopper_files, tmp_path / "full", cache, *extra)
+    run(name, hopper_files, tmp_path / "half", cache, "--total-steps", "20", *extra)
+    checkpoint = os.path.join(only_run_dir(tmp_path / "half"), "checkpoint.pt")
+    run(name, hopper_files, tmp_path / "half", cache, "--resume", checkpoint, *extra)
+    full = torch.load(os.path.join(only_run_dir(tmp_path / "full"), "checkpoint.pt"), weights_only=False)
+    resumed = torch.load(checkpoint, weights_only=False)
+    assert full["step"] == resumed["step"] == 40
+    full.pop("args"), resumed.pop("args")  # differ by --resume only
+    assert_same_state(full, resumed)
+
+
+BAD_FLAGS = [
+    (["--total-steps", "0"], "--total-steps must be in (0, inf], got 0"),
+    (["--eval-every", "-5"], "--eval-every must be in (0, inf], got -5"),
+    (["--num-expert-trajs", "0"], "--num-expert-trajs must be in (0, inf], got 0"),
+    (["--env", "ant"], "unknown env 'ant'; choose one of: hopper, halfcheetah, walker2d"),
+    (["--seed", "x"], "invalid int value: 'x'"),
+    (["--device", "tpu"], "invalid choice: 'tpu'"),
+    (["--resume", "/nonexistent/checkpoint.pt"], "no such checkpoint file"),
+    (["--benchmark", "-1"], "--benchmark must be in [0, inf], got -1"),
+    (["--expert-dataset", "/nonexistent/expert.hdf5"], "does not exist"),
+    (["--expert-dataset", "expertt"], "unknown dataset 'expertt'"),
+    (["--num-expert-trajs", "5000"], "fewer than --num-expert-trajs 5000"),
+]
+
+
+@pytest.mark.parametrize("flags,message", BAD_FLAGS, ids=[" ".join(f) for f, _ in BAD_FLAGS])
+@pytest.mark.parametrize("name", PRESENT)
+def test_bad_input_is_one_line_exit_2_nothing_written(name, flags, message, hopper_files, tmp_path, capsys):
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    module = script(name)
+    with pytest.raises(SystemExit) as exit_:
+        common.run_cli(module.main, module.parse_args, argv(name, hopper_files, out, cache, *flags))
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and message in err, err
+    assert not out.exists() or os.listdir(out) == []
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_command_line_entry_point_errors_in_one_line(name, tmp_path):
+    r = subprocess.run(
+        [sys.executable, os.path.join(ROOT, f"{name}.py"), "--total-steps", "0", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip() == "error: --total-steps must be in (0, inf], got 0 (see --help)"
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_benchmark_prints_updates_per_second_and_writes_nothing(name, hopper_files, tmp_path, capsys):
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    metrics = run(name, hopper_files, out, cache, "--benchmark", "5")
+    assert metrics["charts/updates_per_second"] > 0
+    assert "updates/s" in capsys.readouterr().out
+    assert not out.exists() and (not cache.exists() or os.listdir(cache) == [])
