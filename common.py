@@ -1,19 +1,26 @@
-"""Everything the algorithm scripts share that is *not* algorithm math.
+"""What the algorithm scripts share: the run around the algorithm, plus the dynamics ensemble.
 
-Data loading (built-in datasets, D4RL hdf5 files, Minari datasets), expert
-trajectory sampling, observation normalisation, a device-resident batch
-sampler, evaluation in the real environment, seeding, logging, checkpoints,
-the shared command-line flags and one-line error handling. The dynamics
-ensemble shared by irmirl.py and rmirl.py lives at the end of this file.
+The shared command-line flags and one-line error handling, seeding and device,
+expert-trajectory sampling, observation statistics, tensors and a device-resident
+batch sampler, evaluation of a policy in the real environment, IQM and its
+bootstrap, logging and checkpoints. Datasets come from offline_data.py (readers,
+checks, the built-in dataset builder); the names the scripts call as `common.X`
+(load_dataset, UserError, ENV_IDS, make_env, normalized_score, ...) are
+re-exported here, so a script imports only this module.
+
+The last section, the MBPO dynamics ensemble, is algorithm code, not plumbing:
+its math (the Gaussian NLL, the elites' mixture log-likelihood, model rollouts)
+is part of i-RMIRL and RMIRL, and it lives here only because irmirl.py and
+rmirl.py share it.
 """
 
 import argparse
-import contextlib
 import hashlib
 import json
 import math
 import os
 import random
+import re
 import sys
 import time
 
@@ -22,17 +29,24 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
-BUILTIN_DATASETS = ("expert", "medium", "medium-replay", "medium-expert", "random")
-# D4RL's reference returns (REF_MIN_SCORE, REF_MAX_SCORE in d4rl/infos.py), reported
-# beside our own normalisation so numbers can be compared with papers.
-D4RL_REF = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
-D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
-DATA_DIR_ENV = "OFFLINE_IRL_DATA"
-
-
-class UserError(Exception):
-    """A mistake in the user's input: printed as one line, exit code 2, no traceback."""
+# The data layer. Re-exported (`X as X`) are the names the scripts, the tests and this
+# module use as common.X; `progress` is offline_data.progress_bar.
+from offline_data import BUILTIN_DATASETS as BUILTIN_DATASETS
+from offline_data import D4RL_KEYS as D4RL_KEYS
+from offline_data import D4RL_REF as D4RL_REF
+from offline_data import DATA_DIR_ENV as DATA_DIR_ENV
+from offline_data import ENV_IDS as ENV_IDS
+from offline_data import UserError as UserError
+from offline_data import atomic_write as atomic_write
+from offline_data import builtin_path as builtin_path
+from offline_data import data_dir as data_dir
+from offline_data import load_dataset as load_dataset
+from offline_data import make_env as make_env
+from offline_data import normalized_score as normalized_score
+from offline_data import progress_bar as progress
+from offline_data import read_d4rl_hdf5 as read_d4rl_hdf5
+from offline_data import split_trajectories as split_trajectories
+from offline_data import write_d4rl_hdf5 as write_d4rl_hdf5
 
 
 def run_cli(main, parse_args, argv=None):
@@ -52,42 +66,80 @@ class ArgumentParser(argparse.ArgumentParser):
     """argparse with a one-line error message (argparse prints usage + error)."""
 
     def error(self, message):
+        # "argument --x: must be in [0, 1], got 2.0" reads better as "--x must be in [0, 1], got 2.0"
+        message = re.sub(r"^argument (\S+): must ", r"\1 must ", message)
         print(f"error: {message} (see --help)", file=sys.stderr)
         sys.exit(2)
 
 
-def add_common_args(parser, total_steps, num_expert_trajs, eval_every, dataset="medium-replay"):
-    """The shared flag vocabulary: same names and meanings in all five scripts."""
+def ranged(kind=float, low=None, high=None, low_open=False):
+    """An argparse `type=` that parses with `kind` and checks the range next to the flag,
+    so a bad value is reported by argparse as one line: `argument --x: must be in [0, 1], got 2.0`."""
+
+    def parse(text):
+        value = kind(text)  # a ValueError becomes argparse's "invalid float value: 'x'"
+        too_low = low is not None and (value <= low if low_open else value < low)
+        if too_low or (high is not None and value > high):
+            lo, hi = ("-inf" if low is None else low), ("inf" if high is None else high)
+            raise argparse.ArgumentTypeError(f"must be in {'(' if low_open else '['}{lo}, {hi}], got {value}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its "invalid <type> value" message
+    return parse
+
+
+POSITIVE_INT = ranged(int, 0, low_open=True)
+POSITIVE_FLOAT = ranged(float, 0, low_open=True)
+NON_NEGATIVE_INT = ranged(int, 0)
+NON_NEGATIVE_FLOAT = ranged(float, 0)
+UNIT_FLOAT = ranged(float, 0, 1)
+OPEN_UNIT_FLOAT = ranged(float, 0, 1, low_open=True)  # (0, 1]: gamma, tau
+
+
+def env_name(text):
+    if text not in ENV_IDS:
+        raise argparse.ArgumentTypeError(f"unknown env {text!r}; choose one of: {', '.join(ENV_IDS)}")
+    return text
+
+
+def existing_file(text):
+    if not os.path.isfile(text):
+        raise argparse.ArgumentTypeError(f"{text}: no such checkpoint file")
+    return text
+
+
+def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, dataset="medium-replay"):
+    """The shared flag vocabulary: same names, meanings and range checks in all five scripts
+    (tests/test_scripts.py holds the table of names and defaults)."""
     g = parser.add_argument_group("shared")
-    g.add_argument("--env", default="hopper", help=f"one of {', '.join(ENV_IDS)}")
+    g.add_argument("--env", type=env_name, default="hopper", help=f"one of {', '.join(ENV_IDS)}")
     g.add_argument(
         "--dataset",
         default=dataset,
-        help="suboptimal dataset: a built-in name ("
-        + ", ".join(BUILTIN_DATASETS)
-        + "), a D4RL-layout .hdf5 path, or minari:<id>",
+        help=f"suboptimal dataset: a built-in name ({', '.join(BUILTIN_DATASETS)}), a D4RL-layout .hdf5 path, "
+        "or minari:<id>",
     )
     g.add_argument(
         "--expert-dataset", default="expert", help="where expert trajectories come from (same forms as --dataset)"
     )
     g.add_argument(
         "--num-expert-trajs",
-        type=int,
+        type=POSITIVE_INT,
         default=num_expert_trajs,
         help="complete expert trajectories used for training, drawn at random with --seed",
     )
     g.add_argument("--seed", type=int, default=1, help="seed of everything: data selection, networks, evaluation")
-    g.add_argument("--total-steps", type=int, default=total_steps, help="gradient steps of the policy")
-    g.add_argument("--eval-every", type=int, default=eval_every, help="evaluate in the real environment every N steps")
-    g.add_argument("--eval-episodes", type=int, default=10, help="episodes per periodic evaluation")
+    g.add_argument("--total-steps", type=POSITIVE_INT, default=total_steps, help="gradient steps of the policy")
+    g.add_argument("--eval-every", type=POSITIVE_INT, default=eval_every, help="evaluate in the real env every N steps")
+    g.add_argument("--eval-episodes", type=POSITIVE_INT, default=10, help="episodes per periodic evaluation")
     g.add_argument(
         "--final-eval-episodes",
-        type=int,
+        type=POSITIVE_INT,
         default=30,
         help="episodes of the final evaluation (IQM is reported over them)",
     )
     g.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto = cuda when available")
-    g.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    g.add_argument("--threads", type=POSITIVE_INT, default=2, help="torch CPU threads")
     g.add_argument(
         "--data-dir", default=None, help=f"cache of built-in datasets (default ${DATA_DIR_ENV} or ~/.cache/offline-irl)"
     )
@@ -95,39 +147,23 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every, dataset="
     g.add_argument(
         "--save-model", action="store_true", help="save the final model (+ observation stats) to the run folder"
     )
-    g.add_argument("--resume", default=None, help="path of a checkpoint.pt to continue from")
+    g.add_argument("--resume", type=existing_file, default=None, help="path of a checkpoint.pt to continue from")
     g.add_argument(
         "--checkpoint-every",
-        type=int,
+        type=POSITIVE_INT,
         default=None,
         help="write checkpoint.pt every N steps (default: every evaluation)",
+    )
+    g.add_argument("--log-every", type=POSITIVE_INT, default=1000, help="log losses every N steps (the only host sync)")
+    g.add_argument(
+        "--benchmark",
+        type=NON_NEGATIVE_INT,
+        default=0,
+        help="time N training steps of the full loop (untrained models, no files written), print updates/s, exit",
     )
     g.add_argument("--track", action="store_true", help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
     return parser
-
-
-def check_common_args(args):
-    """Range checks shared by all scripts; raises UserError naming the flag and the fix."""
-    if args.env not in ENV_IDS:
-        raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
-    for flag in ("total_steps", "eval_every", "eval_episodes", "final_eval_episodes", "num_expert_trajs", "threads"):
-        if getattr(args, flag) <= 0:
-            raise UserError(f"--{flag.replace('_', '-')} must be > 0, got {getattr(args, flag)}")
-    if args.checkpoint_every is not None and args.checkpoint_every <= 0:
-        raise UserError(f"--checkpoint-every must be > 0, got {args.checkpoint_every}")
-    if args.resume is not None and not os.path.isfile(args.resume):
-        raise UserError(f"--resume {args.resume}: no such checkpoint file")
-
-
-def check_range(name, value, low=None, high=None, low_open=False):
-    """UserError unless low <= value <= high (or low < value when low_open)."""
-    bad = (low is not None and (value <= low if low_open else value < low)) or (high is not None and value > high)
-    if bad:
-        lo = "-inf" if low is None else low
-        hi = "inf" if high is None else high
-        bracket = "(" if low_open else "["
-        raise UserError(f"--{name} must be in {bracket}{lo}, {hi}], got {value}")
 
 
 # ---------------------------------------------------------------- seeding, device
@@ -153,256 +189,7 @@ def adam_kwargs(device):
     return {"fused": True} if device.type in ("cpu", "cuda") else {"foreach": True}
 
 
-@contextlib.contextmanager
-def atomic_write(path):
-    """Yield a temporary path beside `path`; it replaces `path` only if the block
-    finishes, so a killed or failed write never leaves a file that looks complete."""
-    tmp = f"{path}.tmp.{os.getpid()}"
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-# ---------------------------------------------------------------- data
-def data_dir(path=None):
-    if path:
-        return path
-    if os.environ.get(DATA_DIR_ENV):
-        return os.environ[DATA_DIR_ENV]
-    return os.path.join(os.path.expanduser("~"), ".cache", "offline-irl")
-
-
-def builtin_path(env, dataset, directory=None):
-    return os.path.join(data_dir(directory), f"{env}-{dataset}-v1.hdf5")
-
-
-def load_dataset(env, dataset, data_dir=None):
-    """Load `dataset` for `env` as a dict of numpy arrays with D4RL's keys.
-
-    `dataset` is a built-in name (built from the shipped snapshots on first use
-    and cached), a path to a D4RL-layout hdf5 file, or `minari:<dataset_id>`.
-    """
-    if env not in ENV_IDS:
-        raise UserError(f"unknown env {env!r}; choose one of: {', '.join(ENV_IDS)}")
-    if dataset.startswith("minari:"):
-        data = _load_minari(dataset[len("minari:") :])
-        source = dataset
-    elif dataset in BUILTIN_DATASETS:
-        path = builtin_path(env, dataset, data_dir)
-        if not os.path.exists(path):
-            _build_builtin(env, dataset, path)
-        elif not _collect().built_is_current(env, dataset, path):
-            print(f"{path} was built from snapshots that no longer ship; rebuilding it", file=sys.stderr, flush=True)
-            _build_builtin(env, dataset, path)
-        data = read_d4rl_hdf5(path)
-        source = path
-    elif dataset.endswith((".hdf5", ".h5")) or os.path.sep in dataset:
-        if not os.path.isfile(dataset):
-            raise UserError(
-                f"dataset file {dataset} does not exist; give a D4RL-layout .hdf5 path "
-                f"or a built-in name ({', '.join(BUILTIN_DATASETS)})"
-            )
-        data = read_d4rl_hdf5(dataset)
-        source = dataset
-    else:
-        raise UserError(
-            f"unknown dataset {dataset!r}; use a built-in name ({', '.join(BUILTIN_DATASETS)}), "
-            "a .hdf5 path, or minari:<id>"
-        )
-    check_dataset(data, env, source)
-    return data
-
-
-def _collect():
-    """collect.py builds the built-in datasets; imported late, since it imports this module."""
-    try:
-        import collect
-    except ImportError as e:  # pragma: no cover - collect.py ships with the repo
-        raise UserError(f"built-in datasets need collect.py next to common.py ({e})")
-    return collect
-
-
-def _build_builtin(env, dataset, path):
-    collect = _collect()
-    # `random` needs no policy, so it builds for every env
-    if dataset != "random" and not collect.has_snapshots(env):
-        raise UserError(
-            f"built-in dataset {env}-{dataset} is not built yet and no policy snapshots for {env} ship in data/; "
-            f"pass a D4RL-layout file with --dataset/--expert-dataset PATH.hdf5 (see README, Data)"
-        )
-    collect.build_dataset(env, dataset, path)
-
-
-def read_d4rl_hdf5(path):
-    """Read a D4RL-layout file. next_observations come from the file when present:
-    D4RL's obs[i+1] shortcut is wrong at every episode end."""
-    import h5py
-
-    try:
-        with h5py.File(path, "r") as f:
-            missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in f]
-            if missing:
-                raise UserError(f"{path}: not a D4RL-layout file, missing key(s) {', '.join(missing)}")
-            data = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals")}
-            n = len(data["observations"])
-            data["timeouts"] = f["timeouts"][()] if "timeouts" in f else np.zeros(n, dtype=bool)
-            has_next = "next_observations" in f
-            if has_next:
-                data["next_observations"] = f["next_observations"][()]
-    except UserError:
-        raise
-    except (OSError, KeyError, ValueError) as e:
-        raise UserError(
-            f"{path}: corrupt or truncated hdf5 file ({str(e).splitlines()[0]}); delete it and rebuild or re-download"
-        )
-    if not has_next:
-        data = _drop_unknown_successors(data)
-    return _canonical(data)
-
-
-def _drop_unknown_successors(data):
-    """Files without next_observations: obs[i+1] is the successor inside an episode,
-    but at an episode's last row it is the *next* episode's first state (D4RL's
-    shortcut gets this wrong). Those rows are dropped; the row before each
-    becomes the episode's end (a timeout, since its successor is a real state)."""
-    obs = np.asarray(data["observations"])
-    flagged = np.asarray(data["terminals"], bool).reshape(-1) | np.asarray(data["timeouts"], bool).reshape(-1)
-    keep = ~flagged
-    keep[-1] = False  # the last row has no successor at all; an unflagged tail stays incomplete
-    timeouts = np.asarray(data["timeouts"], bool).reshape(-1).copy()
-    prev = np.flatnonzero(flagged) - 1
-    prev = prev[(prev >= 0) & keep[np.maximum(prev, 0)]]
-    timeouts[prev] = True
-    nxt = np.empty_like(obs)
-    nxt[:-1] = obs[1:]
-    nxt[-1] = obs[-1]
-    out = {k: np.asarray(v)[keep] for k, v in data.items() if k in ("observations", "actions", "rewards")}
-    out.update(next_observations=nxt[keep], terminals=np.zeros(int(keep.sum()), bool), timeouts=timeouts[keep])
-    return out
-
-
-def _canonical(data):
-    return {
-        "observations": np.asarray(data["observations"], np.float32),
-        "actions": np.asarray(data["actions"], np.float32),
-        "rewards": np.asarray(data["rewards"], np.float32).reshape(-1),
-        "next_observations": np.asarray(data["next_observations"], np.float32),
-        "terminals": np.asarray(data["terminals"]).reshape(-1).astype(bool),
-        "timeouts": np.asarray(data["timeouts"]).reshape(-1).astype(bool),
-    }
-
-
-def check_dataset(data, env, source):
-    n = len(data["observations"])
-    if n == 0:
-        raise UserError(f"{source}: dataset is empty")
-    for k in D4RL_KEYS:
-        if len(data[k]) != n:
-            raise UserError(f"{source}: key {k} has {len(data[k])} rows, observations has {n}")
-    obs_dim, act_dim = _env_dims(env)
-    if data["observations"].shape[1:] != (obs_dim,) or data["actions"].shape[1:] != (act_dim,):
-        raise UserError(
-            f"{source}: observation/action dims {data['observations'].shape[1:]}/{data['actions'].shape[1:]} "
-            f"do not match {ENV_IDS[env]} ({obs_dim},)/({act_dim},); is --env right?"
-        )
-    bad = ~(
-        np.isfinite(data["observations"]).all(1)
-        & np.isfinite(data["actions"]).all(1)
-        & np.isfinite(data["next_observations"]).all(1)
-        & np.isfinite(data["rewards"])
-    )
-    if bad.any():
-        raise UserError(
-            f"{source}: {int(bad.sum())} of {n} rows contain NaN or inf; "
-            f"clean the file (first bad row {int(np.flatnonzero(bad)[0])})"
-        )
-
-
-_DIMS = {}
-
-
-def _env_dims(env):
-    if env not in _DIMS:
-        e = make_env(env)
-        _DIMS[env] = (e.observation_space.shape[0], e.action_space.shape[0])
-        e.close()
-    return _DIMS[env]
-
-
-def write_d4rl_hdf5(path, data, attrs=None):
-    """Write a dict of arrays in D4RL's layout, atomically (temp file, then rename)."""
-    import h5py
-
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
-        for k, v in data.items():
-            if isinstance(v, dict):
-                for kk, vv in v.items():
-                    f.create_dataset(f"{k}/{kk}", data=vv)
-            else:
-                f.create_dataset(k, data=v, compression="gzip" if np.asarray(v).size > 10_000 else None)
-        for k, v in (attrs or {}).items():
-            f.attrs[k] = v
-
-
-def _load_minari(dataset_id):
-    """Read a Minari dataset from disk (never downloads) into D4RL's flat layout.
-
-    Minari's on-disk format is plain hdf5 (one `episode_<i>` group per episode,
-    T+1 observations for T steps), so h5py reads it; the `minari` package itself
-    (the optional extra) is only needed to download datasets elsewhere."""
-    root = os.environ.get("MINARI_DATASETS_PATH", os.path.join(os.path.expanduser("~"), ".minari", "datasets"))
-    path = os.path.join(root, *dataset_id.split("/"), "data", "main_data.hdf5")
-    if not os.path.isfile(path):
-        raise UserError(
-            f"minari dataset {dataset_id} is not on disk ({path}); download it where there is internet "
-            f"(pip install minari; minari download {dataset_id}) and copy it there, or set MINARI_DATASETS_PATH"
-        )
-    import h5py
-
-    parts = {k: [] for k in D4RL_KEYS}
-    try:
-        with h5py.File(path, "r") as f:
-            names = sorted((k for k in f if k.startswith("episode_")), key=lambda s: int(s.split("_")[1]))
-            for name in names:
-                ep = f[name]
-                obs = ep["observations"][()]  # T+1 observations for T steps
-                T = len(ep["actions"])
-                term = ep["terminations"][()].astype(bool)
-                trunc = ep["truncations"][()].astype(bool)
-                parts["observations"].append(obs[:T])
-                parts["next_observations"].append(obs[1 : T + 1])
-                parts["actions"].append(ep["actions"][()])
-                parts["rewards"].append(ep["rewards"][()])
-                parts["terminals"].append(term)
-                # an episode that stopped for neither reason still ends here
-                trunc = trunc.copy()
-                trunc[-1] = trunc[-1] or not term[-1]
-                parts["timeouts"].append(trunc)
-    except (OSError, KeyError) as e:
-        raise UserError(f"{path}: corrupt or truncated minari file ({str(e).splitlines()[0]})")
-    if not parts["observations"]:
-        raise UserError(f"{path}: minari dataset has no episodes")
-    return _canonical({k: np.concatenate(v) for k, v in parts.items()})
-
-
-# ---------------------------------------------------------------- trajectories
-def split_trajectories(data):
-    """(start, end) index pairs of episodes, split on terminals | timeouts.
-    A trailing run without either flag is returned too, marked incomplete."""
-    ends = np.flatnonzero(data["terminals"] | data["timeouts"])
-    starts = np.concatenate([[0], ends[:-1] + 1]) if len(ends) else np.zeros(0, int)
-    episodes = [(int(s), int(e) + 1, True) for s, e in zip(starts, ends)]
-    n = len(data["observations"])
-    last = episodes[-1][1] if episodes else 0
-    if last < n:
-        episodes.append((last, n, False))
-    return episodes
-
-
+# ---------------------------------------------------------------- expert trajectories, statistics, tensors
 def select(data, index):
     return {k: v[index] for k, v in data.items()}
 
@@ -426,10 +213,6 @@ def sample_expert_trajectories(data, num_trajs, seed, num_heldout=None, source="
         return select(data, np.concatenate([np.arange(s, e) for s, e in eps]))
 
     return gather(chosen), gather(rest)
-
-
-def episode_returns(data):
-    return np.array([data["rewards"][s:e].sum() for s, e, ok in split_trajectories(data) if ok])
 
 
 def obs_stats(*datasets, eps=1e-3):
@@ -457,66 +240,7 @@ def sample_batch(tensors, batch_size, generator=None, keys=("observations", "act
     return {k: tensors[k][idx] for k in keys}
 
 
-# ---------------------------------------------------------------- environment, evaluation
-_mujoco_warning_handler = None  # set once; also keeps the callback alive for MuJoCo
-
-
-def _route_mujoco_warnings():
-    """gymnasium's HalfCheetah XML uses `settotalmass`, which MuJoCo 3 deprecates. Its
-    C handler prints that notice to stderr for every env made (16 per vectorised
-    build or evaluation) and appends it to MUJOCO_LOG.TXT in the user's working
-    directory. That notice is dropped; every other MuJoCo warning becomes a Python
-    RuntimeWarning, so nothing else is hidden."""
-    global _mujoco_warning_handler
-    if _mujoco_warning_handler is not None:
-        return
-    import warnings
-
-    import mujoco
-
-    def handler(message):
-        if "settotalmass" not in message:
-            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
-
-    if hasattr(mujoco, "set_mju_user_warning"):
-        mujoco.set_mju_user_warning(handler)
-    _mujoco_warning_handler = handler
-
-
-def make_env(env, seed=None):
-    import gymnasium as gym
-
-    if env not in ENV_IDS:
-        raise UserError(f"unknown env {env!r}; choose one of: {', '.join(ENV_IDS)}")
-    _route_mujoco_warnings()
-    e = gym.make(ENV_IDS[env])
-    if seed is not None:
-        e.reset(seed=seed)
-        e.action_space.seed(seed)
-    return e
-
-
-def reference_returns(env):
-    """(random, expert) mean returns used for eval/normalized_score.
-
-    The built-in datasets store their own measured references (as Minari does);
-    without them we fall back to D4RL's published ones."""
-    try:
-        import collect
-
-        ref = collect.reference_returns(env)
-        if ref is not None:
-            return ref
-    except (ImportError, AttributeError):
-        pass
-    return D4RL_REF[env]
-
-
-def normalized_score(env, returns, reference=None):
-    low, high = reference_returns(env) if reference is None else reference
-    return 100.0 * (np.asarray(returns, np.float64) - low) / (high - low)
-
-
+# ---------------------------------------------------------------- evaluation
 @torch.no_grad()
 def evaluate(policy, env, episodes, seed, obs_mean, obs_std, device):
     """Run `episodes` episodes at once (one batched policy call per step).
@@ -611,12 +335,6 @@ def run_dir_for(args, script, dataset=None):
     return os.path.join(args.out, f"{script}-{args.env}-{tag}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
-def progress(total, initial, desc, disable=False):
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc=desc, disable=disable, smoothing=0.05, dynamic_ncols=True)
-
-
 def save_checkpoint(path, state):
     """Atomic torch.save: a killed run never leaves a half-written checkpoint."""
     with atomic_write(path) as tmp:
@@ -650,11 +368,80 @@ def set_rng_state(state):
 def check_finite(losses, step):
     """Stop with a message naming the loss and the step; called every log period."""
     for name, value in losses.items():
-        if not torch.isfinite(value).all():
+        if not math.isfinite(float(value)):
             raise UserError(
                 f"loss {name} became non-finite at step {step}; stopping, the last checkpoint is kept "
                 f"(try a lower learning rate or another seed)"
             )
+
+
+class RunningMeans:
+    """Training metrics without a host sync per step: `add` sums 0-dim tensors on the device,
+    `latest` keeps the last value of a periodic one (rollout length, adversarial loss), and
+    `flush` reads everything in one transfer per log period, checks it is finite and adds
+    the period's updates/s."""
+
+    def __init__(self, start_step):
+        self.names, self.sums, self.count, self.latest = None, None, 0, {}
+        self.t0, self.t0_step = time.perf_counter(), start_step
+
+    def add(self, metrics):
+        values = torch.stack([v.detach() for v in metrics.values()])
+        if self.names is None:
+            self.names, self.sums = list(metrics), torch.zeros_like(values)
+        self.sums += values
+        self.count += 1
+
+    def flush(self, step):
+        names = (self.names or []) + list(self.latest)
+        parts = ([self.sums / max(self.count, 1)] if self.names else []) + [
+            torch.as_tensor(v, dtype=torch.float32).reshape(1).to(self.sums.device if self.names else "cpu")
+            for v in self.latest.values()
+        ]
+        values = dict(zip(names, torch.cat(parts).tolist() if parts else []))
+        check_finite(values, step)
+        now = time.perf_counter()
+        values["charts/updates_per_second"] = (step - self.t0_step) / max(now - self.t0, 1e-9)
+        if self.sums is not None:
+            self.sums.zero_()
+        self.count, self.t0, self.t0_step = 0, now, step
+        return values
+
+
+def evaluate_policy(act, args, episodes, step, obs_mean, obs_std, device):
+    """The shared evaluation metrics of every script: mean return and the IQM of both
+    normalised scores over `episodes` deterministic episodes of `act` in args.env. The
+    episodes' seeds depend on the run's seed and the step, so no two evaluations share them."""
+    result = evaluate(act, args.env, episodes, args.seed * 1000 + step, obs_mean, obs_std, device)
+    return {
+        "eval/return": float(result["returns"].mean()),
+        "eval/normalized_score": iqm(result["normalized"]),
+        "eval/d4rl_normalized_score": iqm(result["d4rl_normalized"]),
+    }
+
+
+def save_training_state(path, step, modules, generator, **extra):
+    """Atomic checkpoint of everything a bit-identical resume needs: each module's or
+    optimiser's state_dict under its name, the sampling generator, the global RNGs, the step."""
+    state = {name: m.state_dict() for name, m in modules.items()}
+    state.update(step=step, generator=generator.get_state(), rng=rng_state(), **extra)
+    save_checkpoint(path, state)
+
+
+def load_training_state(path, modules, generator):
+    """Restore what save_training_state wrote into `modules` and `generator`; returns the step."""
+    ckpt = load_checkpoint(path)
+    try:
+        for name, m in modules.items():
+            m.load_state_dict(ckpt[name])
+        generator.set_state(ckpt["generator"])
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise UserError(
+            f"--resume {path}: the checkpoint does not fit this script and these flags "
+            f"({str(e).splitlines()[0][:200]}); resume with the flags of the run that wrote it"
+        )
+    set_rng_state(ckpt["rng"])
+    return ckpt["step"]
 
 
 # ===== Dynamics ensemble (irmirl.py, rmirl.py) =====

@@ -1,4 +1,5 @@
-"""collect.py: SAC training + resume, snapshots, shipping, and the built-in dataset builder.
+"""collect.py's SAC training + resume, snapshots and shipping, and offline_data.py's
+built-in dataset builder (snapshot loading, vectorised rollouts, recipes, cache).
 
 Everything runs on a tiny SAC run trained here (600 steps), shipped into a temporary
 data root, so the tests do not depend on what data/ currently ships."""
@@ -14,7 +15,7 @@ import pytest
 import torch
 
 import collect
-import common
+import offline_data
 
 TRAIN_FLAGS = [
     "--env",
@@ -82,20 +83,20 @@ def shipped_root(sac_run, tmp_path_factory):
 
 @pytest.fixture
 def shipped(shipped_root, monkeypatch):
-    """collect.py reads its snapshots from the tiny shipped run."""
-    monkeypatch.setattr(collect, "DATA_ROOT", shipped_root)
+    """The builder reads its snapshots from the tiny shipped run."""
+    monkeypatch.setattr(offline_data, "DATA_ROOT", shipped_root)
     return shipped_root
 
 
 def build(tmp_path, dataset, seed=0, size=2000, name=None, **kw):
     path = str(tmp_path / (name or f"hopper-{dataset}-s{seed}.hdf5"))
-    collect.build_dataset("hopper", dataset, path, seed=seed, size=size, progress=False, **kw)
+    offline_data.build_dataset("hopper", dataset, path, seed=seed, size=size, progress=False, **kw)
     return path
 
 
 def read_all(path):
     with h5py.File(path, "r") as f:
-        return {k: f[k][()] for k in (*common.D4RL_KEYS, "infos/qpos", "infos/qvel")}
+        return {k: f[k][()] for k in (*offline_data.D4RL_KEYS, "infos/qpos", "infos/qvel")}
 
 
 def read_meta(path, key):
@@ -126,10 +127,10 @@ def test_train_writes_snapshots_and_resumes_from_checkpoint(sac_run):
 
 
 def test_snapshot_loads_the_actor_that_was_trained(sac_run):
-    actor, meta = collect.load_snapshot(os.path.join(sac_run["dir"], "snapshots", "step0000600.pt"))
+    actor, meta = offline_data.load_snapshot(os.path.join(sac_run["dir"], "snapshots", "step0000600.pt"))
     assert meta["step"] == 600 and meta["env_id"] == "Hopper-v5" and len(meta["eval_returns"]) == 1
     ckpt = torch.load(os.path.join(sac_run["dir"], "checkpoint.pt"), weights_only=False)
-    reference = collect.Actor(11, 3, -np.ones(3), np.ones(3))
+    reference = offline_data.Actor(11, 3, -np.ones(3), np.ones(3))
     reference.load_state_dict(ckpt["actor"])
     obs = torch.randn(7, 11, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
@@ -138,14 +139,50 @@ def test_snapshot_loads_the_actor_that_was_trained(sac_run):
 
 
 def test_load_snapshot_rejects_missing_and_foreign_files(tmp_path):
-    with pytest.raises(common.UserError, match="does not exist"):
-        collect.load_snapshot(str(tmp_path / "nope.pt"))
+    with pytest.raises(offline_data.UserError, match="does not exist"):
+        offline_data.load_snapshot(str(tmp_path / "nope.pt"))
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
-    with pytest.raises(common.UserError, match="not an actor snapshot"):
-        collect.load_snapshot(str(tmp_path / "other.pt"))
+    with pytest.raises(offline_data.UserError, match="not an actor snapshot"):
+        offline_data.load_snapshot(str(tmp_path / "other.pt"))
     (tmp_path / "cut.pt").write_bytes(b"PK\x03\x04 truncated")
-    with pytest.raises(common.UserError, match="unreadable"):
-        collect.load_snapshot(str(tmp_path / "cut.pt"))
+    with pytest.raises(offline_data.UserError, match="unreadable"):
+        offline_data.load_snapshot(str(tmp_path / "cut.pt"))
+
+
+@pytest.mark.parametrize("kind", ["garbage", "empty", "truncated", "foreign"])
+def test_train_with_an_unreadable_checkpoint_is_a_one_line_error(kind, sac_run, tmp_path):
+    run_dir = tmp_path / "hopper-s1"
+    run_dir.mkdir()
+    ckpt = run_dir / "checkpoint.pt"
+    if kind == "garbage":
+        ckpt.write_bytes(b"not a checkpoint at all")
+    elif kind == "empty":
+        ckpt.write_bytes(b"")
+    elif kind == "truncated":  # a real checkpoint cut in half, as by a full disk
+        real = open(os.path.join(sac_run["dir"], "checkpoint.pt"), "rb").read()
+        ckpt.write_bytes(real[: len(real) // 2])
+    else:  # a readable torch file that is not a training checkpoint
+        torch.save({"weights": torch.zeros(3)}, ckpt)
+    rc, out, err = run_main(["train", *TRAIN_FLAGS, "--total-steps", "400", "--run-dir", str(run_dir)])
+    assert rc == 2 and err.startswith(f"error: {ckpt}: ") and err.count("\n") == 1, err
+    assert "delete it" in err and "resumed" not in out
+    assert not (run_dir / "snapshots.json").exists()
+
+
+def test_train_cli_with_a_corrupt_checkpoint_prints_no_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    (tmp_path / "checkpoint.pt").write_bytes(b"garbage")
+    out = subprocess.run(
+        [sys.executable, os.path.join(repo, "collect.py"), "train", *TRAIN_FLAGS, "--run-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.startswith("error: ") and out.stderr.count("\n") == 1 and "cannot read checkpoint" in out.stderr
 
 
 # ---------------------------------------------------------------- ship
@@ -178,12 +215,12 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     assert sched[-1]["until_step"] == m["medium"]["step"]
     for s in m["snapshots"]:
         path = os.path.join(shipped, "hopper", s["file"])
-        assert collect._sha256(path) == s["sha256"]
+        assert offline_data._sha256(path) == s["sha256"]
     shipped_files = sorted(f for f in os.listdir(os.path.join(shipped, "hopper")) if f.endswith(".pt"))
     needed = {m["expert"]["file"], m["medium"]["file"], *(e["file"] for e in sched if e["file"])}
     assert shipped_files == sorted(needed)
-    assert collect.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
-    assert common.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
+    assert offline_data.shipped_reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
+    assert offline_data.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
 
 
 def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(sac_run, tmp_path):
@@ -219,12 +256,12 @@ def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(s
 def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, monkeypatch):
     import shutil
 
-    monkeypatch.setattr(collect, "DEFAULT_SIZE", 600)
+    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)
     cache = str(tmp_path / "cache")
-    common.load_dataset("hopper", "expert", data_dir=cache)
-    path = common.builtin_path("hopper", "expert", cache)
+    offline_data.load_dataset("hopper", "expert", data_dir=cache)
+    path = offline_data.builtin_path("hopper", "expert", cache)
     old_expert = read_meta(path, "policy_files")
-    assert collect.built_is_current("hopper", "expert", path)
+    assert offline_data.built_is_current("hopper", "expert", path)
     # re-ship: the expert is now another snapshot of the same run
     root = tmp_path / "root"
     shutil.copytree(shipped, root)
@@ -234,15 +271,15 @@ def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, mo
     m["expert"] = {"file": other["file"], "step": other["step"]}
     with open(root / "hopper" / "manifest.json", "w") as f:
         json.dump(m, f)
-    monkeypatch.setattr(collect, "DATA_ROOT", str(root))
-    assert not collect.built_is_current("hopper", "expert", path)
-    common.load_dataset("hopper", "expert", data_dir=cache)
+    monkeypatch.setattr(offline_data, "DATA_ROOT", str(root))
+    assert not offline_data.built_is_current("hopper", "expert", path)
+    offline_data.load_dataset("hopper", "expert", data_dir=cache)
     assert read_meta(path, "policy_files") == other["file"]
-    assert collect.built_is_current("hopper", "expert", path)
+    assert offline_data.built_is_current("hopper", "expert", path)
     # another seed under the cache name is that seed's dataset, not a stale one
-    collect.build_dataset("hopper", "expert", path, seed=5, progress=False)
-    monkeypatch.setattr(collect, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt a current file"))
-    common.load_dataset("hopper", "expert", data_dir=cache)
+    offline_data.build_dataset("hopper", "expert", path, seed=5, progress=False)
+    monkeypatch.setattr(offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt a current file"))
+    offline_data.load_dataset("hopper", "expert", data_dir=cache)
     assert read_meta(path, "seed") == 5
 
 
@@ -278,18 +315,18 @@ def test_ship_replay_stride_keeps_at_most_the_requested_snapshots(sac_run, tmp_p
 
 # ---------------------------------------------------------------- builder
 def episode_bounds(data):
-    return [(s, e) for s, e, _ in common.split_trajectories(data)]
+    return [(s, e) for s, e, _ in offline_data.split_trajectories(data)]
 
 
 def test_built_dataset_has_d4rl_layout_and_episode_boundaries(shipped, tmp_path):
     path = build(tmp_path, "medium")
-    data = common.read_d4rl_hdf5(path)
+    data = offline_data.read_d4rl_hdf5(path)
     raw = read_all(path)
     assert len(raw["observations"]) == 2000
     assert raw["observations"].dtype == np.float32 and raw["terminals"].dtype == bool
     assert raw["infos/qpos"].shape == (2000, 6) and raw["infos/qvel"].shape == (2000, 6)
     assert not (raw["terminals"] & raw["timeouts"]).any()
-    episodes = common.split_trajectories(data)
+    episodes = offline_data.split_trajectories(data)
     assert len(episodes) > 3 and all(ok for _, _, ok in episodes[:-1])
     # the budget-cut last episode carries no flag: it does not count as complete
     assert not episodes[-1][2] and not (data["terminals"][-1] or data["timeouts"][-1])
@@ -306,7 +343,7 @@ def test_built_transitions_replay_in_the_real_env(shipped, tmp_path):
     """Restoring infos/qpos, infos/qvel and stepping the recorded action reproduces
     next_observations, the reward and the terminal flag: the flags are the env's."""
     data = read_all(build(tmp_path, "expert", size=1500))
-    env = common.make_env("hopper")
+    env = offline_data.make_env("hopper")
     env.reset(seed=0)
     sim = env.unwrapped
     rows = np.concatenate([np.flatnonzero(data["terminals"]), np.arange(0, 1500, 97)])
@@ -324,10 +361,10 @@ def test_built_transitions_replay_in_the_real_env(shipped, tmp_path):
 def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatch):
     import gymnasium as gym
 
-    monkeypatch.setattr(collect, "make_env", lambda env: gym.make(common.ENV_IDS[env], max_episode_steps=40))
-    data = common.read_d4rl_hdf5(build(tmp_path, "expert", size=1000))
+    monkeypatch.setattr(offline_data, "make_env", lambda env: gym.make(offline_data.ENV_IDS[env], max_episode_steps=40))
+    data = offline_data.read_d4rl_hdf5(build(tmp_path, "expert", size=1000))
     assert data["timeouts"].any()
-    for s, e, ok in common.split_trajectories(data):
+    for s, e, ok in offline_data.split_trajectories(data):
         if ok:
             assert data["timeouts"][e - 1] == (e - s == 40 and not data["terminals"][e - 1])
         assert not (data["terminals"][s : e - 1] | data["timeouts"][s : e - 1]).any()
@@ -361,20 +398,20 @@ class ConstantPolicy:
 
 def test_rollout_switches_policy_at_the_schedules_env_step():
     # one env: rows are in step order, so the switch must land exactly at step 150
-    eps = collect.rollout(
+    eps = offline_data.rollout(
         "hopper",
         [(150, ConstantPolicy(0.5)), (10**9, ConstantPolicy(-0.5))],
         seed=np.random.SeedSequence(0),
         rows=400,
         num_envs=1,
     )
-    actions = collect._concat(eps, 400)["actions"]
+    actions = offline_data._concat(eps, 400)["actions"]
     assert (actions[:150] == 0.5).all() and (actions[150:] == -0.5).all()
 
 
 def test_rollout_episode_mode_runs_exactly_that_many_episodes():
-    returns = collect.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
-    again = collect.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
+    returns = offline_data.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
+    again = offline_data.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
     assert returns.shape == (5,) and np.array_equal(returns, again)
 
 
@@ -382,7 +419,7 @@ def test_medium_replay_follows_the_shipped_schedule(shipped, tmp_path):
     with open(os.path.join(shipped, "hopper", "manifest.json")) as f:
         m = json.load(f)
     path = build(tmp_path, "medium-replay", size=None)
-    data = common.read_d4rl_hdf5(path)
+    data = offline_data.read_d4rl_hdf5(path)
     # without --size it is as long as the training run up to the medium snapshot
     assert len(data["observations"]) == m["medium"]["step"]
     assert list(read_meta(path, "policy_steps")) == [e["step"] for e in m["replay_schedule"] if e["file"]]
@@ -398,16 +435,16 @@ def test_medium_expert_is_medium_then_expert(shipped, tmp_path, monkeypatch):
     for k in both:
         assert np.array_equal(both[k], np.concatenate([medium[k], expert[k]])), k
     # with the two halves cached next to it, medium-expert reads them instead of rolling out
-    monkeypatch.setattr(collect, "rollout", lambda *a, **kw: pytest.fail("rolled out although cached"))
+    monkeypatch.setattr(offline_data, "rollout", lambda *a, **kw: pytest.fail("rolled out although cached"))
     again = read_all(build(tmp_path, "medium-expert", name="hopper-medium-expert-v1.hdf5", size=800))
     for k in both:
         assert np.array_equal(both[k], again[k]), k
 
 
 def test_random_dataset_needs_no_snapshots(tmp_path, monkeypatch):
-    monkeypatch.setattr(collect, "DATA_ROOT", str(tmp_path / "empty"))
-    monkeypatch.setattr(collect, "DEFAULT_SIZE", 500)
-    data = common.load_dataset("walker2d", "random", data_dir=str(tmp_path))
+    monkeypatch.setattr(offline_data, "DATA_ROOT", str(tmp_path / "empty"))
+    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 500)
+    data = offline_data.load_dataset("walker2d", "random", data_dir=str(tmp_path))
     assert np.abs(data["actions"]).max() <= 1 and len(data["actions"]) == 500
 
 
@@ -424,7 +461,7 @@ def test_interrupted_write_leaves_no_file(shipped, tmp_path, monkeypatch):
 
     monkeypatch.setattr(h5py.Group, "create_dataset", dies_on_the_third_array)
     with pytest.raises(KeyboardInterrupt):
-        collect.build_dataset("hopper", "expert", str(path), size=300, progress=False)
+        offline_data.build_dataset("hopper", "expert", str(path), size=300, progress=False)
     assert len(calls) == 3
     assert os.listdir(tmp_path) == []  # neither the target nor a temp file
 
@@ -433,7 +470,7 @@ def test_interrupted_rollout_leaves_no_file_and_exits_130(shipped, tmp_path, mon
     def interrupt(*a, **kw):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(collect, "_concat", interrupt)
+    monkeypatch.setattr(offline_data, "_concat", interrupt)
     rc, _, err = run_main(
         [
             "build",
@@ -453,15 +490,18 @@ def test_interrupted_rollout_leaves_no_file_and_exits_130(shipped, tmp_path, mon
 
 
 def test_load_dataset_builds_on_first_use_then_reads_the_cache(shipped, tmp_path, monkeypatch):
-    monkeypatch.setattr(collect, "DEFAULT_SIZE", 1200)
-    first = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
-    path = common.builtin_path("hopper", "expert", str(tmp_path))
+    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 1200)
+    first = offline_data.load_dataset("hopper", "expert", data_dir=str(tmp_path))
+    path = offline_data.builtin_path("hopper", "expert", str(tmp_path))
     assert os.path.isfile(path)
     # the file carries its normalisation (Minari's key names)
-    assert (read_meta(path, "ref_min_score"), read_meta(path, "ref_max_score")) == collect.reference_returns("hopper")
+    assert (
+        read_meta(path, "ref_min_score"),
+        read_meta(path, "ref_max_score"),
+    ) == offline_data.shipped_reference_returns("hopper")
     assert len(first["observations"]) == 1200
-    monkeypatch.setattr(collect, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached"))
-    second = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
+    monkeypatch.setattr(offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached"))
+    second = offline_data.load_dataset("hopper", "expert", data_dir=str(tmp_path))
     for k in first:
         assert np.array_equal(first[k], second[k])
 
@@ -481,13 +521,13 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     ]
     rc, out, err = run_main(argv)
     assert rc == 0, err
-    path = common.builtin_path("hopper", "random", str(tmp_path))
-    s = collect.dataset_summary("hopper", path)
+    path = offline_data.builtin_path("hopper", "random", str(tmp_path))
+    s = offline_data.dataset_summary("hopper", path)
     assert f"hopper-random: 600 transitions, {s['episodes']} episodes" in out and path in out and "built in" in out
     assert f"normalized {s['normalized']:.1f}" in out
     rc, out, _ = run_main(argv + ["--table"])
     assert rc == 0 and "[cached]" in out
-    low, high = collect.reference_returns("hopper")
+    low, high = offline_data.shipped_reference_returns("hopper")
     assert f"| hopper | random | 600 | {s['episodes']} | {s['return_mean']:.1f} | {s['normalized']:.1f} " in out
     assert out.rstrip().endswith(f"| {low:.1f} / {high:.1f} |")
     # another seed is another dataset: rebuilt, not read from the cache
@@ -523,9 +563,9 @@ def test_bad_input_is_one_line_error(argv, message, shipped, sac_run, capsys):
 
 
 def test_load_dataset_without_snapshots_says_what_to_do(tmp_path, monkeypatch):
-    monkeypatch.setattr(collect, "DATA_ROOT", str(tmp_path / "empty"))
-    with pytest.raises(common.UserError, match="no policy snapshots for walker2d ship"):
-        common.load_dataset("walker2d", "expert", data_dir=str(tmp_path))
+    monkeypatch.setattr(offline_data, "DATA_ROOT", str(tmp_path / "empty"))
+    with pytest.raises(offline_data.UserError, match="no policy snapshots for walker2d ship"):
+        offline_data.load_dataset("walker2d", "expert", data_dir=str(tmp_path))
     assert not os.listdir(tmp_path)
 
 
@@ -534,24 +574,26 @@ def test_missing_shipped_snapshot_is_a_clear_error(shipped, tmp_path, monkeypatc
 
     root = tmp_path / "root"
     shutil.copytree(shipped, root)
-    manifest = collect.read_manifest("hopper")
+    manifest = offline_data.read_manifest("hopper")
     os.remove(root / "hopper" / manifest["expert"]["file"])
-    monkeypatch.setattr(collect, "DATA_ROOT", str(root))
-    with pytest.raises(common.UserError, match="does not exist; re-run `collect.py ship` or restore data/ from git"):
+    monkeypatch.setattr(offline_data, "DATA_ROOT", str(root))
+    with pytest.raises(
+        offline_data.UserError, match="does not exist; re-run `collect.py ship` or restore data/ from git"
+    ):
         build(tmp_path, "expert", size=100)
     assert not (tmp_path / "hopper-expert-s0.hdf5").exists()
 
 
 # ---------------------------------------------------------------- the repository's own snapshots
 @pytest.mark.slow
-@pytest.mark.parametrize("env", list(common.ENV_IDS))
+@pytest.mark.parametrize("env", list(offline_data.ENV_IDS))
 def test_shipped_expert_still_reaches_its_recorded_return(env):
-    manifest = collect.read_manifest(env)
+    manifest = offline_data.read_manifest(env)
     if manifest is None:
         pytest.skip(f"no snapshots ship for {env} yet")
     ref = manifest["reference"]
-    actor = collect._shipped_snapshot(env, manifest["expert"]["file"])
-    returns = collect.evaluate_returns(
+    actor = offline_data._shipped_snapshot(env, manifest["expert"]["file"])
+    returns = offline_data.evaluate_returns(
         env,
         actor,
         episodes=5,

@@ -1,5 +1,7 @@
-"""common.py: loaders (D4RL hdf5, Minari), trajectories, statistics, sampling, evaluation."""
+"""offline_data.py's readers (D4RL hdf5, Minari) and checks; common.py's trajectories, statistics,
+sampling, evaluation, logging; and the import graph of the project's modules."""
 
+import ast
 import json
 import os
 
@@ -14,6 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import common
+import offline_data
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +38,8 @@ def test_d4rl_roundtrip_uses_stored_next_observations(tmp_path, hopper_data):
     with h5py.File(path, "a") as f:  # extra D4RL groups must be tolerated
         f.create_dataset("infos/qpos", data=np.zeros((len(hopper_data["rewards"]), 6)))
         f.create_dataset("metadata/policy", data=np.bytes_("sac"))
-    loaded = common.load_dataset("hopper", path)
-    for k in common.D4RL_KEYS:
+    loaded = offline_data.load_dataset("hopper", path)
+    for k in offline_data.D4RL_KEYS:
         np.testing.assert_array_equal(loaded[k], hopper_data[k].astype(loaded[k].dtype))
     ends = np.flatnonzero(loaded["terminals"] | loaded["timeouts"])
     assert len(ends) > 3
@@ -49,7 +52,7 @@ def test_d4rl_roundtrip_uses_stored_next_observations(tmp_path, hopper_data):
 def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_path, hopper_data):
     path = str(tmp_path / "d.hdf5")
     write_raw(path, hopper_data, drop=("next_observations",))
-    loaded = common.load_dataset("hopper", path)
+    loaded = offline_data.load_dataset("hopper", path)
     n_ends = int((hopper_data["terminals"] | hopper_data["timeouts"]).sum())
     tail_open = not (hopper_data["terminals"][-1] or hopper_data["timeouts"][-1])
     assert len(loaded["observations"]) == len(hopper_data["observations"]) - n_ends - tail_open
@@ -59,13 +62,13 @@ def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_pa
         j = int(np.flatnonzero((orig == loaded["observations"][i]).all(1))[0])
         np.testing.assert_array_equal(loaded["next_observations"][i], orig[j + 1])
     # the episode count is preserved: each episode now ends one row earlier
-    assert len([t for t in common.split_trajectories(loaded) if t[2]]) == n_ends
+    assert len([t for t in offline_data.split_trajectories(loaded) if t[2]]) == n_ends
 
 
 def test_timeouts_optional(tmp_path, hopper_data):
     path = str(tmp_path / "d.hdf5")
     write_raw(path, hopper_data, drop=("timeouts",))
-    loaded = common.load_dataset("hopper", path)
+    loaded = offline_data.load_dataset("hopper", path)
     assert not loaded["timeouts"].any()
 
 
@@ -82,11 +85,11 @@ def test_write_is_atomic(tmp_path, hopper_data, monkeypatch):
 
     monkeypatch.setattr(h5py.Group, "create_dataset", failing)
     with pytest.raises(KeyboardInterrupt):
-        common.write_d4rl_hdf5(path, hopper_data)
+        offline_data.write_d4rl_hdf5(path, hopper_data)
     assert os.listdir(tmp_path) == []  # neither the target nor a temp file is left behind
     monkeypatch.undo()
-    common.write_d4rl_hdf5(path, hopper_data, attrs={"seed": 3})
-    assert common.load_dataset("hopper", path)["rewards"].shape == hopper_data["rewards"].shape
+    offline_data.write_d4rl_hdf5(path, hopper_data, attrs={"seed": 3})
+    assert offline_data.load_dataset("hopper", path)["rewards"].shape == hopper_data["rewards"].shape
 
 
 # ---------------------------------------------------------------- Minari layout
@@ -116,57 +119,57 @@ def test_minari_reader(tmp_path, monkeypatch, hopper_data):
         )
     write_minari(str(tmp_path), "mujoco/hopper/test-v0", eps)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    d = common.load_dataset("hopper", "minari:mujoco/hopper/test-v0")
+    d = offline_data.load_dataset("hopper", "minari:mujoco/hopper/test-v0")
     assert len(d["observations"]) == 12
     np.testing.assert_array_equal(d["next_observations"][:5], eps[0]["observations"][1:])
     np.testing.assert_array_equal(d["observations"][5:], eps[1]["observations"][:-1])
     assert d["terminals"].tolist() == [False] * 4 + [True] + [False] * 7
     assert d["timeouts"].tolist() == [False] * 11 + [True]
-    assert [t[:2] for t in common.split_trajectories(d)] == [(0, 5), (5, 12)]
+    assert [t[:2] for t in offline_data.split_trajectories(d)] == [(0, 5), (5, 12)]
 
 
 def test_minari_missing_dataset_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    with pytest.raises(common.UserError, match="not on disk"):
-        common.load_dataset("hopper", "minari:mujoco/hopper/expert-v0")
+    with pytest.raises(offline_data.UserError, match="not on disk"):
+        offline_data.load_dataset("hopper", "minari:mujoco/hopper/expert-v0")
 
 
 # ---------------------------------------------------------------- bad data
 def test_bad_inputs(tmp_path, hopper_data):
-    with pytest.raises(common.UserError, match="unknown env"):
-        common.load_dataset("hoper", "expert")
-    with pytest.raises(common.UserError, match="unknown dataset"):
-        common.load_dataset("hopper", "medium-expertt")
-    with pytest.raises(common.UserError, match="does not exist"):
-        common.load_dataset("hopper", str(tmp_path / "missing.hdf5"))
+    with pytest.raises(offline_data.UserError, match="unknown env"):
+        offline_data.load_dataset("hoper", "expert")
+    with pytest.raises(offline_data.UserError, match="unknown dataset"):
+        offline_data.load_dataset("hopper", "medium-expertt")
+    with pytest.raises(offline_data.UserError, match="does not exist"):
+        offline_data.load_dataset("hopper", str(tmp_path / "missing.hdf5"))
     path = str(tmp_path / "d.hdf5")
     write_raw(path, hopper_data)
-    with pytest.raises(common.UserError, match=r"do not match Walker2d-v5 \(17,\)"):
-        common.load_dataset("walker2d", path)
+    with pytest.raises(offline_data.UserError, match=r"do not match Walker2d-v5 \(17,\)"):
+        offline_data.load_dataset("walker2d", path)
     bad = {k: v.copy() for k, v in hopper_data.items()}
     bad["observations"][[3, 10, 11]] = np.nan
     bad["actions"][20] = np.inf
     write_raw(path, bad)
-    with pytest.raises(common.UserError, match="4 of 400 rows contain NaN or inf"):
-        common.load_dataset("hopper", path)
+    with pytest.raises(offline_data.UserError, match="4 of 400 rows contain NaN or inf"):
+        offline_data.load_dataset("hopper", path)
     write_raw(path, hopper_data)
     size = os.path.getsize(path)
     with open(path, "r+b") as f:
         f.truncate(size // 2)
-    with pytest.raises(common.UserError, match="corrupt or truncated"):
-        common.load_dataset("hopper", path)
+    with pytest.raises(offline_data.UserError, match="corrupt or truncated"):
+        offline_data.load_dataset("hopper", path)
     with open(path, "wb") as f:
         f.write(b"not an hdf5 file at all")
-    with pytest.raises(common.UserError, match="corrupt or truncated"):
-        common.load_dataset("hopper", path)
+    with pytest.raises(offline_data.UserError, match="corrupt or truncated"):
+        offline_data.load_dataset("hopper", path)
     write_raw(path, hopper_data, drop=("actions",))
-    with pytest.raises(common.UserError, match="missing key.*actions"):
-        common.load_dataset("hopper", path)
+    with pytest.raises(offline_data.UserError, match="missing key.*actions"):
+        offline_data.load_dataset("hopper", path)
 
 
 # ---------------------------------------------------------------- trajectories
 def test_split_trajectories_and_sampling(hopper_data):
-    eps = common.split_trajectories(hopper_data)
+    eps = offline_data.split_trajectories(hopper_data)
     ends = hopper_data["terminals"] | hopper_data["timeouts"]
     for s, e, complete in eps:
         assert ends[s : e - 1].sum() == 0
@@ -179,7 +182,7 @@ def test_split_trajectories_and_sampling(hopper_data):
     other, _ = common.sample_expert_trajectories(hopper_data, 3, seed=8, num_heldout=2)
     np.testing.assert_array_equal(train["observations"], train2["observations"])
     assert not np.array_equal(train["observations"], other["observations"])
-    t_eps, h_eps = common.split_trajectories(train), common.split_trajectories(held)
+    t_eps, h_eps = offline_data.split_trajectories(train), offline_data.split_trajectories(held)
     assert len(t_eps) == 3 and all(c for *_, c in t_eps) and len(h_eps) == 2
     # held-out states never appear in the training trajectories
     assert not (held["observations"][:, None, :] == train["observations"][None]).all(-1).any()
@@ -225,9 +228,9 @@ def test_iqm_equals_scipy_trim_mean(x):
 
 
 def test_normalized_score_d4rl_reference():
-    low, high = common.D4RL_REF["hopper"]
+    low, high = offline_data.D4RL_REF["hopper"]
     np.testing.assert_allclose(
-        common.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)), [0, 100, 50]
+        offline_data.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)), [0, 100, 50]
     )
 
 
@@ -258,7 +261,7 @@ def test_evaluate_runs_episodes_in_parallel():
     assert out["returns"].shape == (3,) and np.isfinite(out["returns"]).all()
     assert calls[0] == 3  # one batched call for all live episodes
     np.testing.assert_allclose(
-        out["d4rl_normalized"], common.normalized_score("hopper", out["returns"], common.D4RL_REF["hopper"])
+        out["d4rl_normalized"], offline_data.normalized_score("hopper", out["returns"], offline_data.D4RL_REF["hopper"])
     )
     again = common.evaluate(
         zero_policy,
@@ -311,7 +314,7 @@ def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
     import sys
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    code = "import common; e = common.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
+    code = "import offline_data as d; e = d.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
     out = subprocess.run(
         [sys.executable, "-c", code],
         cwd=tmp_path,
@@ -322,3 +325,62 @@ def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "settotalmass" not in out.stderr + out.stdout
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+# ---------------------------------------------------------------- module layout
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def project_imports():
+    """{top-level module: the project modules it imports anywhere in its file, lazy imports included}."""
+    modules = {f[:-3] for f in os.listdir(ROOT) if f.endswith(".py")}
+    graph = {}
+    for name in sorted(modules):
+        with open(os.path.join(ROOT, f"{name}.py")) as f:
+            tree = ast.parse(f.read())
+        found = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                found.update(a.name.split(".")[0] for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module.split(".")[0])
+        graph[name] = (found & modules) - {name}
+    return graph
+
+
+def find_cycle(graph):
+    """A list of modules that import each other in a ring (first == last), or None."""
+    state = {}  # name -> "open" while on the depth-first path, "done" after
+
+    def visit(name, path):
+        state[name] = "open"
+        for dep in sorted(graph[name]):
+            if state.get(dep) == "open":
+                return path[path.index(dep) :] + [dep]
+            if dep not in state and (cycle := visit(dep, path + [dep])):
+                return cycle
+        state[name] = "done"
+        return None
+
+    for name in sorted(graph):
+        if name not in state and (cycle := visit(name, [name])):
+            return cycle
+    return None
+
+
+def test_project_imports_are_acyclic():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
+    graph = project_imports()
+    assert {"offline_data", "common", "collect"} <= set(graph)
+    assert graph["offline_data"] == set()  # the data layer imports nothing from the project
+    assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_common_re_exports_the_data_layer():
+    names = ["load_dataset", "UserError", "ENV_IDS", "BUILTIN_DATASETS", "D4RL_REF", "D4RL_KEYS", "DATA_DIR_ENV"]
+    names += ["make_env", "normalized_score", "write_d4rl_hdf5", "read_d4rl_hdf5", "atomic_write", "data_dir"]
+    names += ["builtin_path", "split_trajectories"]
+    for name in names:
+        assert getattr(common, name) is getattr(offline_data, name), name
+    assert common.progress is offline_data.progress_bar
