@@ -23,6 +23,7 @@ import random
 import re
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -757,3 +758,85 @@ def pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs, f
         },
     )
     return {"saved": path, **info}
+
+
+def add_dynamics_args(parser):
+    """Flags of the dynamics ensemble shared by irmirl.py and rmirl.py: one vocabulary, one set
+    of defaults, and so one pretraining cache key, so that both scripts load the same model."""
+    g = parser.add_argument_group("dynamics ensemble: pretraining (Appendix C; shared with rmirl.py/irmirl.py)")
+    # fmt: off
+    g.add_argument("--num-members", type=POSITIVE_INT, default=7, help="ensemble members")
+    g.add_argument("--num-elites", type=POSITIVE_INT, default=5, help="members kept by held-out error")
+    g.add_argument("--dynamics-path", default=None,
+                   help="load the pretrained ensemble from this file, or pretrain and save it there")
+    g.add_argument("--dynamics-pretrain-lr", type=POSITIVE_FLOAT, default=1e-3,
+                   help="Adam learning rate of supervised pretraining (MBPO)")
+    g.add_argument("--dynamics-batch-size", type=POSITIVE_INT, default=256, help="pretraining minibatch per member")
+    g.add_argument("--dynamics-patience", type=POSITIVE_INT, default=5,
+                   help="stop pretraining after N epochs without a >1%% held-out gain")
+    g.add_argument("--dynamics-max-epochs", type=POSITIVE_INT, default=None,
+                   help="cap on pretraining epochs (default: until early stopping)")
+    g.add_argument("--no-dynamics-expert-data", dest="dynamics_expert_data", action="store_false",
+                   help="train the model on suboptimal data only (Appendix C adds the expert trajectories)")
+    g.add_argument("--max-suboptimal", type=POSITIVE_INT, default=1_000_000,
+                   help="at most this many suboptimal transitions (random subset)")
+    # fmt: on
+    return g
+
+
+def load_irl_data(args, device):
+    """The data of a model-based IRL run, on `device`: --num-expert-trajs random full expert
+    trajectories D^E (+ held-out ones), the suboptimal data D^S (at most --max-suboptimal rows,
+    a random subset), both normalised with the statistics of D^E and D^S combined, and D^ES,
+    the rows the dynamics model is fitted to. irmirl.py and rmirl.py load here, so that they
+    fit, and share, one dynamics model."""
+    expert_all = load_dataset(args.env, args.expert_dataset, args.data_dir)
+    expert, heldout = sample_expert_trajectories(
+        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+    )
+    subopt = load_dataset(args.env, args.dataset, args.data_dir)
+    if len(subopt["observations"]) > args.max_suboptimal:
+        rng = np.random.default_rng(args.seed)
+        subopt = select(subopt, np.sort(rng.choice(len(subopt["observations"]), args.max_suboptimal, False)))
+    obs_mean, obs_std = obs_stats(expert, subopt)
+    data = SimpleNamespace(obs_mean=obs_mean, obs_std=obs_std)
+    data.expert = to_tensors(expert, device, obs_mean, obs_std)
+    data.subopt = to_tensors(subopt, device, obs_mean, obs_std)
+    data.heldout = to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
+    # D^ES (Appendix C adds the expert trajectories to the model's data)
+    sources = (data.expert, data.subopt) if args.dynamics_expert_data else (data.subopt,)
+    data.model_data = {k: torch.cat([s[k] for s in sources]) for k in ("observations", "actions", "next_observations")}
+    return data
+
+
+def check_dynamics_args(parser, args):
+    if args.num_elites > args.num_members:
+        parser.error(f"--num-elites must be at most --num-members ({args.num_members}), got {args.num_elites}")
+
+
+def pretrain_dynamics(args, model, data, device):
+    """Supervised MBPO pretraining of `model` on D^ES (`data`: normalised observations,
+    actions, next observations), cached per (env, dataset, seed, exact data, settings) under
+    the data dir or at --dynamics-path: a second run with the same data and flags, of
+    irmirl.py or rmirl.py, loads the model at once. Returns the training diagnostics."""
+    config = {
+        "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset, "seed": args.seed,
+        "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
+        "lr": args.dynamics_pretrain_lr, "batch_size": args.dynamics_batch_size,
+        "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
+    }  # fmt: skip
+    obs, act, next_obs = data["observations"], data["actions"], data["next_observations"]
+    fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
+    tag = os.path.splitext(os.path.basename(args.dataset))[0].replace(":", "_").replace("/", "_")
+    name = f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt"
+    path = args.dynamics_path or os.path.join(data_dir(args.data_dir), "dynamics", name)
+    train_kwargs = {
+        "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
+        "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress,
+    }  # fmt: skip
+    # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        info = pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs, fingerprint)
+    how = f"loaded {info['loaded']}" if "loaded" in info else f"pretrained, saved to {info['saved']}"
+    print(f"dynamics: {how} (elites {info['elites']}, {info['epochs']} epochs)")
+    return info

@@ -17,7 +17,6 @@ import copy
 import math
 import os
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -71,9 +70,7 @@ def parse_args(argv=None):
     g.add_argument("--obs-limit", type=positive, default=30.0, help="stop a rollout once any normalised |obs| > this")
     g.add_argument("--use-terminals", action="store_true",
                    help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
-    g = p.add_argument_group("dynamics ensemble (Table 2, Appendix C)")
-    g.add_argument("--num-members", type=positive_int, default=7, help="ensemble members")
-    g.add_argument("--num-elites", type=positive_int, default=5, help="members kept by held-out error")
+    g = p.add_argument_group("dynamics ensemble: adversarial training (Table 2, eq. 14-15)")
     g.add_argument("--adv-every", type=positive_int, default=1000, help="adversarial model update every N steps")
     g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=50,
                    help="gradient steps per adversarial update (release: 100)")
@@ -84,19 +81,6 @@ def parse_args(argv=None):
     g.add_argument("--adv-clip", type=positive, default=10.0,
                    help="normalised advantages are clipped to [-adv-clip, adv-clip]")
     g.add_argument("--dynamics-lr", type=positive, default=1e-4, help="Adam learning rate of the adversarial update")
-    g.add_argument("--dynamics-path", default=None,
-                   help="load the pretrained ensemble from this file, or pretrain and save it there")
-    g.add_argument("--dynamics-pretrain-lr", type=positive, default=1e-3,
-                   help="Adam learning rate of supervised pretraining (MBPO)")
-    g.add_argument("--dynamics-batch-size", type=positive_int, default=256, help="pretraining minibatch per member")
-    g.add_argument("--dynamics-patience", type=positive_int, default=5,
-                   help="stop pretraining after N epochs without a >1%% held-out gain")
-    g.add_argument("--dynamics-max-epochs", type=positive_int, default=None,
-                   help="cap on pretraining epochs (default: until early stopping)")
-    g.add_argument("--no-dynamics-expert-data", dest="dynamics_expert_data", action="store_false",
-                   help="train the model on suboptimal data only (Appendix C adds the expert trajectories)")
-    g.add_argument("--max-suboptimal", type=positive_int, default=1_000_000,
-                   help="at most this many suboptimal transitions (random subset)")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/irmirl.md)")
     g.add_argument("--bc-weight", type=non_negative, default=0.0,
                    help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)")
@@ -105,11 +89,11 @@ def parse_args(argv=None):
     g.add_argument("--zero-init-critic", action="store_true", help="last critic layer initialised to zero (release)")
     g.add_argument("--critic-grad-clip", type=positive, default=None, help="critic gradient-norm clip (release: 1000)")
     # fmt: on
+    common.add_dynamics_args(p)
     args = p.parse_args(argv)
+    common.check_dynamics_args(p, args)
     if args.gp_batch_size > args.batch_size:
         p.error(f"--gp-batch-size must be at most --batch-size ({args.batch_size}), got {args.gp_batch_size}")
-    if args.num_elites > args.num_members:
-        p.error(f"--num-elites must be at most --num-members ({args.num_members}), got {args.num_elites}")
     if args.gp_target is None:
         args.gp_target = GP_TARGETS[args.env]
     return args  # fmt: skip
@@ -391,25 +375,10 @@ def setup(args):
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-    # 10 random full expert trajectories (+ held-out ones), the suboptimal data (<= 1M rows)
-    expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
-    expert, heldout = common.sample_expert_trajectories(
-        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
-    )
-    subopt = common.load_dataset(args.env, args.dataset, args.data_dir)
-    if len(subopt["observations"]) > args.max_suboptimal:
-        rng = np.random.default_rng(args.seed)
-        subopt = common.select(subopt, np.sort(rng.choice(len(subopt["observations"]), args.max_suboptimal, False)))
-    obs_mean, obs_std = common.obs_stats(expert, subopt)
-    run = SimpleNamespace(device=device, obs_mean=obs_mean, obs_std=obs_std)
-    run.expert = common.to_tensors(expert, device, obs_mean, obs_std)
-    run.subopt = common.to_tensors(subopt, device, obs_mean, obs_std)
-    run.heldout = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
-    # D^ES: what the dynamics model is fitted to (Appendix C adds the expert trajectories)
-    sources = (run.expert, run.subopt) if args.dynamics_expert_data else (run.subopt,)
-    run.model_data = {k: torch.cat([s[k] for s in sources]) for k in ("observations", "actions", "next_observations")}
-    obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]
-    run.terminal_fn = common.termination_fn(args.env, obs_mean, obs_std) if args.use_terminals else None
+    run = common.load_irl_data(args, device)  # D^E (10 random full trajectories), D^S, D^ES, obs statistics
+    run.device = device
+    obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
+    run.terminal_fn = common.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
 
     run.actor = Actor(obs_dim, act_dim).to(device)
     run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(device)
@@ -427,35 +396,6 @@ def setup(args):
     capacity = args.model_retain_epochs * refreshes_per_epoch * args.rollout_batch_size * args.rollout_length
     run.rollout_buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
     return run
-
-
-def pretrain_dynamics(run, args):
-    """Supervised MBPO pretraining on D^ES, cached per (env, dataset, seed, data, settings):
-    a second run with the same data and flags loads the model at once."""
-    data = run.model_data
-    config = {
-        "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset, "seed": args.seed,
-        "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
-        "lr": args.dynamics_pretrain_lr, "batch_size": args.dynamics_batch_size,
-        "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
-    }  # fmt: skip
-    fingerprint = common.dynamics_fingerprint(config, data["observations"], data["actions"], data["next_observations"])
-    tag = os.path.splitext(os.path.basename(args.dataset))[0].replace(":", "_").replace("/", "_")
-    name = f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt"
-    path = args.dynamics_path or os.path.join(common.data_dir(args.data_dir), "dynamics", name)
-    train_kwargs = {
-        "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
-        "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress,
-    }  # fmt: skip
-    # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
-    with torch.random.fork_rng(devices=[run.device] if run.device.type == "cuda" else []):
-        info = common.pretrained_dynamics(
-            path, run.dynamics, data["observations"], data["actions"], data["next_observations"],
-            config, train_kwargs, fingerprint,
-        )  # fmt: skip
-    how = f"loaded {info['loaded']}" if "loaded" in info else f"pretrained, saved to {info['saved']}"
-    print(f"dynamics: {how} (elites {info['elites']}, {info['epochs']} epochs)")
-    return info
 
 
 def start_states(run, args, n):
@@ -581,7 +521,7 @@ def main(args):
     if args.resume:
         start_step = common.load_training_state(args.resume, modules, run.generator)
     else:
-        dynamics_info = pretrain_dynamics(run, args)
+        dynamics_info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
     run_dir = common.run_dir_for(args, "irmirl")
     logger = common.Logger(run_dir, args, args.track)
     if dynamics_info:
