@@ -532,12 +532,15 @@ class DynamicsEnsemble(nn.Module):
         return self.next_obs(obs, out)
 
 
-def dynamics_nll(mean, logvar, target, max_logvar, min_logvar):
+def dynamics_nll(mean, logvar, target, max_logvar, min_logvar, reduce="sum"):
     """MBPO's training loss: per member, the Gaussian NLL up to constants
-    mean((mu - z)^2 / var + log var) over rows and dims; summed over members;
-    plus 0.01 (sum max_logvar - sum min_logvar) so the soft bounds do not drift apart."""
+    mean((mu - z)^2 / var + log var) over rows and dims; summed over the members given
+    (pretraining: all of them) or, with reduce="mean", averaged (the adversarial update of the
+    authors' release, which keeps only the elites); plus LOGVAR_BOUND_WEIGHT (sum max_logvar -
+    sum min_logvar) so the learned soft bounds do not drift apart."""
     per_member = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean((-2, -1))
-    return per_member.sum() + LOGVAR_BOUND_WEIGHT * (max_logvar.sum() - min_logvar.sum())
+    members = per_member.sum() if reduce == "sum" else per_member.mean()
+    return members + LOGVAR_BOUND_WEIGHT * (max_logvar.sum() - min_logvar.sum())
 
 
 def elite_log_likelihood(mean, logvar, target, elites):
