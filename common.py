@@ -450,7 +450,8 @@ def load_training_state(path, modules, generator):
 # paper Appendix C "Dynamics model pre-training". The model lives in the run's
 # normalised observation space (obs_stats of expert + suboptimal data), so the
 # rollout stop threshold of 30 is measured in dataset standard deviations.
-LOGVAR_BOUND_WEIGHT = 0.01  # MBPO's penalty on the learned log-variance bounds
+# penalty on the learned log-variance bounds: the authors' release uses 0.001 (MBPO's code 0.01)
+LOGVAR_BOUND_WEIGHT = 1e-3
 DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 1e-4)  # MBPO's per-layer L2, input layer to output layer
 
 
@@ -532,15 +533,15 @@ class DynamicsEnsemble(nn.Module):
         return self.next_obs(obs, out)
 
 
-def dynamics_nll(mean, logvar, target, max_logvar, min_logvar, reduce="sum"):
+def dynamics_nll(mean, logvar, target, max_logvar, min_logvar, reduce="sum", bound_weight=LOGVAR_BOUND_WEIGHT):
     """MBPO's training loss: per member, the Gaussian NLL up to constants
     mean((mu - z)^2 / var + log var) over rows and dims; summed over the members given
     (pretraining: all of them) or, with reduce="mean", averaged (the adversarial update of the
-    authors' release, which keeps only the elites); plus LOGVAR_BOUND_WEIGHT (sum max_logvar -
+    authors' release, which keeps only the elites); plus bound_weight (sum max_logvar -
     sum min_logvar) so the learned soft bounds do not drift apart."""
     per_member = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean((-2, -1))
     members = per_member.sum() if reduce == "sum" else per_member.mean()
-    return members + LOGVAR_BOUND_WEIGHT * (max_logvar.sum() - min_logvar.sum())
+    return members + bound_weight * (max_logvar.sum() - min_logvar.sum())
 
 
 def elite_log_likelihood(mean, logvar, target, elites):

@@ -44,7 +44,7 @@ def parse_args(argv=None):
     g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3, help="Polyak rate of the target critic")
     g.add_argument("--alpha", type=non_negative, default=0.1, help="fixed SAC temperature")
     g.add_argument("--batch-size", type=common.ranged(int, 2), default=256,
-                   help="expert pairs and rollout pairs per critic step (each)")
+                   help="rows per critic step: half expert pairs, half rollout pairs (release: 128 + 128)")
     g.add_argument("--actor-lr", type=positive, default=3e-4, help="Adam learning rate of the policy")
     g.add_argument("--critic-lr", type=positive, default=3e-4, help="initial critic learning rate")
     g.add_argument("--critic-lr-min", type=positive, default=1e-5, help="critic learning rate after the annealing")
@@ -55,18 +55,21 @@ def parse_args(argv=None):
     g.add_argument("--num-q", type=int, default=2, choices=[1, 2],
                    help="Q heads: 2 = double Q (min for targets), 1 = single Q")
     g.add_argument("--q-clip", type=positive, default=1000.0,
-                   help="critic values are clipped to [-q-clip, q-clip] (Appendix C)")
+                   help="targets Q_targ(s',a') are clipped to [-q-clip, q-clip] (Appendix C); never the online Q")
     g.add_argument("--gp-weight", type=non_negative, default=10.0,
                    help="weight of the hinge gradient penalty on the critic (0 = off)")
-    g.add_argument("--gp-target", type=positive, default=None,
+    g.add_argument("--gp-target", type=non_negative, default=None,
                    help="hinge target of ||grad_(s,a) Q||_inf (default: 600 hopper/halfcheetah, 100 walker2d)")
-    g.add_argument("--gp-batch-size", type=positive_int, default=64,
-                   help="rollout pairs on which the gradient penalty is evaluated each step")
     g = p.add_argument_group("model rollouts (Table 2)")
     g.add_argument("--rollout-batch-size", type=positive_int, default=5000, help="start states per rollout refresh")
     g.add_argument("--rollout-length", type=positive_int, default=20, help="model steps per rollout")
     g.add_argument("--rollout-every", type=positive_int, default=250, help="refresh the rollout buffer every N steps")
     g.add_argument("--model-retain-epochs", type=positive_int, default=5, help="epochs of rollouts the buffer keeps")
+    g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
+                   help="cap on the rollout buffer (release: 1M, which binds before 5 epochs of rollouts)")
+    g.add_argument("--expert-ratio-mode", default="paper", choices=["paper", "release"],
+                   help="paper: each start is an expert state w.p. kappa; release: floor(n kappa) expert starts, "
+                   "the rest from expert + suboptimal states")
     g.add_argument("--obs-limit", type=positive, default=30.0, help="stop a rollout once any normalised |obs| > this")
     g.add_argument("--use-terminals", action="store_true",
                    help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
@@ -80,6 +83,12 @@ def parse_args(argv=None):
                    help="1/lambda: weight of the adversarial REINFORCE term")
     g.add_argument("--adv-clip", type=positive, default=10.0,
                    help="normalised advantages are clipped to [-adv-clip, adv-clip]")
+    g.add_argument("--no-adv-dim-scale", dest="adv_dim_scale", action="store_false",
+                   help="do not divide the REINFORCE term by obs_dim + 1 (the release divides; the paper is silent)")
+    g.add_argument("--model-nll-members", default="elites", choices=["elites", "all"],
+                   help="members whose NLL the adversarial update averages (release: elites) or sums (all)")
+    g.add_argument("--adv-entropy", action="store_true",
+                   help="advantage gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), as the release (eq. 15: none)")
     g.add_argument("--dynamics-lr", type=positive, default=1e-4, help="Adam learning rate of the adversarial update")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/irmirl.md)")
     g.add_argument("--bc-weight", type=non_negative, default=0.0,
@@ -87,13 +96,12 @@ def parse_args(argv=None):
     g.add_argument("--separate-td-batch", action="store_true",
                    help="TD term on its own batch of batch-size/2 expert + batch-size/2 rollout pairs (release)")
     g.add_argument("--zero-init-critic", action="store_true", help="last critic layer initialised to zero (release)")
-    g.add_argument("--critic-grad-clip", type=positive, default=None, help="critic gradient-norm clip (release: 1000)")
+    g.add_argument("--grad-clip", type=non_negative, default=1000.0,
+                   help="gradient-norm clip of the critic, actor and dynamics updates (release: 1000; 0 = off)")
     # fmt: on
     common.add_dynamics_args(p)
     args = p.parse_args(argv)
     common.check_dynamics_args(p, args)
-    if args.gp_batch_size > args.batch_size:
-        p.error(f"--gp-batch-size must be at most --batch-size ({args.batch_size}), got {args.gp_batch_size}")
     if args.gp_target is None:
         args.gp_target = GP_TARGETS[args.env]
     return args  # fmt: skip
@@ -258,26 +266,21 @@ def critic_grad_inf_norm(critic, obs, act):
 # ---------------------------------------------------------------- objectives on batches
 def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_batch=None):
     """Eq. 13 (negated), every term separately, from ONE critic forward over the rows
-    [expert | rollout | separate TD rows | expert states with policy actions] and ONE
-    actor + target-critic forward for V(s'). Batches are dicts of normalised tensors;
-    `terminals` is read only with --use-terminals. Returns (terms, diagnostics)."""
-    n_expert, n_rollout = expert["observations"].shape[0], rollout["observations"].shape[0]
-    separate = td_batch is not None  # the release: TD on its own expert + rollout rows
-    if not separate:
-        # a D^mix = D^E U rollouts minibatch of --batch-size rows: the first halves of the
-        # contrastive batches, so the TD term needs no extra critic forward
-        td_batch = (
-            {k: v[: n_expert // 2] for k, v in expert.items()},
-            {k: v[: n_rollout // 2] for k, v in rollout.items()},
-        )
-    td_expert, td_rollout = td_batch
-    n_td_expert, n_td_rollout = td_expert["observations"].shape[0], td_rollout["observations"].shape[0]
+    [expert | rollout | the release's separate TD rows | expert states with policy actions]
+    and ONE actor + target-critic forward for V(s'). Without `td_batch` the TD term runs on
+    the contrastive batch itself, a D^mix = D^E U rollouts minibatch. Batches are dicts of
+    normalised tensors; `terminals` is read only with --use-terminals. Returns (terms, diagnostics)."""
+    separate = td_batch is not None
+    td_expert, td_rollout = td_batch if separate else (expert, rollout)
+    n_expert, n_rollout, n_td_expert = (b["observations"].shape[0] for b in (expert, rollout, td_expert))
     td_next = torch.cat([td_expert["next_observations"], td_rollout["next_observations"]])
-    bc_obs = expert["observations"][: n_expert // 2 if args.bc_weight > 0 else 0]
+    bc_obs = expert["observations"][: expert["observations"].shape[0] if args.bc_weight > 0 else 0]
     with torch.no_grad():
-        # one actor forward: a' ~ pi(.|s') for V(s'), and the BC term's policy actions
+        # one actor forward: a' ~ pi(.|s') for V(s'), and the policy actions of the release's BC term
         actions, logp = actor.sample(torch.cat([td_next, bc_obs]))
         next_actions, bc_actions = actions.split([td_next.shape[0], bc_obs.shape[0]])
+        # only the target is clipped (Al-Hafez et al. 2023): a clip of the online Q below would
+        # stop its gradient on every row beyond the clip, and a saturated critic could never recover
         q_next = critic_target(td_next, next_actions).clamp(-args.q_clip, args.q_clip).min(0).values
         v_next = soft_value(q_next, logp[: td_next.shape[0]], args.alpha)
         if args.use_terminals:
@@ -285,10 +288,10 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     td_rows = [td_expert, td_rollout] if separate else []
     obs = torch.cat([expert["observations"], rollout["observations"], *(b["observations"] for b in td_rows), bc_obs])
     act = torch.cat([expert["actions"], rollout["actions"], *(b["actions"] for b in td_rows), bc_actions])
-    q = critic(obs, act).clamp(-args.q_clip, args.q_clip)
-    n_td_rows = n_td_expert + n_td_rollout if separate else 0
-    q_expert, q_rollout, q_td_rows, q_bc = q.split([n_expert, n_rollout, n_td_rows, bc_obs.shape[0]], dim=1)
-    q_td = q_td_rows if separate else torch.cat([q_expert[:, :n_td_expert], q_rollout[:, :n_td_rollout]], 1)
+    q = critic(obs, act)
+    sizes = [n_expert, n_rollout, td_next.shape[0] if separate else 0, bc_obs.shape[0]]
+    q_expert, q_rollout, q_td_rows, q_bc = q.split(sizes, dim=1)
+    q_td = q_td_rows if separate else torch.cat([q_expert, q_rollout], 1)
 
     terms = {
         "contrastive": contrastive_loss(q_expert, q_rollout),
@@ -300,32 +303,27 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
         total = total + args.bc_weight * terms["implicit_bc"]
     diagnostics = {}
     if args.gp_weight > 0:
-        # double backward costs about six forward passes per row, so it runs on a slice of
-        # the learner rows only: IBC penalises its counter-examples, here the rollout pairs
-        norm = critic_grad_inf_norm(
-            critic, rollout["observations"][: args.gp_batch_size], rollout["actions"][: args.gp_batch_size]
-        )
+        # the release's penalty: at every expert and rollout pair of the batch, per head, averaged
+        norm = critic_grad_inf_norm(critic, obs[: n_expert + n_rollout], act[: n_expert + n_rollout])
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
         total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()
     terms["critic_total"] = total
     with torch.no_grad():
         reward = implicit_reward(q_td, v_next, args.gamma)
-        diagnostics.update(
-            {
-                "values/q_expert": q_expert.mean(),
-                "values/q_rollout": q_rollout.mean(),
-                "values/implicit_reward_expert": reward[:, :n_td_expert].mean(),
-                "values/implicit_reward_rollout": reward[:, n_td_expert:].mean(),
-            }
-        )
-    return terms, diagnostics  # fmt: skip
+        diagnostics |= {
+            "values/q_expert": q_expert.mean(),
+            "values/q_rollout": q_rollout.mean(),
+            "values/implicit_reward_expert": reward[:, :n_td_expert].mean(),
+            "values/implicit_reward_rollout": reward[:, n_td_expert:].mean(),
+        }
+    return terms, diagnostics
 
 
 def policy_loss_terms(actor, critic, obs, args):
     """SAC actor step on (expert and rollout) states; the critic is only read."""
     actions, logp = actor.sample(obs)
-    q = critic(obs, actions).clamp(-args.q_clip, args.q_clip).min(0).values
+    q = critic(obs, actions).min(0).values  # unclipped: a clip would zero dQ/da on saturated rows
     return actor_loss(q, logp, args.alpha), -logp.detach().mean()
 
 
@@ -333,35 +331,51 @@ def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn
     """Eq. 14: (1/lambda) E_{d_M^pi}[Q] by eq. 15's REINFORCE + the supervised NLL on a
     D^ES batch `data`. `obs` are the current states of the branched rollout (Rigter et
     al. 2022); one model step is taken from them. The adversarial and NLL rows go through
-    the ensemble in one forward. Returns (terms, next_obs)."""
-    n = obs.shape[0]
+    the ensemble in one forward (of the elites only, unless --model-nll-members all).
+    Returns (terms, next_obs)."""
+    n, obs_dim = obs.shape
     with torch.no_grad():
         act = actor.sample(obs)[0]
-    mean, logvar = dynamics(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]))
+    only_elites = args.model_nll_members == "elites"
+    members = dynamics.elites if only_elites else None
+    mean, logvar = dynamics(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), members)
+    elites = torch.arange(dynamics.elites.numel(), device=obs.device) if only_elites else dynamics.elites
     with torch.no_grad():
         # s' ~ M: a uniformly chosen elite per row, then its Gaussian
-        member = dynamics.elites[torch.randint(0, dynamics.elites.numel(), (n,), device=obs.device)]
+        member = elites[torch.randint(0, elites.numel(), (n,), device=obs.device)]
         rows = torch.arange(n, device=obs.device)
         z = mean[member, rows] + torch.randn_like(obs) * (0.5 * logvar[member, rows]).exp()
         next_obs = dynamics.next_obs(obs, z)
-        next_act = actor.sample(next_obs)[0]
-        q = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).clamp(-args.q_clip, args.q_clip)
-        q_now, q_next = q.min(0).values.split(n)
+        next_act, next_logp = actor.sample(next_obs)
+        q_now, q_next = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
+        if args.adv_entropy:  # the release's soft value in place of eq. 15's Q(s',a')
+            q_next = q_next - args.alpha * next_logp
         if terminal_fn is not None:
             q_next = q_next * (~terminal_fn(next_obs)).float()
         advantage = normalise_advantage(model_advantage(q_next, q_now, args.gamma), args.adv_clip)
-    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, dynamics.elites)
+    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, elites)
+    # the release divides the surrogate by the model's output size (obs_dim + its reward head)
+    scale = args.adv_weight / (obs_dim + 1) if args.adv_dim_scale else args.adv_weight
     target = dynamics.target(data["observations"], data["next_observations"])
-    nll = common.dynamics_nll(mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar)
-    return {"adversarial": args.adv_weight * reinforce_surrogate(log_m, advantage), "model_nll": nll}, next_obs
+    nll = common.dynamics_nll(
+        mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar, "mean" if only_elites else "sum"
+    )
+    return {"adversarial": scale * reinforce_surrogate(log_m, advantage), "model_nll": nll}, next_obs
 
 
-def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio):
-    """n draws from D^ES_kappa (Appendix B.3): each one an expert state with probability
-    kappa (--expert-ratio), otherwise a suboptimal state; uniform within each set."""
-    from_expert = torch.rand(n, device=expert_obs.device) < expert_ratio
-    e = expert_obs[torch.randint(0, expert_obs.shape[0], (n,), device=expert_obs.device)]
-    s = subopt_obs[torch.randint(0, subopt_obs.shape[0], (n,), device=subopt_obs.device)]
+def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio, mode="paper"):
+    """n draws from D^ES_kappa (Appendix B.3). Paper: each one an expert state with
+    probability kappa (--expert-ratio), otherwise a suboptimal state. Release: floor(n kappa)
+    expert states, the rest uniform over D^E U D^S, so that even kappa = 0 starts a share
+    |D^E| / (|D^E| + |D^S|) of the rollouts from expert states. Uniform within each set."""
+    device, n_e, n_s = expert_obs.device, expert_obs.shape[0], subopt_obs.shape[0]
+    if mode == "paper":
+        from_expert = torch.rand(n, device=device) < expert_ratio
+    else:
+        forced = torch.arange(n, device=device) < int(n * expert_ratio)
+        from_expert = forced | (torch.randint(0, n_e + n_s, (n,), device=device) < n_e)
+    e = expert_obs[torch.randint(0, n_e, (n,), device=device)]
+    s = subopt_obs[torch.randint(0, n_s, (n,), device=device)]
     return torch.where(from_expert[:, None], e, s)
 
 
@@ -393,13 +407,15 @@ def setup(args):
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
     # MBPO's model pool: rollouts of the last --model-retain-epochs epochs
     refreshes_per_epoch = math.ceil(args.steps_per_epoch / args.rollout_every)
-    capacity = args.model_retain_epochs * refreshes_per_epoch * args.rollout_batch_size * args.rollout_length
+    retained = args.model_retain_epochs * refreshes_per_epoch * args.rollout_batch_size * args.rollout_length
+    capacity = min(retained, args.rollout_buffer_size)
     run.rollout_buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
     return run
 
 
 def start_states(run, args, n):
-    return mixed_start_states(run.expert["observations"], run.subopt["observations"], n, args.expert_ratio)
+    expert, subopt = run.expert["observations"], run.subopt["observations"]
+    return mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)
 
 
 def refresh_rollouts(run, args):
@@ -427,11 +443,11 @@ def sample_batches(run, args):
     return expert, rollout, td_batch  # fmt: skip
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=None):
-    """zero_grad, backward into `params` only, optional gradient-norm clip, step."""
+def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
+    """zero_grad, backward into `params` only, gradient-norm clip (0 = none), step."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward(inputs=params)
-    if max_grad_norm is not None:
+    if max_grad_norm:
         torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
     optimizer.step()
 
@@ -447,7 +463,7 @@ def adversarial_phase(run, args):
     for _ in range(args.adv_steps):
         data = common.sample_batch(run.model_data, args.adv_batch_size, run.generator)
         terms, next_obs = adversarial_loss_terms(run.dynamics, run.actor, run.critic, obs, data, args, run.terminal_fn)
-        optimizer_step(run.dynamics_opt, terms["adversarial"] + terms["model_nll"], params)
+        optimizer_step(run.dynamics_opt, terms["adversarial"] + terms["model_nll"], params, args.grad_clip)
         sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach()])
         age += 1
         restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)
@@ -488,12 +504,12 @@ def train_step(run, args, step, means):
     for group in run.critic_opt.param_groups:
         group["lr"] = critic_lr(step, args)
     terms, diagnostics = critic_loss_terms(run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch)
-    optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.critic_grad_clip)
+    optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # line 5, actor: SAC's policy step against the updated critic, on expert and rollout states
     half = args.batch_size // 2
     policy_obs = torch.cat([expert["observations"][:half], rollout["observations"][:half]])
     loss_actor, entropy = policy_loss_terms(run.actor, run.critic, policy_obs, args)
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params)  # no gradient into the critic's weights
+    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)  # the critic's weights get no gradient
     # line 5, target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)

@@ -75,14 +75,18 @@ def test_per_layer_weight_decay_groups():
 
 # ---------------------------------------------------------------- losses
 def test_dynamics_nll_hand_computed():
-    # member 0: (1 - 0)^2 * e^0 + 0 = 1; member 1: 0 + log 2; bound penalty 0.01 * (0.5 - (-10))
+    # member 0: (1 - 0)^2 * e^0 + 0 = 1; member 1: 0 + log 2; bound penalty 0.001 * (0.5 - (-10)) (the release's)
     mean = torch.tensor([[[1.0]], [[0.0]]], dtype=torch.float64)
     logvar = torch.tensor([[[0.0]], [[math.log(2)]]], dtype=torch.float64)
     target = torch.zeros(2, 1, 1, dtype=torch.float64)
-    nll = common.dynamics_nll(
-        mean, logvar, target, torch.tensor([0.5], dtype=torch.float64), torch.tensor([-10.0], dtype=torch.float64)
+    bounds = torch.tensor([0.5], dtype=torch.float64), torch.tensor([-10.0], dtype=torch.float64)
+    assert common.dynamics_nll(mean, logvar, target, *bounds).item() == pytest.approx(1 + math.log(2) + 0.0105)
+    # the adversarial update averages its members (the elites) instead of summing them
+    averaged = common.dynamics_nll(mean, logvar, target, *bounds, reduce="mean").item()
+    assert averaged == pytest.approx((1 + math.log(2)) / 2 + 0.0105, rel=1e-12)
+    assert common.dynamics_nll(mean, logvar, target, *bounds, bound_weight=0.01).item() == pytest.approx(
+        1 + math.log(2) + 0.105, rel=1e-12
     )
-    assert nll.item() == pytest.approx(1 + math.log(2) + 0.105, rel=1e-12)
 
 
 @given(seed=st.integers(0, 10_000), spread=st.floats(0.1, 30.0))

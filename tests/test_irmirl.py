@@ -13,6 +13,7 @@ import os
 import numpy as np
 import pytest
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -110,6 +111,153 @@ def test_td_term_uses_a_dmix_batch_and_no_gradient_through_v():
     assert all(p.grad is not None for p in critic.parameters())
 
 
+class FixedActor(nn.Module):
+    """A deterministic stand-in for the policy: the action a(s) and log pi(a(s)|s) are fixed
+    functions of s, so an independent computation can reproduce exactly what a loss saw."""
+
+    def __init__(self, act_dim=2):
+        super().__init__()
+        self.act_dim = act_dim
+
+    def sample(self, obs):
+        return torch.tanh(0.7 * obs[..., : self.act_dim] + 0.1), -0.3 * obs.pow(2).sum(-1) + 0.2
+
+
+def rows_of(*batches):
+    return {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
+
+
+def test_td_term_is_beta_times_the_squared_implicit_reward_on_dmix_with_the_target_critic():
+    """Eq. 11/13: beta E_{D^mix}[(Q(s,a) - gamma V(s'))^2], V(s') = min_h Q_targ(s',a') - alpha log pi(a'|s'),
+    on the expert AND rollout rows of the batch, V from the target critic (not the online one)."""
+    _, critic, target, expert, rollout, _ = tiny_setup()
+    actor = FixedActor()
+    args = tiny_args("--gp-weight", "0", "--td-weight", "0.7", "--gamma", "0.9", "--alpha", "0.3")
+    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, args)
+    dmix = rows_of(expert, rollout)
+    with torch.no_grad():
+        next_act, next_logp = actor.sample(dmix["next_observations"])
+        q_targ = target(dmix["next_observations"], next_act)
+        v_next = torch.minimum(q_targ[0], q_targ[1]) - 0.3 * next_logp
+        residual = critic(dmix["observations"], dmix["actions"]) - 0.9 * v_next
+    torch.testing.assert_close(terms["td"], 0.7 * residual.pow(2).mean(), rtol=1e-12, atol=0)
+
+
+def test_a_saturated_critic_still_gets_gradients():
+    """Only target values are clipped: a critic far beyond --q-clip (last bias -1500) must still
+    receive a TD and contrastive gradient, and the actor a non-zero dQ/da."""
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    with torch.no_grad():
+        critic.layers[-1].bias.fill_(-1500.0)
+    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, tiny_args("--gp-weight", "0"))
+    for name in ("td", "critic_total"):
+        grads = torch.autograd.grad(terms[name], list(critic.parameters()), retain_graph=True)
+        assert sum(g.abs().sum() for g in grads) > 1.0, name
+    loss, _ = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args())
+    grads = torch.autograd.grad(loss, list(actor.parameters()))
+    assert sum(g.abs().sum() for g in grads) > 0
+
+
+def test_actor_loss_is_alpha_log_pi_minus_the_min_q_of_a_reparameterised_sample():
+    actor, critic, _, expert, _, _ = tiny_setup()
+    args = tiny_args("--alpha", "0.3")
+    torch.manual_seed(5)
+    loss, entropy = irmirl.policy_loss_terms(actor, critic, expert["observations"], args)
+    torch.manual_seed(5)
+    action, logp = actor.sample(expert["observations"])
+    q = critic(expert["observations"], action)
+    torch.testing.assert_close(loss, (0.3 * logp - torch.minimum(q[0], q[1])).mean(), rtol=1e-12, atol=0)
+    torch.testing.assert_close(entropy, -logp.mean().detach(), rtol=1e-12, atol=0)
+    # descending the loss moves the actions uphill in Q (alpha 0: pure maximisation of min Q)
+    torch.manual_seed(5)
+    before = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args("--alpha", "0"))[0]
+    opt = torch.optim.SGD(actor.parameters(), lr=1e-3)
+    before.backward()
+    opt.step()
+    torch.manual_seed(5)
+    after = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args("--alpha", "0"))[0]
+    assert after < before
+
+
+@pytest.mark.parametrize("target_norm", [0.0, "median", 1e6])
+def test_gradient_penalty_hinges_at_its_target_at_every_expert_and_rollout_row(target_norm):
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    rows = rows_of(expert, rollout)
+    norms = []
+    for h in range(2):  # ||grad_(s,a) Q_h||_inf per row, head by head with plain autograd
+        o, a = rows["observations"].clone().requires_grad_(), rows["actions"].clone().requires_grad_()
+        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a))
+        norms.append(torch.cat([go, ga], 1).abs().amax(1))
+    norms = torch.stack(norms)
+    level = norms.median().item() if target_norm == "median" else target_norm
+    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, tiny_args("--gp-target", str(level)))
+    expected = (norms - level).clamp_min(0).pow(2).mean()
+    torch.testing.assert_close(terms["gradient_penalty"], expected, rtol=1e-9, atol=1e-12)
+    total = terms["contrastive"] + terms["td"] + 10.0 * terms["gradient_penalty"]
+    torch.testing.assert_close(terms["critic_total"], total, rtol=1e-12, atol=1e-12)
+    if target_norm == 1e6:
+        assert terms["gradient_penalty"].item() == 0.0
+
+
+def test_reinforce_surrogate_passes_no_gradient_into_the_advantage():
+    x = torch.randn(5, dtype=f64, requires_grad=True)
+    log_m = torch.randn(5, dtype=f64, requires_grad=True)
+    gx, gl = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, 3 * x), (x, log_m), allow_unused=True)
+    assert gx is None
+    torch.testing.assert_close(gl, 3 * x.detach() / 5)
+
+
+def tiny_dynamics(seed=3):
+    torch.manual_seed(seed)
+    dynamics = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    dynamics.elites.copy_(torch.tensor([2, 0]))
+    return dynamics
+
+
+@pytest.mark.parametrize("entropy", [False, True])
+def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(entropy, monkeypatch):
+    """Eq. 15: A = gamma Q(s',a') - Q(s,a) (release: gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a)),
+    from the online critic, normalised over the batch; the term is weighted 1/lambda / (obs_dim + 1)."""
+    _, critic, _, expert, rollout, _ = tiny_setup()
+    actor, dynamics, seen = FixedActor(), tiny_dynamics(), {}
+    original = irmirl.reinforce_surrogate
+    monkeypatch.setattr(irmirl, "reinforce_surrogate", lambda log_m, adv: seen.update(adv=adv) or original(log_m, adv))
+    args = tiny_args("--gamma", "0.8", "--alpha", "0.3", "--adv-clip", "100", *(["--adv-entropy"] if entropy else []))
+    obs = rollout["observations"]
+    terms, next_obs = irmirl.adversarial_loss_terms(dynamics, actor, critic, obs, expert, args)
+    with torch.no_grad():
+        (act, _), (next_act, next_logp) = actor.sample(obs), actor.sample(next_obs)
+        q_now, q_next = critic(obs, act).min(0).values, critic(next_obs, next_act).min(0).values
+        raw = 0.8 * (q_next - (0.3 * next_logp if entropy else 0)) - q_now
+        expected = (raw - raw.mean()) / (raw.std() + 1e-6)
+        mean, logvar = dynamics(obs, act, dynamics.elites)
+        log_m = common.elite_log_likelihood(mean, logvar, dynamics.target(obs, next_obs), torch.arange(2))
+    torch.testing.assert_close(seen["adv"], expected, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(terms["adversarial"], 0.05 / 4 * (expected * log_m).mean(), rtol=1e-9, atol=1e-12)
+
+
+def test_adversarial_model_nll_averages_the_elites_only():
+    _, critic, _, expert, rollout, _ = tiny_setup()
+    dynamics = tiny_dynamics()
+    terms, _ = irmirl.adversarial_loss_terms(
+        dynamics, FixedActor(), critic, rollout["observations"], expert, tiny_args()
+    )
+    target = dynamics.target(expert["observations"], expert["next_observations"])
+    per_member = []
+    for m in (2, 0):  # the elites, one at a time
+        mean, logvar = dynamics(expert["observations"], expert["actions"], torch.tensor([m]))
+        per_member.append(((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean())
+    bounds = 1e-3 * (dynamics.max_logvar.sum() - dynamics.min_logvar.sum())
+    torch.testing.assert_close(terms["model_nll"], torch.stack(per_member).mean() + bounds, rtol=1e-12, atol=0)
+    # --model-nll-members all: MBPO's sum over every member
+    terms, _ = irmirl.adversarial_loss_terms(
+        dynamics, FixedActor(), critic, rollout["observations"], expert, tiny_args("--model-nll-members", "all")
+    )
+    mean, logvar = dynamics(expert["observations"], expert["actions"])
+    everyone = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean((1, 2)).sum()
+    torch.testing.assert_close(terms["model_nll"], everyone + bounds, rtol=1e-12, atol=0)
+
+
 # ---------------------------------------------------------------- eq. 16: contrast with a mixture learner
 @given(k=st.integers(1, 7), seed=st.integers(0, 100))
 @settings(max_examples=20)
@@ -127,6 +275,31 @@ def test_contrast_with_delta_mixture_learner_decomposes(k, seed):
         subopt_term = irmirl.contrastive_loss(q_e, critic(s_s[: n - k], a_pi_s[: n - k]))
         lhs = irmirl.contrastive_loss(q_e, q_learner)
     torch.testing.assert_close(lhs, delta * expert_state_term + (1 - delta) * subopt_term, rtol=1e-12, atol=1e-12)
+
+
+@given(k=st.integers(0, 8), seed=st.integers(0, 100))
+@settings(max_examples=20)
+def test_eq16_critic_objective_with_a_delta_mixture_learner_is_bc_plus_expert_vs_suboptimal(k, seed):
+    """Eq. 16 through the script's own critic objective: a learner batch of k expert states and
+    n - k suboptimal states, all with policy actions, gives -(delta * (E_E[Q] - E_{s~E}[Q(s, pi)])
+    + (1 - delta) * (E_E[Q] - E_{s~S}[Q(s, pi)])), computed here by hand in float64."""
+    n = 8
+    _, critic, target, expert, subopt, _ = tiny_setup(seed, n=n)
+    actor = FixedActor()
+    learner = rows_of({k_: v[:k] for k_, v in expert.items()}, {k_: v[: n - k] for k_, v in subopt.items()})
+    learner["actions"] = actor.sample(learner["observations"])[0]
+    terms, _ = irmirl.critic_loss_terms(
+        critic, target, actor, expert, learner, tiny_args("--td-weight", "0", "--gp-weight", "0")
+    )
+    with torch.no_grad():
+        q_expert = critic(expert["observations"], expert["actions"]).mean(1)  # per head
+        s_e, s_s = expert["observations"][:k], subopt["observations"][: n - k]
+        bc = q_expert - (critic(s_e, actor.sample(s_e)[0]).mean(1) if k else 0)
+        contrast = q_expert - (critic(s_s, actor.sample(s_s)[0]).mean(1) if k < n else 0)
+        delta = k / n
+        expected = -(delta * bc + (1 - delta) * contrast).mean()
+    torch.testing.assert_close(terms["contrastive"], expected, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(terms["critic_total"], expected, rtol=1e-12, atol=1e-12)
 
 
 @given(seed=st.integers(0, 1000), alpha=st.floats(0.05, 2.0))
@@ -257,6 +430,44 @@ def test_rollout_start_states_follow_the_expert_ratio(ratio):
     assert frac == pytest.approx(ratio, abs=0.015)
 
 
+@pytest.mark.parametrize("ratio,expected", [(0.0, 0.25), (0.5, 0.625), (1.0, 1.0)])
+def test_release_expert_ratio_forces_floor_n_kappa_expert_starts_and_draws_the_rest_from_both(ratio, expected):
+    torch.manual_seed(0)
+    expert, subopt = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
+    starts = irmirl.mixed_start_states(expert, subopt, 20_000, ratio, mode="release")
+    assert (starts[: int(20_000 * ratio), 0] > 0).all()
+    assert (starts[:, 0] > 0).double().mean().item() == pytest.approx(expected, abs=0.015)
+
+
+@pytest.fixture
+def tiny_run(hopper_files, tmp_path):
+    def make(*extra):
+        args = smoke_args(hopper_files, tmp_path / "out", tmp_path / "cache", *extra)
+        run = irmirl.setup(args)
+        delta = run.model_data["next_observations"] - run.model_data["observations"]
+        run.dynamics.delta_std.copy_(delta.std(0))
+        return run, args
+
+    return make
+
+
+def test_train_step_moves_the_target_critic_by_tau_toward_the_updated_critic(tiny_run):
+    run, args = tiny_run("--tau", "0.25")
+    before = [p.detach().clone() for p in run.target_params]
+    irmirl.train_step(run, args, 1, common.RunningMeans(0))
+    for old, new, online in zip(before, run.target_params, run.critic_params):
+        assert not torch.equal(online, old)  # the critic stepped first
+        torch.testing.assert_close(new, 0.75 * old + 0.25 * online.detach(), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("ratio", ["0", "1"])
+def test_rollouts_start_from_the_states_the_expert_ratio_names(tiny_run, ratio):
+    run, args = tiny_run("--expert-ratio", ratio)
+    starts = irmirl.start_states(run, args, 256)
+    source = run.expert["observations"] if ratio == "1" else run.subopt["observations"]
+    assert (starts[:, None] == source[None]).all(-1).any(-1).all()  # every start is a row of that set
+
+
 # ---------------------------------------------------------------- golden float64 values
 def golden_values():
     """Every loss term of irmirl.py on a tiny fixed float64 batch."""
@@ -278,11 +489,13 @@ def golden_values():
     torch.manual_seed(3)
     dynamics = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
     dynamics.elites.copy_(torch.tensor([2, 0]))
-    terms, next_obs = irmirl.adversarial_loss_terms(
-        dynamics, actor, critic, rollout["observations"], expert, tiny_args()
-    )
-    values.update({f"model/{k}": v.item() for k, v in terms.items()})
-    values["model/next_obs_sum"] = next_obs.sum().item()
+    for name, extra in (("model", []), ("model_release", ["--adv-entropy", "--model-nll-members", "all"])):
+        torch.manual_seed(3)
+        terms, next_obs = irmirl.adversarial_loss_terms(
+            dynamics, actor, critic, rollout["observations"], expert, tiny_args(*extra)
+        )
+        values.update({f"{name}/{k}": v.item() for k, v in terms.items()})
+        values[f"{name}/next_obs_sum"] = next_obs.sum().item()
     mean, logvar = dynamics(expert["observations"], expert["actions"])
     target_z = dynamics.target(expert["observations"], expert["next_observations"])
     values["model/elite_log_likelihood"] = (
@@ -317,7 +530,7 @@ def test_golden_values():
 # ---------------------------------------------------------------- script-specific runs
 # (smoke, determinism, resume, bad shared flags, benchmark: tests/test_scripts.py, for every script)
 TINY_FLAGS = [
-    "--steps-per-epoch", "20", "--batch-size", "32", "--gp-batch-size", "8", "--gp-target", "0.01",
+    "--steps-per-epoch", "20", "--batch-size", "32", "--gp-target", "0.01",
     "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10", "--adv-every", "20",
     "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2",
 ]  # fmt: skip
@@ -356,7 +569,7 @@ SMOKE_BRANCHES = [
     ("rollouts from expert states only", ["--expert-ratio", "1"]),
     ("no gradient penalty", ["--gp-weight", "0"]),
     ("single Q", ["--num-q", "1"]),
-    ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--critic-grad-clip", "1000",
+    ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--grad-clip", "0",
                          "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4"]),
 ]  # fmt: skip
 
@@ -416,7 +629,7 @@ def test_non_finite_loss_stops_with_its_name(hopper_files, tmp_path, cache_dir, 
 BAD_FLAGS = [
     (["--expert-ratio", "1.5"], "--expert-ratio must be in [0, 1], got 1.5"),
     (["--td-weight", "-1"], "--td-weight must be in [0, inf], got -1.0"),
-    (["--gp-batch-size", "999"], "--gp-batch-size must be at most --batch-size (256), got 999"),
+    (["--grad-clip", "-1"], "--grad-clip must be in [0, inf], got -1.0"),
     (["--num-elites", "8"], "--num-elites must be at most --num-members (7), got 8"),
     (["--rollout-length", "0"], "--rollout-length must be in (0, inf], got 0"),
     (["--gamma", "0"], "--gamma must be in (0, 1], got 0.0"),
