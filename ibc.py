@@ -1,0 +1,452 @@
+"""IBC: implicit behaviour cloning with a SAC-style sampler (the paper's energy-based baseline).
+
+Florence et al. 2022, "Implicit Behavioral Cloning" (https://arxiv.org/abs/2109.00137), as
+the paper "Implicit vs. Explicit Offline Inverse Reinforcement Learning: A Credit Assignment
+Perspective" runs it (Table 1, column IBC; Appendix C; eq. 16 and B.4): an energy E(s,a) is
+trained with info-NCE to rank each expert action above 1 policy sample and 3 uniform actions,
+and a SAC policy, trained on the energy at expert states, replaces IBC's Langevin sampler.
+No reward, no TD term, no target network, no suboptimal data. Docs: docs/ibc.md.
+
+    python ibc.py --env hopper
+    python ibc.py --env hopper --total-steps 5000 --eval-episodes 2
+    python ibc.py --env hopper --benchmark 2000     # updates/s, nothing written
+"""
+
+import math
+import os
+import time
+from types import SimpleNamespace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import common
+
+
+def parse_args(argv=None):
+    # fmt: off
+    p = common.ArgumentParser(description=__doc__.splitlines()[0])
+    common.add_common_args(p, total_steps=500_000, num_expert_trajs=20)
+    # the shared vocabulary keeps --dataset in every script; IBC never reads it
+    next(a for a in p._actions if a.dest == "dataset").help = (
+        "ignored: IBC learns from the expert trajectories only (the flag exists in every script)"
+    )
+    positive, non_negative = common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
+    g = p.add_argument_group("IBC (paper Appendix C)")
+    g.add_argument("--alpha", type=non_negative, default=0.1,
+                   help="fixed SAC temperature of the sampler (Appendix C: every method but RMIRL)")
+    g.add_argument("--num-policy-negatives", type=common.NON_NEGATIVE_INT, default=1,
+                   help="info-NCE negatives drawn from the policy per expert pair")
+    g.add_argument("--num-uniform-negatives", type=common.NON_NEGATIVE_INT, default=3,
+                   help="info-NCE negatives drawn uniformly within the action bounds per expert pair")
+    g = p.add_argument_group("authors' release, where the paper is silent or disagrees (see docs/ibc.md)")
+    g.add_argument("--batch-size", type=common.POSITIVE_INT, default=256,
+                   help="expert states of the actor step, and expert pairs of the energy step (each)")
+    g.add_argument("--actor-lr", type=positive, default=3e-4, help="Adam learning rate of the policy")
+    g.add_argument("--energy-lr", type=positive, default=3e-4, help="Adam learning rate of the energy")
+    g.add_argument("--temperature", type=positive, default=1.0, help="info-NCE temperature")
+    g.add_argument("--energy-clip", type=positive, default=100.0, help="energies are bounded to [-clip, clip]")
+    g.add_argument("--hard-energy-clip", action="store_true",
+                   help="bound the energy with a clamp, as the release (default: clip*tanh(E/clip), no dead gradient)")
+    g.add_argument("--gp-weight", type=non_negative, default=10.0,
+                   help="weight of the hinge gradient penalty (0 = off)")
+    g.add_argument("--gp-target", type=non_negative, default=1.0, help="hinge target of ||grad_(s,a) E||_inf")
+    g.add_argument("--grad-clip", type=positive, default=1000.0,
+                   help="gradient-norm clip of the actor and energy steps (inf = off)")
+    g.add_argument("--uniform-from-batch", action="store_true",
+                   help="draw uniform negatives between the batch's per-dimension expert action min and max "
+                        "(release) instead of the action bounds (paper)")
+    g.add_argument("--auto-alpha", action="store_true",
+                   help="tune alpha towards entropy -|A| (release) instead of fixing it (paper)")
+    g.add_argument("--alpha-init", type=positive, default=0.2, help="initial alpha of --auto-alpha (release)")
+    g.add_argument("--alpha-lr", type=positive, default=3e-4, help="Adam learning rate of log alpha (--auto-alpha)")
+    # fmt: on
+    args = p.parse_args(argv)
+    if args.num_policy_negatives + args.num_uniform_negatives == 0:
+        p.error("info-NCE needs at least one negative: --num-policy-negatives + --num-uniform-negatives >= 1")
+    return args
+
+
+# ---------------------------------------------------------------- losses
+def clip_energy(raw, bound, hard=False):
+    """E(s,a) bounded to [-bound, bound] (release: 100). A clamp passes no gradient beyond
+    the bound, and info-NCE is blind to a per-state offset, so a state whose energies all
+    drift past it would stop learning for good; bound*tanh(E/bound) keeps a gradient (and,
+    since it compresses the logits' gaps, pulls such a state back), and differs from E by
+    under 0.4% for |E| <= 10. `hard` is the release's clamp."""
+    return raw.clamp(-bound, bound) if hard else bound * torch.tanh(raw / bound)
+
+
+def info_nce_loss(logits, temperature=1.0):
+    """-E[log softmax(logits / T)_0]: column 0 is the expert action, the other columns its
+    negatives, and the positive is inside the partition (Florence et al. 2022, eq. 3)."""
+    scaled = logits / temperature
+    return -(scaled[:, 0] - torch.logsumexp(scaled, -1)).mean()
+
+
+def info_nce_accuracy(logits):
+    """Share of rows whose expert logit is the largest (ties count as misses)."""
+    return (logits[:, 0] > logits[:, 1:].amax(-1)).to(logits.dtype).mean()
+
+
+def uniform_actions(low, high, num, batch, generator=None):
+    """[num, batch, act_dim] actions uniform in the box [low, high] (per-dimension tensors)."""
+    u = torch.rand(num, batch, low.shape[-1], generator=generator, device=low.device, dtype=low.dtype)
+    return low + (high - low) * u
+
+
+def interpolate_actions(expert_actions, negatives, u):
+    """The gradient penalty's points: u a_E + (1 - u) a_neg for every (positive, negative)
+    pair; the state is shared, so only the action moves. [K, B, A] from a_E [B, A],
+    negatives [K, B, A] and u [K, B, 1]."""
+    return u * expert_actions + (1 - u) * negatives
+
+
+def hinge_gradient_penalty(grad_inf_norm, target):
+    """IBC's gradient penalty (Florence et al. 2022), as the authors' release applies it:
+    E[max(0, ||grad_(s,a) Q||_inf - target)^2]."""
+    return F.relu(grad_inf_norm - target).pow(2).mean()
+
+
+def energy_contrast(e_expert, e_policy):
+    """E_E[E(s,a_E)] - E_{s~E, a~pi}[E(s,a)]: eq. 16's expert-state contrast. When pi is the
+    soft-optimal sampler pi ∝ exp(E/alpha) it equals alpha (E_E[log pi(a_E|s)] + H(pi(.|s)))."""
+    return e_expert.mean() - e_policy.mean()
+
+
+def actor_loss(e_pi, logp, alpha):
+    """SAC's policy loss against the energy, E_s[alpha log pi(a|s) - E(s,a)], a ~ pi
+    reparameterised; its minimiser is pi ∝ exp(E/alpha), the energy model's distribution."""
+    return (alpha * logp - e_pi).mean()
+
+
+def alpha_loss(log_alpha, logp, target_entropy):
+    """SAC's temperature loss, -E[alpha (log pi + target entropy)]: alpha grows while the
+    entropy -E[log pi] is below the target (release: -|A|)."""
+    return -(log_alpha.exp() * (logp.detach() + target_entropy)).mean()
+
+
+# ---------------------------------------------------------------- networks
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+ACTION_EPS = 1e-6  # keeps atanh finite for dataset actions on the bound
+
+
+class Actor(nn.Module):
+    """Tanh-Normal policy, 3x256 SiLU, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX].
+
+    Actions live in [-1, 1]^d (true of all three MuJoCo tasks)."""
+
+    def __init__(self, obs_dim, act_dim, hidden=256, layers=3):
+        super().__init__()
+        dims = [obs_dim] + [hidden] * layers
+        body = []
+        for i, o in zip(dims[:-1], dims[1:]):
+            body += [nn.Linear(i, o), nn.SiLU()]
+        self.body = nn.Sequential(*body)
+        self.head = nn.Linear(hidden, 2 * act_dim)
+
+    def forward(self, obs):
+        mean, log_std = self.head(self.body(obs)).chunk(2, -1)
+        # soft bound (not a hard clamp) so the gradient never dies at the edge
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mean, log_std
+
+    @staticmethod
+    def _log_prob_pre_tanh(mean, log_std, pre_tanh):
+        gauss = (-0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        return gauss - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
+
+    def sample(self, obs, generator=None):
+        """Reparameterised sample and its log-density: (action, log_prob)."""
+        mean, log_std = self(obs)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        pre_tanh = mean + log_std.exp() * noise
+        return torch.tanh(pre_tanh), self._log_prob_pre_tanh(mean, log_std, pre_tanh)
+
+    def log_prob(self, obs, action):
+        mean, log_std = self(obs)
+        pre_tanh = torch.atanh(action.clamp(-1 + ACTION_EPS, 1 - ACTION_EPS))
+        return self._log_prob_pre_tanh(mean, log_std, pre_tanh)
+
+    def act(self, obs):
+        """Deterministic action (the mode of the pre-tanh Gaussian), for evaluation."""
+        return torch.tanh(self(obs)[0])
+
+
+class EnsembleLinear(nn.Module):
+    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
+    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+
+    def __init__(self, members, in_features, out_features):
+        super().__init__()
+        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x, members=None):
+        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
+        tensor) evaluates only those members, x then being [len(members), batch, in]."""
+        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        if x.dim() == 2:
+            x = x.expand(weight.shape[0], -1, -1)
+        return torch.baddbmm(bias, x, weight)
+
+
+class Critic(nn.Module):
+    """`heads` independent Q(s, a) networks, 3x256 SiLU, evaluated together: one batched
+    matmul per layer (EnsembleLinear, one member per head). Output [heads, batch]."""
+
+    def __init__(self, obs_dim, act_dim, heads=2, hidden=256, layers=3, zero_init_last=False):
+        super().__init__()
+        dims = [obs_dim + act_dim] + [hidden] * layers + [1]
+        self.layers = nn.ModuleList(EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        if zero_init_last:  # every head starts at Q = 0 exactly
+            nn.init.zeros_(self.layers[-1].weight)
+            nn.init.zeros_(self.layers[-1].bias)
+
+    def forward(self, obs, act):
+        """obs, act: [batch, d] shared by the heads, or [heads, batch, d] one slice per head."""
+        x = torch.cat([obs, act], -1)
+        for layer in self.layers[:-1]:
+            x = F.silu(layer(x))
+        return self.layers[-1](x).squeeze(-1)
+
+
+def energy(net, obs, act, args):
+    """E_theta(s,a) [batch]: the single-head critic (Appendix C: IBC uses a single Q), bounded."""
+    return clip_energy(net(obs, act)[0], args.energy_clip, args.hard_energy_clip)
+
+
+def energy_grad_inf_norm(net, obs, act, args):
+    """||grad_(s,a) E(s,a)||_inf per row, over state and action inputs as the release takes it,
+    differentiable (double backward) so the gradient penalty can be minimised."""
+    obs, act = obs.detach().requires_grad_(True), act.detach().requires_grad_(True)
+    grad_obs, grad_act = torch.autograd.grad(energy(net, obs, act, args).sum(), (obs, act), create_graph=True)
+    return torch.maximum(grad_obs.abs().amax(-1), grad_act.abs().amax(-1))
+
+
+# ---------------------------------------------------------------- objectives on batches
+def sample_negatives(actor, obs, low, high, args, generator=None):
+    """[K, B, A]: --num-policy-negatives samples of pi(.|s) (no gradient: they are constants
+    of the energy step), then --num-uniform-negatives actions uniform in [low, high]."""
+    n_pol, batch = args.num_policy_negatives, obs.shape[0]
+    with torch.no_grad():
+        policy = actor.sample(obs.repeat(n_pol, 1), generator)[0].view(n_pol, batch, low.shape[-1])
+    return torch.cat([policy, uniform_actions(low, high, args.num_uniform_negatives, batch, generator)])
+
+
+def energy_logits(net, obs, expert_actions, negatives, args):
+    """[B, 1 + K] info-NCE logits, column 0 = E(s, a_E), column 1 + k = E(s, negative k), from
+    ONE energy forward over the (1 + K) B rows (row r of block j is state r, action j)."""
+    actions = torch.cat([expert_actions[None], negatives])  # [1 + K, B, A]
+    blocks, batch = actions.shape[:2]
+    obs_rows = obs.expand(blocks, -1, -1).reshape(blocks * batch, -1)
+    return energy(net, obs_rows, actions.reshape(blocks * batch, -1), args).view(blocks, batch).T
+
+
+def energy_loss_terms(net, actor, batch, bounds, args, generator=None):
+    """The energy step: info-NCE over {a_E, negatives} + gp_weight * the hinge gradient penalty
+    on interpolations between each positive and each of its negatives. `bounds` = (low, high)
+    of the uniform negatives, replaced by the batch's expert action range with
+    --uniform-from-batch. Returns (terms, diagnostics)."""
+    obs, expert_actions = batch["observations"], batch["actions"]
+    if args.uniform_from_batch:
+        bounds = (expert_actions.min(0).values, expert_actions.max(0).values)
+    negatives = sample_negatives(actor, obs, *bounds, args, generator)
+    logits = energy_logits(net, obs, expert_actions, negatives, args)
+    terms = {"info_nce": info_nce_loss(logits, args.temperature)}
+    total = terms["info_nce"]
+    diagnostics = {}
+    if args.gp_weight > 0:
+        u = torch.rand(negatives.shape[0], obs.shape[0], 1, generator=generator, device=obs.device, dtype=obs.dtype)
+        points = interpolate_actions(expert_actions, negatives, u)
+        obs_rows = obs.expand(points.shape[0], -1, -1).reshape(-1, obs.shape[1])
+        norm = energy_grad_inf_norm(net, obs_rows, points.reshape(-1, points.shape[-1]), args)
+        terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
+        total = total + args.gp_weight * terms["gradient_penalty"]
+        diagnostics["values/grad_inf_norm"] = norm.detach().mean()
+    terms["energy_total"] = total
+    with torch.no_grad():
+        n_pol = args.num_policy_negatives
+        diagnostics["values/energy_expert"] = logits[:, 0].mean()
+        diagnostics["charts/nce_accuracy"] = info_nce_accuracy(logits)
+        if n_pol:
+            diagnostics["values/energy_policy"] = logits[:, 1 : 1 + n_pol].mean()
+            diagnostics["values/energy_contrast"] = energy_contrast(logits[:, 0], logits[:, 1 : 1 + n_pol])
+        if args.num_uniform_negatives:
+            diagnostics["values/energy_uniform"] = logits[:, 1 + n_pol :].mean()
+    return terms, diagnostics
+
+
+def policy_loss_terms(actor, net, obs, alpha, args, generator=None):
+    """SAC actor step against the energy on expert states; the energy is only read.
+    Returns (loss, log-densities of the sampled actions)."""
+    actions, logp = actor.sample(obs, generator)
+    return actor_loss(energy(net, obs, actions, args), logp, alpha), logp
+
+
+# ---------------------------------------------------------------- training
+class LogAlpha(nn.Module):
+    """log alpha as a module, so --auto-alpha's temperature checkpoints like the networks."""
+
+    def __init__(self, alpha):
+        super().__init__()
+        self.value = nn.Parameter(torch.tensor(math.log(alpha)))
+
+
+def setup(args):
+    """Data, networks and optimisers of a run; shared by main and benchmark."""
+    torch.set_num_threads(args.threads)
+    device = common.get_device(args.device)
+    common.set_seed(args.seed)
+    # N random complete expert trajectories + held-out ones; statistics of the training set only
+    expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
+    expert, heldout = common.sample_expert_trajectories(
+        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+    )
+    obs_mean, obs_std = common.obs_stats(expert)
+    obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]
+    run = SimpleNamespace(device=device, obs_mean=obs_mean, obs_std=obs_std)
+    run.expert = common.to_tensors(expert, device, obs_mean, obs_std)
+    run.heldout = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
+    run.bounds = (-torch.ones(act_dim, device=device), torch.ones(act_dim, device=device))  # the Actor's [-1, 1]^d
+    run.actor = Actor(obs_dim, act_dim).to(device)
+    run.energy = Critic(obs_dim, act_dim, heads=1).to(device)
+    adam = common.adam_kwargs(device)
+    run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
+    run.energy_opt = torch.optim.Adam(run.energy.parameters(), lr=args.energy_lr, **adam)
+    run.actor_params, run.energy_params = list(run.actor.parameters()), list(run.energy.parameters())
+    run.modules = {"actor": run.actor, "energy": run.energy, "actor_opt": run.actor_opt, "energy_opt": run.energy_opt}
+    if args.auto_alpha:
+        run.log_alpha = LogAlpha(args.alpha_init).to(device)
+        run.alpha_opt = torch.optim.Adam(run.log_alpha.parameters(), lr=args.alpha_lr, **adam)
+        run.modules |= {"log_alpha": run.log_alpha, "alpha_opt": run.alpha_opt}
+        run.target_entropy = -float(act_dim)
+    else:
+        run.alpha = torch.tensor(args.alpha, device=device)  # a device tensor, like the tuned alpha, for the metrics
+    run.generator = torch.Generator(device=device).manual_seed(args.seed)
+    return run
+
+
+def optimizer_step(optimizer, loss, params, max_grad_norm):
+    """zero_grad, backward into `params` only, gradient-norm clip, step; returns the norm before the clip."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward(inputs=params)
+    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+    optimizer.step()
+    return norm
+
+
+def train_step(run, args, means):
+    """One iteration, in the release's order: the actor step on expert states, then the energy
+    step on a fresh expert batch with negatives from the updated policy. Per-step metrics go
+    to `means` (common.RunningMeans) without a host sync; main and benchmark both run this."""
+    # the actor (and alpha) step: SAC against E on expert states; alpha from before its own step
+    alpha = run.log_alpha.value.exp().detach() if args.auto_alpha else run.alpha
+    obs = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations",))["observations"]
+    loss_actor, logp = policy_loss_terms(run.actor, run.energy, obs, alpha, args, run.generator)
+    actor_norm = optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
+    metrics = {"losses/actor": loss_actor, "charts/entropy": -logp.mean(), "charts/alpha": alpha}
+    if args.auto_alpha:
+        loss_alpha = alpha_loss(run.log_alpha.value, logp, run.target_entropy)
+        run.alpha_opt.zero_grad(set_to_none=True)
+        loss_alpha.backward()
+        run.alpha_opt.step()
+        metrics["losses/alpha"] = loss_alpha
+    # the energy step: info-NCE + gradient penalty on a fresh expert batch
+    batch = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations", "actions"))
+    terms, diagnostics = energy_loss_terms(run.energy, run.actor, batch, run.bounds, args, run.generator)
+    energy_norm = optimizer_step(run.energy_opt, terms["energy_total"], run.energy_params, args.grad_clip)
+    losses = {f"losses/{k}": v for k, v in terms.items()}
+    means.add(
+        metrics | losses | diagnostics | {"charts/actor_grad_norm": actor_norm, "charts/energy_grad_norm": energy_norm}
+    )
+
+
+@torch.no_grad()
+def heldout_diagnostics(run):
+    """The sampler's -log pi(a_E|s) on held-out expert trajectories: eq. 16's BC term on unseen data."""
+    if run.heldout is None:
+        return {}
+    nll = -run.actor.log_prob(run.heldout["observations"], run.heldout["actions"]).mean()
+    return {"diagnostics/heldout_policy_nll": nll.item()}
+
+
+def main(args):
+    if args.benchmark:
+        return benchmark(args)
+    run = setup(args)
+    start_step = common.load_training_state(args.resume, run.modules, run.generator) if args.resume else 0
+    run_dir = common.run_dir_for(args, "ibc", dataset=args.expert_dataset)
+    logger = common.Logger(run_dir, args, args.track)
+    checkpoint_every = args.checkpoint_every or args.eval_every
+    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
+
+    # ---- training loop: losses stay on the device; the host syncs once per log period
+    bar = common.progress(args.total_steps, start_step, f"ibc {args.env}", args.no_progress)
+    means, logged = common.RunningMeans(start_step), {}
+    for step in range(start_step + 1, args.total_steps + 1):
+        train_step(run, args, means)
+        if step % args.log_every == 0 or step == args.total_steps:
+            logged = means.flush(step) | heldout_diagnostics(run)
+            logger.log(logged, step)
+        if step % args.eval_every == 0 and step != args.total_steps:
+            result = common.evaluate_policy(
+                run.actor.act, args, args.eval_episodes, step, run.obs_mean, run.obs_std, run.device
+            )
+            logger.log(result, step)
+            bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
+        if step % checkpoint_every == 0 or step == args.total_steps:
+            common.save_training_state(
+                os.path.join(run_dir, "checkpoint.pt"), step, run.modules, run.generator, **saved
+            )
+        bar.update(1)
+    bar.close()
+
+    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
+    final = logged | common.evaluate_policy(
+        run.actor.act, args, args.final_eval_episodes, args.total_steps, run.obs_mean, run.obs_std, run.device
+    )
+    logger.log(final, args.total_steps)
+    logger.close()
+    if args.save_model:
+        common.save_checkpoint(
+            os.path.join(run_dir, "model.pt"),
+            {
+                "actor": run.actor.state_dict(),
+                "energy": run.energy.state_dict(),
+                "obs_mean": run.obs_mean,
+                "obs_std": run.obs_std,
+                "args": vars(args),
+            },
+        )
+    print(
+        f"ibc {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
+        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+    )
+    return final
+
+
+def benchmark(args):
+    """--benchmark N: updates/s of N training steps (train_step, as main runs it) after a
+    50-step warm-up; writes nothing."""
+    run = setup(args)
+    means = common.RunningMeans(0)
+    for _ in range(50):  # warm-up: allocator, thread pool
+        train_step(run, args, means)
+    means.flush(50)
+    start = time.perf_counter()
+    for _ in range(args.benchmark):
+        train_step(run, args, means)
+    means.flush(args.benchmark)  # waits for the queued device work before the clock stops
+    ups = args.benchmark / (time.perf_counter() - start)
+    print(
+        f"ibc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} threads, {run.device}"
+    )
+    return {"charts/updates_per_second": ups}
+
+
+if __name__ == "__main__":
+    common.run_cli(main, parse_args)
