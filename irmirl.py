@@ -104,7 +104,7 @@ def parse_args(argv=None):
     common.check_dynamics_args(p, args)
     if args.gp_target is None:
         args.gp_target = GP_TARGETS[args.env]
-    return args  # fmt: skip
+    return args
 
 
 # ---------------------------------------------------------------- losses (eq. 3, 10-16)
@@ -429,18 +429,18 @@ def refresh_rollouts(run, args):
 
 
 def sample_batches(run, args):
-    """Algorithm 1 lines 3-4: expert pairs from D^E, learner pairs from the rollout buffer
-    (and the release's separate TD batch, when asked)."""
-    expert = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)
-    rollout = run.rollout_buffer.sample(args.batch_size, run.generator)
+    """Algorithm 1 lines 3-4: --batch-size / 2 expert pairs from D^E and as many learner pairs
+    from the rollout buffer (and the release's separate TD batch of the same sizes, when asked)."""
+    half = args.batch_size // 2
+    expert = common.sample_batch(run.expert, half, run.generator, BATCH_KEYS)
+    rollout = run.rollout_buffer.sample(half, run.generator)
     td_batch = None
     if args.separate_td_batch:
-        half = args.batch_size // 2
         td_batch = (
             common.sample_batch(run.expert, half, run.generator, BATCH_KEYS),
             run.rollout_buffer.sample(half, run.generator),
         )
-    return expert, rollout, td_batch  # fmt: skip
+    return expert, rollout, td_batch
 
 
 def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
@@ -505,9 +505,8 @@ def train_step(run, args, step, means):
         group["lr"] = critic_lr(step, args)
     terms, diagnostics = critic_loss_terms(run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch)
     optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
-    # line 5, actor: SAC's policy step against the updated critic, on expert and rollout states
-    half = args.batch_size // 2
-    policy_obs = torch.cat([expert["observations"][:half], rollout["observations"][:half]])
+    # line 5, actor: SAC's policy step against the updated critic, on the batch's expert and rollout states
+    policy_obs = torch.cat([expert["observations"], rollout["observations"]])
     loss_actor, entropy = policy_loss_terms(run.actor, run.critic, policy_obs, args)
     optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)  # the critic's weights get no gradient
     # line 5, target critic: Polyak averaging with rate tau
@@ -586,7 +585,7 @@ def main(args):
         f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
         f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
     )
-    return final  # fmt: skip
+    return final
 
 
 def benchmark(args):
