@@ -91,10 +91,14 @@ def setup(args):
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-    # N random complete expert trajectories + held-out ones for validation
+    # N random full-length expert trajectories + held-out ones for validation
     expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
     expert, heldout = common.sample_expert_trajectories(
-        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+        expert_all,
+        args.num_expert_trajs,
+        args.seed,
+        source=args.expert_dataset,
+        allow_terminated=args.allow_terminated_demos,
     )
     obs_mean, obs_std = common.obs_stats(expert)
     actor = Actor(expert["observations"].shape[1], expert["actions"].shape[1]).to(device)

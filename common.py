@@ -129,6 +129,11 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, da
         default=num_expert_trajs,
         help="complete expert trajectories used for training, drawn at random with --seed",
     )
+    g.add_argument(
+        "--allow-terminated-demos",
+        action="store_true",
+        help="expert trajectories may end in a termination (default: full-length ones only, ended by a timeout)",
+    )
     g.add_argument("--seed", type=int, default=1, help="seed of everything: data selection, networks, evaluation")
     g.add_argument("--total-steps", type=POSITIVE_INT, default=total_steps, help="gradient steps of the policy")
     g.add_argument("--eval-every", type=POSITIVE_INT, default=eval_every, help="evaluate in the real env every N steps")
@@ -195,13 +200,23 @@ def select(data, index):
     return {k: v[index] for k, v in data.items()}
 
 
-def sample_expert_trajectories(data, num_trajs, seed, num_heldout=None, source="expert dataset"):
-    """`num_trajs` complete trajectories drawn at random with `seed` (not the first N),
-    and a disjoint held-out set (default: up to 10 of the remaining) for validation."""
-    complete = [(s, e) for s, e, ok in split_trajectories(data) if ok]
+def sample_expert_trajectories(
+    data, num_trajs, seed, num_heldout=None, source="expert dataset", allow_terminated=False
+):
+    """`num_trajs` full-length trajectories drawn at random with `seed` (not the first N),
+    and a disjoint held-out set (default: up to 10 of the remaining) for validation.
+    Full-length means ended by a timeout, as the paper's "10 expert trajectories (10k steps)"
+    and the release's filter: an expert episode that ends in a fall is not a demonstration
+    of the task (40% of the episodes of an unsteady SAC expert's dataset can be falls).
+    `allow_terminated` (--allow-terminated-demos) admits episodes ended by a termination too."""
+    episodes = split_trajectories(data)
+    timeouts = np.asarray(data["timeouts"], bool)
+    complete = [(s, e) for s, e, ok in episodes if ok and (allow_terminated or timeouts[e - 1])]
     if len(complete) < num_trajs:
+        kind = "complete" if allow_terminated else "full-length (ended by a timeout)"
+        fix = "" if allow_terminated else "; --allow-terminated-demos also admits episodes that end in a termination"
         raise UserError(
-            f"{source} has {len(complete)} complete trajectories, fewer than --num-expert-trajs {num_trajs}"
+            f"{source} has {len(complete)} {kind} trajectories, fewer than --num-expert-trajs {num_trajs}{fix}"
         )
     order = np.random.default_rng(seed).permutation(len(complete))
     chosen = [complete[i] for i in order[:num_trajs]]
@@ -575,12 +590,15 @@ def train_dynamics(
     min_improvement=0.01,
     max_epochs=None,
     disable_progress=False,
+    time_budget=None,
 ):
     """Supervised pretraining (MBPO): a held-out split (20%, at most 1000 rows) is scored
     by each member's mean-squared error after every epoch; training stops once `patience`
-    epochs in a row bring no member a relative improvement above `min_improvement`. Each
-    member keeps its best parameters; the `elites` best members are selected. Inputs are
-    normalised observations on the model's device. Returns a dict of diagnostics."""
+    epochs in a row bring no member a relative improvement above `min_improvement`, after
+    `max_epochs`, or once `time_budget` seconds have passed. Each member keeps its best
+    parameters; the `elites` best members are selected. Inputs are normalised observations on
+    the model's device. Returns a dict of diagnostics, with the held-out error of the elites
+    after every epoch (`history`: epoch, seconds, mean elite MSE)."""
     n = obs.shape[0]
     n_hold = min(int(n * holdout_ratio), max_holdout)
     if n - n_hold < batch_size:
@@ -597,7 +615,8 @@ def train_dynamics(
     best_mse = _holdout_mse(model, obs[hold], act[hold], target[hold])
     best_params = [p.detach().clone() for p in per_member]
     bar = progress(max_epochs, 0, "dynamics pretraining (epochs)", disable_progress)
-    epoch, stale = 0, 0
+    epoch, stale, history, start = 0, 0, [], time.perf_counter()
+    elites = model.elites.numel()
     while max_epochs is None or epoch < max_epochs:
         # every member sees the training rows in its own order (independent shuffles)
         order = train[torch.argsort(torch.rand(members, train.numel(), device=obs.device), 1)]
@@ -616,9 +635,11 @@ def train_dynamics(
                 best[improved] = p[improved]
         best_mse = torch.where(improved, mse, best_mse)
         stale = 0 if bool(improved.any()) else stale + 1
-        bar.set_postfix(holdout_mse=f"{best_mse.mean().item():.4f}", stale=stale, refresh=False)
+        seconds, elite_mse = time.perf_counter() - start, best_mse.sort().values[:elites].mean().item()
+        history.append((epoch, round(seconds, 2), elite_mse))
+        bar.set_postfix(elite_holdout_mse=f"{elite_mse:.4f}", stale=stale, refresh=False)
         bar.update(1)
-        if stale >= patience:
+        if stale >= patience or (time_budget is not None and seconds >= time_budget):
             break
     bar.close()
     with torch.no_grad():
@@ -630,6 +651,8 @@ def train_dynamics(
         "holdout_mse": best_mse.tolist(),
         "elites": model.elites.tolist(),
         "train_loss": loss.item(),
+        "seconds": round(time.perf_counter() - start, 2),
+        "history": history,
     }
 
 

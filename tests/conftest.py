@@ -59,5 +59,7 @@ def hopper_files(tmp_path_factory):
     paths = {}
     for name, steps, seed in (("expert", 1500, 0), ("suboptimal", 1500, 100)):
         paths[name] = str(root / f"hopper-{name}.hdf5")
-        common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", steps, seed))
+        # 12-step episodes: random actions rarely fall that early, so most episodes end in a
+        # timeout and count as full-length demonstrations
+        common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12))
     return paths

@@ -21,7 +21,7 @@ import offline_data
 
 @pytest.fixture(scope="module")
 def hopper_data():
-    return rollout_d4rl("hopper", 400, seed=3)
+    return rollout_d4rl("hopper", 400, seed=3, max_episode_steps=15)  # episodes of both ends: timeouts and falls
 
 
 def write_raw(path, data, drop=()):
@@ -196,7 +196,28 @@ def test_split_trajectories_and_sampling(hopper_data):
     with pytest.raises(
         common.UserError, match=f"has {n_complete} complete trajectories, fewer than --num-expert-trajs 999"
     ):
-        common.sample_expert_trajectories(hopper_data, 999, seed=0)
+        common.sample_expert_trajectories(hopper_data, 999, seed=0, allow_terminated=True)
+
+
+def test_expert_demonstrations_are_full_length_unless_terminated_ones_are_allowed(hopper_data):
+    ends_by_timeout = [
+        e for s, e, ok in offline_data.split_trajectories(hopper_data) if ok and hopper_data["timeouts"][e - 1]
+    ]
+    ends_by_fall = [
+        e for s, e, ok in offline_data.split_trajectories(hopper_data) if ok and hopper_data["terminals"][e - 1]
+    ]
+    assert len(ends_by_timeout) >= 3 and ends_by_fall  # the fixture has both kinds
+    train, held = common.sample_expert_trajectories(hopper_data, 3, seed=0)
+    for part in (train, held):
+        for s, e, ok in offline_data.split_trajectories(part):
+            assert ok and part["timeouts"][e - 1] and not part["terminals"][s:e].any()
+    n = len(ends_by_timeout)
+    with pytest.raises(
+        common.UserError, match=f"has {n} full-length \\(ended by a timeout\\) trajectories, fewer than"
+    ):
+        common.sample_expert_trajectories(hopper_data, n + 1, seed=0)
+    train, _ = common.sample_expert_trajectories(hopper_data, n + 1, seed=0, allow_terminated=True)
+    assert train["terminals"].any()
 
 
 def test_obs_stats_combines_datasets():

@@ -30,6 +30,7 @@ SHARED_FLAGS = {
     "dataset": "medium-replay",
     "expert_dataset": "expert",
     "num_expert_trajs": {"irmirl": 10, "rmirl": 10, "recoil": 20, "ibc": 20, "bc": 20},
+    "allow_terminated_demos": False,
     "seed": 1,
     "total_steps": {"irmirl": 1_000_000, "rmirl": 1_000_000, "recoil": 500_000, "ibc": 500_000, "bc": 200_000},
     "eval_every": 10_000,
