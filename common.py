@@ -591,6 +591,7 @@ def train_dynamics(
     max_epochs=None,
     disable_progress=False,
     time_budget=None,
+    final_lr=None,
 ):
     """Supervised pretraining (MBPO): a held-out split (20%, at most 1000 rows) is scored
     by each member's mean-squared error after every epoch; training stops once `patience`
@@ -598,7 +599,8 @@ def train_dynamics(
     `max_epochs`, or once `time_budget` seconds have passed. Each member keeps its best
     parameters; the `elites` best members are selected. Inputs are normalised observations on
     the model's device. Returns a dict of diagnostics, with the held-out error of the elites
-    after every epoch (`history`: epoch, seconds, mean elite MSE)."""
+    after every epoch (`history`: epoch, seconds, mean elite MSE). With `final_lr` and
+    `max_epochs`, the learning rate is cosine-annealed from `lr` to `final_lr` over the epochs."""
     n = obs.shape[0]
     n_hold = min(int(n * holdout_ratio), max_holdout)
     if n - n_hold < batch_size:
@@ -618,6 +620,9 @@ def train_dynamics(
     epoch, stale, history, start = 0, 0, [], time.perf_counter()
     elites = model.elites.numel()
     while max_epochs is None or epoch < max_epochs:
+        if final_lr is not None and max_epochs is not None:
+            for group in opt.param_groups:
+                group["lr"] = final_lr + 0.5 * (lr - final_lr) * (1 + math.cos(math.pi * epoch / max_epochs))
         # every member sees the training rows in its own order (independent shuffles)
         order = train[torch.argsort(torch.rand(members, train.numel(), device=obs.device), 1)]
         for s in range(0, train.numel(), batch_size):
@@ -796,13 +801,17 @@ def add_dynamics_args(parser):
     g.add_argument("--num-elites", type=POSITIVE_INT, default=5, help="members kept by held-out error")
     g.add_argument("--dynamics-path", default=None,
                    help="load the pretrained ensemble from this file, or pretrain and save it there")
-    g.add_argument("--dynamics-pretrain-lr", type=POSITIVE_FLOAT, default=1e-3,
-                   help="Adam learning rate of supervised pretraining (MBPO)")
+    g.add_argument("--dynamics-pretrain-lr", type=POSITIVE_FLOAT, default=3e-3,
+                   help="initial Adam learning rate of supervised pretraining (docs/irmirl.md: measured choice)")
+    g.add_argument("--dynamics-final-lr", type=POSITIVE_FLOAT, default=1e-4,
+                   help="pretraining learning rate after cosine annealing over --dynamics-max-epochs")
     g.add_argument("--dynamics-batch-size", type=POSITIVE_INT, default=256, help="pretraining minibatch per member")
     g.add_argument("--dynamics-patience", type=POSITIVE_INT, default=5,
                    help="stop pretraining after N epochs without a >1%% held-out gain")
-    g.add_argument("--dynamics-max-epochs", type=POSITIVE_INT, default=None,
-                   help="cap on pretraining epochs (default: until early stopping)")
+    g.add_argument("--dynamics-max-epochs", type=POSITIVE_INT, default=60,
+                   help="cap on pretraining epochs, the length of the annealing (release: 500)")
+    g.add_argument("--dynamics-time-budget", type=POSITIVE_FLOAT, default=None,
+                   help="stop pretraining after this many seconds, keeping the best members so far")
     g.add_argument("--no-dynamics-expert-data", dest="dynamics_expert_data", action="store_false",
                    help="train the model on suboptimal data only (Appendix C adds the expert trajectories)")
     g.add_argument("--max-suboptimal", type=POSITIVE_INT, default=1_000_000,
@@ -851,6 +860,7 @@ def pretrain_dynamics(args, model, data, device):
         "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
         "lr": args.dynamics_pretrain_lr, "batch_size": args.dynamics_batch_size,
         "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
+        "final_lr": args.dynamics_final_lr, "time_budget": args.dynamics_time_budget,
     }  # fmt: skip
     obs, act, next_obs = data["observations"], data["actions"], data["next_observations"]
     fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
@@ -860,6 +870,7 @@ def pretrain_dynamics(args, model, data, device):
     train_kwargs = {
         "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
         "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress,
+        "final_lr": args.dynamics_final_lr, "time_budget": args.dynamics_time_budget,
     }  # fmt: skip
     # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):

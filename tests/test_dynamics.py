@@ -257,6 +257,42 @@ def test_pretraining_learns_stops_early_and_picks_the_best_members():
     torch.testing.assert_close(model.delta_mean, (nxt - obs)[:].mean(0), atol=0.05, rtol=0)
 
 
+def test_pretraining_history_time_budget_and_cosine_annealing(monkeypatch):
+    obs, act, nxt = linear_system(1500, 0)
+    torch.manual_seed(0)
+    info = common.train_dynamics(
+        common.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128, max_epochs=6,
+        patience=100, disable_progress=True,
+    )  # fmt: skip
+    assert [h[0] for h in info["history"]] == list(range(1, 7))
+    errors = [h[2] for h in info["history"]]
+    assert errors[-1] == pytest.approx(float(np.mean(sorted(info["holdout_mse"])[:2])))
+    assert all(b <= a for a, b in zip(errors, errors[1:]))  # the elites keep their best parameters
+    # a time budget of ~0 s stops after the first epoch
+    torch.manual_seed(0)
+    info = common.train_dynamics(
+        common.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128, max_epochs=6,
+        patience=100, disable_progress=True, time_budget=1e-9,
+    )  # fmt: skip
+    assert info["epochs"] == 1
+    # the learning rate of each epoch follows the cosine from lr to final_lr over max_epochs
+    seen = []
+    original = torch.optim.Adam.step
+
+    def record(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", record)
+    common.train_dynamics(
+        common.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=600, max_epochs=4,
+        patience=100, disable_progress=True, lr=1e-2, final_lr=1e-3,
+    )  # fmt: skip
+    per_epoch = seen[::2]  # 1200 training rows / 600: two steps per epoch
+    expected = [1e-3 + 0.5 * 9e-3 * (1 + math.cos(math.pi * e / 4)) for e in range(4)]
+    assert per_epoch == pytest.approx(expected)
+
+
 def test_pretrained_dynamics_cache_roundtrip_and_mismatch(tmp_path, monkeypatch):
     torch.manual_seed(0)
     obs, act, nxt = linear_system(600, 1)
