@@ -393,6 +393,38 @@ def test_policy_loss_regresses_onto_expert_actions_and_noisy_offline_actions(mon
     assert ((act[N:] - offline["actions"]).abs().max() < 0.6).item()
 
 
+# ---------------------------------------------------------------- one iteration
+def test_train_step_critic_then_awr_on_the_updated_critic_then_polyak(hopper_files, tmp_path, monkeypatch):
+    args = recoil.parse_args(argv("recoil", hopper_files, tmp_path, tmp_path / "cache"))
+    run = recoil.setup(args)
+    seen = {}
+    original = recoil.policy_loss_terms
+
+    def spy(actor, critic, *a, **k):
+        seen["critic_at_actor_step"] = [p.detach().clone() for p in critic.parameters()]
+        return original(actor, critic, *a, **k)
+
+    monkeypatch.setattr(recoil, "policy_loss_terms", spy)
+    nets = {"critic": run.critic, "target": run.critic_target, "actor": run.actor}
+    before = {k: [p.detach().clone() for p in m.parameters()] for k, m in nets.items()}
+    recoil.train_step(run, args, common.RunningMeans(0))
+    after = [p.detach() for p in run.critic.parameters()]
+    assert all(not torch.equal(a, b) for a, b in zip(after, before["critic"]))  # the critic stepped...
+    assert all(torch.equal(a, b) for a, b in zip(after, seen["critic_at_actor_step"]))  # ...before the AWR step
+    assert any(not torch.equal(a, b) for a, b in zip(run.actor.parameters(), before["actor"]))
+    for new, old, online in zip(run.critic_target.parameters(), before["target"], after):
+        torch.testing.assert_close(new, old + args.tau * (online - old), rtol=1e-6, atol=1e-7)  # Polyak, rate tau
+
+
+def test_optimizer_step_clips_the_gradient_norm():
+    w = torch.nn.Parameter(torch.zeros(4))
+    opt = torch.optim.SGD([w], lr=1.0)
+    recoil.optimizer_step(opt, (torch.tensor([300.0, 400.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=5.0)
+    torch.testing.assert_close(w.detach(), torch.tensor([-3.0, -4.0, 0.0, 0.0]))  # norm 500 -> 5
+    recoil.optimizer_step(opt, (torch.tensor([3.0, 0.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=0.0)
+    torch.testing.assert_close(w.detach(), torch.tensor([-6.0, -4.0, 0.0, 0.0]))  # 0 = off
+
+
 # ---------------------------------------------------------------- data
 def test_setup_builds_d_with_expert_rows_and_one_absorbing_row_per_termination(hopper_files, tmp_path):
     args = recoil.parse_args(argv("recoil", hopper_files, tmp_path, tmp_path / "cache"))
