@@ -21,6 +21,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_scripts import argv
 
+import common
 import ibc
 
 # flags that make a run of a few dozen steps take seconds (tests/test_scripts.py)
@@ -307,8 +308,9 @@ def test_sac_objective_is_minimised_by_the_energy_models_distribution(seed, alph
     expected = -alpha * torch.logsumexp(table / alpha, -1).mean()
     torch.testing.assert_close(objective(optimum), expected, rtol=1e-12, atol=1e-12)
     for _ in range(5):
-        other = torch.log_softmax(table / alpha + torch.randn(4, 5, generator=g, dtype=f64), -1)
-        assert objective(other) > objective(optimum)
+        # a policy 30% away from the optimum: the objective rises by alpha KL(other || optimum) > 0
+        mixture = 0.7 * optimum.exp() + 0.3 * torch.softmax(torch.randn(4, 5, generator=g, dtype=f64), -1)
+        assert objective(mixture.log()) > objective(optimum) + 1e-6 * alpha
 
 
 # ---------------------------------------------------------------- the energy bound
@@ -410,6 +412,33 @@ def test_smoke_non_default_branches(hopper_files, tmp_path, name, extra):
         assert "values/energy_policy" not in metrics
     if "--num-uniform-negatives" in extra:
         assert "values/energy_uniform" not in metrics
+
+
+def test_train_step_is_the_actor_step_then_the_energy_step_on_a_fresh_batch(hopper_files, tmp_path, monkeypatch):
+    """The release's order: the actor (SAC on the energy) first; then the energy step, on a new
+    expert batch, with its policy negatives drawn from the actor just updated."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
+    run = ibc.setup(args)
+    initial = [p.detach().clone() for p in run.actor.parameters()]
+    calls = []
+    policy_loss_terms, energy_loss_terms = ibc.policy_loss_terms, ibc.energy_loss_terms
+
+    def actor_step(actor, net, obs, *a, **k):
+        calls.append(("actor", obs.clone(), [p.detach().clone() for p in actor.parameters()]))
+        return policy_loss_terms(actor, net, obs, *a, **k)
+
+    def energy_step(net, actor, batch, *a, **k):
+        calls.append(("energy", batch["observations"].clone(), [p.detach().clone() for p in actor.parameters()]))
+        return energy_loss_terms(net, actor, batch, *a, **k)
+
+    monkeypatch.setattr(ibc, "policy_loss_terms", actor_step)
+    monkeypatch.setattr(ibc, "energy_loss_terms", energy_step)
+    ibc.train_step(run, args, common.RunningMeans(0))
+    assert [c[0] for c in calls] == ["actor", "energy"]
+    (_, actor_obs, before), (_, energy_obs, after) = calls
+    assert not torch.equal(actor_obs, energy_obs)  # a fresh batch
+    assert all(torch.equal(a, b) for a, b in zip(initial, before))
+    assert not all(torch.equal(a, b) for a, b in zip(initial, after))  # negatives from the updated policy
 
 
 def test_dataset_flag_is_ignored_and_says_so(hopper_files, tmp_path, capsys):
