@@ -1,0 +1,1195 @@
+"""Sweeps: a grid of runs of the unchanged scripts, on this machine, Ray or Slurm, and the report.
+
+    python sweep.py --preset table1 --budget 0.01 --jobs 2        # Table 1 at 1% of the paper's steps
+    python sweep.py --preset fig2 --launcher ray --address auto    # Fig. 2 on an existing Ray cluster
+    python sweep.py --algos irmirl --envs hopper --datasets medium-expert --seeds 1,2,3 \\
+        --set td-weight=0.5,1,2 --set expert-ratio=0,0.5,1 --launcher slurm --partition cpu --time 600
+    python sweep.py report runs/sweep-table1-b0.01                 # Table 1 (markdown, JSON), Fig. 2, Fig. 3
+
+Every run is `python <algo>.py ...` in its own process with one thread and its own folder
+`<sweep-dir>/<run key>/`; the script writes its usual run folder inside it. Started again
+with the same command, a sweep skips finished runs and resumes the others from their
+checkpoints (bit-identical, as every script resumes). Runs that need the same pretrained
+dynamics model (irmirl.py, rmirl.py) or the same not-yet-built dataset wait for the first
+of them to prepare it instead of racing into the same cache file. Docs: docs/sweep.md.
+"""
+
+import argparse
+import contextlib
+import fcntl
+import hashlib
+import importlib
+import io
+import json
+import math
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
+from unittest import mock
+
+import numpy as np
+
+import common
+from common import UserError
+
+ROOT = os.path.dirname(os.path.abspath(__file__))
+ALGOS = ("irmirl", "rmirl", "recoil", "ibc", "bc")
+ENVS = tuple(common.ENV_IDS)
+# BC and IBC learn from the expert trajectories alone (their scripts never read --dataset):
+# one run per env and seed stands in every dataset row of Table 1, as in the paper.
+IGNORES_DATASET = {"bc", "ibc"}
+# flags the sweep sets itself for every run
+RESERVED = {"env", "dataset", "seed", "out", "resume", "threads", "no-progress", "benchmark", "data-dir"}
+
+PRESETS = {
+    # Table 1: every algorithm, 3 envs x 2 datasets x 3 seeds, the scripts' defaults (the paper's
+    # settings: 10 expert trajectories for i-RMIRL and RMIRL, 20 for the others; 1M steps for the
+    # model-based methods, 500k for RECOIL and IBC, 200k for BC)
+    "table1": {"algos": ALGOS, "envs": ENVS, "datasets": ("medium-expert", "medium-replay"), "seeds": (1, 2, 3)},
+    # Fig. 2: i-RMIRL on medium-expert, TD weight x expert rollout ratio
+    "fig2": {
+        "algos": ("irmirl",),
+        "envs": ENVS,
+        "datasets": ("medium-expert",),
+        "seeds": (1, 2, 3),
+        "set": ("td-weight=0.5,1,2", "expert-ratio=0,0.5,1"),
+    },
+}
+
+# The paper's Table 1 (mean +- std over 3 seeds of each run's 30-episode IQM, D4RL-normalised).
+PAPER_ALGOS = ("bc", "ibc", "recoil", "rmirl", "irmirl")
+ALGO_NAMES = {"bc": "BC", "ibc": "IBC", "recoil": "RECOIL", "rmirl": "RMIRL", "irmirl": "i-RMIRL"}
+PAPER_TABLE1 = {
+    ("halfcheetah", "medium-expert"): ((40.02, 16.98), (29.31, 9.26), (104.14, 0.93), (106.67, 1.05), (103.07, 0.80)),
+    ("halfcheetah", "medium-replay"): ((40.02, 16.98), (29.31, 9.26), (77.80, 9.22), (100.04, 1.49), (94.50, 3.05)),
+    ("hopper", "medium-expert"): ((89.76, 10.85), (56.78, 6.31), (98.92, 3.21), (96.82, 5.30), (96.74, 4.02)),
+    ("hopper", "medium-replay"): ((89.76, 10.85), (56.78, 6.31), (81.28, 15.77), (99.12, 0.30), (100.18, 0.28)),
+    ("walker2d", "medium-expert"): ((99.46, 0.22), (78.35, 18.42), (100.27, 0.20), (99.14, 0.33), (99.98, 0.32)),
+    ("walker2d", "medium-replay"): ((99.46, 0.22), (78.35, 18.42), (99.95, 0.34), (95.56, 8.15), (99.23, 0.58)),
+}
+ENV_ORDER = ("halfcheetah", "hopper", "walker2d")  # the paper's row order
+DATASET_ORDER = ("medium-expert", "medium-replay")
+
+# Updates/s of each script on one thread (hopper, `python <algo>.py --env hopper --benchmark 300
+# --threads 1` on the project's 2-core CPU under a load of ~10; docs/sweep.md): the ETA's guess
+# until the sweep's own runs have logged their speed.
+UPDATES_PER_SECOND = {"bc": 106.8, "ibc": 5.8, "recoil": 11.4, "rmirl": 10.6, "irmirl": 8.6}
+MAX_EVALS = 20  # a reduced budget evaluates at most this many times per run (the final 30 episodes aside)
+SCORE = "eval/d4rl_normalized_score"  # the paper's scale
+
+
+# ================================================================ the scripts' flags
+_modules, _parsers = {}, {}
+
+
+def script(algo):
+    if algo not in _modules:
+        if not os.path.isfile(os.path.join(ROOT, f"{algo}.py")):
+            raise UserError(f"{algo}.py is not in this checkout; --algos takes {', '.join(present_algos())}")
+        _modules[algo] = importlib.import_module(algo)
+    return _modules[algo]
+
+
+def present_algos():
+    return [a for a in ALGOS if os.path.isfile(os.path.join(ROOT, f"{a}.py"))]
+
+
+class _Borrowed(Exception):
+    pass
+
+
+def script_parser(algo):
+    """The argparse parser of `algo`.py. The scripts build it inside parse_args(); it is
+    borrowed by making parse_args stop at once, to learn each flag's kind and default."""
+    if algo not in _parsers:
+
+        def grab(parser, *args, **kwargs):
+            raise _Borrowed(parser)
+
+        with mock.patch.object(argparse.ArgumentParser, "parse_args", grab):
+            try:
+                script(algo).parse_args([])
+            except _Borrowed as borrowed:
+                _parsers[algo] = borrowed.args[0]
+    return _parsers[algo]
+
+
+def parse_script_args(algo, argv):
+    """The script's own parse_args on a run's flags: a bad value stops the sweep before any run
+    starts, with the script's message."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return script(algo).parse_args(argv)
+    except SystemExit:
+        message = err.getvalue().strip().splitlines()[-1].removeprefix("error: ").removesuffix(" (see --help)")
+        raise UserError(f"{algo}.py rejects a flag of the sweep: {message}")
+
+
+def key_part(value):
+    """A flag value as a piece of a run key: a path's file stem, no characters a shell would mind."""
+    value = dataset_tag(value) if os.sep in value else value
+    return re.sub(r"[^A-Za-z0-9._+-]", "_", value)
+
+
+def dataset_tag(name):
+    """A dataset's short name, as the scripts name their run folders (a path's file stem)."""
+    return os.path.splitext(os.path.basename(name))[0].replace(":", "_").replace("/", "_")
+
+
+# ================================================================ the grid
+def parse_set(text):
+    """`[algo:]flag=v1,v2,...` -> (algo or None, flag, [values])."""
+    head, eq, values = text.partition("=")
+    scope, _, flag = head.rpartition(":")
+    flag = flag.strip().removeprefix("--")
+    if not eq or not flag or not values:
+        raise UserError(f"--set {text}: write --set [algo:]flag=v1,v2 (e.g. --set td-weight=0.5,1,2)")
+    if scope and scope not in ALGOS:
+        raise UserError(f"--set {text}: unknown algorithm {scope!r}; choose one of: {', '.join(ALGOS)}")
+    if flag in RESERVED:
+        raise UserError(f"--set {flag}: the sweep sets --{flag} itself (use --envs, --datasets, --seeds, --data-dir)")
+    return scope or None, flag, [v.strip() for v in values.split(",")]
+
+
+def flag_values(algo, flag, values):
+    """(argv fragment, whether it differs from the default, label for the run key) for each value
+    of one --set flag."""
+    action = script_parser(algo)._option_string_actions[f"--{flag}"]
+    out = []
+    for v in values:
+        if action.nargs == 0:  # a switch such as --use-terminals: true adds it, false leaves it out
+            if v.lower() not in ("true", "false"):
+                raise UserError(f"--set {flag}: --{flag} is a switch; give true or false, got {v!r}")
+            on = v.lower() == "true"
+            out.append(([f"--{flag}"] if on else [], action.const if on else action.default, v.lower()))
+        else:
+            try:
+                parsed = action.type(v) if action.type else v
+            except argparse.ArgumentTypeError as e:
+                raise UserError(f"--set {flag}={v}: {e}")
+            except ValueError:
+                raise UserError(f"--set {flag}={v}: invalid {action.type.__name__} value {v!r}")
+            out.append(([f"--{flag}", v], parsed, v))
+    return [(fragment, parsed != action.default, label) for fragment, parsed, label in out]
+
+
+def step_flags(algo, budget, ns, given):
+    """--total-steps, --eval-every, --log-every of a run at `budget` x the script's default length
+    (flags given with --set stay as given). A reduced budget scales the evaluation period alike
+    but evaluates at most MAX_EVALS times; logging (and so the averaging window of the logged
+    losses) divides the evaluation period, which is also the checkpoint period, so that a
+    resumed run logs the same numbers as an uninterrupted one."""
+    if budget == 1:
+        return []
+    defaults = {a.dest: a.default for a in script_parser(algo)._actions}
+    total = ns.total_steps if "total-steps" in given else max(1, round(defaults["total_steps"] * budget))
+    flags = [] if "total-steps" in given else ["--total-steps", str(total)]
+    if "eval-every" in given:
+        return flags
+    every = max(round(defaults["eval_every"] * budget), math.ceil(total / MAX_EVALS), 1)
+    log_every = ns.log_every if "log-every" in given else min(defaults["log_every"], every)
+    every = max(log_every, round(every / log_every) * log_every)
+    flags += ["--eval-every", str(every)]
+    return flags + (["--log-every", str(log_every)] if log_every != ns.log_every else [])
+
+
+def dynamics_key(ns):
+    """What the cached pretrained dynamics model depends on (common.pretrain_dynamics: its
+    config and its data), or None for a script without one."""
+    if not hasattr(ns, "dynamics_patience"):
+        return None
+    names = (
+        "env", "dataset", "expert_dataset", "seed", "num_expert_trajs", "num_members", "num_elites",
+        "dynamics_pretrain_lr", "dynamics_batch_size", "dynamics_patience", "dynamics_max_epochs",
+        "dynamics_expert_data", "max_suboptimal", "dynamics_path", "data_dir",
+    )  # fmt: skip
+    return "dynamics:" + json.dumps([getattr(ns, n) for n in names], default=str)
+
+
+def expand(args):
+    """The sweep's runs, in launch order: each a dict (JSON-able, so that it travels to Ray and
+    Slurm workers) with its key, script, flags, folder and the resources it may prepare."""
+    sets = [parse_set(s) for s in args.set]
+    for algo in args.algos:
+        script(algo)
+    for scope, flag, _ in sets:
+        if scope is not None and scope not in args.algos:
+            raise UserError(f"--set {scope}:{flag}: {scope} is not among --algos ({','.join(args.algos)})")
+        if not any(scope in (None, a) and f"--{flag}" in script_parser(a)._option_string_actions for a in args.algos):
+            where = f"{scope}.py" if scope else ", ".join(f"{a}.py" for a in args.algos)
+            raise UserError(f"--set {flag}: no flag --{flag} in {where}")
+    data_dir = os.path.abspath(common.data_dir(args.data_dir))
+    runs = {}
+    for algo in args.algos:
+        options = script_parser(algo)._option_string_actions
+        mine = [(flag, flag_values(algo, flag, values)) for scope, flag, values in sets
+                if scope in (None, algo) and f"--{flag}" in options]  # fmt: skip
+        given = {flag for flag, _ in mine}
+        for env in args.envs:
+            # BC and IBC: one run per env and seed, whatever --datasets says
+            for dataset in [None] if algo in IGNORES_DATASET else args.datasets:
+                for seed in args.seeds:
+                    for combo in _product([axis for _, axis in mine]):
+                        argv = ["--env", env] + (["--dataset", dataset] if dataset else [])
+                        argv += ["--seed", str(seed), "--data-dir", data_dir]
+                        labels = []
+                        for (flag, axis), (fragment, differs, label) in zip(mine, combo):
+                            argv += fragment
+                            # the key names the grid's axes; a default value leaves it alone, so that
+                            # Fig. 2's cell at the defaults is Table 1's run
+                            if differs and len(axis) > 1:
+                                labels.append(f"{flag}={key_part(label)}")
+                        argv += ["--threads", str(args.cpus_per_run), "--no-progress"]
+                        argv += step_flags(algo, args.budget, parse_script_args(algo, argv), given)
+                        ns = parse_script_args(algo, argv)
+                        tag = dataset_tag(ns.expert_dataset if algo in IGNORES_DATASET else ns.dataset)
+                        key = "-".join([algo, env, tag, f"s{seed}", *sorted(labels)])
+                        if len(key) > 120:  # file names stop at 255 bytes
+                            key = f"{key[:100]}-{hashlib.sha1(key.encode()).hexdigest()[:12]}"
+                        names = ([] if algo in IGNORES_DATASET else [ns.dataset]) + [ns.expert_dataset]
+                        resources = [
+                            common.builtin_path(env, n, data_dir) for n in names if n in common.BUILTIN_DATASETS
+                        ]
+                        resources += [dynamics_key(ns)] if dynamics_key(ns) else []
+                        runs.setdefault(key, {
+                            "key": key, "algo": algo, "env": env, "seed": seed,
+                            "script": os.path.join(ROOT, f"{algo}.py"), "argv": argv,
+                            "out": os.path.join(os.path.abspath(args.sweep_dir), key),
+                            "total_steps": ns.total_steps, "threads": args.cpus_per_run,
+                            "resources": sorted(set(resources)),
+                        })  # fmt: skip
+    # longest first (the sweep ends sooner), then seed-major, so that different datasets and
+    # dynamics models are prepared side by side rather than one after another
+    order = {a: i for i, a in enumerate(ALGOS)}
+    return sorted(
+        runs.values(),
+        key=lambda r: (-r["total_steps"] / UPDATES_PER_SECOND[r["algo"]], r["seed"], order[r["algo"]], r["key"]),
+    )
+
+
+def _product(axes):
+    combos = [[]]
+    for axis in axes:
+        combos = [c + [v] for c in combos for v in axis]
+    return combos
+
+
+# ================================================================ one run (on any machine of the sweep)
+def run_folder(out):
+    """The script's run folder inside a run's own `out` (the only subfolder with a metrics.jsonl
+    or checkpoint.pt there), or None."""
+    if not os.path.isdir(out):
+        return None
+    folders = sorted(
+        os.path.join(out, d)
+        for d in os.listdir(out)
+        if os.path.isfile(os.path.join(out, d, "checkpoint.pt")) or os.path.isfile(os.path.join(out, d, "args.json"))
+    )
+    with_checkpoint = [f for f in folders if os.path.isfile(os.path.join(f, "checkpoint.pt"))]
+    return (with_checkpoint or folders or [None])[-1]
+
+
+def read_metrics(folder):
+    """metrics.jsonl as {step: merged row}; a resumed run logs some steps twice (the last wins),
+    and a killed one may have left a half-written last line (skipped)."""
+    rows = {}
+    path = os.path.join(folder, "metrics.jsonl") if folder else ""
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                rows.setdefault(row["step"], {}).update(row)
+    return rows
+
+
+def run_state(out, total_steps):
+    """('finished' | 'resumable' | 'new', run folder, last logged step) of a run folder."""
+    folder = run_folder(out)
+    if folder is None:
+        return "new", None, 0
+    rows = read_metrics(folder)
+    if "eval/normalized_score" in rows.get(total_steps, {}):
+        return "finished", folder, total_steps
+    if os.path.isfile(os.path.join(folder, "checkpoint.pt")):
+        return "resumable", folder, max(rows, default=0)
+    return "new", folder, max(rows, default=0)
+
+
+# The child sets PR_SET_PDEATHSIG, then becomes `python <script> ...` (exec keeps the setting):
+# a run dies with the process that started it, even when that one is killed with SIGKILL.
+CHILD = (
+    "import ctypes, os, signal, sys\n"
+    "if sys.platform.startswith('linux'):\n"
+    "    ctypes.CDLL(None).prctl(1, signal.SIGTERM)\n"
+    "    if os.getppid() != int(os.environ['SWEEP_PARENT_PID']):\n"
+    "        sys.exit(143)\n"
+    "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])\n"
+)
+_children, _children_lock, _stopping = set(), threading.Lock(), threading.Event()
+INTERRUPTED = {130, 143, 137, -2, -9, -15}  # Ctrl-C, SIGTERM, SIGKILL: the run resumes on restart
+
+
+def execute_run(spec):
+    """Run (or resume, or skip) one run to its end; returns what happened. Runs wherever the
+    launcher puts it: a thread of this process, a Ray worker, a Slurm job. A lock file in the
+    run's folder, inherited by the script's process, keeps a second process of the same run
+    (say, the orphan of a killed sweep) from running at once: this one waits for it to end."""
+    out, start = spec["out"], time.time()
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        state, folder, step = run_state(out, spec["total_steps"])
+        result = {"key": spec["key"], "resumed_from": None, "rc": None, "error": None}
+        if state == "finished":
+            return result | {"status": "skipped", "final": read_metrics(folder)[spec["total_steps"]], "seconds": 0.0}
+        cmd = [sys.executable, "-c", CHILD, spec["script"], *spec["argv"], "--out", out]
+        if state == "resumable":
+            cmd += ["--resume", os.path.join(folder, "checkpoint.pt")]
+            result["resumed_from"] = step
+        elif folder is not None:  # killed before its first checkpoint: start over, keep the old logs aside
+            os.makedirs(os.path.join(out, ".abandoned"), exist_ok=True)
+            shutil.move(folder, os.path.join(out, ".abandoned", os.path.basename(folder)))
+        threads = str(spec.get("threads", 1))
+        env = os.environ | {
+            "OMP_NUM_THREADS": threads,
+            "MKL_NUM_THREADS": threads,
+            "SWEEP_PARENT_PID": str(os.getpid()),
+        }
+        with open(os.path.join(out, "log.txt"), "a") as log:
+            log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} on {os.uname().nodename}: {shlex.join(cmd[3:])}\n")
+            log.flush()
+            with _children_lock:
+                if _stopping.is_set():
+                    return result | {"status": "interrupted", "final": None, "seconds": 0.0}
+                proc = subprocess.Popen(
+                    cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=ROOT,
+                    pass_fds=(lock.fileno(),),
+                )  # fmt: skip
+                _children.add(proc)
+            rc = proc.wait()
+            with _children_lock:
+                _children.discard(proc)
+    state, folder, _ = run_state(out, spec["total_steps"])
+    result |= {"rc": rc, "seconds": round(time.time() - start, 1)}
+    status_path = os.path.join(out, "status.json")
+    if rc == 0 and state == "finished":
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(status_path)
+        return result | {"status": "finished", "final": read_metrics(folder)[spec["total_steps"]]}
+    status = "interrupted" if rc in INTERRUPTED else "failed"
+    result |= {"status": status, "final": None, "error": last_error(os.path.join(out, "log.txt"))}
+    with common.atomic_write(status_path) as tmp, open(tmp, "w") as f:
+        json.dump(result | {"time": time.strftime("%Y-%m-%d %H:%M:%S")}, f, indent=1)
+    return result
+
+
+def last_error(log_path):
+    with open(log_path, errors="replace") as f:
+        lines = [line.strip() for line in f.read()[-20_000:].splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith(("error:", "Traceback")) or "Error" in line]
+    return (errors or lines or ["(no output)"])[-1][:300]
+
+
+# ================================================================ launchers
+class LocalLauncher:
+    """--jobs workers on this machine; each runs one run at a time as its own process."""
+
+    def __init__(self, jobs):
+        self.capacity = jobs or os.cpu_count() or 1
+        _stopping.clear()
+        self.pool = ThreadPoolExecutor(self.capacity, thread_name_prefix="sweep")
+
+    def submit(self, spec):
+        return self.pool.submit(execute_run, spec)
+
+    def done(self, handle):
+        return handle.done()
+
+    def result(self, handle):
+        return handle.result()
+
+    def lost(self, error):
+        return False  # an exception in this process is a bug to report, not a lost worker
+
+    def close(self):
+        self.pool.shutdown()
+
+    def stop(self, handles, sig=signal.SIGTERM):
+        _stopping.set()
+        with _children_lock:
+            for proc in _children:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.send_signal(sig)
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayLauncher:
+    """One Ray task per run (1 CPU, or 1 GPU with --gpus-per-run 1), on the cluster at --address,
+    or on a local Ray instance started for the sweep. The sweep folder, the data dir and this
+    checkout must be on a file system every node sees."""
+
+    def __init__(self, address, jobs, cpus, gpus):
+        try:
+            import ray
+        except ImportError:
+            raise UserError('--launcher ray needs Ray: pip install -e ".[ray]"')
+        self.ray = ray
+        # the workers import this module (execute_run) from this checkout
+        runtime_env = {"env_vars": {"PYTHONPATH": os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))}}
+        quiet = {"log_to_driver": False, "logging_level": "warning", "runtime_env": runtime_env}
+        if address:
+            ray.init(address=address, **quiet)
+        else:
+            ray.init(num_cpus=(jobs or os.cpu_count()) * cpus, include_dashboard=False, **quiet)
+        resources = ray.cluster_resources()
+        per_run = resources.get("GPU", 0) // gpus if gpus else resources.get("CPU", 1) // cpus
+        self.capacity = jobs or max(1, int(per_run))
+        import sweep  # by reference: the workers import sweep, instead of unpickling a copy of __main__
+
+        self.task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(sweep.execute_run)
+
+    def submit(self, spec):
+        return self.task.remote(spec)
+
+    def done(self, handle):
+        return bool(self.ray.wait([handle], timeout=0)[0])
+
+    def result(self, handle):
+        return self.ray.get(handle)
+
+    def lost(self, error):
+        """A dead worker or node (not an exception of execute_run): the run resumes elsewhere."""
+        return isinstance(error, (self.ray.exceptions.WorkerCrashedError, self.ray.exceptions.NodeDiedError))
+
+    def stop(self, handles, sig=None):
+        for handle in handles:
+            self.ray.cancel(handle, force=True)  # kills the worker; its script follows (PDEATHSIG)
+
+    def close(self):
+        self.ray.shutdown()
+
+
+class SlurmLauncher:
+    """One Slurm job per run through submitit (--partition, --time minutes, --cpus-per-run,
+    --gpus-per-run); --slurm-cluster local runs the same jobs with submitit's local executor."""
+
+    def __init__(self, sweep_dir, cluster, partition, time_min, jobs, cpus, gpus):
+        try:
+            import submitit
+        except ImportError:
+            raise UserError('--launcher slurm needs submitit: pip install -e ".[slurm]"')
+        if cluster == "slurm" and shutil.which("sbatch") is None:
+            raise UserError(
+                "--launcher slurm: no Slurm here (sbatch not found); --slurm-cluster local tries it locally"
+            )
+        # the jobs import this module (execute_run) from this checkout; sbatch passes the environment on
+        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))
+        self.executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, ".submitit", "%j"), cluster=cluster)
+        params = {"timeout_min": time_min, "cpus_per_task": cpus, "name": "offline-irl-sweep"}
+        if gpus:
+            params["gpus_per_node"] = gpus
+        if partition:
+            params["slurm_partition"] = partition
+        self.executor.update_parameters(**params)
+        self.capacity = jobs or 10**6  # Slurm queues them
+        import sweep
+
+        self.execute_run = sweep.execute_run
+
+    def submit(self, spec):
+        return self.executor.submit(self.execute_run, spec)
+
+    def done(self, handle):
+        return handle.done()
+
+    def result(self, handle):
+        return handle.result()
+
+    def lost(self, error):
+        """A job that ended without returning (past its --time, preempted, its node lost): it resumes."""
+        from submitit.core.utils import UncompletedJobError
+
+        return isinstance(error, UncompletedJobError)
+
+    def stop(self, handles, sig=None):
+        for handle in handles:
+            with contextlib.suppress(Exception):
+                handle.cancel(check=False)
+
+    def close(self):
+        pass  # the jobs are Slurm's
+
+
+# ================================================================ the scheduler
+def resource_ready(resource, runs):
+    """A dataset is ready once its file exists; a dynamics model once a run that needs it has
+    written its run folder (the scripts create it right after pretraining)."""
+    if not resource.startswith("dynamics:"):
+        return os.path.exists(resource)
+    return any(
+        resource in r["resources"] and os.path.isfile(os.path.join(run_folder(r["out"]) or "", "metrics.jsonl"))
+        for r in runs
+    )
+
+
+def needs(spec):
+    """The resources a run would prepare if they were missing (a resumed run loads its dynamics
+    model from its checkpoint, so it needs no pretraining)."""
+    resumable = run_state(spec["out"], spec["total_steps"])[0] == "resumable"
+    return [r for r in spec["resources"] if not (resumable and r.startswith("dynamics:"))]
+
+
+class Progress:
+    """The live line: runs done / running / failed / queued, and an ETA. A run's time is its steps
+    at the updates/s its algorithm logs (the benchmark numbers of UPDATES_PER_SECOND until one has
+    logged), plus, for a run not started yet, what its finished siblings spent besides training
+    (start-up, data, pretraining, evaluation)."""
+
+    def __init__(self, runs, capacity, every):
+        self.runs, self.capacity, self.every = runs, capacity, every
+        self.tty, self.last_print, self.start = sys.stdout.isatty(), 0.0, time.time()
+        self.speed, self.overhead = defaultdict(list), defaultdict(list)  # per algo, from finished runs
+
+    def finished(self, spec, seconds):
+        rows = read_metrics(run_folder(spec["out"])).values()
+        speed = [r["charts/updates_per_second"] for r in rows if "charts/updates_per_second" in r]
+        if speed and seconds:
+            self.speed[spec["algo"]] += speed
+            self.overhead[spec["algo"]].append(max(0.0, seconds - spec["total_steps"] / np.mean(speed)))
+
+    def eta(self, done, running):
+        speed, steps = defaultdict(list, {a: v[-20:] for a, v in self.speed.items()}), {}
+        for key in running:
+            spec = next(r for r in self.runs if r["key"] == key)
+            rows = read_metrics(run_folder(spec["out"]))
+            steps[key] = max(rows, default=0)
+            logged = [r["charts/updates_per_second"] for r in rows.values() if "charts/updates_per_second" in r]
+            speed[spec["algo"]] += logged[-3:]
+        left = []
+        for r in self.runs:
+            if r["key"] not in done:
+                rate = np.mean(speed[r["algo"]]) if speed[r["algo"]] else UPDATES_PER_SECOND[r["algo"]]
+                extra = 0.0 if r["key"] in running else float(np.mean(self.overhead[r["algo"]] or [0.0]))
+                left.append((r["total_steps"] - steps.get(r["key"], 0)) / rate + extra)
+        return max(sum(left) / self.capacity, max(left, default=0))
+
+    def show(self, done, running, failed, queued, force=False):
+        now = time.time()
+        if not (force or self.tty or now - self.last_print >= self.every):
+            return
+        self.last_print = now
+        eta = hms(self.eta(done | failed, running)) if (running or queued) else "0m00s"
+        line = (
+            f"sweep: {len(done)}/{len(self.runs)} done, {len(running)} running, {len(failed)} failed, "
+            f"{len(queued)} queued | {hms(now - self.start)} elapsed, ETA {eta}"
+        )
+        print(("\r" + line.ljust(100)) if self.tty else line, end="" if self.tty else "\n", flush=True)
+
+    def say(self, text):
+        print(("\r" + " " * 100 + "\r") if self.tty else "", end="")
+        print(text, flush=True)
+
+
+def hms(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60):
+    """Launch the runs as capacity and shared preparations allow; returns {key: result}."""
+    progress = Progress(runs, launcher.capacity, progress_every)
+    done, failed, results, running, attempts = set(), set(), {}, {}, defaultdict(int)
+    queue = []
+    for r in runs:
+        if run_state(r["out"], r["total_steps"])[0] == "finished":
+            done.add(r["key"])
+            results[r["key"]] = {"key": r["key"], "status": "skipped"}
+        else:
+            queue.append(r)
+    if done:
+        progress.say(f"{len(done)} of {len(runs)} runs are finished already; skipping them")
+    try:
+        while queue or running:
+            for key, (spec, handle) in list(running.items()):
+                if not launcher.done(handle):
+                    continue
+                del running[key]
+                try:
+                    result = launcher.result(handle)
+                except Exception as e:
+                    status = "interrupted" if launcher.lost(e) else "failed"
+                    error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+                    result = {"key": key, "status": status, "rc": None, "error": error[:300]}
+                attempts[key] += 1
+                if result["status"] == "interrupted" and attempts[key] <= retries:
+                    progress.say(f"interrupted {key} ({result.get('error')}); resuming it")
+                    queue.insert(0, spec)
+                    continue
+                results[key] = result
+                if result["status"] in ("finished", "skipped"):
+                    done.add(key)
+                    progress.finished(spec, result.get("seconds"))
+                    score = (result.get("final") or {}).get(SCORE)
+                    how = f"final {SCORE} {score:.1f}" if score is not None else "finished"
+                    progress.say(f"finished {key}: {how} ({hms(result.get('seconds', 0))})")
+                else:
+                    failed.add(key)
+                    progress.say(f"FAILED {key} (exit {result.get('rc')}): {result.get('error')}; log: {spec['out']}")
+            preparing = {res for spec, _ in running.values() for res in needs(spec)}
+            for spec in list(queue):
+                if len(running) >= launcher.capacity:
+                    break
+                if any(res in preparing and not resource_ready(res, runs) for res in needs(spec)):
+                    continue  # another run is building this dataset or pretraining this model
+                queue.remove(spec)
+                running[spec["key"]] = (spec, launcher.submit(spec))
+                preparing.update(needs(spec))
+            progress.show(done, running, failed, queue)
+            if queue or running:
+                time.sleep(poll)
+    except KeyboardInterrupt:
+        progress.say(f"\ninterrupted: stopping {len(running)} running runs; the same command resumes them")
+        launcher.stop([handle for _, handle in running.values()])
+        raise
+    progress.show(done, running, failed, queue, force=True)
+    if progress.tty:
+        print()
+    return results
+
+
+# ================================================================ the report
+RUN_CONTROL = {
+    "env", "dataset", "expert_dataset", "seed", "total_steps", "eval_every", "eval_episodes", "final_eval_episodes",
+    "log_every", "checkpoint_every", "threads", "device", "data_dir", "out", "resume", "save_model", "benchmark",
+    "track", "no_progress",
+}  # fmt: skip
+
+
+def run_config(algo, values):
+    """The flags of a run that differ from its script's defaults (for its env), run control aside."""
+    defaults = vars(parse_script_args(algo, ["--env", values["env"]]))
+    return {k: v for k, v in sorted(values.items()) if k not in RUN_CONTROL and k in defaults and v != defaults[k]}
+
+
+def collect_runs(sweep_dir):
+    """Every run under `sweep_dir`: the sweep's own (sweep.json, started or not) and any other
+    run folder found there. Status: finished, in progress, failed or not started."""
+    expected = {}
+    manifest = os.path.join(sweep_dir, "sweep.json")
+    if os.path.isfile(manifest):
+        with open(manifest) as f:
+            expected = json.load(f)["runs"]
+    runs, seen = [], set()
+
+    def add(key, algo, folder, values, out=None):
+        rows = read_metrics(folder)
+        final = rows.get(values["total_steps"], {})
+        status = "finished" if "eval/normalized_score" in final else ("in progress" if folder else "not started")
+        status_file = os.path.join(out or "", "status.json")
+        if status != "finished" and out and os.path.isfile(status_file):
+            with open(status_file) as f:
+                status = json.load(f).get("status", "failed")
+            status = "failed" if status == "failed" else "in progress"
+        evals = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
+        runs.append({
+            "key": key, "algo": algo, "env": values["env"], "seed": values["seed"],
+            "dataset": None if algo in IGNORES_DATASET else dataset_tag(values["dataset"]),
+            "config": run_config(algo, values), "total_steps": values["total_steps"],
+            "final_eval_episodes": values["final_eval_episodes"], "status": status, "folder": folder,
+            "final": final.get(SCORE) if status == "finished" else None,
+            "final_ours": final.get("eval/normalized_score") if status == "finished" else None,
+            "curve": evals, "last_step": max(rows, default=0),
+        })  # fmt: skip
+        if folder:
+            seen.add(os.path.abspath(folder))
+
+    for key, spec in expected.items():
+        folder = run_folder(os.path.join(sweep_dir, key))
+        values = vars(parse_script_args(spec["algo"], spec["argv"]))
+        add(key, spec["algo"], folder, values, os.path.join(sweep_dir, key))
+    for parent, dirs, files in os.walk(sweep_dir):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        name = os.path.basename(parent)
+        algo = name.split("-")[0]
+        if "args.json" in files and algo in ALGOS and os.path.abspath(parent) not in seen:
+            with open(os.path.join(parent, "args.json")) as f:
+                values = json.load(f)
+            # a run in a folder of its own (<sweep>/<key>/<run folder>) is named by that folder
+            holder = os.path.dirname(parent)
+            key = os.path.relpath(
+                holder if os.path.abspath(holder) != os.path.abspath(sweep_dir) else parent, sweep_dir
+            )
+            add(key, algo, parent, values, holder)
+    if not runs:
+        raise UserError(f"{sweep_dir}: no runs found (no sweep.json, no run folders with args.json)")
+    return runs
+
+
+def group_runs(runs):
+    """{(algo, env, dataset, config, total steps): runs}, the seeds of one setting."""
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r["algo"], r["env"], r["dataset"], json.dumps(r["config"], default=str), r["total_steps"])].append(r)
+    return groups
+
+
+def aggregate_iqm(matrix, reps, seed=0):
+    """IQM over runs x tasks with a stratified bootstrap 95% CI (runs resampled within each
+    task), by rliable (Agarwal et al. 2021) when installed, else by common.bootstrap_iqm_ci
+    (the same statistic). Returns (point, low, high, method)."""
+    matrix = np.asarray(matrix, np.float64)
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        point, low, high = common.bootstrap_iqm_ci(list(matrix.T), reps=reps, seed=seed)
+        return point, low, high, "common.bootstrap_iqm_ci (rliable not installed)"
+    with warnings.catch_warnings():  # arch's notice that it will stop taking a RandomState
+        warnings.simplefilter("ignore", FutureWarning)
+        point, ci = rly.get_interval_estimates(
+            {"x": matrix}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
+            random_state=np.random.RandomState(seed),
+        )  # fmt: skip
+    return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0]), "rliable stratified bootstrap"
+
+
+def iqm_curve(values, reps, seed=0):
+    """Per column (evaluation step) of `values` [runs, steps]: IQM across runs and a bootstrap 95% CI."""
+    values = np.asarray(values, np.float64)
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        cis = [common.bootstrap_iqm_ci([col], reps=reps, seed=seed) for col in values.T]
+        return tuple(np.array(c) for c in zip(*cis))
+
+    def per_step(s):
+        return np.array([metrics.aggregate_iqm(s[..., j]) for j in range(s.shape[-1])])
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        point, ci = rly.get_interval_estimates(
+            {"x": values[:, None, :]}, per_step, reps=reps, random_state=np.random.RandomState(seed)
+        )
+    return point["x"], ci["x"][0], ci["x"][1]
+
+
+def pick_group(groups, algo, env, dataset):
+    """The runs of one Table 1 cell: the setting with the scripts' defaults (the paper's),
+    or the only setting there is; several other settings are ambiguous and give none."""
+    cands = [
+        (k, g)
+        for k, g in groups.items()
+        if k[:2] == (algo, env) and k[2] == (None if algo in IGNORES_DATASET else dataset)
+    ]
+    default = [c for c in cands if c[0][3] == "{}"] or (cands if len(cands) == 1 else [])
+    return max(default, key=lambda c: (sum(r["status"] == "finished" for r in c[1]), c[0][4]), default=(None, []))
+
+
+def cell(scores, expected):
+    if not scores:
+        return f"— (0/{expected})"
+    text = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
+    return text if len(scores) == expected else f"{text} †{len(scores)}/{expected}"
+
+
+def build_report(sweep_dir, reps=2000, curve_reps=500):
+    runs = collect_runs(sweep_dir)
+    groups = group_runs(runs)
+    algos = [a for a in PAPER_ALGOS if any(r["algo"] == a for r in runs)]
+    rows = sorted(
+        {(r["env"], r["dataset"]) for r in runs if r["dataset"] is not None}
+        or {(r["env"], d) for r in runs for d in DATASET_ORDER},
+        key=lambda ed: (_index(ENV_ORDER, ed[0]), _index(DATASET_ORDER, ed[1]), ed[1]),
+    )
+    table, used = [], {}
+    for env, dataset in rows:
+        row = {"env": env, "dataset": dataset, "cells": {}}
+        for algo in algos:
+            key, group = pick_group(groups, algo, env, dataset)
+            scores = [r["final"] for r in group if r["status"] == "finished"]
+            paper = PAPER_TABLE1.get((env, dataset))
+            row["cells"][algo] = {
+                "mean": float(np.mean(scores)) if scores else None,
+                "std": float(np.std(scores)) if scores else None,
+                "finished": len(scores), "runs": len(group),
+                "seeds": {r["seed"]: {"status": r["status"], "final": r["final"], "final_ours": r["final_ours"],
+                                      "last_step": r["last_step"], "key": r["key"]} for r in group},
+                "config": json.loads(key[3]) if key else None, "total_steps": key[4] if key else None,
+                "paper": dict(zip(("mean", "std"), paper[PAPER_ALGOS.index(algo)])) if paper else None,
+            }  # fmt: skip
+            if key:
+                used[key] = group
+        table.append(row)
+    # the aggregate over every task of an algorithm, once all of its runs have finished
+    aggregate = {}
+    for algo in algos:
+        cells = {}
+        for key, group in used.items():
+            if key[0] == algo:
+                cells[key] = [r for r in group if r["status"] == "finished"]
+        per_task = [sorted(g, key=lambda r: r["seed"]) for g in cells.values()]
+        total = sum(len(used[k]) for k in cells)
+        finished = sum(len(t) for t in per_task)
+        entry = {"tasks": len(per_task), "runs": total, "finished": finished}
+        if per_task and finished == total and len({len(t) for t in per_task}) == 1:
+            matrix = np.array([[r["final"] for r in t] for t in per_task]).T
+            point, low, high, method = aggregate_iqm(matrix, reps)
+            entry |= {"iqm": point, "ci95": [low, high], "method": method}
+        aggregate[algo] = entry
+    report = {
+        "metric": SCORE, "statistic": "per run: IQM of its final-evaluation episodes; per cell: mean and std "
+        "(numpy, ddof=0) over seeds; aggregate: IQM over runs x tasks, stratified bootstrap 95% CI",
+        "table1": table, "aggregate": aggregate, "fig2": fig2_data(groups), "fig3": fig3_data(used, curve_reps),
+        "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
+    }  # fmt: skip
+    report["markdown"] = table_markdown(report, algos)
+    return report
+
+
+def _index(order, item):
+    return order.index(item) if item in order else len(order)
+
+
+def table_markdown(report, algos):
+    steps = sorted({c["total_steps"] for row in report["table1"] for c in row["cells"].values() if c["total_steps"]})
+    episodes = sorted({r["final_eval_episodes"] for r in report["runs"]})
+    lines = [
+        f"D4RL-normalised score: mean ± std over seeds of each run's IQM over its {'/'.join(map(str, episodes))} final "
+        f"evaluation episodes; the paper's Table 1 in parentheses. Training steps: {', '.join(map(str, steps))}.",
+        "",
+        "| Environment | Dataset | " + " | ".join(ALGO_NAMES[a] for a in algos) + " |",
+        "|---|---|" + "---:|" * len(algos),
+    ]
+    for row in report["table1"]:
+        cells = []
+        for algo in algos:
+            c = row["cells"][algo]
+            scores = [s["final"] for s in c["seeds"].values() if s["status"] == "finished"]
+            paper = f" ({c['paper']['mean']:.2f} ± {c['paper']['std']:.2f})" if c["paper"] else ""
+            cells.append(cell(scores, c["runs"]) + paper)
+        lines.append(f"| {row['env']} | {row['dataset']} | " + " | ".join(cells) + " |")
+    agg = []
+    for algo in algos:
+        a = report["aggregate"][algo]
+        agg.append(
+            f"{a['iqm']:.1f} [{a['ci95'][0]:.1f}, {a['ci95'][1]:.1f}]"
+            if "iqm" in a
+            else f"— ({a['finished']}/{a['runs']})"
+        )
+    lines.append("| **aggregate IQM** | 95% CI | " + " | ".join(agg) + " |")
+    methods = sorted({a["method"] for a in report["aggregate"].values() if "method" in a})
+    lines += ["", f"Aggregate: IQM over all runs x tasks of an algorithm, {', '.join(methods) or 'not computed yet'}; "
+              "BC and IBC count each env once (they use no suboptimal data)."]  # fmt: skip
+    pending = [r for r in report["runs"] if r["status"] != "finished"]
+    if pending:
+        lines += ["", f"† seeds finished / runs. Not averaged in ({len(pending)}):"]
+        for r in sorted(pending, key=lambda r: r["key"]):
+            lines.append(f"- `{r['key']}`: {r['status']}" + (f" (step {r['last_step']})" if r["last_step"] else ""))
+    configs = {
+        (ALGO_NAMES[a], json.dumps(c["config"]))
+        for row in report["table1"]
+        for a, c in row["cells"].items()
+        if c["config"]
+    }
+    if configs:
+        lines += ["", "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs))]
+    return "\n".join(lines) + "\n"
+
+
+def fig2_data(groups):
+    """i-RMIRL's TD weight x expert ratio grids: per env and dataset, the runs that differ only
+    in those two flags (medium-expert first, as in the paper)."""
+    grids = defaultdict(dict)  # (env, dataset, other flags) -> {(td, ratio): cell}
+    for (algo, env, dataset, config, _steps), group in groups.items():
+        if algo != "irmirl":
+            continue
+        config = json.loads(config)
+        td, ratio = config.pop("td_weight", 0.5), config.pop("expert_ratio", 0.5)  # irmirl.py's defaults
+        scores = [r["final"] for r in group if r["status"] == "finished"]
+        grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
+            "iqm": common.iqm(scores) if scores else None, "finished": len(scores), "runs": len(group),
+        }  # fmt: skip
+    best = {}
+    for (env, dataset, base), grid in grids.items():
+        if len(grid) > 1 and len(grid) > len(best.get((env, dataset), (None, {}))[1]):
+            best[(env, dataset)] = (base, grid)
+    out = []
+    for (env, dataset), (base, grid) in sorted(best.items(), key=lambda kv: (kv[0][1] != "medium-expert", kv[0])):
+        tds, ratios = sorted({k[0] for k in grid}), sorted({k[1] for k in grid})
+        cells = [{"td_weight": t, "expert_ratio": e, **grid[(t, e)]} for t in tds for e in ratios if (t, e) in grid]
+        out.append({
+            "env": env, "dataset": dataset, "td_weight": tds, "expert_ratio": ratios, "cells": cells,
+            "other_flags": json.loads(base),
+        })  # fmt: skip
+    return out
+
+
+def fig3_data(used, reps):
+    """Learning curves of the Table 1 settings: IQM across seeds with a 95% CI per evaluation
+    step, over the steps all of a setting's runs have reached (an unfinished run shortens it)."""
+    out = []
+    for (algo, env, dataset, _config, _steps), group in used.items():
+        started = [r for r in group if r["curve"]]
+        if not started:
+            continue
+        steps = sorted(set.intersection(*[set(r["curve"]) for r in started]))
+        if not steps:
+            continue
+        values = np.array([[r["curve"][s] for s in steps] for r in started])
+        point, low, high = iqm_curve(values, reps)
+        out.append({
+            "algo": algo, "env": env, "dataset": dataset, "steps": steps, "iqm": point.tolist(),
+            "low": np.asarray(low).tolist(), "high": np.asarray(high).tolist(), "runs": len(group),
+            "plotted": len(started), "in_progress": sum(r["status"] != "finished" for r in started),
+        })  # fmt: skip
+    return out
+
+
+def plot_figures(report, out_dir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    if report["fig2"]:
+        grids = report["fig2"]
+        fig, axes = plt.subplots(
+            1, len(grids), figsize=(4.2 * len(grids), 3.6), dpi=120, squeeze=False, layout="constrained"
+        )
+        for ax, g in zip(axes[0], grids):
+            values = np.full((len(g["td_weight"]), len(g["expert_ratio"])), np.nan)
+            for c in g["cells"]:
+                i, j = g["td_weight"].index(c["td_weight"]), g["expert_ratio"].index(c["expert_ratio"])
+                values[i, j] = np.nan if c["iqm"] is None else c["iqm"]
+                mark = "" if c["finished"] == c["runs"] else f"\n{c['finished']}/{c['runs']} seeds"
+                text = "—" if c["iqm"] is None else f"{c['iqm']:.1f}"
+                dark = c["iqm"] is None or c["iqm"] < 60  # white on the dark end of viridis
+                ax.text(j, i, text + mark, ha="center", va="center", fontsize=8, color="white" if dark else "black")
+            image = ax.imshow(values, cmap="viridis", vmin=0, vmax=110, origin="lower")
+            ax.set_xticks(range(len(g["expert_ratio"])), [f"{v:g}" for v in g["expert_ratio"]])
+            ax.set_yticks(range(len(g["td_weight"])), [f"{v:g}" for v in g["td_weight"]])
+            ax.set_xlabel("expert rollout ratio")
+            ax.set_ylabel("TD weight")
+            ax.set_title(f"{g['env']} {g['dataset']}")
+        fig.colorbar(image, ax=axes[0].tolist(), label="D4RL-normalised IQM across seeds")
+        written.append(_save(fig, os.path.join(out_dir, "fig2.png"), plt))
+    if report["fig3"]:
+        panels = sorted({(c["env"], c["dataset"]) for c in report["fig3"] if c["dataset"]}) or sorted(
+            {(c["env"], None) for c in report["fig3"]}
+        )
+        envs = sorted({e for e, _ in panels}, key=lambda e: _index(ENV_ORDER, e))
+        datasets = sorted({d for _, d in panels}, key=lambda d: (_index(DATASET_ORDER, d), d))
+        size = (4.5 * len(datasets), 3.2 * len(envs))
+        fig, axes = plt.subplots(len(envs), len(datasets), figsize=size, dpi=120, squeeze=False, layout="constrained")
+        for i, env in enumerate(envs):
+            for j, dataset in enumerate(datasets):
+                ax = axes[i][j]
+                for c in report["fig3"]:
+                    if c["env"] != env or c["dataset"] not in (dataset, None):
+                        continue
+                    x = np.array(c["steps"]) / 1000
+                    label = f"{ALGO_NAMES[c['algo']]} (n={c['plotted']}"
+                    label += f", {c['in_progress']} unfinished)" if c["in_progress"] else ")"
+                    ax.plot(x, c["iqm"], marker="o", markersize=2.5, label=label)
+                    ax.fill_between(x, c["low"], c["high"], alpha=0.2)
+                ax.set_title(f"{env} {dataset or ''}")
+                ax.set_xlabel("policy updates (K)")
+                ax.set_ylabel("D4RL-normalised IQM")
+                ax.grid(alpha=0.3)
+                ax.legend(fontsize=7)
+        written.append(_save(fig, os.path.join(out_dir, "fig3.png"), plt))
+    return written
+
+
+def _save(fig, path, plt):
+    with common.atomic_write(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
+def report_main(args):
+    if not os.path.isdir(args.sweep_dir):
+        raise UserError(f"{args.sweep_dir}: no such folder; give the --sweep-dir of a sweep or a folder of runs")
+    if not args.no_figures:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise UserError('the figures need matplotlib: pip install -e ".[report]" (or pass --no-figures)')
+    report = build_report(args.sweep_dir, args.reps, args.curve_reps)
+    out = args.out or os.path.join(args.sweep_dir, "report")
+    os.makedirs(out, exist_ok=True)
+    written = []
+    with common.atomic_write(os.path.join(out, "table1.md")) as tmp, open(tmp, "w") as f:
+        f.write(report["markdown"])
+    written.append(os.path.join(out, "table1.md"))
+    with common.atomic_write(os.path.join(out, "report.json")) as tmp, open(tmp, "w") as f:
+        json.dump(report, f, indent=1, default=str)
+    written.append(os.path.join(out, "report.json"))
+    if not args.no_figures:
+        written += plot_figures(report, out)
+    print(report["markdown"])
+    print("wrote " + ", ".join(written))
+    return report
+
+
+# ================================================================ command line
+def csv(kind):
+    def parse(text):
+        try:
+            return [kind(v.strip()) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a comma-separated list of {kind.__name__}, got {text!r}")
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def parse_args(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["report"]:
+        p = common.ArgumentParser(prog="sweep.py report", description="Table 1, Fig. 2 and Fig. 3 from run folders.")
+        p.add_argument("sweep_dir", help="a sweep's --sweep-dir, or any folder of run folders")
+        p.add_argument("--out", default=None, help="where to write (default SWEEP_DIR/report)")
+        p.add_argument("--reps", type=common.POSITIVE_INT, default=2000, help="bootstrap resamples of the aggregate")
+        p.add_argument("--curve-reps", type=common.POSITIVE_INT, default=500, help="bootstrap resamples per curve")
+        p.add_argument("--no-figures", action="store_true", help="tables only (no matplotlib needed)")
+        args = p.parse_args(argv[1:])
+        args.command = "report"
+        return args
+    # fmt: off
+    p = common.ArgumentParser(
+        description=__doc__.splitlines()[0], epilog="`sweep.py report SWEEP_DIR` writes the tables and figures."
+    )
+    g = p.add_argument_group("grid (a preset fills what is not given)")
+    g.add_argument("--preset", choices=sorted(PRESETS), default=None, help="table1 or fig2: the paper's grids")
+    g.add_argument("--algos", type=csv(str), default=None, help=f"comma list of {', '.join(ALGOS)}")
+    g.add_argument("--envs", type=csv(common.env_name), default=None, help=f"comma list of {', '.join(ENVS)}")
+    g.add_argument("--datasets", type=csv(str), default=None, help="comma list of built-in names or .hdf5 paths")
+    g.add_argument("--seeds", type=csv(int), default=None, help="comma list, e.g. 1,2,3")
+    g.add_argument("--set", action="append", default=[], metavar="[ALGO:]FLAG=V1,V2",
+                   help="a script flag and its values, one axis of the grid (repeatable)")
+    g.add_argument("--budget", type=common.POSITIVE_FLOAT, default=1.0,
+                   help="fraction of each script's default --total-steps (and evaluation period)")
+    g.add_argument("--data-dir", default=None, help="built-in dataset and dynamics cache of every run")
+    g.add_argument("--sweep-dir", default=None,
+                   help="one folder per run in here (default runs/sweep-<preset>-b<budget>)")
+    g.add_argument("--dry-run", action="store_true", help="list the runs, their state and command; run nothing")
+    g = p.add_argument_group("launcher")
+    g.add_argument("--launcher", choices=["local", "ray", "slurm"], default="local")
+    g.add_argument("--jobs", type=common.POSITIVE_INT, default=None,
+                   help="runs at a time (default: local CPUs; Ray: the cluster's CPUs; Slurm: no limit)")
+    g.add_argument("--cpus-per-run", type=common.POSITIVE_INT, default=1, help="torch threads and CPUs per run")
+    g.add_argument("--gpus-per-run", type=int, choices=[0, 1], default=0, help="Ray / Slurm: one GPU per run")
+    g.add_argument("--address", default=None, help="Ray: join this cluster (e.g. auto); default a local instance")
+    g.add_argument("--partition", default=None, help="Slurm partition")
+    g.add_argument("--time", type=common.POSITIVE_INT, default=24 * 60, help="Slurm time limit per run, minutes")
+    g.add_argument("--slurm-cluster", choices=["slurm", "local", "debug"], default="slurm",
+                   help="submitit executor: slurm, or local to try the same jobs on this machine")
+    g.add_argument("--retries", type=common.NON_NEGATIVE_INT, default=2,
+                   help="resume an interrupted run (lost worker, job past its time) this many times")
+    g.add_argument("--poll", type=common.POSITIVE_FLOAT, default=2.0, help=argparse.SUPPRESS)
+    g.add_argument("--progress-every", type=common.POSITIVE_FLOAT, default=60.0,
+                   help="seconds between progress lines when the output is not a terminal")
+    # fmt: on
+    args = p.parse_args(argv)
+    args.command, args.argv = "run", argv
+    preset = PRESETS.get(args.preset, {})
+    if args.preset is None and args.algos is None:
+        p.error("give --algos (and --envs, --datasets, --seeds) or a --preset")
+    args.algos = args.algos or [a for a in preset["algos"] if a in present_algos()]
+    args.envs = args.envs or list(preset.get("envs", ["hopper"]))
+    args.datasets = args.datasets or list(preset.get("datasets", ["medium-replay"]))
+    args.seeds = args.seeds or list(preset.get("seeds", [1]))
+    args.set = list(preset.get("set", ())) + args.set
+    if args.gpus_per_run and args.launcher == "local":
+        p.error("--gpus-per-run is for --launcher ray or slurm (local runs pick their device with --set device=...)")
+    if args.address and args.launcher != "ray":
+        p.error("--address is for --launcher ray")
+    if args.sweep_dir is None:
+        args.sweep_dir = os.path.join("runs", f"sweep-{args.preset or 'grid'}-b{args.budget:g}")
+    return args
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def write_manifest(sweep_dir, runs, argv):
+    """sweep.json: every run of the sweep and its flags. The same folder with other flags for a
+    run (another budget, say) would mix two sweeps' numbers: refused."""
+    path = os.path.join(sweep_dir, "sweep.json")
+    manifest = {"runs": {}, "commands": []}
+    if os.path.isfile(path):
+        with open(path) as f:
+            manifest = json.load(f)
+    for r in runs:
+        old = manifest["runs"].get(r["key"])
+        if old is not None and old["argv"] != r["argv"]:
+            raise UserError(
+                f"{sweep_dir} already holds run {r['key']} with other flags ({shlex.join(old['argv'])}); "
+                "give this sweep another --sweep-dir"
+            )
+        manifest["runs"][r["key"]] = {"algo": r["algo"], "argv": r["argv"]}
+    manifest["commands"].append({"time": time.strftime("%Y-%m-%d %H:%M:%S"), "argv": argv})
+    os.makedirs(sweep_dir, exist_ok=True)
+    with common.atomic_write(path) as tmp, open(tmp, "w") as f:
+        json.dump(manifest, f, indent=1)
+
+
+def main(args):
+    if args.command == "report":
+        return report_main(args)
+    runs = expand(args)
+    if args.dry_run:
+        for r in runs:
+            state, _, step = run_state(r["out"], r["total_steps"])
+            where = f"{state} at step {step}" if state == "resumable" else state
+            print(f"{r['key']:<60} {where:<24} python {r['algo']}.py {shlex.join(r['argv'])}")
+        print(f"{len(runs)} runs in {args.sweep_dir}")
+        return {}
+    if args.launcher == "local":
+        launcher = LocalLauncher(args.jobs)
+    elif args.launcher == "ray":
+        launcher = RayLauncher(args.address, args.jobs, args.cpus_per_run, args.gpus_per_run)
+    else:
+        launcher = SlurmLauncher(
+            os.path.abspath(args.sweep_dir), args.slurm_cluster, args.partition, args.time, args.jobs,
+            args.cpus_per_run, args.gpus_per_run,
+        )  # fmt: skip
+    write_manifest(args.sweep_dir, runs, args.argv)
+    print(f"sweep: {len(runs)} runs in {args.sweep_dir}, {args.launcher} launcher, {launcher.capacity} at a time")
+    # SIGTERM (kill, a scheduler stopping the sweep) ends it like Ctrl-C: the runs stop at their
+    # last checkpoint and the same command resumes them
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
+    try:
+        results = run_sweep(runs, launcher, poll=args.poll, retries=args.retries, progress_every=args.progress_every)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+        launcher.close()
+    failed = sorted(k for k, r in results.items() if r["status"] not in ("finished", "skipped"))
+    if failed:
+        raise UserError(f"{len(failed)} of {len(runs)} runs failed ({', '.join(failed[:5])}); logs: <run>/log.txt")
+    print(f"sweep: all {len(runs)} runs finished; report: python sweep.py report {args.sweep_dir}")
+    return results
+
+
+if __name__ == "__main__":
+    common.run_cli(main, parse_args)

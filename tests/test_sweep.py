@@ -1,0 +1,490 @@
+"""sweep.py: grid expansion and presets, the scheduler's shared preparations, kill and restart,
+the Ray and Slurm (submitit) launchers, and the report, on tiny runs of the real scripts.
+
+The real runs use the `hopper_files` fixture and each script's TINY_FLAGS (tests/test_<algo>.py):
+40 steps, a few seconds each. One uninterrupted sweep (the `reference` fixture) is the yardstick
+the killed-and-restarted sweep and the other launchers are compared with.
+"""
+
+import fcntl
+import importlib
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import Future
+
+import numpy as np
+import pytest
+import torch
+from test_scripts import assert_same_state
+
+import common
+import sweep
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REAL = [a for a in ("irmirl", "rmirl", "bc") if a in sweep.present_algos()]  # two share a dynamics model
+
+
+def tiny_sets(algos):
+    """Each script's TINY_FLAGS as --set ALGO:FLAG=VALUE (switches as =true)."""
+    sets = []
+    for algo in algos:
+        flags = list(importlib.import_module(f"test_{algo}").TINY_FLAGS)
+        i = 0
+        while i < len(flags):
+            takes_value = i + 1 < len(flags) and not flags[i + 1].startswith("--")
+            sets += ["--set", f"{algo}:{flags[i][2:]}={flags[i + 1] if takes_value else 'true'}"]
+            i += 2 if takes_value else 1
+    return sets
+
+
+def grid(files, sweep_dir, cache, algos=REAL, *extra):
+    return [
+        "--algos", ",".join(algos), "--envs", "hopper", "--datasets", files["suboptimal"], "--seeds", "1",
+        "--set", f"expert-dataset={files['expert']}", "--set", "num-expert-trajs=10", "--set", "total-steps=40",
+        "--set", "eval-every=20", "--set", "log-every=20", "--set", "eval-episodes=1", "--set", "final-eval-episodes=2",
+        *tiny_sets(algos), "--data-dir", str(cache), "--sweep-dir", str(sweep_dir), "--poll", "0.1",
+        "--progress-every", "5", *extra,
+    ]  # fmt: skip
+
+
+def run_sweep(*argv):
+    return sweep.main(sweep.parse_args(list(argv)))
+
+
+def final_rows(sweep_dir):
+    """{run key: {step: metrics}} of a sweep, without the timing metric."""
+    out = {}
+    for key in os.listdir(sweep_dir):
+        folder = sweep.run_folder(os.path.join(sweep_dir, key))
+        if folder:
+            rows = sweep.read_metrics(folder)
+            out[key] = {s: {k: v for k, v in r.items() if k != "charts/updates_per_second"} for s, r in rows.items()}
+    return out
+
+
+def checkpoint(sweep_dir, key):
+    state = torch.load(
+        os.path.join(sweep.run_folder(os.path.join(sweep_dir, key)), "checkpoint.pt"), weights_only=False
+    )
+    state.pop("args")  # differs by --resume and --out
+    return state
+
+
+@pytest.fixture(scope="module")
+def reference(hopper_files, tmp_path_factory):
+    """One uninterrupted sweep of irmirl, rmirl and bc (2 at a time), with its own dynamics cache."""
+    root = tmp_path_factory.mktemp("reference")
+    started = time.time()
+    results = run_sweep(*grid(hopper_files, root / "sweep", root / "cache", REAL, "--jobs", "2"))
+    return {"dir": root / "sweep", "cache": root / "cache", "results": results, "seconds": time.time() - started}
+
+
+# ---------------------------------------------------------------- the grid
+def args_for(*argv):
+    return sweep.parse_args([*argv, "--sweep-dir", "/tmp/unused-sweep"])
+
+
+def test_table1_preset_is_the_papers_grid():
+    runs = sweep.expand(args_for("--preset", "table1"))
+    by_algo = {a: [r for r in runs if r["algo"] == a] for a in sweep.present_algos()}
+    for algo, mine in by_algo.items():
+        # BC and IBC learn from the expert data only: one run per env and seed fills both dataset rows
+        assert len(mine) == (9 if algo in sweep.IGNORES_DATASET else 18), algo
+        assert {r["env"] for r in mine} == {"hopper", "halfcheetah", "walker2d"}
+        assert {r["seed"] for r in mine} == {1, 2, 3}
+        assert all("--total-steps" not in r["argv"] and "--threads" in r["argv"] for r in mine)  # defaults
+    assert len({r["key"] for r in runs}) == len(runs)
+    if "irmirl" in by_algo:
+        keys = {r["key"] for r in by_algo["irmirl"]}
+        assert "irmirl-hopper-medium-expert-s2" in keys and "irmirl-walker2d-medium-replay-s3" in keys
+        # the model-based runs (1M steps) go first
+        assert runs[0]["algo"] in ("irmirl", "rmirl")
+
+
+def test_fig2_preset_and_its_default_cell_is_table1s_run():
+    runs = sweep.expand(args_for("--preset", "fig2"))
+    assert len(runs) == 3 * 3 * 3 * 3 and {r["algo"] for r in runs} == {"irmirl"}
+    keys = {r["key"] for r in runs}
+    assert "irmirl-hopper-medium-expert-s1-expert-ratio=0-td-weight=2" in keys
+    assert "irmirl-hopper-medium-expert-s1" in keys  # td 0.5, ratio 0.5: the defaults
+    table1 = {r["key"]: r for r in sweep.expand(args_for("--preset", "table1", "--algos", "irmirl"))}
+    assert "irmirl-hopper-medium-expert-s1" in table1
+    cell = next(r for r in runs if r["key"].endswith("medium-expert-s1-expert-ratio=1-td-weight=1"))
+    argv = cell["argv"]
+    assert argv[argv.index("--td-weight") + 1] == "1" and argv[argv.index("--expert-ratio") + 1] == "1"
+
+
+def test_explicit_flags_narrow_a_preset():
+    runs = sweep.expand(args_for("--preset", "table1", "--envs", "hopper", "--seeds", "7", "--algos", "bc,irmirl"))
+    assert sorted(r["key"] for r in runs) == [
+        "bc-hopper-expert-s7", "irmirl-hopper-medium-expert-s7", "irmirl-hopper-medium-replay-s7",
+    ]  # fmt: skip
+
+
+def test_set_builds_axes_per_algorithm_and_scopes():
+    runs = sweep.expand(
+        args_for("--algos", "bc,irmirl", "--seeds", "1,2", "--set", "td-weight=1,2", "--set", "bc:batch-size=64,128",
+                 "--set", "irmirl:use-terminals=true,false")
+    )  # fmt: skip
+    bc = [r for r in runs if r["algo"] == "bc"]
+    irmirl = [r for r in runs if r["algo"] == "irmirl"]
+    assert len(bc) == 2 * 2 and len(irmirl) == 2 * 2 * 2  # td-weight is not bc's; batch-size is scoped to bc
+    assert "bc-hopper-expert-s1-batch-size=64" in {r["key"] for r in bc}
+    on = next(r for r in irmirl if r["key"] == "irmirl-hopper-medium-replay-s2-td-weight=2-use-terminals=true")
+    off = next(r for r in irmirl if r["key"] == "irmirl-hopper-medium-replay-s2-td-weight=2")
+    assert "--use-terminals" in on["argv"] and "--use-terminals" not in off["argv"]
+
+
+def test_budget_scales_steps_and_evaluations():
+    runs = {r["algo"]: r for r in sweep.expand(args_for("--preset", "table1", "--budget", "0.01", "--seeds", "1"))}
+
+    def flag(algo, name):
+        argv = runs[algo]["argv"]
+        return int(argv[argv.index(name) + 1]) if name in argv else None
+
+    assert (flag("bc", "--total-steps"), flag("bc", "--eval-every"), flag("bc", "--log-every")) == (2000, 100, 100)
+    if "irmirl" in runs:  # 1M -> 10k steps; evaluations capped at MAX_EVALS
+        assert (flag("irmirl", "--total-steps"), flag("irmirl", "--eval-every")) == (10_000, 500)
+        assert runs["irmirl"]["total_steps"] == 10_000
+    big = {r["algo"]: r for r in sweep.expand(args_for("--algos", "bc", "--budget", "0.5"))}
+    argv = big["bc"]["argv"]
+    assert argv[argv.index("--total-steps") + 1] == "100000" and argv[argv.index("--eval-every") + 1] == "5000"
+    assert "--log-every" not in argv  # 1000 divides 5000
+    given = sweep.expand(args_for("--algos", "bc", "--budget", "0.5", "--set", "total-steps=300"))[0]["argv"]
+    assert given.count("--total-steps") == 1 and given[given.index("--total-steps") + 1] == "300"
+
+
+BAD = [
+    (["--algos", "bc", "--set", "td-weight=1"], "--set td-weight: no flag --td-weight in bc.py"),
+    (["--algos", "bc", "--set", "seed=1,2"], "--set seed: the sweep sets --seed itself"),
+    (["--algos", "bc", "--set", "batch-size=x"], "--set batch-size=x: invalid int value 'x'"),
+    (["--algos", "bc", "--set", "batch-size"], "write --set [algo:]flag=v1,v2"),
+    (["--algos", "bc", "--set", "irmirl:td-weight=1"], "irmirl is not among --algos"),
+    (["--algos", "bc", "--set", "total-steps=0"], "--set total-steps=0: must be in (0, inf], got 0"),
+    (["--algos", "bc", "--set", "device=tpu"], "bc.py rejects a flag of the sweep: argument --device: invalid choice"),
+    (["--algos", "bc", "--envs", "ant"], "unknown env 'ant'"),
+    (["--algos", "sac"], "sac.py is not in this checkout"),
+    (["--seeds", "1"], "give --algos"),
+    (["--algos", "bc", "--budget", "0"], "--budget must be in (0, inf], got 0.0"),
+]
+
+
+@pytest.mark.parametrize("argv,message", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_is_one_line_exit_2_nothing_written(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        common.run_cli(sweep.main, sweep.parse_args, [*argv, "--sweep-dir", str(tmp_path / "s")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and message in err, err
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("engine,launcher,extra", [("ray", "ray", "ray"), ("submitit", "slurm", "slurm")])
+def test_a_missing_engine_names_its_extra(engine, launcher, extra, monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, engine, None)  # import fails as if not installed
+    with pytest.raises(SystemExit):
+        common.run_cli(
+            sweep.main, sweep.parse_args, ["--algos", "bc", "--launcher", launcher, "--sweep-dir", str(tmp_path)]
+        )
+    err = capsys.readouterr().err.strip()
+    assert (
+        err
+        == f'error: --launcher {launcher} needs {"Ray" if engine == "ray" else "submitit"}: pip install -e ".[{extra}]"'
+    )
+    assert not os.path.exists(tmp_path / "sweep.json")
+
+
+def test_a_sweep_folder_refuses_other_flags_for_its_runs(tmp_path):
+    runs = sweep.expand(args_for("--algos", "bc", "--budget", "0.01"))
+    sweep.write_manifest(str(tmp_path), runs, [])
+    sweep.write_manifest(str(tmp_path), runs, [])  # the same sweep again: fine
+    other = sweep.expand(args_for("--algos", "bc", "--budget", "0.02"))
+    with pytest.raises(common.UserError, match="already holds run bc-hopper-expert-s1 with other flags"):
+        sweep.write_manifest(str(tmp_path), other, [])
+
+
+# ---------------------------------------------------------------- the scheduler
+class FakeLauncher:
+    """Runs `spec` in a thread: after `prepare` seconds it writes its datasets and its run folder
+    (as the scripts do after pretraining), after `train` more its final line. Records when each
+    run started, had prepared and ended."""
+
+    def __init__(self, capacity, prepare=0.3, train=0.6):
+        self.capacity, self.prepare, self.train = capacity, prepare, train
+        self.started, self.prepared, self.ended = {}, {}, {}
+
+    def submit(self, spec):
+        future = Future()
+        self.started[spec["key"]] = time.time()
+
+        def work():
+            try:
+                prepare_and_train()
+                future.set_result({"key": spec["key"], "status": "finished", "final": {}, "seconds": 0.0})
+            except Exception as e:
+                future.set_exception(e)
+
+        def prepare_and_train():
+            time.sleep(self.prepare)
+            self.prepared[spec["key"]] = time.time()
+            for res in spec["resources"]:
+                if not res.startswith("dynamics:"):
+                    open(res, "w").close()  # the dataset it built
+            folder = os.path.join(spec["out"], f"{spec['key']}-time")
+            os.makedirs(folder)
+            with open(os.path.join(folder, "args.json"), "w") as f:
+                json.dump({}, f)
+            with open(os.path.join(folder, "metrics.jsonl"), "w") as f:
+                f.write(json.dumps({"step": 0}) + "\n")
+            time.sleep(self.train)
+            with open(os.path.join(folder, "metrics.jsonl"), "a") as f:
+                f.write(json.dumps({"step": spec["total_steps"], "eval/normalized_score": 1.0}) + "\n")
+            self.ended[spec["key"]] = time.time()
+
+        threading.Thread(target=work).start()
+        return future
+
+    def done(self, handle):
+        return handle.done()
+
+    def result(self, handle):
+        return handle.result()
+
+    def lost(self, error):
+        return False
+
+    def stop(self, handles):
+        pass
+
+
+def test_runs_sharing_a_model_or_dataset_wait_for_the_first_to_prepare_it(tmp_path):
+    data = str(tmp_path / "hopper-medium-v1.hdf5")
+    specs = [
+        {"key": k, "algo": "irmirl", "out": str(tmp_path / k), "total_steps": 10, "resources": res}
+        for k, res in [("a1", ["dynamics:A"]), ("a2", ["dynamics:A"]), ("b1", ["dynamics:B"]),
+                       ("c1", [data]), ("c2", [data]), ("a3", ["dynamics:A", data])]
+    ]  # fmt: skip
+    launcher = FakeLauncher(capacity=6)
+    results = sweep.run_sweep(specs, launcher, poll=0.02)
+    assert all(r["status"] == "finished" for r in results.values())
+    s, ready = launcher.started, launcher.prepared
+    assert max(s["a1"], s["b1"], s["c1"]) - min(s.values()) < 0.2  # independent preparations run side by side
+    assert s["a2"] >= ready["a1"] and s["c2"] >= ready["c1"] and s["a3"] >= max(ready["a1"], ready["c1"])
+    assert s["a2"] < launcher.ended["a1"]  # released once the model is there, not when a1 ends
+
+
+def test_a_restarted_sweep_skips_finished_runs(tmp_path):
+    specs = [{"key": k, "algo": "bc", "out": str(tmp_path / k), "total_steps": 10, "resources": []} for k in "xy"]
+    sweep.run_sweep(specs, FakeLauncher(capacity=2, prepare=0, train=0), poll=0.02)
+    again = FakeLauncher(capacity=2)
+    results = sweep.run_sweep(specs, again, poll=0.02)
+    assert again.started == {} and {r["status"] for r in results.values()} == {"skipped"}
+
+
+# ---------------------------------------------------------------- real tiny sweeps
+def test_reference_sweep_finishes_and_pretrains_the_shared_model_once(reference):
+    assert {r["status"] for r in reference["results"].values()} == {"finished"}
+    logs = {key: open(os.path.join(reference["dir"], key, "log.txt")).read() for key in reference["results"]}
+    for key, log in logs.items():
+        assert "--threads 1" in log and "--no-progress" in log, key
+    model_based = [k for k in logs if k.split("-")[0] in ("irmirl", "rmirl")]
+    pretrained = [k for k in model_based if "dynamics: pretrained" in logs[k]]
+    assert len(pretrained) == 1 and all("dynamics: loaded" in logs[k] for k in model_based if k not in pretrained)
+    assert len(os.listdir(reference["cache"] / "dynamics")) == 1
+
+
+def sweep_lock_is_free(out):
+    with open(os.path.join(out, ".lock"), "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            return False
+
+
+def test_killed_and_restarted_sweep_gives_the_same_results(reference, hopper_files, tmp_path):
+    algo = REAL[0]  # irmirl: its resume restores the model, the rollout buffer and the RNGs
+    argv = grid(hopper_files, tmp_path / "sweep", reference["cache"], [algo])
+    key = next(k for k in reference["results"] if k.startswith(algo))
+    out = str(tmp_path / "sweep" / key)
+    with open(tmp_path / "sweep.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "sweep.py", *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill the sweep (SIGKILL: no cleanup) once the run has a checkpoint
+        if sweep.run_state(out, 40)[0] == "resumable":
+            proc.send_signal(signal.SIGKILL)
+            break
+        assert proc.poll() is None, open(tmp_path / "sweep.log").read()
+        time.sleep(0.02)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    # the script dies with its sweep (PR_SET_PDEATHSIG): the run's lock comes free
+    deadline = time.time() + 60
+    while not sweep_lock_is_free(out):
+        assert time.time() < deadline, "the script outlived its killed sweep"
+        time.sleep(0.1)
+    state, _, step = sweep.run_state(out, 40)
+    assert state == "resumable" and step >= 20
+    # the report marks the run in progress and does not average it in
+    report = sweep.build_report(str(tmp_path / "sweep"), reps=100, curve_reps=50)
+    (run,) = report["runs"]
+    assert run["status"] == "in progress" and run["final"] is None
+    assert f"`{key}`: in progress" in report["markdown"] and "— (0/1)" in report["markdown"]
+    assert "iqm" not in report["aggregate"][algo]
+
+    results = run_sweep(*argv)
+    assert results[key]["status"] == "finished" and results[key]["resumed_from"] >= 20
+    commands = [line for line in open(os.path.join(out, "log.txt")) if line.startswith("# ")]
+    assert len(commands) == 2 and "--resume" in commands[1] and "--resume" not in commands[0]
+    assert final_rows(tmp_path / "sweep")[key] == final_rows(reference["dir"])[key]
+    assert_same_state(checkpoint(reference["dir"], key), checkpoint(tmp_path / "sweep", key))
+    # and once more: nothing left to do
+    assert run_sweep(*argv)[key]["status"] == "skipped"
+
+
+def test_ray_launcher_on_a_local_instance(reference, hopper_files, tmp_path):
+    pytest.importorskip("ray", reason='Ray is not installed (pip install -e ".[ray]")')
+    argv = grid(hopper_files, tmp_path / "sweep", reference["cache"], ["bc"], "--launcher", "ray", "--jobs", "1")
+    results = run_sweep(*argv)
+    (key,) = results
+    assert results[key]["status"] == "finished"
+    assert final_rows(tmp_path / "sweep")[key] == final_rows(reference["dir"])[key]
+
+
+def test_slurm_launcher_with_submitits_local_executor(reference, hopper_files, tmp_path):
+    pytest.importorskip("submitit", reason='submitit is not installed (pip install -e ".[slurm]")')
+    argv = grid(hopper_files, tmp_path / "sweep", reference["cache"], ["bc"], "--launcher", "slurm",
+                "--slurm-cluster", "local", "--time", "10", "--partition", "unused-here")  # fmt: skip
+    results = run_sweep(*argv)
+    (key,) = results
+    assert results[key]["status"] == "finished"
+    assert final_rows(tmp_path / "sweep")[key] == final_rows(reference["dir"])[key]
+    assert os.listdir(tmp_path / "sweep" / ".submitit")  # submitit's job folders
+
+
+def test_report_on_the_real_tiny_runs(reference, tmp_path):
+    report = sweep.report_main(
+        sweep.parse_args(["report", str(reference["dir"]), "--out", str(tmp_path), "--reps", "200"])
+    )
+    finals = {k: r["final"][sweep.SCORE] for k, r in reference["results"].items()}
+    (row,) = report["table1"]
+    for algo in REAL:
+        key = next(k for k in finals if k.startswith(algo + "-"))
+        assert row["cells"][algo]["mean"] == pytest.approx(finals[key]) and row["cells"][algo]["finished"] == 1
+    assert os.path.isfile(tmp_path / "table1.md") and os.path.isfile(tmp_path / "report.json")
+    assert json.load(open(tmp_path / "report.json"))["table1"][0]["dataset"] == "hopper-suboptimal"
+    if importlib.util.find_spec("matplotlib"):
+        assert open(tmp_path / "fig3.png", "rb").read(4) == b"\x89PNG"
+
+
+# ---------------------------------------------------------------- the report on fabricated runs
+def fabricate(root, algo, env, dataset, seed, final=None, step=None, evals=(), failed=False, **flags):
+    """A run folder as the scripts write it: args.json and metrics.jsonl (the final line at
+    total_steps when `final` is given), plus checkpoint.pt when unfinished."""
+    key = f"{algo}-{env}-{dataset}-s{seed}" + "".join(f"-{k}={v}" for k, v in flags.items())
+    folder = os.path.join(root, key, f"{algo}-{env}-{dataset}-s{seed}-20260101-000000")
+    os.makedirs(folder)
+    args = {"env": env, "dataset": dataset, "expert_dataset": "expert", "seed": seed, "total_steps": 1000,
+            "final_eval_episodes": 30, **flags}  # fmt: skip
+    json.dump(args, open(os.path.join(folder, "args.json"), "w"))
+    with open(os.path.join(folder, "metrics.jsonl"), "w") as f:
+        for s, score in evals:
+            f.write(json.dumps({"step": s, sweep.SCORE: score, "eval/normalized_score": score}) + "\n")
+        if final is not None:
+            f.write(json.dumps({"step": 1000, sweep.SCORE: final, "eval/normalized_score": final + 1}) + "\n")
+    if final is None:
+        open(os.path.join(folder, "checkpoint.pt"), "w").close()
+    if failed:
+        json.dump({"status": "failed", "rc": 1}, open(os.path.join(root, key, "status.json"), "w"))
+
+
+@pytest.fixture
+def fabricated(tmp_path):
+    root = str(tmp_path / "runs")
+    for env in ("hopper", "walker2d"):
+        for ds in ("medium-expert", "medium-replay"):
+            for seed, final in zip((1, 2, 3), (90.0, 95.0, 100.0)):
+                fabricate(root, "irmirl", env, ds, seed, final + (ds == "medium-replay"), evals=[(500, final / 2)])
+                unfinished = (env, ds, seed) == ("hopper", "medium-replay", 3)
+                fabricate(root, "recoil", env, ds, seed, None if unfinished else final - 10, evals=[(500, 10.0)])
+        for seed in (1, 2, 3):
+            fabricate(root, "bc", env, "expert", seed, 80.0 + seed, evals=[(500, 40.0)])
+    fabricate(root, "recoil", "walker2d", "medium-replay", 4, failed=True)  # a fourth seed that failed
+    for td in (0.5, 1.0, 2.0):
+        for ratio in (0.0, 0.5, 1.0):
+            if (td, ratio) != (0.5, 0.5):  # that cell is Table 1's run
+                for seed in (1, 2, 3):
+                    done = not (td == 2.0 and ratio == 0.0 and seed == 3)
+                    fabricate(root, "irmirl", "hopper", "medium-expert", seed, 50.0 * ratio + 10 / td if done else None,
+                              td_weight=td, expert_ratio=ratio)  # fmt: skip
+    return root
+
+
+def test_report_table_marks_unfinished_runs_and_quotes_the_paper(fabricated):
+    report = sweep.build_report(fabricated, reps=500, curve_reps=50)
+    rows = {(r["env"], r["dataset"]): r["cells"] for r in report["table1"]}
+    assert list(rows) == [("hopper", "medium-expert"), ("hopper", "medium-replay"),
+                          ("walker2d", "medium-expert"), ("walker2d", "medium-replay")]  # fmt: skip
+    cell = rows[("hopper", "medium-expert")]["irmirl"]
+    # Table 1's cell uses the default setting (td 0.5, ratio 0.5), not the Fig. 2 runs
+    assert cell["finished"] == cell["runs"] == 3
+    assert cell["mean"] == pytest.approx(95.0) and cell["std"] == pytest.approx(np.std([90, 95, 100]))
+    assert cell["paper"] == {"mean": 96.74, "std": 4.02}
+    assert rows[("walker2d", "medium-replay")]["bc"]["mean"] == pytest.approx(82.0)  # BC fills every dataset row
+    unfinished = rows[("hopper", "medium-replay")]["recoil"]
+    assert (unfinished["finished"], unfinished["runs"]) == (2, 3) and unfinished["mean"] == pytest.approx(82.5)
+    assert unfinished["seeds"][3]["status"] == "in progress"
+    assert rows[("walker2d", "medium-replay")]["recoil"]["seeds"][4]["status"] == "failed"
+    md = report["markdown"]
+    assert "| hopper | medium-expert | 82.0 ± 0.8 (89.76 ± 10.85) |" in md
+    assert "95.0 ± 4.1 (96.74 ± 4.02)" in md
+    assert "82.5 ± 2.5 †2/3 (81.28 ± 15.77)" in md
+    assert "`recoil-hopper-medium-replay-s3`: in progress" in md and "`recoil-walker2d-medium-replay-s4`: failed" in md
+    # the aggregate waits for every run of an algorithm
+    assert "iqm" not in report["aggregate"]["recoil"] and "— (11/13)" in md
+    agg = report["aggregate"]["irmirl"]
+    per_env = [90, 95, 100, 91, 96, 101]  # medium-expert, medium-replay
+    scores = per_env * 2
+    assert agg["iqm"] == pytest.approx(common.iqm(scores)) and agg["ci95"][0] <= agg["iqm"] <= agg["ci95"][1]
+    assert report["aggregate"]["bc"]["tasks"] == 2  # one per env
+
+
+def test_report_fig2_grid_and_fig3_curves(fabricated, tmp_path):
+    report = sweep.build_report(fabricated, reps=200, curve_reps=50)
+    (grid,) = report["fig2"]
+    assert (grid["env"], grid["dataset"]) == ("hopper", "medium-expert")
+    assert grid["td_weight"] == [0.5, 1.0, 2.0] and grid["expert_ratio"] == [0.0, 0.5, 1.0]
+    cells = {(c["td_weight"], c["expert_ratio"]): c for c in grid["cells"]}
+    assert cells[(0.5, 0.5)]["iqm"] == pytest.approx(95.0)  # Table 1's runs
+    assert cells[(1.0, 1.0)]["iqm"] == pytest.approx(60.0)
+    assert (cells[(2.0, 0.0)]["finished"], cells[(2.0, 0.0)]["iqm"]) == (2, pytest.approx(5.0))
+    curve = next(
+        c for c in report["fig3"] if (c["algo"], c["env"], c["dataset"]) == ("irmirl", "hopper", "medium-expert")
+    )
+    assert curve["steps"] == [500, 1000] and curve["iqm"] == pytest.approx([47.5, 95.0])
+    assert curve["low"][1] <= 95.0 <= curve["high"][1]
+    partial = next(
+        c for c in report["fig3"] if (c["algo"], c["env"], c["dataset"]) == ("recoil", "hopper", "medium-replay")
+    )
+    assert partial["steps"] == [500] and partial["in_progress"] == 1  # cut where the unfinished run is
+    if importlib.util.find_spec("matplotlib"):
+        sweep.report_main(sweep.parse_args(["report", fabricated, "--out", str(tmp_path), "--reps", "100"]))
+        for name in ("fig2.png", "fig3.png", "table1.md", "report.json"):
+            assert os.path.getsize(tmp_path / name) > 0
+
+
+def test_aggregate_ci_rliable_matches_the_fallback(monkeypatch):
+    pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[report]")')
+    scores = np.random.default_rng(0).normal(80, 10, size=(3, 6))
+    point, low, high, method = sweep.aggregate_iqm(scores, reps=4000)
+    assert method == "rliable stratified bootstrap" and point == pytest.approx(common.iqm(scores))
+    monkeypatch.setitem(sys.modules, "rliable", None)
+    p2, low2, high2, method2 = sweep.aggregate_iqm(scores, reps=4000)
+    assert method2.startswith("common.bootstrap_iqm_ci") and p2 == pytest.approx(point)
+    assert low2 == pytest.approx(low, abs=1.5) and high2 == pytest.approx(high, abs=1.5)  # same statistic
