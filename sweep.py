@@ -286,8 +286,8 @@ def _product(axes):
 
 # ================================================================ one run (on any machine of the sweep)
 def run_folder(out):
-    """The script's run folder inside a run's own `out` (the only subfolder with a metrics.jsonl
-    or checkpoint.pt there), or None."""
+    """The script's run folder inside a run's own `out` (its only subfolder with an args.json or a
+    checkpoint.pt; one with a checkpoint wins over a start that died before its first), or None."""
     if not os.path.isdir(out):
         return None
     folders = sorted(
@@ -678,9 +678,14 @@ RUN_CONTROL = {
 }  # fmt: skip
 
 
+_defaults = {}
+
+
 def run_config(algo, values):
     """The flags of a run that differ from its script's defaults (for its env), run control aside."""
-    defaults = vars(parse_script_args(algo, ["--env", values["env"]]))
+    if (algo, values["env"]) not in _defaults:
+        _defaults[(algo, values["env"])] = vars(parse_script_args(algo, ["--env", values["env"]]))
+    defaults = _defaults[(algo, values["env"])]
     return {k: v for k, v in sorted(values.items()) if k not in RUN_CONTROL and k in defaults and v != defaults[k]}
 
 
@@ -1140,7 +1145,10 @@ def write_manifest(sweep_dir, runs, argv):
             manifest = json.load(f)
     for r in runs:
         old = manifest["runs"].get(r["key"])
-        if old is not None and old["argv"] != r["argv"]:
+        same = old is None or old["argv"] == r["argv"]
+        if not same:  # the same values written otherwise (Fig. 2's cell at the defaults is Table 1's run)
+            same = vars(parse_script_args(r["algo"], old["argv"])) == vars(parse_script_args(r["algo"], r["argv"]))
+        if not same:
             raise UserError(
                 f"{sweep_dir} already holds run {r['key']} with other flags ({shlex.join(old['argv'])}); "
                 "give this sweep another --sweep-dir"

@@ -207,6 +207,10 @@ def test_a_sweep_folder_refuses_other_flags_for_its_runs(tmp_path):
     other = sweep.expand(args_for("--algos", "bc", "--budget", "0.02"))
     with pytest.raises(common.UserError, match="already holds run bc-hopper-expert-s1 with other flags"):
         sweep.write_manifest(str(tmp_path), other, [])
+    # both presets in one folder: Fig. 2's cells at the defaults are Table 1's runs, shared
+    sweep.write_manifest(str(tmp_path / "both"), sweep.expand(args_for("--preset", "table1", "--algos", "irmirl")), [])
+    sweep.write_manifest(str(tmp_path / "both"), sweep.expand(args_for("--preset", "fig2")), [])
+    assert len(json.load(open(tmp_path / "both" / "sweep.json"))["runs"]) == 18 + 81 - 9
 
 
 # ---------------------------------------------------------------- the scheduler
