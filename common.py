@@ -802,9 +802,10 @@ def add_dynamics_args(parser):
     g.add_argument("--dynamics-path", default=None,
                    help="load the pretrained ensemble from this file, or pretrain and save it there")
     g.add_argument("--dynamics-pretrain-lr", type=POSITIVE_FLOAT, default=3e-3,
-                   help="initial Adam learning rate of supervised pretraining (docs/irmirl.md: measured choice)")
-    g.add_argument("--dynamics-final-lr", type=POSITIVE_FLOAT, default=1e-4,
-                   help="pretraining learning rate after cosine annealing over --dynamics-max-epochs")
+                   help="Adam learning rate of supervised pretraining (docs/irmirl.md: measured choice)")
+    g.add_argument("--dynamics-final-lr", type=POSITIVE_FLOAT, default=None,
+                   help="cosine-anneal the pretraining learning rate to this over --dynamics-max-epochs (default: "
+                   "constant; measured worse at 60 epochs, docs/irmirl.md)")
     g.add_argument("--dynamics-batch-size", type=POSITIVE_INT, default=256, help="pretraining minibatch per member")
     g.add_argument("--dynamics-patience", type=POSITIVE_INT, default=5,
                    help="stop pretraining after N epochs without a >1%% held-out gain")
