@@ -829,7 +829,11 @@ def load_irl_data(args, device):
     fit, and share, one dynamics model."""
     expert_all = load_dataset(args.env, args.expert_dataset, args.data_dir)
     expert, heldout = sample_expert_trajectories(
-        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+        expert_all,
+        args.num_expert_trajs,
+        args.seed,
+        source=args.expert_dataset,
+        allow_terminated=args.allow_terminated_demos,
     )
     subopt = load_dataset(args.env, args.dataset, args.data_dir)
     if len(subopt["observations"]) > args.max_suboptimal:

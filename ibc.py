@@ -304,7 +304,11 @@ def setup(args):
     # N random complete expert trajectories + held-out ones; statistics of the training set only
     expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
     expert, heldout = common.sample_expert_trajectories(
-        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+        expert_all,
+        args.num_expert_trajs,
+        args.seed,
+        source=args.expert_dataset,
+        allow_terminated=args.allow_terminated_demos,
     )
     obs_mean, obs_std = common.obs_stats(expert)
     obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]

@@ -379,7 +379,11 @@ def setup(args):
     # 20 random complete expert trajectories (+ held-out ones), the suboptimal data (<= 1M rows)
     expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
     expert, heldout = common.sample_expert_trajectories(
-        expert_all, args.num_expert_trajs, args.seed, source=args.expert_dataset
+        expert_all,
+        args.num_expert_trajs,
+        args.seed,
+        source=args.expert_dataset,
+        allow_terminated=args.allow_terminated_demos,
     )
     subopt = common.load_dataset(args.env, args.dataset, args.data_dir)
     if len(subopt["observations"]) > args.max_suboptimal:

@@ -211,3 +211,22 @@ def test_benchmark_prints_updates_per_second_and_writes_nothing(name, hopper_fil
     assert metrics["charts/updates_per_second"] > 0
     assert "updates/s" in capsys.readouterr().out
     assert not out.exists() and (not cache.exists() or os.listdir(cache) == [])
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name, tmp_path, capsys):
+    """An expert file whose episodes all end in a termination has no full-length demonstration:
+    every script refuses it in one line naming the flag, and runs with --allow-terminated-demos."""
+    from conftest import rollout_d4rl
+
+    falls = rollout_d4rl("hopper", 1500, 7, max_episode_steps=10_000)  # random actions: every episode falls
+    assert not falls["timeouts"].any()
+    path = str(tmp_path / "falls.hdf5")
+    common.write_d4rl_hdf5(path, falls)
+    files = {"expert": path, "suboptimal": path}
+    module = script(name)
+    with pytest.raises(SystemExit):
+        common.run_cli(module.main, module.parse_args, argv(name, files, tmp_path / "a", tmp_path / "cache"))
+    assert "--allow-terminated-demos" in capsys.readouterr().err
+    metrics = run(name, files, tmp_path / "b", tmp_path / "cache", "--allow-terminated-demos", "--total-steps", "20")
+    assert np.isfinite(metrics["eval/return"])
