@@ -577,6 +577,47 @@ def test_batches_come_from_the_right_rows(hopper_files, tmp_path, monkeypatch):
     assert run.target_entropy == -3.0  # -|A| for hopper
 
 
+def test_one_train_step_moves_the_target_critic_by_tau_toward_the_updated_critic(hopper_files, tmp_path):
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--tau", "0.25", "--default-init-critic")
+    run = rmirl.setup(args)
+    before = [p.detach().clone() for p in run.critic_target.parameters()]
+    rmirl.train_step(run, args, 1, common.RunningMeans(0))
+    for old, new, online in zip(before, run.critic_target.parameters(), run.critic.parameters()):
+        assert not torch.equal(online, old)  # the critic stepped first
+        torch.testing.assert_close(new, old + 0.25 * (online - old), rtol=1e-6, atol=1e-7)
+
+
+def test_adversarial_rollout_restarts_rows_at_the_obs_limit_and_the_batch_every_horizon(
+    hopper_files, tmp_path, monkeypatch
+):
+    """Appendix C: a row whose next state leaves |obs| <= 30 restarts from a fresh start state,
+    the others roll on; the release: the whole batch restarts every --adv-rollout-length steps."""
+    extra = ("--adv-steps", "5", "--adv-rollout-length", "3", "--adv-batch-size", "8")
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", *extra)
+    run = rmirl.setup(args)
+    seen = []
+
+    def fake_step(dynamics, actor, critic, reward, obs, data, args, alpha, terminal_fn):
+        seen.append(obs.clone())
+        next_obs = obs + 0.5
+        next_obs[0, 0] = 31.0  # row 0 leaves the limit
+        zero = sum(p.sum() for p in run.dynamics_params) * 0
+        return {"adversarial": zero, "model_nll": zero}, next_obs
+
+    monkeypatch.setattr(rmirl, "adversarial_loss_terms", fake_step)
+    rmirl.adversarial_phase(run, args, torch.tensor(0.1))
+    starts = torch.cat([run.expert["observations"], run.subopt["observations"]])
+
+    def fresh(rows):
+        return (rows[:, None] == starts[None]).all(-1).any(1)
+
+    assert len(seen) == 5 and fresh(seen[0]).all()
+    for k in (1, 2, 4):  # within a rollout: row 0 restarted, the others one model step on
+        assert fresh(seen[k][:1]).all()
+        torch.testing.assert_close(seen[k][1:], seen[k - 1][1:] + 0.5)
+    assert fresh(seen[3]).all()  # after 3 steps: a whole fresh batch
+
+
 def test_benchmark_runs_the_training_steps_of_main(hopper_files, tmp_path, cache_dir, monkeypatch):
     calls = []
     for phase in ("train_step", "refresh_rollouts", "adversarial_phase", "reward_phase"):
