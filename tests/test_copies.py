@@ -10,7 +10,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
 # blocks shared verbatim: the classes and the module constants they read
-SHARED = ["Actor", "Critic", "EnsembleLinear", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]
+SHARED = ["Actor", "Critic", "EnsembleLinear", "critic_grad_inf_norm", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]
 
 
 def blocks(script):
@@ -20,7 +20,7 @@ def blocks(script):
     found = {}
     for node in ast.parse(source).body:
         names = []
-        if isinstance(node, ast.ClassDef):
+        if isinstance(node, (ast.ClassDef, ast.FunctionDef)):
             names = [node.name]
         elif isinstance(node, ast.Assign):
             names = [t.id for t in node.targets if isinstance(t, ast.Name)]
