@@ -52,8 +52,8 @@ def parse_args(argv=None):
     g.add_argument("--gp-weight", type=non_negative, default=10.0,
                    help="weight of the hinge gradient penalty (0 = off)")
     g.add_argument("--gp-target", type=non_negative, default=1.0, help="hinge target of ||grad_(s,a) E||_inf")
-    g.add_argument("--grad-clip", type=positive, default=1000.0,
-                   help="gradient-norm clip of the actor and energy steps (inf = off)")
+    g.add_argument("--grad-clip", type=non_negative, default=1000.0,
+                   help="gradient-norm clip of the actor and energy steps (release: 1000; 0 = off)")
     g.add_argument("--uniform-from-batch", action="store_true",
                    help="draw uniform negatives between the batch's per-dimension expert action min and max "
                         "(release) instead of the action bounds (paper)")
@@ -104,8 +104,8 @@ def interpolate_actions(expert_actions, negatives, u):
 
 
 def hinge_gradient_penalty(grad_inf_norm, target):
-    """IBC's gradient penalty (Florence et al. 2022), as the authors' release applies it:
-    E[max(0, ||grad_(s,a) Q||_inf - target)^2]."""
+    """IBC's one-sided gradient penalty (Florence et al. 2022), as the authors' release applies
+    it: E[max(0, ||grad_x f(x)||_inf - target)^2] over the rows of `grad_inf_norm`."""
     return F.relu(grad_inf_norm - target).pow(2).mean()
 
 
@@ -115,15 +115,15 @@ def energy_contrast(e_expert, e_policy):
     return e_expert.mean() - e_policy.mean()
 
 
-def actor_loss(e_pi, logp, alpha):
-    """SAC's policy loss against the energy, E_s[alpha log pi(a|s) - E(s,a)], a ~ pi
-    reparameterised; its minimiser is pi ∝ exp(E/alpha), the energy model's distribution."""
-    return (alpha * logp - e_pi).mean()
+def actor_loss(q_pi, logp, alpha):
+    """SAC's policy loss E_s[alpha log pi(a|s) - Q(s,a)], a ~ pi reparameterised; Q is the
+    critic (min over heads) or, in ibc.py, the energy. Its minimiser is pi ∝ exp(Q/alpha)."""
+    return (alpha * logp - q_pi).mean()
 
 
 def alpha_loss(log_alpha, logp, target_entropy):
-    """SAC's temperature loss, -E[alpha (log pi + target entropy)]: alpha grows while the
-    entropy -E[log pi] is below the target (release: -|A|)."""
+    """SAC's temperature loss -E[alpha (log pi(a|s) + target_entropy)], log pi held fixed: alpha
+    grows while the entropy -E[log pi] is below the target and shrinks above it."""
     return -(log_alpha.exp() * (logp.detach() + target_entropy)).mean()
 
 
@@ -289,7 +289,8 @@ def policy_loss_terms(actor, net, obs, alpha, args, generator=None):
 
 # ---------------------------------------------------------------- training
 class LogAlpha(nn.Module):
-    """log alpha as a module, so --auto-alpha's temperature checkpoints like the networks."""
+    """SAC's learned temperature, kept as log alpha (positive alpha, unconstrained steps), in a
+    module so that it checkpoints and resumes with the networks."""
 
     def __init__(self, alpha):
         super().__init__()
@@ -334,11 +335,13 @@ def setup(args):
     return run
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm):
-    """zero_grad, backward into `params` only, gradient-norm clip, step; returns the norm before the clip."""
+def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
+    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
+    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
+    with the clip off (max norm inf) it scales by exactly 1."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
     optimizer.step()
     return norm
 

@@ -115,7 +115,8 @@ def contrastive_loss(q_expert, q_learner):
 
 
 def soft_value(q_next, logp_next, alpha):
-    """One-sample V(s') = Q_targ(s',a') - alpha log pi(a'|s'), a' ~ pi(.|s') (eq. 3)."""
+    """One-sample soft value V(s') = Q(s',a') - alpha log pi(a'|s'), a' ~ pi(.|s'), where Q is
+    the target critic (min over its heads; Appendix C: values from policy samples, no value net)."""
     return q_next - alpha * logp_next
 
 
@@ -131,13 +132,14 @@ def td_regulariser(q, v_next, gamma, td_weight):
 
 
 def hinge_gradient_penalty(grad_inf_norm, target):
-    """IBC's gradient penalty (Florence et al. 2022), as the authors' release applies it:
-    E[max(0, ||grad_(s,a) Q||_inf - target)^2]."""
+    """IBC's one-sided gradient penalty (Florence et al. 2022), as the authors' release applies
+    it: E[max(0, ||grad_x f(x)||_inf - target)^2] over the rows of `grad_inf_norm`."""
     return F.relu(grad_inf_norm - target).pow(2).mean()
 
 
 def actor_loss(q_pi, logp, alpha):
-    """SAC's policy loss E_s[alpha log pi(a|s) - Q(s,a)], a ~ pi reparameterised."""
+    """SAC's policy loss E_s[alpha log pi(a|s) - Q(s,a)], a ~ pi reparameterised; Q is the
+    critic (min over heads) or, in ibc.py, the energy. Its minimiser is pi ∝ exp(Q/alpha)."""
     return (alpha * logp - q_pi).mean()
 
 
@@ -154,7 +156,8 @@ def normalise_advantage(advantage, clip):
 
 def reinforce_surrogate(log_prob, advantage):
     """Score-function surrogate of eq. 15: its gradient is E[A grad log M(s'|s,a)], an unbiased
-    estimate of grad E_{s'~M}[gamma Q(s',a')] for any baseline inside A, since E[grad log M] = 0."""
+    estimate of grad E_{s'~M}[f(s')] for the part f of A that depends on s' (i-RMIRL: gamma V(s');
+    RMIRL: r + gamma V(s')); a baseline inside A adds nothing, since E[grad log M] = 0."""
     return (advantage.detach() * log_prob).mean()
 
 
@@ -444,12 +447,14 @@ def sample_batches(run, args):
 
 
 def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = none), step."""
+    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
+    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
+    with the clip off (max norm inf) it scales by exactly 1."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward(inputs=params)
-    if max_grad_norm:
-        torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
     optimizer.step()
+    return norm
 
 
 def adversarial_phase(run, args):

@@ -94,8 +94,8 @@ def contrastive_loss(q_expert, q_policy):
 
 
 def soft_value(q_next, logp_next, alpha):
-    """One-sample V(s') = min_heads Q_targ(s',a') - alpha log pi(a'|s'), a' ~ pi(.|s')
-    (Appendix C: state values from policy samples, no separate value network)."""
+    """One-sample soft value V(s') = Q(s',a') - alpha log pi(a'|s'), a' ~ pi(.|s'), where Q is
+    the target critic (min over its heads; Appendix C: values from policy samples, no value net)."""
     return q_next - alpha * logp_next
 
 
@@ -125,8 +125,8 @@ def q_floor_loss(q_policy, floor):
 
 
 def hinge_gradient_penalty(grad_inf_norm, target):
-    """IBC's gradient penalty (Florence et al. 2022) as the release applies it:
-    E[max(0, ||grad_x Q(x)||_inf - target)^2] at expert/learner interpolates x."""
+    """IBC's one-sided gradient penalty (Florence et al. 2022), as the authors' release applies
+    it: E[max(0, ||grad_x f(x)||_inf - target)^2] over the rows of `grad_inf_norm`."""
     return F.relu(grad_inf_norm - target).pow(2).mean()
 
 
@@ -414,12 +414,14 @@ def setup(args):
 
 
 def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, optional gradient-norm clip, step."""
+    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
+    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
+    with the clip off (max norm inf) it scales by exactly 1."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward(inputs=params)
-    if max_grad_norm > 0:
-        torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
     optimizer.step()
+    return norm
 
 
 def train_step(run, args, means):

@@ -94,8 +94,8 @@ def parse_args(argv=None):
     g = p.add_argument_group("authors' release, not in the paper text (see docs/rmirl.md)")
     g.add_argument("--default-init-critic", dest="zero_init_critic", action="store_false",
                    help="PyTorch's default init for the last critic layer (release: zero weights and bias)")
-    g.add_argument("--grad-clip", type=positive, default=1000.0,
-                   help="gradient-norm clip of every update: critic, actor, alpha, reward, model (release: 1000)")
+    g.add_argument("--grad-clip", type=non_negative, default=1000.0,
+                   help="gradient-norm clip of every update (critic, actor, alpha, reward, model; 0 = off)")
     g.add_argument("--no-adv-dim-scaling", dest="adv_dim_scaling", action="store_false",
                    help="do not divide the REINFORCE term by obs_dim + 1 (the release divides)")
     g.add_argument("--policy-data-with-expert", action="store_true",
@@ -120,7 +120,8 @@ def interpolate(x_expert, x_rollout, u):
 
 
 def hinge_gradient_penalty(grad_inf_norm, target):
-    """IBC's one-sided gradient penalty (Florence et al. 2022): E[max(0, ||grad_x r||_inf - target)^2]."""
+    """IBC's one-sided gradient penalty (Florence et al. 2022), as the authors' release applies
+    it: E[max(0, ||grad_x f(x)||_inf - target)^2] over the rows of `grad_inf_norm`."""
     return F.relu(grad_inf_norm - target).pow(2).mean()
 
 
@@ -130,7 +131,8 @@ def l2_penalty(params):
 
 
 def soft_value(q_next, logp_next, alpha):
-    """One-sample soft value V(s') = Q(s',a') - alpha log pi(a'|s'), a' ~ pi(.|s')."""
+    """One-sample soft value V(s') = Q(s',a') - alpha log pi(a'|s'), a' ~ pi(.|s'), where Q is
+    the target critic (min over its heads; Appendix C: values from policy samples, no value net)."""
     return q_next - alpha * logp_next
 
 
@@ -151,7 +153,8 @@ def critic_td_loss(q, target):
 
 
 def actor_loss(q_pi, logp, alpha):
-    """SAC's policy loss E_s[alpha log pi(a|s) - min_k Q_k(s,a)], a ~ pi reparameterised."""
+    """SAC's policy loss E_s[alpha log pi(a|s) - Q(s,a)], a ~ pi reparameterised; Q is the
+    critic (min over heads) or, in ibc.py, the energy. Its minimiser is pi ∝ exp(Q/alpha)."""
     return (alpha * logp - q_pi).mean()
 
 
@@ -175,7 +178,8 @@ def normalise_advantage(advantage, clip):
 
 def reinforce_surrogate(log_prob, advantage):
     """Score-function surrogate of eq. 15: its gradient is E[A grad log M(s'|s,a)], an unbiased
-    estimate of grad E_{s'~M}[r + gamma V(s')] for any baseline inside A, since E[grad log M] = 0."""
+    estimate of grad E_{s'~M}[f(s')] for the part f of A that depends on s' (i-RMIRL: gamma V(s');
+    RMIRL: r + gamma V(s')); a baseline inside A adds nothing, since E[grad log M] = 0."""
     return (advantage.detach() * log_prob).mean()
 
 
@@ -462,13 +466,15 @@ def sample_batches(run, args):
     return batch
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=None):
-    """zero_grad, backward into `params` only, optional gradient-norm clip, step."""
+def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
+    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
+    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
+    with the clip off (max norm inf) it scales by exactly 1."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward(inputs=params)
-    if max_grad_norm is not None:
-        torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
     optimizer.step()
+    return norm
 
 
 def reward_phase(run, args):

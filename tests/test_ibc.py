@@ -392,7 +392,7 @@ def test_smoke_default_flags_logs_every_term(hopper_files, tmp_path):
 
 
 SMOKE_BRANCHES = [
-    ("release options", ["--auto-alpha", "--uniform-from-batch", "--hard-energy-clip", "--grad-clip", "inf"]),
+    ("release options", ["--auto-alpha", "--uniform-from-batch", "--hard-energy-clip", "--grad-clip", "0"]),
     ("no gradient penalty", ["--gp-weight", "0"]),
     ("uniform negatives only", ["--num-policy-negatives", "0"]),
     ("policy negatives only", ["--num-policy-negatives", "2", "--num-uniform-negatives", "0"]),
