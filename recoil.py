@@ -75,8 +75,8 @@ def parse_args(argv=None):
                    help="the suboptimal batch comes from the offline data only (release: offline + expert)")
     g.add_argument("--grad-clip", type=non_negative, default=1000.0,
                    help="gradient-norm clip of every critic and actor update (0 = off)")
-    g.add_argument("--target-clip", type=positive, default=None,
-                   help="clip the target critic's Q(s',a') to [-x, x] (release: no clip; never the online Q)")
+    g.add_argument("--q-clip", type=positive, default=None,
+                   help="clip the target values Q_targ(s',a') to [-q-clip, q-clip] (release: off); never the online Q")
     # fmt: on
     args = p.parse_args(argv)
     if args.gp_weight is None:
@@ -277,8 +277,8 @@ def critic_loss_terms(critic, critic_target, actor, expert, offline, args):
         # V(s') from one a' ~ pi(.|s') and the target critic (an env termination leads to the absorbing state)
         next_act, next_logp = actor.sample(next_obs)
         q_next = critic_target(critic_obs(next_obs, next_absorbing, args), next_act)
-        if args.target_clip is not None:
-            q_next = q_next.clamp(-args.target_clip, args.target_clip)
+        if args.q_clip is not None:
+            q_next = q_next.clamp(-args.q_clip, args.q_clip)
         v_next = soft_value(q_next.min(0).values, next_logp, args.alpha)
         target = td_target(v_next, absorbing, args.gamma)
         # the contrast's learner pairs: policy actions at the suboptimal states

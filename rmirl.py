@@ -96,7 +96,7 @@ def parse_args(argv=None):
                    help="PyTorch's default init for the last critic layer (release: zero weights and bias)")
     g.add_argument("--grad-clip", type=non_negative, default=1000.0,
                    help="gradient-norm clip of every update (critic, actor, alpha, reward, model; 0 = off)")
-    g.add_argument("--no-adv-dim-scaling", dest="adv_dim_scaling", action="store_false",
+    g.add_argument("--no-adv-dim-scale", dest="adv_dim_scale", action="store_false",
                    help="do not divide the REINFORCE term by obs_dim + 1 (the release divides)")
     g.add_argument("--policy-data-with-expert", action="store_true",
                    help="draw the data half of each policy batch from D^ES, suboptimal + expert rows (release)")
@@ -387,7 +387,7 @@ def adversarial_loss_terms(dynamics, actor, critic, reward_net, obs, data, args,
     nll = common.dynamics_nll(mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar, "mean")
     # the release divides by its model's output size, obs_dim + 1 (it also predicted the reward):
     # log M sums obs_dim log-densities, the NLL averages them
-    weight = args.adv_weight / (obs.shape[1] + 1 if args.adv_dim_scaling else 1)
+    weight = args.adv_weight / (obs.shape[1] + 1 if args.adv_dim_scale else 1)
     return {"adversarial": weight * reinforce_surrogate(log_m, advantage), "model_nll": nll}, next_obs
 
 

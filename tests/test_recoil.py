@@ -175,7 +175,7 @@ def test_target_clip_acts_on_the_target_values_only():
     with torch.no_grad():  # online and target values far beyond the clip
         for net in (critic, target):
             net.layers[-1].bias.add_(50.0)
-    args = tiny_args("--target-clip", "10")
+    args = tiny_args("--q-clip", "10")
     torch.manual_seed(1)
     terms, diag = recoil.critic_loss_terms(critic, target, actor, expert, offline, args)
     assert diag["values/q_expert"].item() > 40  # the online Q is left as it is
@@ -454,7 +454,7 @@ def test_defaults_are_the_paper_and_the_release():
     assert (args.batch_size, args.td_weight, args.alpha, args.tau, args.gamma) == (128, 0.8, 0.1, 5e-3, 0.99)
     assert (args.awr_weight_cap, args.action_noise, args.noise_fraction) == (100.0, 0.1, 0.5)
     assert (args.expert_target, args.expert_target_weight, args.q_floor, args.q_floor_weight) == (200, 1, 200, 1)
-    assert (args.gp_target, args.grad_clip, args.target_clip, args.num_q) == (100.0, 1000.0, None, 2)
+    assert (args.gp_target, args.grad_clip, args.q_clip, args.num_q) == (100.0, 1000.0, None, 2)
     assert args.absorbing and args.expert_in_offline
     gp = {env: recoil.parse_args(["--env", env]).gp_weight for env in ("hopper", "halfcheetah", "walker2d")}
     assert gp == {"hopper": 0.0, "halfcheetah": 10.0, "walker2d": 0.0}
@@ -468,7 +468,7 @@ def golden_values():
     for name, extra in (
         ("release", SMALL_TARGETS),
         ("gp", ("--gp-weight", "10", "--gp-target", "0.005", *SMALL_TARGETS)),
-        ("target_clip", ("--target-clip", "0.05", *SMALL_TARGETS)),
+        ("target_clip", ("--q-clip", "0.05", *SMALL_TARGETS)),
         ("no_absorbing", ("--no-absorbing", *SMALL_TARGETS)),
     ):
         absorbing = "--no-absorbing" not in extra  # without it there are no absorbing rows either
@@ -536,7 +536,7 @@ SMOKE_BRANCHES = [
     ("gradient penalty on", ["--gp-weight", "10", "--gp-target", "0.01"]),
     ("no absorbing state", ["--no-absorbing"]),
     ("single Q", ["--num-q", "1"]),
-    ("offline data only, no clips", ["--no-expert-in-offline", "--grad-clip", "0", "--target-clip", "50"]),
+    ("offline data only, no clips", ["--no-expert-in-offline", "--grad-clip", "0", "--q-clip", "50"]),
     ("TD only", ["--td-weight", "1", "--expert-target-weight", "0", "--q-floor-weight", "0"]),
     ("contrast only, no noise", ["--td-weight", "0", "--action-noise", "0"]),
 ]  # fmt: skip

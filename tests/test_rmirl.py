@@ -289,7 +289,7 @@ def gaussian_log_density(x, mean, logvar):
     return (-0.5 * ((x - mean) ** 2 / logvar.exp() + logvar + math.log(2 * math.pi))).sum(-1)
 
 
-@pytest.mark.parametrize("extra", [[], ["--use-terminals"], ["--no-adv-dim-scaling", "--q-clip", "0.05"]])
+@pytest.mark.parametrize("extra", [[], ["--use-terminals"], ["--no-adv-dim-scale", "--q-clip", "0.05"]])
 def test_adversarial_loss_matches_an_independent_float64_computation(extra):
     """(adv_weight / (obs_dim + 1)) mean(A_hat log M(s'|s,a)) with A = r(s,a) + gamma (clip min Q(s',a')
     - alpha log pi(a'|s')) - min Q(s,a) on the ONLINE critic, + the NLL averaged over the elites."""
@@ -320,7 +320,7 @@ def test_adversarial_loss_matches_an_independent_float64_computation(extra):
         adv = ((adv - adv.mean()) / (adv.std() + 1e-6)).clamp(-1.5, 1.5)
     torch.testing.assert_close(next_obs, s_next, rtol=1e-12, atol=1e-14)
     log_m = torch.logsumexp(torch.stack([gaussian_log_density(z, mean[k], logvar[k]) for k in (2, 0)]), 0) - math.log(2)
-    scale = 0.05 / (1 if "--no-adv-dim-scaling" in extra else OBS + 1)
+    scale = 0.05 / (1 if "--no-adv-dim-scale" in extra else OBS + 1)
     expected_adv = scale * (adv * log_m).mean()
     m_data, lv_data = dynamics(data["observations"], data["actions"])
     y = (data["next_observations"] - data["observations"] - dynamics.delta_mean) / dynamics.delta_std
@@ -449,7 +449,7 @@ def golden_values():
     torch.manual_seed(3)
     loss, logp = rmirl.policy_loss_terms(actor, critic, expert["observations"], alpha)
     values.update({"actor/loss": loss.item(), "alpha/loss": rmirl.alpha_loss(torch.log(alpha), logp, -2.0).item()})
-    for name, extra in (("release", []), ("no_dim_scaling", ["--no-adv-dim-scaling"])):
+    for name, extra in (("release", []), ("no_dim_scaling", ["--no-adv-dim-scale"])):
         torch.manual_seed(4)
         terms, next_obs = rmirl.adversarial_loss_terms(
             tiny_dynamics(), actor, critic, reward, rollout["observations"], expert, tiny_args(*extra), alpha
@@ -536,7 +536,7 @@ SMOKE_BRANCHES = [  # (name, flags, metrics the branch does not have)
     ("single Q, no gradient penalty", ["--num-q", "1", "--gp-weight", "0"], set()),
     ("rollouts only in the policy batch", ["--data-ratio", "0", "--expert-ratio", "1"], {"values/q_data"}),
     ("offline data only in the policy batch", ["--data-ratio", "1", "--expert-ratio", "0"], {"values/q_rollout"}),
-    ("release options off", ["--default-init-critic", "--no-adv-dim-scaling", "--policy-data-with-expert",
+    ("release options off", ["--default-init-critic", "--no-adv-dim-scale", "--policy-data-with-expert",
                              "--no-dynamics-expert-data", "--adv-steps", "0"], NO_ADVERSARIAL),
 ]  # fmt: skip
 
