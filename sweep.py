@@ -183,24 +183,34 @@ def flag_values(algo, flag, values):
     return [(fragment, parsed != action.default, label) for fragment, parsed, label in out]
 
 
+SCALED_EPOCH_FLAGS = ("dynamics-max-epochs", "critic-lr-anneal-epochs")  # x budget, at least 1
+
+
 def step_flags(algo, budget, ns, given):
-    """--total-steps, --eval-every, --log-every of a run at `budget` x the script's default length
-    (flags given with --set stay as given). A reduced budget scales the evaluation period alike
-    but evaluates at most MAX_EVALS times; logging (and so the averaging window of the logged
-    losses) divides the evaluation period, which is also the checkpoint period, so that a
-    resumed run logs the same numbers as an uninterrupted one."""
+    """--total-steps, --eval-every, --log-every and the epoch schedules (SCALED_EPOCH_FLAGS) of a
+    run at `budget` x the script's default length (flags given with --set stay as given). A
+    reduced budget scales the evaluation period alike but evaluates at most MAX_EVALS times;
+    logging (and so the averaging window of the logged losses) divides the evaluation period,
+    which is also the checkpoint period, so that a resumed run logs the same numbers as an
+    uninterrupted one."""
     if budget == 1:
         return []
     defaults = {a.dest: a.default for a in script_parser(algo)._actions}
     total = ns.total_steps if "total-steps" in given else max(1, round(defaults["total_steps"] * budget))
     flags = [] if "total-steps" in given else ["--total-steps", str(total)]
-    if "eval-every" in given:
-        return flags
-    every = max(round(defaults["eval_every"] * budget), math.ceil(total / MAX_EVALS), 1)
-    log_every = ns.log_every if "log-every" in given else min(defaults["log_every"], every)
-    every = max(log_every, round(every / log_every) * log_every)
-    flags += ["--eval-every", str(every)]
-    return flags + (["--log-every", str(log_every)] if log_every != ns.log_every else [])
+    if "eval-every" not in given:
+        every = max(round(defaults["eval_every"] * budget), math.ceil(total / MAX_EVALS), 1)
+        log_every = ns.log_every if "log-every" in given else min(defaults["log_every"], every)
+        every = max(log_every, round(every / log_every) * log_every)
+        flags += ["--eval-every", str(every)]
+        flags += ["--log-every", str(log_every)] if log_every != ns.log_every else []
+    # schedules counted in epochs shrink with the steps, so a reduced run has the full run's
+    # shape: pretraining (which would otherwise dominate a 1% sweep) and the critic's anneal
+    for flag in SCALED_EPOCH_FLAGS:
+        dest = flag.replace("-", "_")
+        if dest in defaults and flag not in given:
+            flags += [f"--{flag}", str(max(1, round(defaults[dest] * budget)))]
+    return flags
 
 
 def dynamics_key(ns):

@@ -59,3 +59,18 @@ def test_the_critics_batched_layer_is_the_dynamics_ensembles_layer():
     for s in PRESENT:
         if "EnsembleLinear" in blocks(s):
             assert blocks(s)["EnsembleLinear"] == reference, f"EnsembleLinear in {s}.py differs from common.py's"
+
+
+def test_every_break_of_the_mutation_tool_still_finds_its_source():
+    """tests/break_losses.py breaks each loss term by replacing its exact source text; a term that
+    was rewritten would silently stop being broken, and its row in the docs would lie."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("break_losses", os.path.join(ROOT, "tests", "break_losses.py"))
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    for script, breaks in tool.BREAKS.items():
+        source = open(os.path.join(ROOT, f"{script}.py")).read()
+        for name, old, new in breaks:
+            assert old in source, f"break '{name}': its source is no longer in {script}.py"
+            assert old != new, f"break '{name}' changes nothing"

@@ -152,6 +152,16 @@ def test_budget_scales_steps_and_evaluations():
     if "irmirl" in runs:  # 1M -> 10k steps; evaluations capped at MAX_EVALS
         assert (flag("irmirl", "--total-steps"), flag("irmirl", "--eval-every")) == (10_000, 500)
         assert runs["irmirl"]["total_steps"] == 10_000
+        # the epoch schedules shrink with the steps: pretraining 60 -> 1 epoch, the critic's anneal 300 -> 3
+        assert (flag("irmirl", "--dynamics-max-epochs"), flag("irmirl", "--critic-lr-anneal-epochs")) == (1, 3)
+        assert flag("rmirl", "--dynamics-max-epochs") == 1 and flag("bc", "--dynamics-max-epochs") is None
+        # RMIRL shares i-RMIRL's model at the same budget: one pretraining, not two
+        model = {a: {r for r in runs[a]["resources"] if r.startswith("dynamics:")} for a in ("irmirl", "rmirl")}
+        assert runs["irmirl"]["key"].replace("irmirl", "rmirl") == runs["rmirl"]["key"]
+        assert model["irmirl"] == model["rmirl"] and len(model["irmirl"]) == 1
+        kept = sweep.expand(args_for("--algos", "irmirl", "--budget", "0.01", "--set", "dynamics-max-epochs=60"))
+        assert kept[0]["argv"].count("--dynamics-max-epochs") == 1
+        assert kept[0]["argv"][kept[0]["argv"].index("--dynamics-max-epochs") + 1] == "60"
     big = {r["algo"]: r for r in sweep.expand(args_for("--algos", "bc", "--budget", "0.5"))}
     argv = big["bc"]["argv"]
     assert argv[argv.index("--total-steps") + 1] == "100000" and argv[argv.index("--eval-every") + 1] == "5000"

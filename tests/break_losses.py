@@ -1,0 +1,239 @@
+"""Break each loss term of a script on purpose and list the tests that catch it, golden file excluded.
+
+A golden snapshot detects change, not correctness: every break below must be caught by a test
+that names the math. Run from the repository root (minutes; it works on a copy of the tree):
+
+    python tests/break_losses.py irmirl      # or rmirl; prints the markdown table of docs/<script>.md
+
+tests/test_copies.py checks that every break's source text is still in its script, so the
+table cannot silently stop breaking anything.
+"""
+
+import pathlib
+import shutil
+import subprocess
+import sys
+import tempfile
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+# (what is broken, the exact source text, its broken replacement)
+IRMIRL_BREAKS = [
+    (
+        "V(s') from the online critic",
+        "q_next = critic_target(td_next, next_actions)",
+        "q_next = critic(td_next, next_actions)",
+    ),
+    (
+        "TD rows: expert only",
+        "td_expert, td_rollout = td_batch if separate else (expert, rollout)",
+        "td_expert, td_rollout = td_batch if separate else (expert, expert)",
+    ),
+    (
+        "TD: gamma dropped",
+        "td_regulariser(q_td, v_next, args.gamma, args.td_weight)",
+        "td_regulariser(q_td, v_next, 1.0, args.td_weight)",
+    ),
+    (
+        "TD: beta ignored",
+        "td_regulariser(q_td, v_next, args.gamma, args.td_weight)",
+        "td_regulariser(q_td, v_next, args.gamma, 1.0)",
+    ),
+    ("V(s'): entropy term dropped", "return q_next - alpha * logp_next", "return q_next"),
+    (
+        "contrast: sign flipped",
+        "return (q_learner.mean(-1) - q_expert.mean(-1)).mean()",
+        "return (q_expert.mean(-1) - q_learner.mean(-1)).mean()",
+    ),
+    (
+        "contrast: zeroed in the critic",
+        '"contrastive": contrastive_loss(q_expert, q_rollout),',
+        '"contrastive": 0 * contrastive_loss(q_expert, q_rollout),',
+    ),
+    (
+        "online Q clipped again",
+        "    q = critic(obs, act)\n",
+        "    q = critic(obs, act).clamp(-args.q_clip, args.q_clip)\n",
+    ),
+    (
+        "Polyak: 1 - tau",
+        "torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)",
+        "torch._foreach_lerp_(run.target_params, run.critic_params, 1 - args.tau)",
+    ),
+    ("actor loss: sign of Q flipped", "return (alpha * logp - q_pi).mean()", "return (alpha * logp + q_pi).mean()"),
+    ("advantage: baseline dropped", "return gamma * q_next - q", "return gamma * q_next"),
+    ("advantage: gamma dropped", "return gamma * q_next - q", "return q_next - q"),
+    (
+        "REINFORCE: detach removed",
+        "return (advantage.detach() * log_prob).mean()",
+        "return (advantage * log_prob).mean()",
+    ),
+    (
+        "penalty: hinge target ignored",
+        "return F.relu(grad_inf_norm - target).pow(2).mean()",
+        "return F.relu(grad_inf_norm).pow(2).mean()",
+    ),
+    (
+        "penalty: rollout rows only",
+        "norm = critic_grad_inf_norm(critic, obs[: n_expert + n_rollout], act[: n_expert + n_rollout])",
+        "norm = critic_grad_inf_norm(critic, obs[n_expert : n_expert + n_rollout], "
+        "act[n_expert : n_expert + n_rollout])",
+    ),
+    (
+        "kappa: inverted",
+        "from_expert = torch.rand(n, device=device) < expert_ratio",
+        "from_expert = torch.rand(n, device=device) > expert_ratio",
+    ),
+    (
+        "kappa: flag not wired",
+        "return mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)",
+        "return mixed_start_states(expert, subopt, n, 0.5, args.expert_ratio_mode)",
+    ),
+    (
+        "REINFORCE: no 1/(obs_dim+1)",
+        "scale = args.adv_weight / (obs_dim + 1) if args.adv_dim_scale else args.adv_weight",
+        "scale = args.adv_weight",
+    ),
+    ("model NLL summed over elites", '"mean" if only_elites else "sum"', '"sum"'),
+]
+
+RMIRL_BREAKS = [
+    (
+        "reward contrast: sign flipped",
+        "return r_rollout.mean() - r_expert.mean()",
+        "return r_expert.mean() - r_rollout.mean()",
+    ),
+    ("reward: clip not applied", "return reward_net(obs, act)[0].clamp(-clip, clip)", "return reward_net(obs, act)[0]"),
+    (
+        "penalty: at rollout rows, not interpolates",
+        "return u * x_expert + (1 - u) * x_rollout",
+        "return x_rollout",
+    ),
+    (
+        "penalty: hinge target ignored",
+        "return F.relu(grad_inf_norm - target).pow(2).mean()",
+        "return F.relu(grad_inf_norm).pow(2).mean()",
+    ),
+    (
+        "penalty: out of the graph (no double backward)",
+        "(obs_hat, act_hat), create_graph=True)",
+        "(obs_hat, act_hat), create_graph=False)",
+    ),
+    (
+        "penalty: L-inf over states only",
+        "norm = torch.maximum(grad_obs.abs().amax(-1), grad_act.abs().amax(-1))",
+        "norm = grad_obs.abs().amax(-1)",
+    ),
+    (
+        "penalty: weight dropped",
+        '+ args.gp_weight * terms["reward_gradient_penalty"]',
+        '+ terms["reward_gradient_penalty"]',
+    ),
+    (
+        "L2: factor 1/2 dropped",
+        "return sum(p.pow(2).sum() for p in params) / 2",
+        "return sum(p.pow(2).sum() for p in params)",
+    ),
+    ("TD target: reward dropped", "return reward + gamma * v_next", "return gamma * v_next"),
+    ("TD target: gamma dropped", "return reward + gamma * v_next", "return reward + v_next"),
+    ("V(s'): entropy term dropped", "return q_next - alpha * logp_next", "return q_next"),
+    (
+        "TD target: clip removed",
+        "v_next = soft_value(q_next.clamp(-q_clip, q_clip), logp_next, alpha)",
+        "v_next = soft_value(q_next, logp_next, alpha)",
+    ),
+    (
+        "V(s') from the online critic",
+        'q_next = critic_target(batch["next_observations"], next_act).min(0).values',
+        'q_next = critic(batch["next_observations"], next_act).min(0).values',
+    ),
+    (
+        "V(s'): max over heads",
+        'q_next = critic_target(batch["next_observations"], next_act).min(0).values',
+        'q_next = critic_target(batch["next_observations"], next_act).max(0).values',
+    ),
+    (
+        "terminals: --use-terminals ignored",
+        'not_done = 1 - batch["terminals"] if args.use_terminals else None',
+        "not_done = None",
+    ),
+    ("actor loss: sign of Q flipped", "return (alpha * logp - q_pi).mean()", "return (alpha * logp + q_pi).mean()"),
+    (
+        "alpha loss: sign flipped",
+        "return -(log_alpha.exp() * (logp.detach() + target_entropy)).mean()",
+        "return (log_alpha.exp() * (logp.detach() + target_entropy)).mean()",
+    ),
+    (
+        "alpha loss: detach removed",
+        "return -(log_alpha.exp() * (logp.detach() + target_entropy)).mean()",
+        "return -(log_alpha.exp() * (logp + target_entropy)).mean()",
+    ),
+    (
+        "Polyak: 1 - tau",
+        "torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)",
+        "torch._foreach_lerp_(run.target_params, run.critic_params, 1 - args.tau)",
+    ),
+    ("advantage: reward dropped", "return reward + gamma * v_next - q", "return gamma * v_next - q"),
+    ("advantage: baseline dropped", "return reward + gamma * v_next - q", "return reward + gamma * v_next"),
+    ("advantage: gamma dropped", "return reward + gamma * v_next - q", "return reward + v_next - q"),
+    (
+        "advantage: not standardised",
+        "return ((advantage - advantage.mean()) / (advantage.std() + 1e-6)).clamp(-clip, clip)",
+        "return (advantage - advantage.mean()).clamp(-clip, clip)",
+    ),
+    (
+        "REINFORCE: detach removed",
+        "return (advantage.detach() * log_prob).mean()",
+        "return (advantage * log_prob).mean()",
+    ),
+    (
+        "REINFORCE: no 1/(obs_dim+1)",
+        "weight = args.adv_weight / (obs.shape[1] + 1 if args.adv_dim_scale else 1)",
+        "weight = args.adv_weight",
+    ),
+    (
+        "model NLL summed over elites",
+        'dynamics.max_logvar, dynamics.min_logvar, "mean")',
+        'dynamics.max_logvar, dynamics.min_logvar, "sum")',
+    ),
+    (
+        "kappa: inverted",
+        "from_expert = torch.rand(n, device=expert_obs.device) < expert_ratio",
+        "from_expert = torch.rand(n, device=expert_obs.device) > expert_ratio",
+    ),
+]
+
+BREAKS = {"irmirl": IRMIRL_BREAKS, "rmirl": RMIRL_BREAKS}
+SELECT = "not golden and not smoke and not dynamics_path and not non_finite and not benchmark and not bad_flags"
+
+
+def main():
+    if len(sys.argv) != 2 or sys.argv[1] not in BREAKS:
+        sys.exit(f"usage: python tests/break_losses.py {{{','.join(BREAKS)}}}")
+    script = sys.argv[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = pathlib.Path(tmp)
+        for path in ROOT.glob("*.py"):
+            shutil.copy(path, copy)
+        shutil.copytree(ROOT / "tests", copy / "tests")
+        shutil.copy(ROOT / "pyproject.toml", copy)
+        source = (copy / f"{script}.py").read_text()
+        print("| break | tests that fail |\n|---|---|")
+        for name, old, new in BREAKS[script]:
+            if old not in source:
+                sys.exit(f"error: the source of '{name}' is no longer in {script}.py; update tests/break_losses.py")
+            (copy / f"{script}.py").write_text(source.replace(old, new, 1))
+            cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=no", "-rf",
+                   f"tests/test_{script}.py", "tests/test_dynamics.py", "-k", SELECT]  # fmt: skip
+            out = subprocess.run(cmd, cwd=copy, capture_output=True, text=True).stdout
+            failed = sorted(
+                {
+                    line.split("::")[1].split(" ")[0].split("[")[0]
+                    for line in out.splitlines()
+                    if line.startswith("FAILED")
+                }
+            )
+            print(f"| {name} | {', '.join(f'`{f}`' for f in failed) or '**not caught**'} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
