@@ -41,7 +41,9 @@ def parse_train_args(argv):
     p = common.ArgumentParser(prog="collect.py train", description="Train a SAC expert and save actor snapshots.")
     p.add_argument("--env", choices=sorted(ENV_IDS), required=True, help="environment short name")
     p.add_argument("--seed", type=int, default=1, help="seed of the SAC run")
-    p.add_argument("--total-steps", type=int, default=1_000_000, help="environment steps (one update each)")
+    p.add_argument(
+        "--total-steps", type=int, default=1_000_000, help="environment steps (one update every --update-every)"
+    )
     p.add_argument("--learning-starts", type=int, default=5000, help="uniform-random steps before updates begin")
     p.add_argument("--buffer-size", type=int, default=1_000_000, help="replay buffer capacity")
     p.add_argument("--batch-size", type=int, default=256, help="SAC minibatch size")
@@ -50,6 +52,13 @@ def parse_train_args(argv):
     p.add_argument("--policy-lr", type=float, default=3e-4, help="actor and temperature learning rate")
     p.add_argument("--q-lr", type=float, default=1e-3, help="critic learning rate")
     p.add_argument("--policy-frequency", type=int, default=2, help="actor update period (delayed, TD3-style)")
+    p.add_argument(
+        "--update-every",
+        type=int,
+        default=1,
+        help="one SAC update per N env steps: N > 1 learns N times slower per env step, the run whose "
+        "replay buffer becomes a D4RL-sized medium-replay (docs/data.md)",
+    )
     p.add_argument("--snapshot-every", type=int, default=10_000, help="save + evaluate an actor snapshot every N steps")
     p.add_argument(
         "--snapshot-eval-episodes", type=int, default=5, help="deterministic episodes per snapshot evaluation"
@@ -59,7 +68,7 @@ def parse_train_args(argv):
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 = best for 2x256 nets)")
     p.add_argument("--no-progress", action="store_true", help="disable the tqdm bar (for log files)")
     args = p.parse_args(argv)
-    for name in ("total_steps", "batch_size", "snapshot_every", "checkpoint_every", "buffer_size"):
+    for name in ("total_steps", "batch_size", "snapshot_every", "checkpoint_every", "buffer_size", "update_every"):
         if getattr(args, name) <= 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
     if args.run_dir is None:
@@ -192,6 +201,11 @@ def train(args):
                 f"{ckpt_path}: the checkpoint does not fit this run ({_reason(e)}); "
                 "resume with the flags of the run that wrote it, or delete it to start over"
             )
+        if ck.get("update_every", 1) != args.update_every:
+            raise UserError(
+                f"{ckpt_path} was trained with --update-every {ck.get('update_every', 1)}, not {args.update_every}; "
+                "resume with the flags of the run that wrote it"
+            )
         print(f"resumed {ckpt_path} at step {start_step}", flush=True)
     # An env's internal state cannot be checkpointed; a resumed run starts a new
     # episode (the interrupted episode's transitions are already in the buffer).
@@ -232,7 +246,10 @@ def train(args):
             ep_return, ep_len = 0.0, 0
             obs, _ = env.reset()
 
-        if step >= args.learning_starts:
+        # `update` counts SAC updates from learning_starts on; with --update-every 1 it is the
+        # env step itself, so the schedule (delayed actor, logging) is the usual one
+        update = args.learning_starts + (step - args.learning_starts) // args.update_every
+        if step >= args.learning_starts and (step - args.learning_starts) % args.update_every == 0:
             idx = torch.randint(0, min(step + 1, cap), (args.batch_size,))
             b_obs, b_next, b_act = buf["obs"][idx], buf["next_obs"][idx], buf["actions"][idx]
             b_rew, b_term = buf["rewards"][idx], buf["terminals"][idx]
@@ -246,7 +263,7 @@ def train(args):
             q_loss.backward()
             q_opt.step()
 
-            if step % args.policy_frequency == 0:
+            if update % args.policy_frequency == 0:
                 # The critic is a constant here: freezing its parameters skips their
                 # weight gradients (~10% of the actor step measured on this CPU).
                 for p_ in q_params:
@@ -269,12 +286,12 @@ def train(args):
             with torch.no_grad():
                 torch._foreach_lerp_(q_target_params, q_params, args.tau)
 
-            if step % 1000 == 0:
+            if update % 1000 == 0:
                 sps = (step + 1 - t0_step) / (time.time() - t0)
                 writer.add_scalar("losses/qf_loss", q_loss.item(), step)
                 writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
                 writer.add_scalar("losses/alpha", alpha.item(), step)
-                writer.add_scalar("charts/updates_per_second", sps, step)
+                writer.add_scalar("charts/updates_per_second", sps / args.update_every, step)
 
         done_steps = step + 1
         if done_steps % args.snapshot_every == 0:
@@ -298,6 +315,7 @@ def train(args):
                         "seed": args.seed,
                         "snapshot_every": args.snapshot_every,
                         "learning_starts": args.learning_starts,
+                        "update_every": args.update_every,
                         "snapshots": manifest,
                     },
                     f,
@@ -326,6 +344,7 @@ def train(args):
                     "step": done_steps,
                     "episode": episode,
                     "manifest": manifest,
+                    "update_every": args.update_every,
                     "torch_rng": torch.get_rng_state(),
                     "numpy_rng": np.random.get_state(),
                     "python_rng": random.getstate(),
@@ -471,6 +490,12 @@ def parse_ship_args(argv):
         help="medium = first snapshot at this normalised return",
     )
     p.add_argument("--max-replay-snapshots", type=int, default=20, help="at most this many snapshots for medium-replay")
+    p.add_argument(
+        "--replay-run-dir",
+        default=None,
+        help="take medium and medium-replay from this slower-learning run (`train --update-every N`), the expert "
+        "and the references from --run-dir (docs/data.md)",
+    )
     p.add_argument("--seed", type=int, default=offline_data.DEFAULT_SEED, help="seed of the evaluations")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
@@ -487,6 +512,25 @@ def _copy_atomic(src, dst):
         shutil.copyfile(src, tmp)
 
 
+def _replay_run(args):
+    """The slower-learning run of --replay-run-dir: its manifest and snapshots, each renamed
+    `replay-<file>` so that it cannot collide with the expert run's snapshot of the same step."""
+    path = os.path.join(args.replay_run_dir, "snapshots.json")
+    if not os.path.isfile(path):
+        raise UserError(f"{path} does not exist; --replay-run-dir must be a `collect.py train` run folder")
+    with open(path) as f:
+        run = json.load(f)
+    if run["env"] != args.env:
+        raise UserError(f"--replay-run-dir {args.replay_run_dir} trained {run['env']}, not {args.env}")
+    snaps = sorted(run["snapshots"], key=lambda s: s["step"])
+    if not snaps:
+        raise UserError(f"--replay-run-dir {args.replay_run_dir} has no snapshots yet")
+    for s in snaps:
+        s["path"] = os.path.join(args.replay_run_dir, "snapshots", s["file"])
+        s["file"] = f"replay-{s['file']}"
+    return run, snaps
+
+
 def ship(args):
     torch.set_num_threads(1)
     run_manifest = os.path.join(args.run_dir, "snapshots.json")
@@ -499,7 +543,12 @@ def ship(args):
     snaps = sorted(run["snapshots"], key=lambda s: s["step"])
     if not snaps:
         raise UserError(f"{args.run_dir} has no snapshots yet; wait for the first evaluation")
-    snap_path = lambda s: os.path.join(args.run_dir, "snapshots", s["file"])  # noqa: E731
+    for s in snaps:
+        s["path"] = os.path.join(args.run_dir, "snapshots", s["file"])
+    replay_run, replay_snaps = run, snaps
+    if args.replay_run_dir is not None:
+        replay_run, replay_snaps = _replay_run(args)
+    snap_path = lambda s: s["path"]  # noqa: E731
     policies, measured = {}, {}
 
     def measure(snap, episodes, purpose, deterministic=False):
@@ -557,8 +606,8 @@ def ship(args):
         )
     target = low + args.medium_fraction * (high - low)
     scan = []
-    for s in snaps:
-        if s["step"] > expert["step"]:
+    for s in replay_snaps:
+        if replay_snaps is snaps and s["step"] > expert["step"]:
             break
         scan.append(
             {"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")}
@@ -567,17 +616,22 @@ def ship(args):
         if scan[-1]["return_mean"] >= target:
             break
     medium = scan[-1]
+    if replay_snaps is not snaps and medium["return_mean"] < target:
+        raise UserError(
+            f"--replay-run-dir {args.replay_run_dir}: no snapshot reaches the medium target {target:.1f} "
+            f"(best {max(m['return_mean'] for m in scan):.1f}); train that run longer"
+        )
     # "about 1/3": SAC's returns jump (hopper: 856 at 50k, 2173 at 60k against a target
     # of 1053), so the snapshot just before the first to reach the target wins when closer
     if len(scan) > 1 and abs(scan[-2]["return_mean"] - target) < abs(medium["return_mean"] - target):
         medium = scan[-2]
 
-    up_to_medium = [s for s in snaps if s["step"] <= medium["step"]]
+    up_to_medium = [s for s in replay_snaps if s["step"] <= medium["step"]]
     stride = -(-len(up_to_medium) // args.max_replay_snapshots)
     replay = up_to_medium[stride - 1 :: stride]
     if not replay or replay[-1]["step"] != medium["step"]:
         replay.append(up_to_medium[-1])
-    random_until = min(run["learning_starts"], medium["step"])
+    random_until = min(replay_run["learning_starts"], medium["step"])
     schedule = [{"until_step": random_until, "file": None, "step": 0}]
     schedule += [
         {"until_step": s["step"], "file": s["file"], "step": s["step"]} for s in replay if s["step"] > random_until
@@ -586,7 +640,7 @@ def ship(args):
     out_dir = os.path.join(args.data_root or offline_data.DATA_ROOT, args.env)
     os.makedirs(out_dir, exist_ok=True)
     shipped = sorted({expert["file"], medium["file"], *(e["file"] for e in schedule if e["file"])})
-    by_file = {s["file"]: s for s in snaps}
+    by_file = {s["file"]: s for s in snaps + (replay_snaps if replay_snaps is not snaps else [])}
     for file in shipped:
         _copy_atomic(snap_path(by_file[file]), os.path.join(out_dir, file))
     manifest = {
@@ -600,6 +654,17 @@ def ship(args):
             "learning_starts": run["learning_starts"],
             "snapshot_every": run["snapshot_every"],
             "last_step": snaps[-1]["step"],
+            **(
+                {}
+                if replay_snaps is snaps
+                else {
+                    "replay_run": os.path.basename(os.path.normpath(args.replay_run_dir)),
+                    "replay_seed": replay_run["seed"],
+                    "replay_update_every": replay_run.get("update_every", 1),
+                    "replay_learning_starts": replay_run["learning_starts"],
+                    "replay_last_step": replay_snaps[-1]["step"],
+                }
+            ),
         },
         "selection": {
             "seed": args.seed,
@@ -608,7 +673,7 @@ def ship(args):
             "expert_candidates": candidates,
             "medium_target_return": target,
             "medium_scan": scan,
-            "replay_stride_steps": stride * run["snapshot_every"],
+            "replay_stride_steps": stride * replay_run["snapshot_every"],
         },
         "expert": {"file": expert["file"], "step": expert["step"]},
         "medium": {"file": medium["file"], "step": medium["step"]},

@@ -313,6 +313,59 @@ def test_ship_replay_stride_keeps_at_most_the_requested_snapshots(sac_run, tmp_p
     assert [e["file"] for e in m["replay_schedule"]] == [None, *medium_after_random_phase]
 
 
+def test_update_every_makes_one_sac_update_per_n_env_steps(sac_run, tmp_path):
+    """--update-every 2: the same 600 env steps with half the updates (the slower learner whose
+    buffer becomes a D4RL-sized medium-replay), recorded for ship and refused on a resume with
+    another N."""
+    run_dir = str(tmp_path / "slow")
+    rc, _, err = run_main(["train", *TRAIN_FLAGS, "--total-steps", "600", "--run-dir", run_dir, "--update-every", "2"])
+    assert rc == 0, err
+    slow = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    fast = torch.load(os.path.join(sac_run["dir"], "checkpoint.pt"), weights_only=False)
+
+    def updates(ckpt):
+        return int(next(iter(ckpt["q_opt"]["state"].values()))["step"])
+
+    assert (updates(fast), updates(slow)) == (400, 200)  # 600 steps after 200 random ones
+    assert slow["size"] == fast["size"] == 600  # every env step still lands in the buffer
+    with open(os.path.join(run_dir, "snapshots.json")) as f:
+        assert json.load(f)["update_every"] == 2
+    rc, _, err = run_main(["train", *TRAIN_FLAGS, "--total-steps", "800", "--run-dir", run_dir])
+    assert rc == 2 and "was trained with --update-every 2, not 1" in err and err.count("\n") == 1
+
+
+def test_ship_replay_run_dir_takes_medium_and_its_replay_from_that_run(sac_run, shipped_root, tmp_path):
+    """With --replay-run-dir the medium policy and the medium-replay schedule come from the
+    other run, under `replay-` names; given the expert's own run it must choose exactly what a
+    plain ship chose, so its medium-replay is bit-identical to the plain one."""
+    ship_flags = ["--expert-candidates", "2", "--select-episodes", "2", "--reference-episodes", "5", "--no-progress"]
+    argv = ["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path), *ship_flags]
+    rc, _, err = run_main([*argv, "--replay-run-dir", sac_run["dir"]])
+    assert rc == 0, err
+    with open(tmp_path / "hopper" / "manifest.json") as f:
+        with_replay = json.load(f)
+    with open(os.path.join(shipped_root, "hopper", "manifest.json")) as f:
+        plain = json.load(f)
+    assert with_replay["medium"] == {**plain["medium"], "file": "replay-" + plain["medium"]["file"]}
+    assert with_replay["expert"] == plain["expert"]  # the expert keeps its own run's name
+    assert [(e["until_step"], e["file"] and "replay-" + e["file"]) for e in plain["replay_schedule"]] == [
+        (e["until_step"], e["file"]) for e in with_replay["replay_schedule"]
+    ]
+    assert with_replay["source"]["replay_update_every"] == 1
+    for entry in with_replay["snapshots"]:  # every named file shipped, with its hash
+        assert offline_data._sha256(str(tmp_path / "hopper" / entry["file"])) == entry["sha256"]
+    built = {}
+    for root in (shipped_root, str(tmp_path)):
+        old = offline_data.DATA_ROOT
+        offline_data.DATA_ROOT = root
+        try:
+            built[root] = read_all(build(tmp_path, "medium-replay", name=f"mr-{len(built)}.hdf5", size=600))
+        finally:
+            offline_data.DATA_ROOT = old
+    a, b = built.values()
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
 # ---------------------------------------------------------------- builder
 def episode_bounds(data):
     return [(s, e) for s, e, _ in offline_data.split_trajectories(data)]
@@ -550,6 +603,11 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
         ),
         (["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-step", "450"], "--expert-step 450: "),
         (["train", "--env", "cartpole"], "invalid choice: 'cartpole'"),
+        (["train", "--env", "hopper", "--update-every", "0"], "--update-every must be > 0"),
+        (
+            ["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--replay-run-dir", "/no/run"],
+            "--replay-run-dir must be a `collect.py train` run folder",
+        ),
     ],
 )
 def test_bad_input_is_one_line_error(argv, message, shipped, sac_run, capsys):
