@@ -722,12 +722,18 @@ def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=Tru
         if dataset == "medium-expert":
             parts = []
             for part in ("medium", "expert"):
-                # `build --all` has just made these two; reading them saves 2M env steps
+                # the two halves are the cache's own `medium` and `expert`: read when built, else
+                # built there first (the default seed and size only, so that a test-sized or
+                # other-seed build never takes a default file's name), which saves 2M env steps
+                # the next time either is asked for
                 sibling = builtin_path(env, part, os.path.dirname(path))
-                if _cached_matches(sibling, _metadata(env, part, manifest, seed, size)):
-                    parts.append(_read_built(sibling))
-                else:
-                    parts.append(_roll_recipe(env, part, manifest, seed, size, progress, num_envs))
+                if not _cached_matches(sibling, _metadata(env, part, manifest, seed, size)):
+                    if seed == DEFAULT_SEED and size is None:
+                        build_dataset(env, part, sibling, seed, None, progress, num_envs)
+                    else:
+                        parts.append(_roll_recipe(env, part, manifest, seed, size, progress, num_envs))
+                        continue
+                parts.append(_read_built(sibling))
             # the medium half's budget-cut last episode must not run into the first
             # expert episode: it ends there, as a timeout (its successor is real)
             parts[0]["timeouts"][-1] |= ~parts[0]["terminals"][-1]

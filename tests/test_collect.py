@@ -494,6 +494,24 @@ def test_medium_expert_is_medium_then_expert(shipped, tmp_path, monkeypatch):
         assert np.array_equal(both[k], again[k]), k
 
 
+def test_medium_expert_at_the_default_size_caches_its_two_halves_first(shipped, tmp_path, monkeypatch):
+    """A fresh cache asked for medium-expert builds medium and expert into it first (they are
+    the same arrays) so a later medium or expert run costs nothing; a test-sized build, as
+    above, never writes under their default names."""
+    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)  # "the default size", at test scale
+    both = read_all(build(tmp_path, "medium-expert", size=None, name="hopper-medium-expert-v1.hdf5"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "hopper-expert-v1.hdf5",
+        "hopper-medium-expert-v1.hdf5",
+        "hopper-medium-v1.hdf5",
+    ]
+    medium, expert = (read_all(str(tmp_path / f"hopper-{d}-v1.hdf5")) for d in ("medium", "expert"))
+    medium["timeouts"][-1] |= not medium["terminals"][-1]
+    for k in both:
+        assert np.array_equal(both[k], np.concatenate([medium[k], expert[k]])), k
+    assert offline_data.built_is_current("hopper", "medium", str(tmp_path / "hopper-medium-v1.hdf5"))
+
+
 def test_random_dataset_needs_no_snapshots(tmp_path, monkeypatch):
     monkeypatch.setattr(offline_data, "DATA_ROOT", str(tmp_path / "empty"))
     monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 500)
