@@ -307,18 +307,35 @@ def bootstrap_iqm_ci(scores_per_seed, reps=2000, alpha=0.05, seed=0):
 
 
 # ---------------------------------------------------------------- logging, checkpoints
+def _logged_step(line):
+    """The step of one metrics.jsonl row; inf for a line cut short by a kill (dropped on resume)."""
+    try:
+        return json.loads(line)["step"]
+    except (ValueError, KeyError):
+        return math.inf
+
+
 class Logger:
     """TensorBoard + metrics.jsonl in the run folder (+ W&B with --track)."""
 
-    def __init__(self, run_dir, args, track=False):
+    def __init__(self, run_dir, args, track=False, start_step=0):
+        """`start_step`: the step a resumed run continues from. A run killed after its last
+        checkpoint had already logged steps it will now log again; those rows are dropped from
+        metrics.jsonl and hidden in TensorBoard (purge_step), so each step appears once."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.run_dir = run_dir
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, "args.json"), "w") as f:
             json.dump(vars(args), f, indent=1, default=str)
-        self.writer = SummaryWriter(run_dir)
-        self.jsonl = open(os.path.join(run_dir, "metrics.jsonl"), "a")
+        path = os.path.join(run_dir, "metrics.jsonl")
+        if start_step and os.path.exists(path):
+            with open(path) as f:
+                kept = [line for line in f if _logged_step(line) <= start_step]
+            with atomic_write(path) as tmp, open(tmp, "w") as f:
+                f.writelines(kept)
+        self.writer = SummaryWriter(run_dir, purge_step=start_step + 1 if start_step else None)
+        self.jsonl = open(path, "a")
         self.wandb = None
         if track:
             try:

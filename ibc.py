@@ -387,7 +387,7 @@ def main(args):
     run = setup(args)
     start_step = common.load_training_state(args.resume, run.modules, run.generator) if args.resume else 0
     run_dir = common.run_dir_for(args, "ibc", dataset=args.expert_dataset)
-    logger = common.Logger(run_dir, args, args.track)
+    logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every
     saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
 

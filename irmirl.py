@@ -543,7 +543,7 @@ def main(args):
     else:
         dynamics_info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
     run_dir = common.run_dir_for(args, "irmirl")
-    logger = common.Logger(run_dir, args, args.track)
+    logger = common.Logger(run_dir, args, args.track, start_step)
     if dynamics_info:
         elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
         logger.log({"dynamics/pretrain_epochs": dynamics_info["epochs"], "dynamics/holdout_mse_elites": elites_mse}, 0)

@@ -484,7 +484,7 @@ def main(args):
     }  # fmt: skip
     start_step = common.load_training_state(args.resume, modules, run.generator) if args.resume else 0
     run_dir = common.run_dir_for(args, "recoil")
-    logger = common.Logger(run_dir, args, args.track)
+    logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every
     saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
 

@@ -9,6 +9,7 @@ that make a run of a few dozen steps take seconds (small batches, short rollouts
 import importlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -154,12 +155,26 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(name, hopper_files, tmp
     run(name, hopper_files, tmp_path / "full", cache, *extra)
     run(name, hopper_files, tmp_path / "half", cache, "--total-steps", "20", *extra)
     checkpoint = os.path.join(only_run_dir(tmp_path / "half"), "checkpoint.pt")
+    shutil.copy(checkpoint, tmp_path / "at20.pt")
+    run(name, hopper_files, tmp_path / "half", cache, "--resume", checkpoint, *extra)
+    # as if that run had been killed after its checkpoint at 20 and resumed from it: the steps
+    # it logged past 20 are logged again, and must then appear once
+    shutil.copy(tmp_path / "at20.pt", checkpoint)
     run(name, hopper_files, tmp_path / "half", cache, "--resume", checkpoint, *extra)
     full = torch.load(os.path.join(only_run_dir(tmp_path / "full"), "checkpoint.pt"), weights_only=False)
     resumed = torch.load(checkpoint, weights_only=False)
     assert full["step"] == resumed["step"] == 40
     full.pop("args"), resumed.pop("args")  # differ by --resume only
     assert_same_state(full, resumed)
+
+    def logged(out):  # every metric but the wall-clock ones
+        with open(os.path.join(only_run_dir(out), "metrics.jsonl")) as f:
+            rows = [json.loads(line) for line in f]
+        return [{k: v for k, v in r.items() if "per_second" not in k} for r in rows]
+
+    # (the 20-step run also evaluated its last step, 20, which the uninterrupted run did not)
+    after_20 = [[r for r in logged(tmp_path / out) if r["step"] > 20] for out in ("half", "full")]
+    assert after_20[0] == after_20[1]
 
 
 BAD_FLAGS = [
