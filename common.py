@@ -15,6 +15,7 @@ rmirl.py share it.
 """
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -776,10 +777,39 @@ def dynamics_fingerprint(config, obs, act, next_obs):
     return h.hexdigest()[:16]
 
 
+@contextlib.contextmanager
+def _exclusive(path):
+    """An exclusive lock on `path`.lock (POSIX flock; elsewhere no lock): two runs that need
+    the same model take turns, so the second loads what the first trained instead of
+    training it again."""
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        yield
+        return
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".lock", "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another run that is pretraining {path}", file=sys.stderr, flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs, fingerprint=None):
     """Load the dynamics model from `path` when it holds one trained on this exact data
-    and configuration; otherwise pretrain it (train_dynamics) and save it there atomically."""
+    and configuration; otherwise pretrain it (train_dynamics) and save it there atomically.
+    Runs that share `path` take turns (a file lock), so a model is pretrained once."""
     fingerprint = fingerprint or dynamics_fingerprint(config, obs, act, next_obs)
+    with _exclusive(path):
+        return _load_or_pretrain(path, model, obs, act, next_obs, config, train_kwargs, fingerprint)
+
+
+def _load_or_pretrain(path, model, obs, act, next_obs, config, train_kwargs, fingerprint):
     if os.path.isfile(path):
         try:
             saved = torch.load(path, map_location=obs.device, weights_only=True)

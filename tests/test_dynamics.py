@@ -319,3 +319,38 @@ def test_pretrained_dynamics_cache_roundtrip_and_mismatch(tmp_path, monkeypatch)
         f.write(b"not a torch file")
     with pytest.raises(common.UserError, match="cannot read dynamics model"):
         common.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)
+
+
+def test_runs_sharing_a_model_path_pretrain_it_once(tmp_path, monkeypatch):
+    """Two runs that start together and need the same model: the second waits on the lock and
+    loads what the first trained, instead of racing it into the same cache file."""
+    import threading
+    import time
+
+    torch.manual_seed(0)
+    obs, act, nxt = linear_system(600, 1)
+    config, kwargs = {"env": "toy", "members": 3}, {"batch_size": 128, "max_epochs": 1, "disable_progress": True}
+    path, calls, real_train = str(tmp_path / "dyn.pt"), [], common.train_dynamics
+
+    def slow_train(*a, **k):
+        calls.append(threading.current_thread().name)
+        time.sleep(0.5)  # long enough for the other thread to arrive while this one trains
+        return real_train(*a, **k)
+
+    monkeypatch.setattr(common, "train_dynamics", slow_train)
+    models = [common.DynamicsEnsemble(3, 2, members=3, elites=2) for _ in range(2)]
+    infos = [None, None]
+
+    def worker(i):
+        infos[i] = common.pretrained_dynamics(path, models[i], obs, act, nxt, config, kwargs)
+
+    threads = [threading.Thread(target=worker, args=(i,), name=f"run{i}") for i in range(2)]
+    for t in threads:
+        t.start()
+        time.sleep(0.1)
+    for t in threads:
+        t.join()
+    assert len(calls) == 1
+    assert sorted(k for info in infos for k in ("saved", "loaded") if k in info) == ["loaded", "saved"]
+    for v, w in zip(models[0].state_dict().values(), models[1].state_dict().values()):
+        assert torch.equal(v, w)
