@@ -310,7 +310,8 @@ def test_reference_sweep_finishes_and_pretrains_the_shared_model_once(reference)
     model_based = [k for k in logs if k.split("-")[0] in ("irmirl", "rmirl")]
     pretrained = [k for k in model_based if "dynamics: pretrained" in logs[k]]
     assert len(pretrained) == 1 and all("dynamics: loaded" in logs[k] for k in model_based if k not in pretrained)
-    assert len(os.listdir(reference["cache"] / "dynamics")) == 1
+    models = [f for f in os.listdir(reference["cache"] / "dynamics") if f.endswith(".pt")]
+    assert len(models) == 1  # (beside it, the lock file on which the runs took turns)
 
 
 def sweep_lock_is_free(out):
