@@ -255,17 +255,6 @@ class Critic(nn.Module):
         return self.layers[-1](x).squeeze(-1)
 
 
-def critic_grad_inf_norm(critic, obs, act):
-    """||grad_(s,a) Q(s,a)||_inf per head and row, [heads, batch], differentiable (double
-    backward) so the gradient penalty can be minimised. Each head gets its own copy of the
-    inputs, otherwise autograd would return the sum of the heads' gradients."""
-    heads = critic.layers[0].weight.shape[0]
-    obs = obs.detach().expand(heads, -1, -1).clone().requires_grad_(True)
-    act = act.detach().expand(heads, -1, -1).clone().requires_grad_(True)
-    grad_obs, grad_act = torch.autograd.grad(critic(obs, act).sum(), (obs, act), create_graph=True)
-    return torch.maximum(grad_obs.abs().amax(-1), grad_act.abs().amax(-1))
-
-
 # ---------------------------------------------------------------- objectives on batches
 def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_batch=None):
     """Eq. 13 (negated), every term separately, from ONE critic forward over the rows
@@ -291,6 +280,12 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     td_rows = [td_expert, td_rollout] if separate else []
     obs = torch.cat([expert["observations"], rollout["observations"], *(b["observations"] for b in td_rows), bc_obs])
     act = torch.cat([expert["actions"], rollout["actions"], *(b["actions"] for b in td_rows), bc_actions])
+    if args.gp_weight > 0:
+        # the penalty reads dQ/d(s,a) off this same forward (a second forward of the penalised rows
+        # cost ~20% of the update): each head gets its own copy of the inputs, so autograd returns
+        # each head's gradient rather than their sum
+        heads = critic.layers[0].weight.shape[0]
+        obs, act = (x.expand(heads, -1, -1).clone().requires_grad_(True) for x in (obs, act))
     q = critic(obs, act)
     sizes = [n_expert, n_rollout, td_next.shape[0] if separate else 0, bc_obs.shape[0]]
     q_expert, q_rollout, q_td_rows, q_bc = q.split(sizes, dim=1)
@@ -307,7 +302,9 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     diagnostics = {}
     if args.gp_weight > 0:
         # the release's penalty: at every expert and rollout pair of the batch, per head, averaged
-        norm = critic_grad_inf_norm(critic, obs[: n_expert + n_rollout], act[: n_expert + n_rollout])
+        n = n_expert + n_rollout
+        grad_obs, grad_act = torch.autograd.grad(q[:, :n].sum(), (obs, act), create_graph=True)
+        norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
         total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()

@@ -3,7 +3,8 @@
 A golden snapshot detects change, not correctness: every break below must be caught by a test
 that names the math. Run from the repository root (minutes; it works on a copy of the tree):
 
-    python tests/break_losses.py irmirl      # or rmirl; prints the markdown table of docs/<script>.md
+    python tests/break_losses.py irmirl            # or rmirl; prints the markdown table of docs/<script>.md
+    python tests/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
 
 tests/test_copies.py checks that every break's source text is still in its script, so the
 table cannot silently stop breaking anything.
@@ -74,9 +75,18 @@ IRMIRL_BREAKS = [
     ),
     (
         "penalty: rollout rows only",
-        "norm = critic_grad_inf_norm(critic, obs[: n_expert + n_rollout], act[: n_expert + n_rollout])",
-        "norm = critic_grad_inf_norm(critic, obs[n_expert : n_expert + n_rollout], "
-        "act[n_expert : n_expert + n_rollout])",
+        "norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))",
+        "norm = torch.maximum(grad_obs[:, n_expert:n].abs().amax(-1), grad_act[:, n_expert:n].abs().amax(-1))",
+    ),
+    (
+        "penalty: out of the graph (no double backward)",
+        "(q[:, :n].sum(), (obs, act), create_graph=True)",
+        "(q[:, :n].sum(), (obs, act), create_graph=False)",
+    ),
+    (
+        "penalty: heads share one input (their gradients summed)",
+        "obs, act = (x.expand(heads, -1, -1).clone().requires_grad_(True) for x in (obs, act))",
+        "obs, act = (x.clone().requires_grad_(True) for x in (obs, act))",
     ),
     (
         "kappa: inverted",
@@ -207,9 +217,9 @@ SELECT = "not golden and not smoke and not dynamics_path and not non_finite and 
 
 
 def main():
-    if len(sys.argv) != 2 or sys.argv[1] not in BREAKS:
-        sys.exit(f"usage: python tests/break_losses.py {{{','.join(BREAKS)}}}")
-    script = sys.argv[1]
+    if len(sys.argv) not in (2, 3) or sys.argv[1] not in BREAKS:
+        sys.exit(f"usage: python tests/break_losses.py {{{','.join(BREAKS)}}} [WORD: only the breaks naming it]")
+    script, word = sys.argv[1], (sys.argv[2:] or [""])[0]
     with tempfile.TemporaryDirectory() as tmp:
         copy = pathlib.Path(tmp)
         for path in ROOT.glob("*.py"):
@@ -218,7 +228,7 @@ def main():
         shutil.copy(ROOT / "pyproject.toml", copy)
         source = (copy / f"{script}.py").read_text()
         print("| break | tests that fail |\n|---|---|")
-        for name, old, new in BREAKS[script]:
+        for name, old, new in [b for b in BREAKS[script] if word in b[0]]:
             if old not in source:
                 sys.exit(f"error: the source of '{name}' is no longer in {script}.py; update tests/break_losses.py")
             (copy / f"{script}.py").write_text(source.replace(old, new, 1))

@@ -398,16 +398,30 @@ def test_critic_heads_are_independent_mlps_in_one_batched_matmul():
     assert (irmirl.Critic(3, 2, zero_init_last=True)(obs.float(), act.float()) == 0).all()
 
 
-def test_critic_gradient_norm_is_per_head():
-    torch.manual_seed(0)
-    critic = irmirl.Critic(3, 2, heads=2).double()
-    obs, act = torch.randn(4, 3, dtype=f64), torch.randn(4, 2, dtype=f64)
-    norm = irmirl.critic_grad_inf_norm(critic, obs, act)
+def test_gradient_penalty_is_differentiated_through_per_head():
+    """The penalty is read off the critic's one forward (per-head copies of the inputs) and
+    kept in the graph: its parameter gradient equals that of the same penalty computed
+    independently, head by head, with plain double-backward autograd."""
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    args = tiny_args("--gp-target", "0.01", "--td-weight", "0")  # every row above the hinge
+    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, args)
+    params = list(critic.parameters())
+
+    def grads(loss):  # the last bias does not move an input gradient: zero, not None
+        return [torch.zeros_like(p) if g is None else g for p, g in
+                zip(params, torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True))]  # fmt: skip
+
+    ours = grads(terms["gradient_penalty"])
+    rows, norms = rows_of(expert, rollout), []
     for h in range(2):
-        o, a = obs.clone().requires_grad_(), act.clone().requires_grad_()
-        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a))  # rows are independent
-        torch.testing.assert_close(norm[h], torch.cat([go, ga], 1).abs().amax(1), rtol=1e-12, atol=1e-12)
-    assert norm.requires_grad  # the penalty can be minimised through it
+        o, a = rows["observations"].clone().requires_grad_(), rows["actions"].clone().requires_grad_()
+        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a), create_graph=True)
+        norms.append(torch.cat([go, ga], 1).abs().amax(1))
+    reference = (torch.stack(norms) - 0.01).clamp_min(0).pow(2).mean()
+    torch.testing.assert_close(terms["gradient_penalty"], reference, rtol=1e-12, atol=1e-14)
+    for g, r in zip(ours, grads(reference)):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-12)
+    assert any(g.abs().sum() > 0 for g in ours)
     assert irmirl.hinge_gradient_penalty(torch.tensor([0.5, 2.0, 4.0]), 1.0).item() == pytest.approx((1 + 9) / 3)
 
 
