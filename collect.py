@@ -512,42 +512,32 @@ def _copy_atomic(src, dst):
         shutil.copyfile(src, tmp)
 
 
-def _replay_run(args):
-    """The slower-learning run of --replay-run-dir: its manifest and snapshots, each renamed
-    `replay-<file>` so that it cannot collide with the expert run's snapshot of the same step."""
-    path = os.path.join(args.replay_run_dir, "snapshots.json")
+def _read_run(run_dir, flag, env, prefix=""):
+    """A `collect.py train` run folder: its snapshots.json and its snapshots sorted by step,
+    each with its path; `prefix` renames the files (`replay-` for --replay-run-dir, so that they
+    cannot collide with the expert run's snapshot of the same step)."""
+    path = os.path.join(run_dir, "snapshots.json")
     if not os.path.isfile(path):
-        raise UserError(f"{path} does not exist; --replay-run-dir must be a `collect.py train` run folder")
+        raise UserError(f"{path} does not exist; {flag} must be a `collect.py train` run folder")
     with open(path) as f:
         run = json.load(f)
-    if run["env"] != args.env:
-        raise UserError(f"--replay-run-dir {args.replay_run_dir} trained {run['env']}, not {args.env}")
+    if run["env"] != env:
+        raise UserError(f"{flag} {run_dir} trained {run['env']}, not {env}")
     snaps = sorted(run["snapshots"], key=lambda s: s["step"])
     if not snaps:
-        raise UserError(f"--replay-run-dir {args.replay_run_dir} has no snapshots yet")
+        raise UserError(f"{flag} {run_dir} has no snapshots yet; wait for the first evaluation")
     for s in snaps:
-        s["path"] = os.path.join(args.replay_run_dir, "snapshots", s["file"])
-        s["file"] = f"replay-{s['file']}"
+        s["path"] = os.path.join(run_dir, "snapshots", s["file"])
+        s["file"] = prefix + s["file"]
     return run, snaps
 
 
 def ship(args):
     torch.set_num_threads(1)
-    run_manifest = os.path.join(args.run_dir, "snapshots.json")
-    if not os.path.isfile(run_manifest):
-        raise UserError(f"{run_manifest} does not exist; --run-dir must be a `collect.py train` run folder")
-    with open(run_manifest) as f:
-        run = json.load(f)
-    if run["env"] != args.env:
-        raise UserError(f"{args.run_dir} trained {run['env']}, not {args.env}")
-    snaps = sorted(run["snapshots"], key=lambda s: s["step"])
-    if not snaps:
-        raise UserError(f"{args.run_dir} has no snapshots yet; wait for the first evaluation")
-    for s in snaps:
-        s["path"] = os.path.join(args.run_dir, "snapshots", s["file"])
+    run, snaps = _read_run(args.run_dir, "--run-dir", args.env)
     replay_run, replay_snaps = run, snaps
     if args.replay_run_dir is not None:
-        replay_run, replay_snaps = _replay_run(args)
+        replay_run, replay_snaps = _read_run(args.replay_run_dir, "--replay-run-dir", args.env, "replay-")
     snap_path = lambda s: s["path"]  # noqa: E731
     policies, measured = {}, {}
 

@@ -18,6 +18,27 @@ import tempfile
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # (what is broken, the exact source text, its broken replacement)
+# the helpers both scripts copy verbatim (tests/test_copies.py): the same break in each
+SHARED_BREAKS = [
+    ("V(s'): entropy term dropped", "return q_next - alpha * logp_next", "return q_next"),
+    (
+        "Polyak: 1 - tau",
+        "torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)",
+        "torch._foreach_lerp_(run.target_params, run.critic_params, 1 - args.tau)",
+    ),
+    ("actor loss: sign of Q flipped", "return (alpha * logp - q_pi).mean()", "return (alpha * logp + q_pi).mean()"),
+    (
+        "REINFORCE: detach removed",
+        "return (advantage.detach() * log_prob).mean()",
+        "return (advantage * log_prob).mean()",
+    ),
+    (
+        "penalty: hinge target ignored",
+        "return F.relu(grad_inf_norm - target).pow(2).mean()",
+        "return F.relu(grad_inf_norm).pow(2).mean()",
+    ),
+]
+
 IRMIRL_BREAKS = [
     (
         "V(s') from the online critic",
@@ -39,7 +60,6 @@ IRMIRL_BREAKS = [
         "td_regulariser(q_td, v_next, args.gamma, args.td_weight)",
         "td_regulariser(q_td, v_next, args.gamma, 1.0)",
     ),
-    ("V(s'): entropy term dropped", "return q_next - alpha * logp_next", "return q_next"),
     (
         "contrast: sign flipped",
         "return (q_learner.mean(-1) - q_expert.mean(-1)).mean()",
@@ -55,24 +75,8 @@ IRMIRL_BREAKS = [
         "    q = critic(obs, act)\n",
         "    q = critic(obs, act).clamp(-args.q_clip, args.q_clip)\n",
     ),
-    (
-        "Polyak: 1 - tau",
-        "torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)",
-        "torch._foreach_lerp_(run.target_params, run.critic_params, 1 - args.tau)",
-    ),
-    ("actor loss: sign of Q flipped", "return (alpha * logp - q_pi).mean()", "return (alpha * logp + q_pi).mean()"),
     ("advantage: baseline dropped", "return gamma * q_next - q", "return gamma * q_next"),
     ("advantage: gamma dropped", "return gamma * q_next - q", "return q_next - q"),
-    (
-        "REINFORCE: detach removed",
-        "return (advantage.detach() * log_prob).mean()",
-        "return (advantage * log_prob).mean()",
-    ),
-    (
-        "penalty: hinge target ignored",
-        "return F.relu(grad_inf_norm - target).pow(2).mean()",
-        "return F.relu(grad_inf_norm).pow(2).mean()",
-    ),
     (
         "penalty: rollout rows only",
         "norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))",
@@ -119,11 +123,6 @@ RMIRL_BREAKS = [
         "return x_rollout",
     ),
     (
-        "penalty: hinge target ignored",
-        "return F.relu(grad_inf_norm - target).pow(2).mean()",
-        "return F.relu(grad_inf_norm).pow(2).mean()",
-    ),
-    (
         "penalty: out of the graph (no double backward)",
         "(obs_hat, act_hat), create_graph=True)",
         "(obs_hat, act_hat), create_graph=False)",
@@ -145,7 +144,6 @@ RMIRL_BREAKS = [
     ),
     ("TD target: reward dropped", "return reward + gamma * v_next", "return gamma * v_next"),
     ("TD target: gamma dropped", "return reward + gamma * v_next", "return reward + v_next"),
-    ("V(s'): entropy term dropped", "return q_next - alpha * logp_next", "return q_next"),
     (
         "TD target: clip removed",
         "v_next = soft_value(q_next.clamp(-q_clip, q_clip), logp_next, alpha)",
@@ -166,7 +164,6 @@ RMIRL_BREAKS = [
         'not_done = 1 - batch["terminals"] if args.use_terminals else None',
         "not_done = None",
     ),
-    ("actor loss: sign of Q flipped", "return (alpha * logp - q_pi).mean()", "return (alpha * logp + q_pi).mean()"),
     (
         "alpha loss: sign flipped",
         "return -(log_alpha.exp() * (logp.detach() + target_entropy)).mean()",
@@ -177,11 +174,6 @@ RMIRL_BREAKS = [
         "return -(log_alpha.exp() * (logp.detach() + target_entropy)).mean()",
         "return -(log_alpha.exp() * (logp + target_entropy)).mean()",
     ),
-    (
-        "Polyak: 1 - tau",
-        "torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)",
-        "torch._foreach_lerp_(run.target_params, run.critic_params, 1 - args.tau)",
-    ),
     ("advantage: reward dropped", "return reward + gamma * v_next - q", "return gamma * v_next - q"),
     ("advantage: baseline dropped", "return reward + gamma * v_next - q", "return reward + gamma * v_next"),
     ("advantage: gamma dropped", "return reward + gamma * v_next - q", "return reward + v_next - q"),
@@ -189,11 +181,6 @@ RMIRL_BREAKS = [
         "advantage: not standardised",
         "return ((advantage - advantage.mean()) / (advantage.std() + 1e-6)).clamp(-clip, clip)",
         "return (advantage - advantage.mean()).clamp(-clip, clip)",
-    ),
-    (
-        "REINFORCE: detach removed",
-        "return (advantage.detach() * log_prob).mean()",
-        "return (advantage * log_prob).mean()",
     ),
     (
         "REINFORCE: no 1/(obs_dim+1)",
@@ -212,7 +199,7 @@ RMIRL_BREAKS = [
     ),
 ]
 
-BREAKS = {"irmirl": IRMIRL_BREAKS, "rmirl": RMIRL_BREAKS}
+BREAKS = {"irmirl": IRMIRL_BREAKS + SHARED_BREAKS, "rmirl": RMIRL_BREAKS + SHARED_BREAKS}
 SELECT = "not golden and not smoke and not dynamics_path and not non_finite and not benchmark and not bad_flags"
 
 
