@@ -433,7 +433,8 @@ def build_command(args):
             s = offline_data.dataset_summary(env, path)
             score = "n/a" if s["normalized"] is None else f"{s['normalized']:.1f}"
             print(
-                f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes, return mean "
+                f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes "
+                f"({100 * s['full_length_share']:.0f}% full length), return mean "
                 f"{s['return_mean']:.1f} min {s['return_min']:.1f} max {s['return_max']:.1f}, normalized {score} "
                 f"(D4RL ref {s['d4rl_normalized']:.1f}), {path} [{how}]",
                 flush=True,
@@ -441,15 +442,16 @@ def build_command(args):
             rows.append((env, dataset, s, score))
     if args.table:
         print(
-            "\n| env | dataset | transitions | episodes | mean return | normalized | D4RL-normalized "
-            "| random / expert ref |"
+            "\n| env | dataset | transitions | episodes | full length | mean return | normalized "
+            "| D4RL-normalized | random / expert ref |"
         )
-        print("|---|---|---:|---:|---:|---:|---:|---|")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---|")
         for env, dataset, s, score in rows:
             ref = offline_data.shipped_reference_returns(env)
             refs = "n/a" if ref is None else f"{ref[0]:.1f} / {ref[1]:.1f}"
             print(
-                f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | {s['return_mean']:.1f} | {score} "
+                f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | {100 * s['full_length_share']:.0f}% "
+                f"| {s['return_mean']:.1f} | {score} "
                 f"| {s['d4rl_normalized']:.1f} | {refs} |"
             )
 

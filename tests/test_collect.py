@@ -415,12 +415,19 @@ def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatc
     import gymnasium as gym
 
     monkeypatch.setattr(offline_data, "make_env", lambda env: gym.make(offline_data.ENV_IDS[env], max_episode_steps=40))
-    data = offline_data.read_d4rl_hdf5(build(tmp_path, "expert", size=1000))
+    path = build(tmp_path, "expert", size=1000)
+    data = offline_data.read_d4rl_hdf5(path)
     assert data["timeouts"].any()
+    lengths = []
     for s, e, ok in offline_data.split_trajectories(data):
         if ok:
             assert data["timeouts"][e - 1] == (e - s == 40 and not data["terminals"][e - 1])
+            lengths.append((e - s, bool(data["terminals"][e - 1])))
         assert not (data["terminals"][s : e - 1] | data["timeouts"][s : e - 1]).any()
+    # the table's "full length" share: complete episodes that reached the time limit
+    full = sum(n == 40 and not fell for n, fell in lengths)
+    assert full > 0
+    assert offline_data.dataset_summary("hopper", path)["full_length_share"] == pytest.approx(full / len(lengths))
 
 
 def test_builder_is_deterministic_in_the_seed(shipped, tmp_path):
@@ -594,12 +601,18 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     assert rc == 0, err
     path = offline_data.builtin_path("hopper", "random", str(tmp_path))
     s = offline_data.dataset_summary("hopper", path)
-    assert f"hopper-random: 600 transitions, {s['episodes']} episodes" in out and path in out and "built in" in out
+    data = offline_data.read_d4rl_hdf5(path)
+    complete = int((data["terminals"] | data["timeouts"]).sum())
+    assert s["episodes"] == complete and 0 < complete
+    # random actions make hopper fall long before the 1000-step limit: no full-length episode
+    assert s["full_length_share"] == data["timeouts"].sum() / complete == 0.0
+    assert f"hopper-random: 600 transitions, {s['episodes']} episodes (0% full length)" in out
+    assert path in out and "built in" in out
     assert f"normalized {s['normalized']:.1f}" in out
     rc, out, _ = run_main(argv + ["--table"])
     assert rc == 0 and "[cached]" in out
     low, high = offline_data.shipped_reference_returns("hopper")
-    assert f"| hopper | random | 600 | {s['episodes']} | {s['return_mean']:.1f} | {s['normalized']:.1f} " in out
+    assert f"| hopper | random | 600 | {s['episodes']} | 0% | {s['return_mean']:.1f} | {s['normalized']:.1f} " in out
     assert out.rstrip().endswith(f"| {low:.1f} / {high:.1f} |")
     # another seed is another dataset: rebuilt, not read from the cache
     rc, out, _ = run_main(argv + ["--seed", "5"])
