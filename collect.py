@@ -484,6 +484,13 @@ def parse_ship_args(argv):
     p.add_argument(
         "--select-episodes", type=int, default=10, help="episodes per snapshot when choosing expert and medium"
     )
+    p.add_argument(
+        "--expert-select-episodes",
+        type=int,
+        default=None,
+        help="episodes per expert candidate (default: --select-episodes); many, to pick a steady expert out of "
+        "an oscillating run by its sampled return without changing the medium scan",
+    )
     p.add_argument("--reference-episodes", type=int, default=100, help="episodes of the random and expert references")
     p.add_argument(
         "--medium-fraction",
@@ -503,7 +510,15 @@ def parse_ship_args(argv):
     args = p.parse_args(argv)
     if args.env not in ENV_IDS:
         raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
-    for name in ("expert_candidates", "select_episodes", "reference_episodes", "max_replay_snapshots"):
+    if args.expert_select_episodes is None:
+        args.expert_select_episodes = args.select_episodes
+    for name in (
+        "expert_candidates",
+        "select_episodes",
+        "expert_select_episodes",
+        "reference_episodes",
+        "max_replay_snapshots",
+    ):
         if getattr(args, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     return args
@@ -574,7 +589,11 @@ def ship(args):
     candidates = []
     for s in candidate_snaps:
         candidates.append(
-            {"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")}
+            {
+                "step": s["step"],
+                "file": s["file"],
+                **measure(s, args.expert_select_episodes, f"ship/select/{s['step']}"),
+            }
         )
         say(
             f"expert candidate step {s['step']}: "
@@ -661,6 +680,7 @@ def ship(args):
         "selection": {
             "seed": args.seed,
             "select_episodes": args.select_episodes,
+            "expert_select_episodes": args.expert_select_episodes,
             "medium_fraction": args.medium_fraction,
             "expert_candidates": candidates,
             "medium_target_return": target,

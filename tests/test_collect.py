@@ -248,6 +248,7 @@ def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(s
     with open(tmp_path / "hopper" / "manifest.json") as f:
         m = json.load(f)
     assert m["expert"]["step"] == 400 and [c["step"] for c in m["selection"]["expert_candidates"]] == [400]
+    assert [c["episodes"] for c in m["selection"]["expert_candidates"]] == [1]  # --select-episodes by default
     ref = m["reference"]
     assert ref["expert_actions"] == "stochastic" and ref["expert_return_mean"] == ref["expert_stochastic_return_mean"]
     assert "--expert-step 400" in m["command"]
@@ -633,6 +634,10 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
             "--medium-fraction must be in (0, 1]",
         ),
         (["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-step", "450"], "--expert-step 450: "),
+        (
+            ["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-select-episodes", "0"],
+            "--expert-select-episodes must be > 0, got 0",
+        ),
         (["train", "--env", "cartpole"], "invalid choice: 'cartpole'"),
         (["train", "--env", "hopper", "--update-every", "0"], "--update-every must be > 0"),
         (
@@ -695,3 +700,18 @@ def test_shipped_expert_still_reaches_its_recorded_return(env):
     # mean by ~1100 while the 100-episode reference is 9681.7 +- 173.7.
     tolerance = 4 * ref["expert_return_std"] / np.sqrt(5) + 0.05 * abs(ref["expert_return_mean"])
     assert abs(np.median(returns) - ref["expert_return_mean"]) <= tolerance, returns
+
+
+def test_ship_expert_select_episodes_measures_only_the_candidates_longer(sac_run, tmp_path):
+    flags = ["--expert-candidates", "2", "--select-episodes", "2", "--reference-episodes", "2", "--no-progress"]
+    rc, _, err = run_main(
+        ["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path), *flags]
+        + ["--expert-select-episodes", "3"]
+    )
+    assert rc == 0, err
+    with open(tmp_path / "hopper" / "manifest.json") as f:
+        sel = json.load(f)["selection"]
+    assert sel["expert_select_episodes"] == 3 and sel["select_episodes"] == 2
+    assert [c["episodes"] for c in sel["expert_candidates"]] == [3, 3]
+    # the medium scan keeps --select-episodes, also where it re-visits an expert candidate
+    assert {s["episodes"] for s in sel["medium_scan"]} == {2}
