@@ -11,6 +11,7 @@ import importlib
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -396,6 +397,32 @@ def test_report_on_the_real_tiny_runs(reference, tmp_path):
     assert json.load(open(tmp_path / "report.json"))["table1"][0]["dataset"] == "hopper-suboptimal"
     if importlib.util.find_spec("matplotlib"):
         assert open(tmp_path / "fig3.png", "rb").read(4) == b"\x89PNG"
+
+
+def test_a_sweep_kept_in_git_is_skipped_and_reported_without_its_ignored_files(reference, hopper_files, tmp_path):
+    """A sweep under results/ is committed without what .gitignore drops there (checkpoints,
+    TensorBoard files, locks): what remains must still mark its runs finished for a restarted
+    sweep on another machine, and give the same report."""
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    kept = tmp_path / "kept"
+    shutil.copytree(reference["dir"], kept)
+    files = [os.path.relpath(os.path.join(d, f), kept) for d, _, fs in os.walk(kept) for f in fs]
+    probe = [os.path.join("results", "table1", f) for f in files]
+    ignored = subprocess.run(
+        ["git", "-C", repo, "check-ignore", "--no-index", "--stdin"],
+        input="\n".join(probe), capture_output=True, text=True,
+    ).stdout.split()  # fmt: skip
+    assert any(f.endswith("checkpoint.pt") for f in ignored) and any("tfevents" in f for f in ignored)
+    assert not any(f.endswith(("metrics.jsonl", "args.json", "sweep.json")) for f in ignored)
+    for f in ignored:
+        os.remove(kept / os.path.relpath(f, os.path.join("results", "table1")))
+    results = run_sweep(*grid(hopper_files, kept, reference["cache"], REAL, "--jobs", "2"))
+    assert {r["status"] for r in results.values()} == {"skipped"}
+    report = {}
+    for name, folder in (("reference", reference["dir"]), ("kept", kept)):
+        out = tmp_path / f"report-{name}"
+        report[name] = sweep.report_main(sweep.parse_args(["report", str(folder), "--out", str(out), "--reps", "50"]))
+    assert report["kept"]["table1"] == report["reference"]["table1"]
 
 
 # ---------------------------------------------------------------- the report on fabricated runs
