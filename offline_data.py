@@ -758,14 +758,14 @@ def dataset_summary(env, path):
     data = read_d4rl_hdf5(path)
     returns = episode_returns(data)
     ref = shipped_reference_returns(env)
-    complete_ends = [e - 1 for _, e, ok in split_trajectories(data) if ok]
+    complete = int((data["terminals"] | data["timeouts"]).sum())  # the episodes episode_returns counts
     summary = {
         "transitions": len(data["rewards"]),
         "episodes": len(returns),
         # ended by the time limit, not a fall: what a demonstration must be (issue 14's target
         # for expert data: >= 90% on hopper and walker2d); medium-expert's budget-cut medium
         # episode is flagged as a time-out (docs/data.md), so it counts here
-        "full_length_share": float(data["timeouts"][complete_ends].mean()) if complete_ends else float("nan"),
+        "full_length_share": float(data["timeouts"].sum() / complete) if complete else float("nan"),
         "return_mean": float(returns.mean()) if len(returns) else float("nan"),
         "return_min": float(returns.min()) if len(returns) else float("nan"),
         "return_max": float(returns.max()) if len(returns) else float("nan"),
