@@ -124,7 +124,12 @@ def load_dataset(env, dataset, data_dir=None):
         if not os.path.exists(path):
             _build_builtin(env, dataset, path)
         elif not built_is_current(env, dataset, path):
-            print(f"{path} was built from snapshots that no longer ship; rebuilding it", file=sys.stderr, flush=True)
+            print(
+                f"{path} was built from snapshots that no longer ship or under another simulator than "
+                f"{_simulator()}; rebuilding it",
+                file=sys.stderr,
+                flush=True,
+            )
             _build_builtin(env, dataset, path)
         data = read_d4rl_hdf5(path)
         source = path
@@ -606,6 +611,15 @@ def _plan(env, dataset, manifest, size):
     return [(round(entry["until_step"] * rows / total), entry["file"]) for entry in sched], rows
 
 
+def _simulator():
+    """The simulator the arrays also depend on: the same snapshots and seeds need not roll out
+    the same episodes under another MuJoCo release, so a cache made under another version is
+    stale like one made from other snapshots."""
+    import mujoco
+
+    return f"mujoco {mujoco.__version__}"
+
+
 def _metadata(env, dataset, manifest, seed, size):
     """metadata/* of a built file; equal metadata means equal arrays, so a cached file
     whose metadata matches need not be rebuilt."""
@@ -631,6 +645,7 @@ def _metadata(env, dataset, manifest, seed, size):
         "size": rows,
         "size_arg": size or 0,
         "recipe": RECIPES[dataset],
+        "simulator": _simulator(),
         "policy_files": ",".join(used) or "uniform",
         "policy_steps": np.array([steps[f] for f in used], np.int64),
         "policy_sha256": ",".join(_sha256(os.path.join(snapshot_dir(env), f))[:16] for f in used),
@@ -672,9 +687,10 @@ def _cached_matches(path, meta):
 
 def built_is_current(env, dataset, path):
     """False when the cached built file at `path` was made from snapshots or a recipe
-    that no longer ship (data/ was re-shipped), so that load_dataset rebuilds it
-    instead of silently training on stale data. The file's own seed and size count
-    as its identity: a cache built with `build --seed 5` is current, not stale."""
+    that no longer ship (data/ was re-shipped) or under another MuJoCo version, so that
+    load_dataset rebuilds it instead of silently training on stale data. The file's own
+    seed and size count as its identity: a cache built with `build --seed 5` is current,
+    not stale."""
     import h5py
 
     manifest = read_manifest(env)

@@ -284,6 +284,23 @@ def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, mo
     assert read_meta(path, "seed") == 5
 
 
+def test_a_cache_built_under_another_mujoco_is_rebuilt(shipped, tmp_path, monkeypatch, capsys):
+    import mujoco
+
+    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)
+    cache = str(tmp_path / "cache")
+    offline_data.load_dataset("hopper", "medium-expert", data_dir=cache)
+    path = offline_data.builtin_path("hopper", "medium-expert", cache)
+    assert read_meta(path, "simulator") == f"mujoco {mujoco.__version__}"
+    assert offline_data.built_is_current("hopper", "medium-expert", path)
+    monkeypatch.setattr(offline_data, "_simulator", lambda: "mujoco 0.0.1")
+    assert not offline_data.built_is_current("hopper", "medium-expert", path)
+    offline_data.load_dataset("hopper", "medium-expert", data_dir=cache)
+    assert "another simulator than mujoco 0.0.1; rebuilding" in capsys.readouterr().err
+    assert read_meta(path, "simulator") == "mujoco 0.0.1"
+    assert offline_data.built_is_current("hopper", "medium-expert", path)
+
+
 def test_ship_replay_stride_keeps_at_most_the_requested_snapshots(sac_run, tmp_path):
     rc, _, err = run_main(
         [
