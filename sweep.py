@@ -564,8 +564,9 @@ def needs(spec):
 
 class Progress:
     """The live line: runs done / running / failed / queued, and an ETA. A run's time is its steps
-    at the updates/s its algorithm logs (the benchmark numbers of UPDATES_PER_SECOND until one has
-    logged), plus, for a run not started yet, what its finished siblings spent besides training
+    at the updates/s its algorithm logs (until one has logged, the benchmark numbers of
+    UPDATES_PER_SECOND scaled by how fast the timed algorithms run against theirs), plus, for a
+    run not started yet, what its finished siblings spent besides training
     (start-up, data, pretraining, evaluation)."""
 
     def __init__(self, runs, capacity, every):
@@ -588,10 +589,15 @@ class Progress:
             steps[key] = max(rows, default=0)
             logged = [r["charts/updates_per_second"] for r in rows.values() if "charts/updates_per_second" in r]
             speed[spec["algo"]] += logged[-3:]
+        # an algorithm not timed yet runs at its benchmark speed times this machine's factor:
+        # the geometric mean of measured / benchmark over the algorithms already timed
+        # (a machine 2x faster than the benchmark's is ~2x faster for every script)
+        timed = [np.log(np.mean(v) / UPDATES_PER_SECOND[a]) for a, v in speed.items() if v]
+        machine = float(np.exp(np.mean(timed))) if timed else 1.0
         left = []
         for r in self.runs:
             if r["key"] not in done:
-                rate = np.mean(speed[r["algo"]]) if speed[r["algo"]] else UPDATES_PER_SECOND[r["algo"]]
+                rate = np.mean(speed[r["algo"]]) if speed[r["algo"]] else UPDATES_PER_SECOND[r["algo"]] * machine
                 extra = 0.0 if r["key"] in running else float(np.mean(self.overhead[r["algo"]] or [0.0]))
                 left.append((r["total_steps"] - steps.get(r["key"], 0)) / rate + extra)
         return max(sum(left) / self.capacity, max(left, default=0))

@@ -294,6 +294,20 @@ def test_runs_sharing_a_model_or_dataset_wait_for_the_first_to_prepare_it(tmp_pa
     assert s["a2"] < launcher.ended["a1"]  # released once the model is there, not when a1 ends
 
 
+def test_eta_scales_untimed_algorithms_by_the_machines_measured_speed(tmp_path):
+    rmirl_steps = round(sweep.UPDATES_PER_SECOND["rmirl"] * 100)  # 100 s at the benchmark speed
+    runs = [
+        {"key": "i", "algo": "irmirl", "out": str(tmp_path / "i"), "total_steps": 100},
+        {"key": "r", "algo": "rmirl", "out": str(tmp_path / "r"), "total_steps": rmirl_steps},
+    ]
+    progress = sweep.Progress(runs, capacity=1, every=0)
+    assert progress.eta({"i"}, set()) == pytest.approx(100)  # nothing timed: the benchmark speed
+    progress.speed["irmirl"] = [2 * sweep.UPDATES_PER_SECOND["irmirl"]]  # this machine: 2x the benchmark's
+    assert progress.eta({"i"}, set()) == pytest.approx(50)
+    progress.speed["rmirl"] = [sweep.UPDATES_PER_SECOND["rmirl"] / 4]  # once timed, its own speed counts
+    assert progress.eta({"i"}, set()) == pytest.approx(400)
+
+
 def test_a_restarted_sweep_skips_finished_runs(tmp_path):
     specs = [{"key": k, "algo": "bc", "out": str(tmp_path / k), "total_steps": 10, "resources": []} for k in "xy"]
     sweep.run_sweep(specs, FakeLauncher(capacity=2, prepare=0, train=0), poll=0.02)
