@@ -357,10 +357,11 @@ def execute_run(spec):
     launcher puts it: a thread of this process, a Ray worker, a Slurm job. A lock file in the
     run's folder, inherited by the script's process, keeps a second process of the same run
     (say, the orphan of a killed sweep) from running at once: this one waits for it to end."""
-    out, start = spec["out"], time.time()
+    out = spec["out"]
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, ".lock"), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        start = time.time()
         state, folder, step = run_state(out, spec["total_steps"])
         result = {"key": spec["key"], "resumed_from": None, "rc": None, "error": None}
         if state == "finished":
@@ -393,16 +394,22 @@ def execute_run(spec):
             with _children_lock:
                 _children.discard(proc)
     state, folder, _ = run_state(out, spec["total_steps"])
-    result |= {"rc": rc, "seconds": round(time.time() - start, 1)}
+    seconds = total = round(time.time() - start, 1)
+    # status.json keeps the run's wall time over the attempts it resumed (the report's cost table)
     status_path = os.path.join(out, "status.json")
+    if result["resumed_from"] is not None:
+        with contextlib.suppress(OSError, ValueError, TypeError), open(status_path) as f:
+            earlier = json.load(f)
+            total = round(total + float(earlier.get("seconds_total", earlier.get("seconds", 0.0))), 1)
+    result |= {"rc": rc, "seconds": seconds, "seconds_total": total}
     if rc == 0 and state == "finished":
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(status_path)
-        return result | {"status": "finished", "final": read_metrics(folder)[spec["total_steps"]]}
-    status = "interrupted" if rc in INTERRUPTED else "failed"
-    result |= {"status": status, "final": None, "error": last_error(os.path.join(out, "log.txt"))}
+        result |= {"status": "finished", "final": read_metrics(folder)[spec["total_steps"]]}
+    else:
+        status = "interrupted" if rc in INTERRUPTED else "failed"
+        result |= {"status": status, "final": None, "error": last_error(os.path.join(out, "log.txt"))}
     with common.atomic_write(status_path) as tmp, open(tmp, "w") as f:
-        json.dump(result | {"time": time.strftime("%Y-%m-%d %H:%M:%S")}, f, indent=1)
+        kept = {k: v for k, v in result.items() if k != "final"}  # the final row is in metrics.jsonl
+        json.dump(kept | {"time": time.strftime("%Y-%m-%d %H:%M:%S")}, f, indent=1)
     return result
 
 
@@ -725,6 +732,11 @@ def collect_runs(sweep_dir):
                 status = json.load(f).get("status", "failed")
             status = "failed" if status == "failed" else "in progress"
         evals = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
+        speed = [r["charts/updates_per_second"] for r in rows.values() if "charts/updates_per_second" in r]
+        wall = None
+        if status == "finished" and os.path.isfile(status_file):
+            with contextlib.suppress(OSError, ValueError), open(status_file) as f:
+                wall = json.load(f).get("seconds_total")
         runs.append({
             "key": key, "algo": algo, "env": values["env"], "seed": values["seed"],
             "dataset": None if algo in IGNORES_DATASET else dataset_tag(values["dataset"]),
@@ -733,6 +745,7 @@ def collect_runs(sweep_dir):
             "final": final.get(SCORE) if status == "finished" else None,
             "final_ours": final.get("eval/normalized_score") if status == "finished" else None,
             "curve": evals, "last_step": max(rows, default=0),
+            "updates_per_second": float(np.median(speed)) if speed else None, "wall_seconds": wall,
         })  # fmt: skip
         if folder:
             seen.add(os.path.abspath(folder))
@@ -827,7 +840,7 @@ def cell(scores, expected):
     return text if len(scores) == expected else f"{text} †{len(scores)}/{expected}"
 
 
-def build_report(sweep_dir, reps=2000, curve_reps=500):
+def build_report(sweep_dir, reps=2000, curve_reps=500, workers=(1, 8, 24, 72)):
     runs = collect_runs(sweep_dir)
     groups = group_runs(runs)
     algos = [a for a in PAPER_ALGOS if any(r["algo"] == a for r in runs)]
@@ -877,8 +890,79 @@ def build_report(sweep_dir, reps=2000, curve_reps=500):
         "table1": table, "aggregate": aggregate, "fig2": fig2_data(groups), "fig3": fig3_data(used, curve_reps),
         "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
     }  # fmt: skip
+    report["cost"] = cost_data(runs, workers)
     report["markdown"] = table_markdown(report, algos)
     return report
+
+
+def cost_data(runs, workers):
+    """What the full-length Table 1 would take at the speeds this sweep's finished runs logged.
+    Per algorithm: the median over its finished runs of each run's median updates/s (one
+    thread each), the paper's steps (the script's default --total-steps) and its number of
+    Table 1 runs, so training hours = steps / updates/s. Wall times the sweep recorded (start-up,
+    data, pretraining and evaluations included) are scaled by paper steps / run steps too: a
+    budget shrinks the pretraining and the anneal with the steps, so that is the same shape."""
+    preset, algos = PRESETS["table1"], {}
+    for algo in PAPER_ALGOS:
+        done = [r for r in runs if r["algo"] == algo and r["status"] == "finished" and r["updates_per_second"]]
+        if not done:
+            continue
+        steps = {a.dest: a.default for a in script_parser(algo)._actions}["total_steps"]
+        count = len(preset["envs"]) * len(preset["seeds"]) * (1 if algo in IGNORES_DATASET else len(preset["datasets"]))
+        ups = float(np.median([r["updates_per_second"] for r in done]))
+        walls = [r["wall_seconds"] * steps / r["total_steps"] / 3600 for r in done if r["wall_seconds"]]
+        algos[algo] = {
+            "finished_runs": len(done), "envs": sorted({r["env"] for r in done}), "updates_per_second": ups,
+            "run_steps": sorted({r["total_steps"] for r in done}), "paper_steps": steps, "table1_runs": count,
+            "hours_per_run": steps / ups / 3600, "core_hours": count * steps / ups / 3600,
+            "wall_runs": len(walls), "wall_hours_per_run": float(np.median(walls)) if walls else None,
+        }  # fmt: skip
+    missing = [a for a in PAPER_ALGOS if a not in algos]
+
+    def makespan(hours, n):  # longest runs first, each to the worker free first
+        loads = [0.0] * n
+        for h in sorted(hours, reverse=True):
+            loads[loads.index(min(loads))] += h
+        return max(loads)
+
+    training = [a["hours_per_run"] for a in algos.values() for _ in range(a["table1_runs"])]
+    walled = [a["wall_hours_per_run"] for a in algos.values() for _ in range(a["table1_runs"])]
+    return {
+        "algos": algos, "not_measured": missing, "core_hours": sum(training),
+        "hours_on_workers": {n: makespan(training, n) for n in workers},
+        "wall_core_hours": sum(walled) if None not in walled else None,
+        "wall_hours_on_workers": {n: makespan(walled, n) for n in workers} if None not in walled else None,
+    }  # fmt: skip
+
+
+def cost_markdown(cost):
+    if not cost["algos"]:
+        return ["", "Cost: no finished run has logged its updates/s yet."]
+    lines = [
+        "", "Cost of the full-length Table 1 at the speeds these runs logged (one thread per run): "
+        "training hours = the paper's steps / the median over finished runs of each run's median updates/s; "
+        "wall hours = the sweep's recorded wall time per run (start-up, data, pretraining, evaluations), "
+        "scaled by paper steps / run steps.", "",
+        "| Algorithm | finished runs (envs) | updates/s | run steps → paper steps | training h per run "
+        "| Table 1 runs | training core-hours | wall h per run (runs timed) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]  # fmt: skip
+    for algo, a in cost["algos"].items():
+        wall = f"{a['wall_hours_per_run']:.1f} ({a['wall_runs']})" if a["wall_runs"] else "—"
+        lines.append(
+            f"| {ALGO_NAMES[algo]} | {a['finished_runs']} ({', '.join(a['envs'])}) | {a['updates_per_second']:.1f} "
+            f"| {'/'.join(map(str, a['run_steps']))} → {a['paper_steps']} | {a['hours_per_run']:.1f} "
+            f"| {a['table1_runs']} | {a['core_hours']:.0f} | {wall} |"
+        )
+    partial = f" (without {', '.join(ALGO_NAMES[a] for a in cost['not_measured'])}: not measured)"
+    partial = partial if cost["not_measured"] else ""
+    on = ", ".join(f"{n}: {h:.1f} h" for n, h in cost["hours_on_workers"].items())
+    lines += ["", f"Training alone{partial}: {cost['core_hours']:.0f} core-hours; on N workers "
+              f"(longest runs first, one run per worker at a time) N = {on}."]  # fmt: skip
+    if cost["wall_hours_on_workers"]:
+        on = ", ".join(f"{n}: {h:.1f} h" for n, h in cost["wall_hours_on_workers"].items())
+        lines.append(f"By the scaled wall times: {cost['wall_core_hours']:.0f} core-hours; N = {on}.")
+    return lines
 
 
 def _index(order, item):
@@ -928,6 +1012,7 @@ def table_markdown(report, algos):
     }
     if configs:
         lines += ["", "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs))]
+    lines += cost_markdown(report["cost"])
     return "\n".join(lines) + "\n"
 
 
@@ -1052,7 +1137,7 @@ def report_main(args):
             import matplotlib  # noqa: F401
         except ImportError:
             raise UserError('the figures need matplotlib: pip install -e ".[report]" (or pass --no-figures)')
-    report = build_report(args.sweep_dir, args.reps, args.curve_reps)
+    report = build_report(args.sweep_dir, args.reps, args.curve_reps, args.workers)
     out = args.out or os.path.join(args.sweep_dir, "report")
     os.makedirs(out, exist_ok=True)
     written = []
@@ -1090,6 +1175,8 @@ def parse_args(argv=None):
         p.add_argument("--reps", type=common.POSITIVE_INT, default=2000, help="bootstrap resamples of the aggregate")
         p.add_argument("--curve-reps", type=common.POSITIVE_INT, default=500, help="bootstrap resamples per curve")
         p.add_argument("--no-figures", action="store_true", help="tables only (no matplotlib needed)")
+        p.add_argument("--workers", type=csv(common.POSITIVE_INT), default=[1, 8, 24, 72],
+                       help="worker counts of the cost table's time for the full Table 1")  # fmt: skip
         args = p.parse_args(argv[1:])
         args.command = "report"
         return args

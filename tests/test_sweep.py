@@ -367,9 +367,17 @@ def test_killed_and_restarted_sweep_gives_the_same_results(reference, hopper_fil
     assert run["status"] == "in progress" and run["final"] is None
     assert f"`{key}`: in progress" in report["markdown"] and "— (0/1)" in report["markdown"]
     assert "iqm" not in report["aggregate"][algo]
+    # what a sweep stopped by SIGTERM would have left: its attempt's wall time, which the
+    # resumed attempt adds to its own for the report's cost table
+    json.dump({"status": "interrupted", "seconds": 1000.0}, open(os.path.join(out, "status.json"), "w"))
 
     results = run_sweep(*argv)
     assert results[key]["status"] == "finished" and results[key]["resumed_from"] >= 20
+    status = json.load(open(os.path.join(out, "status.json")))
+    assert status["status"] == "finished"
+    assert status["seconds_total"] == pytest.approx(1000 + status["seconds"], abs=0.2)
+    (run,) = sweep.build_report(str(tmp_path / "sweep"), reps=100, curve_reps=50)["runs"]
+    assert run["wall_seconds"] == status["seconds_total"]
     commands = [line for line in open(os.path.join(out, "log.txt")) if line.startswith("# ")]
     assert len(commands) == 2 and "--resume" in commands[1] and "--resume" not in commands[0]
     assert final_rows(tmp_path / "sweep")[key] == final_rows(reference["dir"])[key]
@@ -409,6 +417,13 @@ def test_report_on_the_real_tiny_runs(reference, tmp_path):
         assert row["cells"][algo]["mean"] == pytest.approx(finals[key]) and row["cells"][algo]["finished"] == 1
     assert os.path.isfile(tmp_path / "table1.md") and os.path.isfile(tmp_path / "report.json")
     assert json.load(open(tmp_path / "report.json"))["table1"][0]["dataset"] == "hopper-suboptimal"
+    # an uninterrupted run's wall time is that of its one attempt; its speed, what it logged
+    for run in report["runs"]:
+        assert run["wall_seconds"] == reference["results"][run["key"]]["seconds"] > 0
+        logged = [r["charts/updates_per_second"] for r in sweep.read_metrics(run["folder"]).values()
+                  if "charts/updates_per_second" in r]  # fmt: skip
+        assert run["updates_per_second"] == pytest.approx(np.median(logged))
+    assert set(report["cost"]["algos"]) == set(REAL)
     if importlib.util.find_spec("matplotlib"):
         assert open(tmp_path / "fig3.png", "rb").read(4) == b"\x89PNG"
 
@@ -440,9 +455,11 @@ def test_a_sweep_kept_in_git_is_skipped_and_reported_without_its_ignored_files(r
 
 
 # ---------------------------------------------------------------- the report on fabricated runs
-def fabricate(root, algo, env, dataset, seed, final=None, step=None, evals=(), failed=False, **flags):
+def fabricate(root, algo, env, dataset, seed, final=None, step=None, evals=(), failed=False, ups=(), wall=None,
+              **flags):  # fmt: skip
     """A run folder as the scripts write it: args.json and metrics.jsonl (the final line at
-    total_steps when `final` is given), plus checkpoint.pt when unfinished."""
+    total_steps when `final` is given; the logged updates/s `ups` in rows of their own), plus
+    checkpoint.pt when unfinished; and the sweep's status.json with the wall time `wall`."""
     key = f"{algo}-{env}-{dataset}-s{seed}" + "".join(f"-{k}={v}" for k, v in flags.items())
     folder = os.path.join(root, key, f"{algo}-{env}-{dataset}-s{seed}-20260101-000000")
     os.makedirs(folder)
@@ -452,12 +469,16 @@ def fabricate(root, algo, env, dataset, seed, final=None, step=None, evals=(), f
     with open(os.path.join(folder, "metrics.jsonl"), "w") as f:
         for s, score in evals:
             f.write(json.dumps({"step": s, sweep.SCORE: score, "eval/normalized_score": score}) + "\n")
+        for i, speed in enumerate(ups):
+            f.write(json.dumps({"step": 10 * (i + 1), "charts/updates_per_second": speed}) + "\n")
         if final is not None:
             f.write(json.dumps({"step": 1000, sweep.SCORE: final, "eval/normalized_score": final + 1}) + "\n")
     if final is None:
         open(os.path.join(folder, "checkpoint.pt"), "w").close()
     if failed:
         json.dump({"status": "failed", "rc": 1}, open(os.path.join(root, key, "status.json"), "w"))
+    if wall is not None:
+        json.dump({"status": "finished", "seconds_total": wall}, open(os.path.join(root, key, "status.json"), "w"))
 
 
 @pytest.fixture
@@ -544,3 +565,31 @@ def test_aggregate_ci_rliable_matches_the_fallback(monkeypatch):
     p2, low2, high2, method2 = sweep.aggregate_iqm(scores, reps=4000)
     assert method2.startswith("common.bootstrap_iqm_ci") and p2 == pytest.approx(point)
     assert low2 == pytest.approx(low, abs=1.5) and high2 == pytest.approx(high, abs=1.5)  # same statistic
+
+
+def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
+    """The cost table: per algorithm the median over finished runs of each run's median
+    updates/s, times the paper's steps and its number of Table 1 runs; the time on N workers
+    packs those runs longest first; recorded wall times scale by paper steps / run steps."""
+    root = str(tmp_path / "runs")
+    fabricate(root, "irmirl", "hopper", "medium-expert", 1, 90.0, ups=(10.0, 20.0, 1000.0), wall=100.0)  # median 20
+    fabricate(root, "irmirl", "hopper", "medium-expert", 2, 90.0, ups=(40.0,), wall=300.0)
+    fabricate(root, "irmirl", "hopper", "medium-expert", 3, 90.0, ups=(50.0,))  # no wall time recorded
+    fabricate(root, "irmirl", "hopper", "medium-replay", 1, None, ups=(1.0,))  # unfinished: not counted
+    fabricate(root, "bc", "hopper", "expert", 1, 80.0, ups=(500.0,), wall=20.0)
+    cost = sweep.build_report(root, reps=50, curve_reps=20, workers=(1, 2, 36))["cost"]
+    irmirl, bc = cost["algos"]["irmirl"], cost["algos"]["bc"]
+    assert irmirl["updates_per_second"] == pytest.approx(40.0) and irmirl["finished_runs"] == 3
+    paper = {a: {x.dest: x.default for x in sweep.script_parser(a)._actions}["total_steps"] for a in ("irmirl", "bc")}
+    assert paper == {"irmirl": 1_000_000, "bc": 200_000}
+    assert irmirl["hours_per_run"] == pytest.approx(1e6 / 40 / 3600) and irmirl["table1_runs"] == 18
+    assert bc["table1_runs"] == 9 and bc["core_hours"] == pytest.approx(9 * 2e5 / 500 / 3600)
+    assert irmirl["wall_runs"] == 2 and irmirl["wall_hours_per_run"] == pytest.approx(200 * 1000 / 3600)
+    assert cost["not_measured"] == ["ibc", "recoil", "rmirl"]
+    total = 18 * irmirl["hours_per_run"] + 9 * bc["hours_per_run"]
+    assert cost["core_hours"] == pytest.approx(total) and cost["hours_on_workers"][1] == pytest.approx(total)
+    assert cost["hours_on_workers"][2] == pytest.approx(total / 2, rel=0.01)  # 27 runs pack almost evenly
+    assert cost["hours_on_workers"][36] == pytest.approx(irmirl["hours_per_run"])  # never below the longest run
+    md = sweep.table_markdown(sweep.build_report(root, reps=50, curve_reps=20), ["bc", "irmirl"])
+    assert "| i-RMIRL | 3 (hopper) | 40.0 | 1000 → 1000000 | 6.9 | 18 | 125 | 55.6 (2) |" in md
+    assert "without IBC, RECOIL, RMIRL: not measured" in md
