@@ -123,6 +123,10 @@ def script_parser(algo):
     return _parsers[algo]
 
 
+def script_defaults(algo):
+    return {a.dest: a.default for a in script_parser(algo)._actions}
+
+
 def parse_script_args(algo, argv):
     """The script's own parse_args on a run's flags: a bad value stops the sweep before any run
     starts, with the script's message."""
@@ -195,7 +199,7 @@ def step_flags(algo, budget, ns, given):
     uninterrupted one."""
     if budget == 1:
         return []
-    defaults = {a.dest: a.default for a in script_parser(algo)._actions}
+    defaults = script_defaults(algo)
     total = ns.total_steps if "total-steps" in given else max(1, round(defaults["total_steps"] * budget))
     flags = [] if "total-steps" in given else ["--total-steps", str(total)]
     if "eval-every" not in given:
@@ -323,6 +327,11 @@ def read_metrics(folder):
                     continue
                 rows.setdefault(row["step"], {}).update(row)
     return rows
+
+
+def logged_speeds(rows):
+    """The updates/s a run logged, from its metrics rows."""
+    return [r["charts/updates_per_second"] for r in rows if "charts/updates_per_second" in r]
 
 
 def run_state(out, total_steps):
@@ -583,7 +592,7 @@ class Progress:
 
     def finished(self, spec, seconds):
         rows = read_metrics(run_folder(spec["out"])).values()
-        speed = [r["charts/updates_per_second"] for r in rows if "charts/updates_per_second" in r]
+        speed = logged_speeds(rows)
         if speed and seconds:
             self.speed[spec["algo"]] += speed
             self.overhead[spec["algo"]].append(max(0.0, seconds - spec["total_steps"] / np.mean(speed)))
@@ -594,7 +603,7 @@ class Progress:
             spec = next(r for r in self.runs if r["key"] == key)
             rows = read_metrics(run_folder(spec["out"]))
             steps[key] = max(rows, default=0)
-            logged = [r["charts/updates_per_second"] for r in rows.values() if "charts/updates_per_second" in r]
+            logged = logged_speeds(rows.values())
             speed[spec["algo"]] += logged[-3:]
         # an algorithm not timed yet runs at its benchmark speed times this machine's factor:
         # the geometric mean of measured / benchmark over the algorithms already timed
@@ -726,17 +735,15 @@ def collect_runs(sweep_dir):
         rows = read_metrics(folder)
         final = rows.get(values["total_steps"], {})
         status = "finished" if "eval/normalized_score" in final else ("in progress" if folder else "not started")
-        status_file = os.path.join(out or "", "status.json")
-        if status != "finished" and out and os.path.isfile(status_file):
-            with open(status_file) as f:
-                status = json.load(f).get("status", "failed")
-            status = "failed" if status == "failed" else "in progress"
-        evals = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
-        speed = [r["charts/updates_per_second"] for r in rows.values() if "charts/updates_per_second" in r]
-        wall = None
-        if status == "finished" and os.path.isfile(status_file):
+        status_file, recorded = os.path.join(out or "", "status.json"), None
+        if out and os.path.isfile(status_file):
             with contextlib.suppress(OSError, ValueError), open(status_file) as f:
-                wall = json.load(f).get("seconds_total")
+                recorded = json.load(f)
+        if status != "finished" and recorded is not None:
+            status = "failed" if recorded.get("status", "failed") == "failed" else "in progress"
+        evals = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
+        speed = logged_speeds(rows.values())
+        wall = recorded.get("seconds_total") if status == "finished" and recorded else None
         runs.append({
             "key": key, "algo": algo, "env": values["env"], "seed": values["seed"],
             "dataset": None if algo in IGNORES_DATASET else dataset_tag(values["dataset"]),
@@ -907,7 +914,7 @@ def cost_data(runs, workers):
         done = [r for r in runs if r["algo"] == algo and r["status"] == "finished" and r["updates_per_second"]]
         if not done:
             continue
-        steps = {a.dest: a.default for a in script_parser(algo)._actions}["total_steps"]
+        steps = script_defaults(algo)["total_steps"]
         count = len(preset["envs"]) * len(preset["seeds"]) * (1 if algo in IGNORES_DATASET else len(preset["datasets"]))
         ups = float(np.median([r["updates_per_second"] for r in done]))
         walls = [r["wall_seconds"] * steps / r["total_steps"] / 3600 for r in done if r["wall_seconds"]]
@@ -954,8 +961,8 @@ def cost_markdown(cost):
             f"| {'/'.join(map(str, a['run_steps']))} → {a['paper_steps']} | {a['hours_per_run']:.1f} "
             f"| {a['table1_runs']} | {a['core_hours']:.0f} | {wall} |"
         )
-    partial = f" (without {', '.join(ALGO_NAMES[a] for a in cost['not_measured'])}: not measured)"
-    partial = partial if cost["not_measured"] else ""
+    missing = ", ".join(ALGO_NAMES[a] for a in cost["not_measured"])
+    partial = f" (without {missing}: not measured)" if missing else ""
     on = ", ".join(f"{n}: {h:.1f} h" for n, h in cost["hours_on_workers"].items())
     lines += ["", f"Training alone{partial}: {cost['core_hours']:.0f} core-hours; on N workers "
               f"(longest runs first, one run per worker at a time) N = {on}."]  # fmt: skip
