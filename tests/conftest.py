@@ -1,7 +1,9 @@
-"""Shared fixtures: tiny D4RL-layout datasets made from real MuJoCo steps, and
-hypothesis profiles (`HYPOTHESIS_PROFILE=ci` = derandomised, no database)."""
+"""Shared fixtures: tiny D4RL-layout datasets made from real MuJoCo steps, hypothesis
+profiles (`HYPOTHESIS_PROFILE=ci` = derandomised, no database), and no internet."""
 
+import ipaddress
 import os
+import socket
 
 import numpy as np
 import pytest
@@ -17,6 +19,37 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 # Tests compare numbers bit for bit; one thread keeps CPU reductions in a fixed order
 # and leaves the second core to whatever else runs.
 torch.set_num_threads(1)
+
+
+class NoInternet(OSError):
+    """A test process tried to reach a host off this machine."""
+
+
+def _is_local(host):
+    try:
+        return ipaddress.ip_address(host.split("%")[0]).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+@pytest.fixture(autouse=True)
+def no_internet(monkeypatch):
+    """The product promises data and runs with no download (SPEC): every test runs with
+    connections off the machine refused, so code that fetches a dataset, a model or a
+    package at run time fails here rather than on a user's offline cluster. Loopback and
+    Unix sockets stay open (a local Ray instance talks over them)."""
+    connect, connect_ex = socket.socket.connect, socket.socket.connect_ex
+
+    def guarded(method):
+        def call(self, address):
+            if self.family in (socket.AF_INET, socket.AF_INET6) and not _is_local(address[0]):
+                raise NoInternet(f"tests run offline: connection to {address!r} refused")
+            return method(self, address)
+
+        return call
+
+    monkeypatch.setattr(socket.socket, "connect", guarded(connect))
+    monkeypatch.setattr(socket.socket, "connect_ex", guarded(connect_ex))
 
 
 def rollout_d4rl(env_name, steps, seed, max_episode_steps=60):

@@ -4,13 +4,14 @@ sampling, evaluation, logging; and the import graph of the project's modules."""
 import ast
 import json
 import os
+import socket
 
 import h5py
 import numpy as np
 import pytest
 import scipy.stats
 import torch
-from conftest import rollout_d4rl
+from conftest import NoInternet, rollout_d4rl
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -405,3 +406,15 @@ def test_common_re_exports_the_data_layer():
     for name in names:
         assert getattr(common, name) is getattr(offline_data, name), name
     assert common.progress is offline_data.progress_bar
+
+
+def test_tests_run_offline_but_loopback_stays_open():
+    """conftest's guard, which every test runs under: a host off the machine is refused at
+    once (TEST-NET-1, which would otherwise time out), a loopback server still answers."""
+    with pytest.raises(NoInternet, match="192.0.2.1"):
+        socket.create_connection(("192.0.2.1", 80), timeout=5)
+    with pytest.raises(NoInternet, match="2001:db8"):
+        socket.socket(socket.AF_INET6).connect_ex(("2001:db8::1", 80, 0, 0))
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        with socket.create_connection(server.getsockname(), timeout=5) as client:
+            assert client.getpeername() == server.getsockname()
