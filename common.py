@@ -413,7 +413,10 @@ class RunningMeans:
     """Training metrics without a host sync per step: `add` sums 0-dim tensors on the device,
     `latest` keeps the last value of a periodic one (rollout length, adversarial loss), and
     `flush` reads everything in one transfer per log period, checks it is finite and adds
-    the period's updates/s."""
+    the period's updates/s: training throughput, with the time spent in `paused` blocks
+    (evaluation episodes, checkpoint writes) left out, so that a reduced run that evaluates
+    every few hundred steps logs the speed a full-length run trains at (sweep.py prices
+    the full Table 1 with it)."""
 
     def __init__(self, start_step):
         self.names, self.sums, self.count, self.latest = None, None, 0, {}
@@ -425,6 +428,14 @@ class RunningMeans:
             self.names, self.sums = list(metrics), torch.zeros_like(values)
         self.sums += values
         self.count += 1
+
+    @contextlib.contextmanager
+    def paused(self):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.t0 += time.perf_counter() - start
 
     def flush(self, step):
         names = (self.names or []) + list(self.latest)

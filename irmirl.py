@@ -559,11 +559,15 @@ def main(args):
             }
             logger.log(logged, step)
         if step % args.eval_every == 0 and step != args.total_steps:
-            result = evaluate(run, args, args.eval_episodes, step)
-            logger.log(result, step)
-            bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
+            with means.paused():  # evaluation stays out of updates/s
+                result = evaluate(run, args, args.eval_episodes, step)
+                logger.log(result, step)
+                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
         if step % checkpoint_every == 0 or step == args.total_steps:
-            common.save_training_state(os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved)
+            with means.paused():  # so does the checkpoint write
+                common.save_training_state(
+                    os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved
+                )
         bar.update(1)
     bar.close()
 

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -134,6 +135,20 @@ def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tm
     assert all(np.isfinite(v) for r in logged for v in r.values())
     model = torch.load(os.path.join(folder, "model.pt"), weights_only=False)
     assert model["obs_mean"].shape == (11,) and model["obs_std"].shape == (11,) and "actor" in model
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_updates_per_second_leaves_out_evaluation_and_checkpoints(name, hopper_files, tmp_path, cache, monkeypatch):
+    """charts/updates_per_second is training throughput (sweep.py prices the full Table 1
+    with it): the evaluation and checkpoint at step 20, made to take 0.5 s each here, stay
+    out of the period (20, 40]. Counted in, its 20 updates would log under 20 updates/s."""
+    for fn in ("evaluate", "save_training_state"):
+        real = getattr(common, fn)
+        monkeypatch.setattr(common, fn, lambda *a, real=real, **kw: (time.sleep(0.5), real(*a, **kw))[1])
+    run(name, hopper_files, tmp_path, cache)
+    logged = [json.loads(line) for line in open(os.path.join(only_run_dir(tmp_path), "metrics.jsonl"))]
+    speed = {r["step"]: r["charts/updates_per_second"] for r in logged if "charts/updates_per_second" in r}
+    assert speed[40] > 20, speed
 
 
 @pytest.mark.parametrize("name", PRESENT)
