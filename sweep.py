@@ -375,6 +375,13 @@ def execute_run(spec):
         result = {"key": spec["key"], "resumed_from": None, "rc": None, "error": None}
         if state == "finished":
             return result | {"status": "skipped", "final": read_metrics(folder)[spec["total_steps"]], "seconds": 0.0}
+        status_path = os.path.join(out, "status.json")
+        # a resumed run's wall time adds its earlier attempts'; a restart throws their work away
+        earlier = earlier_attempts_seconds(out) if state == "resumable" else 0.0
+        # written before the script starts, so an attempt killed without cleanup (SIGKILL, a
+        # lost node, a session's end) still leaves when it began for the next attempt to count
+        with common.atomic_write(status_path) as tmp, open(tmp, "w") as f:
+            json.dump({"key": spec["key"], "status": "running", "started": start, "seconds_before": earlier}, f)
         cmd = [sys.executable, "-c", CHILD, spec["script"], *spec["argv"], "--out", out]
         if state == "resumable":
             cmd += ["--resume", os.path.join(folder, "checkpoint.pt")]
@@ -403,14 +410,9 @@ def execute_run(spec):
             with _children_lock:
                 _children.discard(proc)
     state, folder, _ = run_state(out, spec["total_steps"])
-    seconds = total = round(time.time() - start, 1)
-    # status.json keeps the run's wall time over the attempts it resumed (the report's cost table)
-    status_path = os.path.join(out, "status.json")
-    if result["resumed_from"] is not None:
-        with contextlib.suppress(OSError, ValueError, TypeError), open(status_path) as f:
-            earlier = json.load(f)
-            total = round(total + float(earlier.get("seconds_total", earlier.get("seconds", 0.0))), 1)
-    result |= {"rc": rc, "seconds": seconds, "seconds_total": total}
+    seconds = round(time.time() - start, 1)
+    # status.json keeps the run's wall time over all its attempts (the report's cost table)
+    result |= {"rc": rc, "seconds": seconds, "seconds_total": round(seconds + earlier, 1)}
     if rc == 0 and state == "finished":
         result |= {"status": "finished", "final": read_metrics(folder)[spec["total_steps"]]}
     else:
@@ -420,6 +422,25 @@ def execute_run(spec):
         kept = {k: v for k, v in result.items() if k != "final"}  # the final row is in metrics.jsonl
         json.dump(kept | {"time": time.strftime("%Y-%m-%d %H:%M:%S")}, f, indent=1)
     return result
+
+
+def earlier_attempts_seconds(out):
+    """Wall time of a run's earlier attempts, from its status.json: the total an attempt wrote
+    when it ended, or, for one killed before it could ("running"), its time from start to the
+    last file its script wrote (a lower bound, short by at most one log period)."""
+    with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+        with open(os.path.join(out, "status.json")) as f:
+            earlier = json.load(f)
+        if earlier.get("status") != "running":
+            return float(earlier.get("seconds_total", earlier.get("seconds", 0.0)))
+        started, last = float(earlier["started"]), float(earlier["started"])
+        for root, _, names in os.walk(out):
+            for name in names:
+                if name not in ("status.json", ".lock"):
+                    with contextlib.suppress(OSError):
+                        last = max(last, os.path.getmtime(os.path.join(root, name)))
+        return float(earlier.get("seconds_before", 0.0)) + last - started
+    return 0.0
 
 
 def last_error(log_path):

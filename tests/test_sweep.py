@@ -316,6 +316,25 @@ def test_a_restarted_sweep_skips_finished_runs(tmp_path):
     assert again.started == {} and {r["status"] for r in results.values()} == {"skipped"}
 
 
+def test_earlier_attempts_count_until_the_last_write_of_a_killed_one(tmp_path):
+    """The wall time a resumed run adds for its earlier attempts: what an attempt that ended
+    recorded, or, for one killed without cleanup, its start to the last file it wrote."""
+    out = tmp_path / "run"
+    (out / "run-folder").mkdir(parents=True)
+    assert sweep.earlier_attempts_seconds(str(out)) == 0.0  # never started
+    status = out / "status.json"
+    status.write_text(json.dumps({"status": "interrupted", "seconds": 40.0, "seconds_total": 100.0}))
+    assert sweep.earlier_attempts_seconds(str(out)) == 100.0  # stopped by SIGTERM: its own total
+    status.write_text(json.dumps({"status": "running", "started": 1000.0, "seconds_before": 100.0}))
+    writes = {"log.txt": 1010.0, "run-folder/metrics.jsonl": 1250.0, "run-folder/checkpoint.pt": 1200.0}
+    for name, mtime in writes.items():
+        (out / name).write_text("")
+        os.utime(out / name, (mtime, mtime))
+    (out / ".lock").write_text("")  # touched by the next attempt, not a write of the killed one
+    os.utime(status, (5000.0, 5000.0))
+    assert sweep.earlier_attempts_seconds(str(out)) == pytest.approx(100.0 + 250.0)
+
+
 # ---------------------------------------------------------------- real tiny sweeps
 def test_reference_sweep_finishes_and_pretrains_the_shared_model_once(reference):
     assert {r["status"] for r in reference["results"].values()} == {"finished"}
@@ -343,12 +362,14 @@ def test_killed_and_restarted_sweep_gives_the_same_results(reference, hopper_fil
     argv = grid(hopper_files, tmp_path / "sweep", reference["cache"], [algo])
     key = next(k for k in reference["results"] if k.startswith(algo))
     out = str(tmp_path / "sweep" / key)
+    launched = time.time()
     with open(tmp_path / "sweep.log", "w") as log:
         proc = subprocess.Popen([sys.executable, "sweep.py", *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     deadline = time.time() + 120
     while time.time() < deadline:  # kill the sweep (SIGKILL: no cleanup) once the run has a checkpoint
         if sweep.run_state(out, 40)[0] == "resumable":
             proc.send_signal(signal.SIGKILL)
+            killed = time.time()
             break
         assert proc.poll() is None, open(tmp_path / "sweep.log").read()
         time.sleep(0.02)
@@ -367,15 +388,17 @@ def test_killed_and_restarted_sweep_gives_the_same_results(reference, hopper_fil
     assert run["status"] == "in progress" and run["final"] is None
     assert f"`{key}`: in progress" in report["markdown"] and "— (0/1)" in report["markdown"]
     assert "iqm" not in report["aggregate"][algo]
-    # what a sweep stopped by SIGTERM would have left: its attempt's wall time, which the
-    # resumed attempt adds to its own for the report's cost table
-    json.dump({"status": "interrupted", "seconds": 1000.0}, open(os.path.join(out, "status.json"), "w"))
+    # the killed attempt wrote nothing at its end, but its start is on record
+    assert json.load(open(os.path.join(out, "status.json")))["status"] == "running"
 
     results = run_sweep(*argv)
     assert results[key]["status"] == "finished" and results[key]["resumed_from"] >= 20
     status = json.load(open(os.path.join(out, "status.json")))
     assert status["status"] == "finished"
-    assert status["seconds_total"] == pytest.approx(1000 + status["seconds"], abs=0.2)
+    # the resumed run's wall time adds the killed attempt's (the script started, wrote a
+    # checkpoint: seconds at least), never more than the killed sweep lived
+    killed_attempt = status["seconds_total"] - status["seconds"]
+    assert 1.0 < killed_attempt < killed - launched + 0.2
     (run,) = sweep.build_report(str(tmp_path / "sweep"), reps=100, curve_reps=50)["runs"]
     assert run["wall_seconds"] == status["seconds_total"]
     commands = [line for line in open(os.path.join(out, "log.txt")) if line.startswith("# ")]
