@@ -808,6 +808,19 @@ def group_runs(runs):
     return groups
 
 
+@contextlib.contextmanager
+def numpy_global_seed(seed):
+    """rliable 1.2 draws its bootstrap indices from numpy's global RNG and ignores the
+    `random_state` it is given (StratifiedBootstrap.update_indices), so a report's CIs
+    changed from one run to the next. Seed the global RNG for the call, then put it back."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def aggregate_iqm(matrix, reps, seed=0):
     """IQM over runs x tasks with a stratified bootstrap 95% CI (runs resampled within each
     task), by rliable (Agarwal et al. 2021) when installed, else by common.bootstrap_iqm_ci
@@ -819,7 +832,7 @@ def aggregate_iqm(matrix, reps, seed=0):
     except ImportError:
         point, low, high = common.bootstrap_iqm_ci(list(matrix.T), reps=reps, seed=seed)
         return point, low, high, "common.bootstrap_iqm_ci (rliable not installed)"
-    with warnings.catch_warnings():  # arch's notice that it will stop taking a RandomState
+    with warnings.catch_warnings(), numpy_global_seed(seed):  # arch: it will stop taking a RandomState
         warnings.simplefilter("ignore", FutureWarning)
         point, ci = rly.get_interval_estimates(
             {"x": matrix}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
@@ -841,7 +854,7 @@ def iqm_curve(values, reps, seed=0):
     def per_step(s):
         return np.array([metrics.aggregate_iqm(s[..., j]) for j in range(s.shape[-1])])
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), numpy_global_seed(seed):
         warnings.simplefilter("ignore", FutureWarning)
         point, ci = rly.get_interval_estimates(
             {"x": values[:, None, :]}, per_step, reps=reps, random_state=np.random.RandomState(seed)

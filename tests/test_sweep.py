@@ -590,6 +590,37 @@ def test_aggregate_ci_rliable_matches_the_fallback(monkeypatch):
     assert low2 == pytest.approx(low, abs=1.5) and high2 == pytest.approx(high, abs=1.5)  # same statistic
 
 
+def test_report_cis_are_the_same_every_time_and_leave_numpys_rng_alone():
+    """A regenerated report must match the committed one: same scores, same CIs."""
+    pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[report]")')
+    scores = np.random.default_rng(0).normal(80, 10, size=(3, 6))
+    curves = np.random.default_rng(1).normal(50, 20, size=(3, 8))
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    first = sweep.aggregate_iqm(scores, reps=500), sweep.iqm_curve(curves, reps=200)
+    assert np.array_equal(np.random.get_state()[1], before)
+    np.random.rand()  # whatever else the process draws in between
+    again = sweep.aggregate_iqm(scores, reps=500), sweep.iqm_curve(curves, reps=200)
+    assert first[0] == again[0]
+    for a, b in zip(first[1], again[1]):
+        np.testing.assert_array_equal(a, b)
+    assert sweep.aggregate_iqm(scores, reps=500, seed=1)[1:3] != first[0][1:3]  # the seed is used
+
+
+@pytest.mark.parametrize("sweep_name", ["hopper-b0.05", "table1-b0.01"])
+def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
+    """The run folders committed under results/ give the committed table again, and the
+    README quotes that table verbatim: no number there drifts from the code or the runs."""
+    pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[report]")')
+    folder = os.path.join(ROOT, "results", sweep_name)
+    with open(os.path.join(folder, "report", "table1.md")) as f:
+        committed = f.read().strip()
+    report = sweep.build_report(folder, curve_reps=10)  # the curves' bootstrap is not in the table
+    assert report["markdown"].strip() == committed
+    with open(os.path.join(ROOT, "README.md")) as f:
+        assert committed in f.read()
+
+
 def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
     """The cost table: per algorithm the median over finished runs of each run's median
     updates/s, times the paper's steps and its number of Table 1 runs; the time on N workers
