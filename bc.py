@@ -28,6 +28,12 @@ def parse_args(argv=None):
     g = p.add_argument_group("bc (paper Appendix C)")
     g.add_argument("--batch-size", type=common.POSITIVE_INT, default=256, help="expert (s, a) pairs per step")
     g.add_argument("--actor-lr", type=common.POSITIVE_FLOAT, default=3e-4, help="Adam learning rate of the policy")
+    g.add_argument(
+        "--grad-clip",
+        type=common.NON_NEGATIVE_FLOAT,
+        default=1000.0,
+        help="gradient-norm clip of the policy update (release: 1000; 0 = off)",
+    )
     return p.parse_args(argv)
 
 
@@ -38,12 +44,16 @@ def bc_loss(actor, obs, actions):
 
 
 # ---------------------------------------------------------------- networks
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+# the authors' release: std in [1e-3, 3] (a fresh policy's std ~0.055), and the pre-tanh mean
+# clipped at atanh(1 - ACTION_EPS), so the deterministic action stays inside the open box
+LOG_STD_MIN, LOG_STD_MAX = math.log(1e-3), math.log(3.0)
 ACTION_EPS = 1e-6  # keeps atanh finite for dataset actions on the bound
+MEAN_BOUND = math.atanh(1 - ACTION_EPS)
 
 
 class Actor(nn.Module):
-    """Tanh-Normal policy, 3x256 SiLU, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX].
+    """Tanh-Normal policy, 3x256 SiLU, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX], mean
+    clipped to [-MEAN_BOUND, MEAN_BOUND].
 
     Actions live in [-1, 1]^d (true of all three MuJoCo tasks)."""
 
@@ -58,9 +68,9 @@ class Actor(nn.Module):
 
     def forward(self, obs):
         mean, log_std = self.head(self.body(obs)).chunk(2, -1)
-        # soft bound (not a hard clamp) so the gradient never dies at the edge
+        # log-std: a soft bound (not a hard clamp) so its gradient never dies at the edge
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
-        return mean, log_std
+        return mean.clamp(-MEAN_BOUND, MEAN_BOUND), log_std
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):
@@ -86,6 +96,17 @@ class Actor(nn.Module):
 
 
 # ---------------------------------------------------------------- training
+def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
+    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
+    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
+    with the clip off (max norm inf) it scales by exactly 1."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward(inputs=params)
+    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
+    optimizer.step()
+    return norm
+
+
 def setup(args):
     """Data, policy and optimiser of a run; shared by main and benchmark."""
     torch.set_num_threads(args.threads)
@@ -109,6 +130,7 @@ def setup(args):
         expert=common.to_tensors(expert, device, obs_mean, obs_std),
         heldout=common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None,
         actor=actor,
+        actor_params=list(actor.parameters()),
         actor_opt=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **common.adam_kwargs(device)),
         generator=torch.Generator(device=device).manual_seed(args.seed),
     )
@@ -118,9 +140,7 @@ def update(run, args):
     """One maximum-likelihood step on a batch of expert pairs."""
     batch = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations", "actions"))
     loss = bc_loss(run.actor, batch["observations"], batch["actions"])
-    run.actor_opt.zero_grad(set_to_none=True)
-    loss.backward()
-    run.actor_opt.step()
+    optimizer_step(run.actor_opt, loss, run.actor_params, args.grad_clip)
     return {"losses/bc_nll": loss.detach()}
 
 

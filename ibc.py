@@ -128,12 +128,16 @@ def alpha_loss(log_alpha, logp, target_entropy):
 
 
 # ---------------------------------------------------------------- networks
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+# the authors' release: std in [1e-3, 3] (a fresh policy's std ~0.055), and the pre-tanh mean
+# clipped at atanh(1 - ACTION_EPS), so the deterministic action stays inside the open box
+LOG_STD_MIN, LOG_STD_MAX = math.log(1e-3), math.log(3.0)
 ACTION_EPS = 1e-6  # keeps atanh finite for dataset actions on the bound
+MEAN_BOUND = math.atanh(1 - ACTION_EPS)
 
 
 class Actor(nn.Module):
-    """Tanh-Normal policy, 3x256 SiLU, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX].
+    """Tanh-Normal policy, 3x256 SiLU, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX], mean
+    clipped to [-MEAN_BOUND, MEAN_BOUND].
 
     Actions live in [-1, 1]^d (true of all three MuJoCo tasks)."""
 
@@ -148,9 +152,9 @@ class Actor(nn.Module):
 
     def forward(self, obs):
         mean, log_std = self.head(self.body(obs)).chunk(2, -1)
-        # soft bound (not a hard clamp) so the gradient never dies at the edge
+        # log-std: a soft bound (not a hard clamp) so its gradient never dies at the edge
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
-        return mean, log_std
+        return mean.clamp(-MEAN_BOUND, MEAN_BOUND), log_std
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):

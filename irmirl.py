@@ -97,7 +97,9 @@ def parse_args(argv=None):
                    help="TD term on its own batch of batch-size/2 expert + batch-size/2 rollout pairs (release)")
     g.add_argument("--zero-init-critic", action="store_true", help="last critic layer initialised to zero (release)")
     g.add_argument("--grad-clip", type=non_negative, default=1000.0,
-                   help="gradient-norm clip of the critic, actor and dynamics updates (release: 1000; 0 = off)")
+                   help="gradient-norm clip of the critic and dynamics updates (release: 1000; 0 = off)")
+    g.add_argument("--actor-grad-clip", type=non_negative, default=0.0,
+                   help="gradient-norm clip of the actor update (release: none, unlike its RMIRL; 0 = off)")
     # fmt: on
     common.add_dynamics_args(p)
     args = p.parse_args(argv)
@@ -169,12 +171,16 @@ def critic_lr(step, args):
 
 
 # ---------------------------------------------------------------- networks
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+# the authors' release: std in [1e-3, 3] (a fresh policy's std ~0.055), and the pre-tanh mean
+# clipped at atanh(1 - ACTION_EPS), so the deterministic action stays inside the open box
+LOG_STD_MIN, LOG_STD_MAX = math.log(1e-3), math.log(3.0)
 ACTION_EPS = 1e-6  # keeps atanh finite for dataset actions on the bound
+MEAN_BOUND = math.atanh(1 - ACTION_EPS)
 
 
 class Actor(nn.Module):
-    """Tanh-Normal policy, 3x256 SiLU, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX].
+    """Tanh-Normal policy, 3x256 SiLU, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX], mean
+    clipped to [-MEAN_BOUND, MEAN_BOUND].
 
     Actions live in [-1, 1]^d (true of all three MuJoCo tasks)."""
 
@@ -189,9 +195,9 @@ class Actor(nn.Module):
 
     def forward(self, obs):
         mean, log_std = self.head(self.body(obs)).chunk(2, -1)
-        # soft bound (not a hard clamp) so the gradient never dies at the edge
+        # log-std: a soft bound (not a hard clamp) so its gradient never dies at the edge
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
-        return mean, log_std
+        return mean.clamp(-MEAN_BOUND, MEAN_BOUND), log_std
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):
@@ -510,7 +516,7 @@ def train_step(run, args, step, means):
     # line 5, actor: SAC's policy step against the updated critic, on the batch's expert and rollout states
     policy_obs = torch.cat([expert["observations"], rollout["observations"]])
     loss_actor, entropy = policy_loss_terms(run.actor, run.critic, policy_obs, args)
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)  # the critic's weights get no gradient
+    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)  # no gradient into the critic
     # line 5, target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)

@@ -3,6 +3,7 @@ flags, benchmark) are checked for every script by tests/test_scripts.py."""
 
 import os
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -66,3 +67,27 @@ def test_nll_minimum_is_at_the_expert_action():
         loss.backward()
         opt.step()
     torch.testing.assert_close(actor.act(obs), target, atol=1e-2, rtol=0)
+
+
+def test_actor_std_range_and_mean_clip_are_the_releases():
+    """The authors' release bounds the std to [1e-3, 3] (a fresh policy starts at sqrt(3e-3) ~ 0.055)
+    and clips the pre-tanh mean at atanh(1 - 1e-6); the log-std bound stays soft (a gradient at the edge)."""
+    actor = bc.Actor(3, 2, hidden=8)
+    obs = torch.zeros(4, 3)
+    with torch.no_grad():
+        actor.head.weight.zero_()
+        actor.head.bias.zero_()
+    mean, log_std = actor(obs)
+    torch.testing.assert_close(log_std.exp(), torch.full((4, 2), 3e-3**0.5))
+    for sign in (1.0, -1.0):
+        with torch.no_grad():
+            actor.head.bias.fill_(sign * 20.0)  # far beyond both bounds
+        mean, log_std = actor(obs)
+        assert torch.allclose(mean, torch.full_like(mean, sign * bc.MEAN_BOUND))
+        assert (actor.act(obs).abs() < 1).all()  # float32 tanh of the clipped mean is still inside (-1, 1)
+        torch.testing.assert_close(log_std.exp(), torch.full((4, 2), 3.0 if sign > 0 else 1e-3), rtol=1e-5, atol=0)
+    assert bc.MEAN_BOUND == pytest.approx(7.2543, abs=1e-4)
+    actor.head.bias.data[2:].fill_(3.0)  # log-std head saturated, but not dead
+    log_std = actor(obs)[1]
+    log_std.sum().backward()
+    assert (actor.head.bias.grad[2:] > 0).all()

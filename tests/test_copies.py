@@ -10,7 +10,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
 # blocks shared verbatim: the classes and the module constants they read
-SHARED = ["Actor", "Critic", "EnsembleLinear", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS"]
+SHARED = ["Actor", "Critic", "EnsembleLinear", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS", "MEAN_BOUND"]
 # and the small pure helpers more than one script defines: their math is the same everywhere
 SHARED += ["optimizer_step", "soft_value", "actor_loss", "alpha_loss", "LogAlpha", "hinge_gradient_penalty"]
 SHARED += ["reinforce_surrogate", "normalise_advantage"]
