@@ -496,7 +496,13 @@ def load_training_state(path, modules, generator):
 # rollout stop threshold of 30 is measured in dataset standard deviations.
 # penalty on the learned log-variance bounds: the authors' release uses 0.001 (MBPO's code 0.01)
 LOGVAR_BOUND_WEIGHT = 1e-3
-DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 1e-4)  # MBPO's per-layer L2, input layer to output layer
+# MBPO's per-layer L2 on the weights, input layer to output layer, as the authors' release sets it
+# (its output layer 7.5e-5, not MBPO's 1e-4) and applies it: a loss term, inside the gradient clip
+DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
+# initial learned log-variance bounds: the release's log(0.04^2) and log(1.6^2). Its targets are
+# normalised-unit deltas, ours standardised ones (unit variance per dimension): the bounds start
+# looser than they need, and are learned either way
+LOGVAR_BOUNDS_INIT = (math.log(0.04**2), math.log(1.6**2))
 
 
 class EnsembleLinear(nn.Module):
@@ -530,8 +536,8 @@ class DynamicsEnsemble(nn.Module):
         if len(dims) - 1 != len(DYNAMICS_WEIGHT_DECAYS):
             raise ValueError(f"MBPO's weight decays are given for {len(DYNAMICS_WEIGHT_DECAYS) - 1} hidden layers")
         self.layers = nn.ModuleList(EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:]))
-        self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
-        self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
+        self.min_logvar = nn.Parameter(torch.full((obs_dim,), LOGVAR_BOUNDS_INIT[0]))
+        self.max_logvar = nn.Parameter(torch.full((obs_dim,), LOGVAR_BOUNDS_INIT[1]))
         self.register_buffer("delta_mean", torch.zeros(obs_dim))
         self.register_buffer("delta_std", torch.ones(obs_dim))
         self.register_buffer("elites", torch.arange(elites))
@@ -547,13 +553,10 @@ class DynamicsEnsemble(nn.Module):
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
         return mean, logvar
 
-    def param_groups(self):
-        """Adam parameter groups carrying MBPO's per-layer weight decay (L2 on weights, not biases)."""
-        groups = [
-            {"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(self.layers, DYNAMICS_WEIGHT_DECAYS)
-        ]
-        rest = [layer.bias for layer in self.layers] + [self.max_logvar, self.min_logvar]
-        return groups + [{"params": rest, "weight_decay": 0.0}]
+    def decay_loss(self):
+        """MBPO's per-layer L2 as a loss term, sum_l c_l ||W_l||^2 / 2 over every member's weights
+        (not the biases): added to the model's loss, so the gradient clip sees it too."""
+        return sum(c * layer.weight.pow(2).sum() / 2 for layer, c in zip(self.layers, DYNAMICS_WEIGHT_DECAYS))
 
     def target(self, obs, next_obs):
         return (next_obs - obs - self.delta_mean) / self.delta_std
@@ -579,10 +582,10 @@ class DynamicsEnsemble(nn.Module):
 
 def dynamics_nll(mean, logvar, target, max_logvar, min_logvar, reduce="sum", bound_weight=LOGVAR_BOUND_WEIGHT):
     """MBPO's training loss: per member, the Gaussian NLL up to constants
-    mean((mu - z)^2 / var + log var) over rows and dims; summed over the members given
-    (pretraining: all of them) or, with reduce="mean", averaged (the adversarial update of the
-    authors' release, which keeps only the elites); plus bound_weight (sum max_logvar -
-    sum min_logvar) so the learned soft bounds do not drift apart."""
+    mean((mu - z)^2 / var + log var) over rows and dims; averaged over the members given
+    (reduce="mean": the authors' release, in pretraining over all 7 and in the adversarial update
+    over the 5 elites it keeps) or summed; plus bound_weight (sum max_logvar - sum min_logvar) so
+    the learned soft bounds do not drift apart. The weight decay is DynamicsEnsemble.decay_loss."""
     per_member = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean((-2, -1))
     members = per_member.sum() if reduce == "sum" else per_member.mean()
     return members + bound_weight * (max_logvar.sum() - min_logvar.sum())
@@ -641,7 +644,7 @@ def train_dynamics(
     model.delta_std.copy_(delta[train].std(0).clamp_min(1e-6))
     target = model.target(obs, next_obs)
     members = model.layers[0].weight.shape[0]
-    opt = torch.optim.Adam(model.param_groups(), lr=lr, **adam_kwargs(obs.device))
+    opt = torch.optim.Adam(model.parameters(), lr=lr, **adam_kwargs(obs.device))
     per_member = [p for layer in model.layers for p in (layer.weight, layer.bias)]
     best_mse = _holdout_mse(model, obs[hold], act[hold], target[hold])
     best_params = [p.detach().clone() for p in per_member]
@@ -657,7 +660,10 @@ def train_dynamics(
         for s in range(0, train.numel(), batch_size):
             idx = order[:, s : s + batch_size]
             mean, logvar = model(obs[idx], act[idx])
-            loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar)
+            # the release's per-member mean: with Adam the NLL's scale cancels, but not its ratio
+            # to the decay term (a sum over members would weaken the decay 7-fold)
+            loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar, "mean")
+            loss = loss + model.decay_loss()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -366,7 +366,12 @@ def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn
     nll = common.dynamics_nll(
         mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar, "mean" if only_elites else "sum"
     )
-    return {"adversarial": scale * reinforce_surrogate(log_m, advantage), "model_nll": nll}, next_obs
+    terms = {
+        "adversarial": scale * reinforce_surrogate(log_m, advantage),
+        "model_nll": nll,
+        "model_decay": dynamics.decay_loss(),
+    }
+    return terms, next_obs
 
 
 def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio, mode="paper"):
@@ -407,7 +412,7 @@ def setup(args):
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
-    run.dynamics_opt = torch.optim.Adam(run.dynamics.param_groups(), lr=args.dynamics_lr, **adam)
+    run.dynamics_opt = torch.optim.Adam(run.dynamics.parameters(), lr=args.dynamics_lr, **adam)
     run.critic_params, run.target_params = list(run.critic.parameters()), list(run.critic_target.parameters())
     run.actor_params = list(run.actor.parameters())
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
@@ -471,7 +476,9 @@ def adversarial_phase(run, args):
     for _ in range(args.adv_steps):
         data = common.sample_batch(run.model_data, args.adv_batch_size, run.generator)
         terms, next_obs = adversarial_loss_terms(run.dynamics, run.actor, run.critic, obs, data, args, run.terminal_fn)
-        optimizer_step(run.dynamics_opt, terms["adversarial"] + terms["model_nll"], params, args.grad_clip)
+        # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the release's weight decay)
+        model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
+        optimizer_step(run.dynamics_opt, model_loss, params, args.grad_clip)
         sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach()])
         age += 1
         restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)

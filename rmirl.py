@@ -392,7 +392,12 @@ def adversarial_loss_terms(dynamics, actor, critic, reward_net, obs, data, args,
     # the release divides by its model's output size, obs_dim + 1 (it also predicted the reward):
     # log M sums obs_dim log-densities, the NLL averages them
     weight = args.adv_weight / (obs.shape[1] + 1 if args.adv_dim_scale else 1)
-    return {"adversarial": weight * reinforce_surrogate(log_m, advantage), "model_nll": nll}, next_obs
+    terms = {
+        "adversarial": weight * reinforce_surrogate(log_m, advantage),
+        "model_nll": nll,
+        "model_decay": dynamics.decay_loss(),
+    }
+    return terms, next_obs
 
 
 def mixed_start_states(expert_obs, other_obs, n, expert_ratio):
@@ -434,7 +439,7 @@ def setup(args):
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
     run.alpha_opt = torch.optim.Adam(run.log_alpha.parameters(), lr=args.alpha_lr, **adam)
     run.reward_opt = torch.optim.Adam(run.reward.parameters(), lr=args.reward_lr, **adam)
-    run.dynamics_opt = torch.optim.Adam(run.dynamics.param_groups(), lr=args.dynamics_lr, **adam)
+    run.dynamics_opt = torch.optim.Adam(run.dynamics.parameters(), lr=args.dynamics_lr, **adam)
     run.critic_params, run.target_params = list(run.critic.parameters()), list(run.critic_target.parameters())
     run.actor_params, run.reward_params = list(run.actor.parameters()), list(run.reward.parameters())
     run.dynamics_params = [p for group in run.dynamics_opt.param_groups for p in group["params"]]
@@ -504,7 +509,9 @@ def adversarial_phase(run, args, alpha):
         terms, next_obs = adversarial_loss_terms(
             run.dynamics, run.actor, run.critic, run.reward, obs, data, args, alpha, run.terminal_fn
         )
-        optimizer_step(run.dynamics_opt, terms["adversarial"] + terms["model_nll"], run.dynamics_params, args.grad_clip)
+        # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the release's weight decay)
+        model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
+        optimizer_step(run.dynamics_opt, model_loss, run.dynamics_params, args.grad_clip)
         restart = (next_obs.abs() > args.obs_limit).any(-1)
         if run.terminal_fn is not None:
             restart |= run.terminal_fn(next_obs)

@@ -52,25 +52,64 @@ def test_members_are_independent():
 
 def test_log_variance_stays_inside_the_learned_soft_bounds():
     model = common.DynamicsEnsemble(3, 1, members=2, elites=1)
+    # the release's initial bounds: std 0.04 to 1.6
+    torch.testing.assert_close(model.min_logvar.detach(), torch.full((3,), math.log(0.04**2)))
+    torch.testing.assert_close(model.max_logvar.detach(), torch.full((3,), math.log(1.6**2)))
     with torch.no_grad():
         model.layers[-1].bias[0, 0, 3:] = 1e4  # raw log-variance far above max_logvar
         model.layers[-1].bias[1, 0, 3:] = -1e4  # and far below min_logvar
     _, logvar = model(torch.zeros(4, 3), torch.zeros(4, 1))
     assert torch.isfinite(logvar).all()
-    # the two softplus clamps are soft: the upper one can be passed by softplus(-(max - min)) ~ 3e-5
-    assert (logvar <= model.max_logvar + 1e-4).all() and (logvar >= model.min_logvar - 1e-6).all()
-    torch.testing.assert_close(logvar[0], model.max_logvar.detach().expand(4, 3), atol=1e-4, rtol=0)
+    # the two softplus clamps are soft: the lower one lifts the upper limit by softplus(-(max - min))
+    slack = F.softplus(-(model.max_logvar - model.min_logvar)).max().item()
+    assert (logvar <= model.max_logvar + slack + 1e-6).all() and (logvar >= model.min_logvar - 1e-6).all()
+    torch.testing.assert_close(logvar[0], model.max_logvar.detach().expand(4, 3), atol=slack + 1e-6, rtol=0)
     torch.testing.assert_close(logvar[1], model.min_logvar.detach().expand(4, 3), atol=1e-4, rtol=0)
 
 
-def test_per_layer_weight_decay_groups():
-    model = common.DynamicsEnsemble(3, 1, members=2, elites=1)
-    groups = model.param_groups()
-    assert [g["weight_decay"] for g in groups] == [*common.DYNAMICS_WEIGHT_DECAYS, 0.0]
-    grouped = [p for g in groups for p in g["params"]]
-    assert len(grouped) == len(list(model.parameters())) and {id(p) for p in grouped} == {
-        id(p) for p in model.parameters()
-    }
+def test_decay_loss_is_the_releases_per_layer_l2_on_the_weights_only():
+    model = common.DynamicsEnsemble(3, 1, members=2, elites=1).double()
+    assert common.DYNAMICS_WEIGHT_DECAYS == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)  # the release's, output layer 7.5e-5
+    expected = sum(
+        c * float((layer.weight.detach() ** 2).sum()) / 2
+        for layer, c in zip(model.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))
+    )
+    loss = model.decay_loss()
+    assert loss.item() == pytest.approx(expected, rel=1e-12)
+    loss.backward()
+    for layer, c in zip(model.layers, common.DYNAMICS_WEIGHT_DECAYS):
+        torch.testing.assert_close(layer.weight.grad, c * layer.weight.detach())  # d/dW c ||W||^2 / 2 = c W
+        assert layer.bias.grad is None
+    assert model.max_logvar.grad is None and model.min_logvar.grad is None
+
+
+def test_pretraining_minimises_the_member_mean_nll_plus_the_decay(monkeypatch):
+    """The release's pretraining loss: the per-member NLL averaged over the members (not summed,
+    which under Adam would weaken the decay 7-fold relative to it) + the weight decay. With the NLL
+    zeroed, the gradient Adam sees is the decay's alone: c_l W_l on every weight, 0 on every bias."""
+    obs, act, nxt = linear_system(600, 0)
+    reduces, grads = [], []
+    real_nll, real_step = common.dynamics_nll, torch.optim.Adam.step
+
+    def zero_nll(mean, logvar, target, max_logvar, min_logvar, reduce="sum", **kw):
+        reduces.append(reduce)
+        return 0 * real_nll(mean, logvar, target, max_logvar, min_logvar, reduce, **kw)
+
+    def record(self, *a, **k):
+        grads.append({id(p): p.grad.clone() for g in self.param_groups for p in g["params"] if p.grad is not None})
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(common, "dynamics_nll", zero_nll)
+    monkeypatch.setattr(torch.optim.Adam, "step", record)
+    torch.manual_seed(0)
+    model = common.DynamicsEnsemble(3, 2, members=3, elites=2)
+    weights = [layer.weight.detach().clone() for layer in model.layers]
+    common.train_dynamics(model, obs, act, nxt, batch_size=128, max_epochs=1, disable_progress=True)
+    assert reduces and set(reduces) == {"mean"}
+    first = grads[0]
+    for layer, w, c in zip(model.layers, weights, common.DYNAMICS_WEIGHT_DECAYS):
+        torch.testing.assert_close(first[id(layer.weight)], c * w)
+        assert first[id(layer.bias)].abs().max() == 0
 
 
 # ---------------------------------------------------------------- losses

@@ -249,6 +249,8 @@ def test_adversarial_model_nll_averages_the_elites_only():
         per_member.append(((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean())
     bounds = 1e-3 * (dynamics.max_logvar.sum() - dynamics.min_logvar.sum())
     torch.testing.assert_close(terms["model_nll"], torch.stack(per_member).mean() + bounds, rtol=1e-12, atol=0)
+    decays = zip(dynamics.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))  # the release's, on every layer's weights
+    torch.testing.assert_close(terms["model_decay"], sum(c * (layer.weight**2).sum() / 2 for layer, c in decays))
     # --model-nll-members all: MBPO's sum over every member
     terms, _ = irmirl.adversarial_loss_terms(
         dynamics, FixedActor(), critic, rollout["observations"], expert, tiny_args("--model-nll-members", "all")

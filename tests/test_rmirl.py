@@ -329,6 +329,9 @@ def test_adversarial_loss_matches_an_independent_float64_computation(extra):
     expected_nll = (per_member[2] + per_member[0]) / 2 + common.LOGVAR_BOUND_WEIGHT * bounds
     torch.testing.assert_close(terms["adversarial"], expected_adv, rtol=1e-10, atol=1e-14)
     torch.testing.assert_close(terms["model_nll"], expected_nll, rtol=1e-12, atol=1e-14)
+    # the release's weight decay, a loss term on every layer's weights: 2.5e-5, 5e-5, 7.5e-5, 7.5e-5
+    decays = zip(dynamics.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))
+    torch.testing.assert_close(terms["model_decay"], sum(c * (layer.weight**2).sum() / 2 for layer, c in decays))
     params = list(dynamics.parameters())
     got = torch.autograd.grad(terms["adversarial"] + terms["model_nll"], params, allow_unused=True)
     expected = torch.autograd.grad(expected_adv + expected_nll, params, allow_unused=True)
@@ -602,7 +605,7 @@ def test_adversarial_rollout_restarts_rows_at_the_obs_limit_and_the_batch_every_
         next_obs = obs + 0.5
         next_obs[0, 0] = 31.0  # row 0 leaves the limit
         zero = sum(p.sum() for p in run.dynamics_params) * 0
-        return {"adversarial": zero, "model_nll": zero}, next_obs
+        return {"adversarial": zero, "model_nll": zero, "model_decay": zero}, next_obs
 
     monkeypatch.setattr(rmirl, "adversarial_loss_terms", fake_step)
     rmirl.adversarial_phase(run, args, torch.tensor(0.1))
