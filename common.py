@@ -503,6 +503,9 @@ DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
 # normalised-unit deltas, ours standardised ones (unit variance per dimension): the bounds start
 # looser than they need, and are learned either way
 LOGVAR_BOUNDS_INIT = (math.log(0.04**2), math.log(1.6**2))
+# the saved model's format, part of its cache key: v2 (2026-12-18) is the release's decay and bounds,
+# so a model pretrained under the old loss is not loaded as if it were one of these
+DYNAMICS_FORMAT = "offline-irl-dynamics-v2"
 
 
 class EnsembleLinear(nn.Module):
@@ -600,6 +603,15 @@ def elite_log_likelihood(mean, logvar, target, elites):
     return torch.logsumexp(log_density, 0) - math.log(elites.numel())
 
 
+def batches_of_shuffles(rows, members, batch_size):
+    """Endless minibatches of `rows` indices, [members, <= batch_size]: every member walks through
+    its own shuffle of the rows (independent orders), and a fresh shuffle starts when one is used up."""
+    while True:
+        order = rows[torch.argsort(torch.rand(members, rows.numel(), device=rows.device), 1)]
+        for s in range(0, rows.numel(), batch_size):
+            yield order[:, s : s + batch_size]
+
+
 @torch.no_grad()
 def _holdout_mse(model, obs, act, target, chunk=10_000):
     sq = torch.zeros(model.layers[0].weight.shape[0], device=obs.device)
@@ -624,15 +636,19 @@ def train_dynamics(
     disable_progress=False,
     time_budget=None,
     final_lr=None,
+    epoch_steps=None,
 ):
     """Supervised pretraining (MBPO): a held-out split (20%, at most 1000 rows) is scored
     by each member's mean-squared error after every epoch; training stops once `patience`
     epochs in a row bring no member a relative improvement above `min_improvement`, after
-    `max_epochs`, or once `time_budget` seconds have passed. Each member keeps its best
-    parameters; the `elites` best members are selected. Inputs are normalised observations on
-    the model's device. Returns a dict of diagnostics, with the held-out error of the elites
-    after every epoch (`history`: epoch, seconds, mean elite MSE). With `final_lr` and
-    `max_epochs`, the learning rate is cosine-annealed from `lr` to `final_lr` over the epochs."""
+    `max_epochs`, or once `time_budget` seconds have passed. An epoch is `epoch_steps` gradient
+    steps (each member walking through its own shuffles of the training rows, reshuffled when
+    used up), so the cost does not grow with the data; None makes it one pass over the rows
+    (MBPO's epoch). Each member keeps its best parameters; the `elites` best members are
+    selected. Inputs are normalised observations on the model's device. Returns a dict of
+    diagnostics, with the held-out error of the elites after every epoch (`history`: epoch,
+    seconds, mean elite MSE). With `final_lr` and `max_epochs`, the learning rate is
+    cosine-annealed from `lr` to `final_lr` over the epochs (per epoch)."""
     n = obs.shape[0]
     n_hold = min(int(n * holdout_ratio), max_holdout)
     if n - n_hold < batch_size:
@@ -651,14 +667,14 @@ def train_dynamics(
     bar = progress(max_epochs, 0, "dynamics pretraining (epochs)", disable_progress)
     epoch, stale, history, start = 0, 0, [], time.perf_counter()
     elites = model.elites.numel()
+    passes = batches_of_shuffles(train, members, batch_size)
+    steps = epoch_steps or -(-train.numel() // batch_size)
     while max_epochs is None or epoch < max_epochs:
         if final_lr is not None and max_epochs is not None:
             for group in opt.param_groups:
                 group["lr"] = final_lr + 0.5 * (lr - final_lr) * (1 + math.cos(math.pi * epoch / max_epochs))
-        # every member sees the training rows in its own order (independent shuffles)
-        order = train[torch.argsort(torch.rand(members, train.numel(), device=obs.device), 1)]
-        for s in range(0, train.numel(), batch_size):
-            idx = order[:, s : s + batch_size]
+        for _ in range(steps):
+            idx = next(passes)
             mean, logvar = model(obs[idx], act[idx])
             # the release's per-member mean: with Adam the NLL's scale cancels, but not its ratio
             # to the decay term (a sum over members would weaken the decay 7-fold)
@@ -846,7 +862,7 @@ def _load_or_pretrain(path, model, obs, act, next_obs, config, train_kwargs, fin
     save_checkpoint(
         path,
         {
-            "format": "offline-irl-dynamics-v1",
+            "format": DYNAMICS_FORMAT,
             "fingerprint": fingerprint,
             "config": config,
             "state_dict": model.state_dict(),
@@ -873,6 +889,8 @@ def add_dynamics_args(parser):
     g.add_argument("--dynamics-batch-size", type=POSITIVE_INT, default=256, help="pretraining minibatch per member")
     g.add_argument("--dynamics-patience", type=POSITIVE_INT, default=5,
                    help="stop pretraining after N epochs without a >1%% held-out gain")
+    g.add_argument("--dynamics-epoch-steps", type=NON_NEGATIVE_INT, default=0,
+                   help="gradient steps per pretraining epoch, between held-out checks (0 = one pass over the rows)")
     g.add_argument("--dynamics-max-epochs", type=POSITIVE_INT, default=60,
                    help="cap on pretraining epochs, the length of the annealing (release: 500)")
     g.add_argument("--dynamics-time-budget", type=POSITIVE_FLOAT, default=None,
@@ -925,11 +943,13 @@ def pretrain_dynamics(args, model, data, device):
     the data dir or at --dynamics-path: a second run with the same data and flags, of
     irmirl.py or rmirl.py, loads the model at once. Returns the training diagnostics."""
     config = {
+        "format": DYNAMICS_FORMAT,
         "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset, "seed": args.seed,
         "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
         "lr": args.dynamics_pretrain_lr, "batch_size": args.dynamics_batch_size,
         "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
         "final_lr": args.dynamics_final_lr, "time_budget": args.dynamics_time_budget,
+        "epoch_steps": args.dynamics_epoch_steps,
     }  # fmt: skip
     obs, act, next_obs = data["observations"], data["actions"], data["next_observations"]
     fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
@@ -940,6 +960,7 @@ def pretrain_dynamics(args, model, data, device):
         "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
         "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress,
         "final_lr": args.dynamics_final_lr, "time_budget": args.dynamics_time_budget,
+        "epoch_steps": args.dynamics_epoch_steps or None,
     }  # fmt: skip
     # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):

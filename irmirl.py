@@ -87,6 +87,8 @@ def parse_args(argv=None):
                    help="do not divide the REINFORCE term by obs_dim + 1 (the release divides; the paper is silent)")
     g.add_argument("--model-nll-members", default="elites", choices=["elites", "all"],
                    help="members whose NLL the adversarial update averages (release: elites) or sums (all)")
+    g.add_argument("--adv-q-clip", action="store_true",
+                   help="clip Q(s,a) and Q(s',a') in the advantage to [-q-clip, q-clip] (release; eq. 15: none)")
     g.add_argument("--adv-entropy", action="store_true",
                    help="advantage gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), as the release (eq. 15: none)")
     g.add_argument("--dynamics-lr", type=positive, default=1e-4, help="Adam learning rate of the adversarial update")
@@ -354,6 +356,8 @@ def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn
         next_obs = dynamics.next_obs(obs, z)
         next_act, next_logp = actor.sample(next_obs)
         q_now, q_next = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
+        if args.adv_q_clip:  # the advantage is standardised and clipped anyway; this only caps outliers first
+            q_now, q_next = q_now.clamp(-args.q_clip, args.q_clip), q_next.clamp(-args.q_clip, args.q_clip)
         if args.adv_entropy:  # the release's soft value in place of eq. 15's Q(s',a')
             q_next = q_next - args.alpha * next_logp
         if terminal_fn is not None:

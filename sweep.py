@@ -225,6 +225,7 @@ def dynamics_key(ns):
     names = (
         "env", "dataset", "expert_dataset", "seed", "num_expert_trajs", "num_members", "num_elites",
         "dynamics_pretrain_lr", "dynamics_batch_size", "dynamics_patience", "dynamics_max_epochs",
+        "dynamics_epoch_steps", "dynamics_final_lr", "dynamics_time_budget",
         "dynamics_expert_data", "max_suboptimal", "dynamics_path", "data_dir",
     )  # fmt: skip
     return "dynamics:" + json.dumps([getattr(ns, n) for n in names], default=str)

@@ -393,3 +393,24 @@ def test_runs_sharing_a_model_path_pretrain_it_once(tmp_path, monkeypatch):
     assert sorted(k for info in infos for k in ("saved", "loaded") if k in info) == ["loaded", "saved"]
     for v, w in zip(models[0].state_dict().values(), models[1].state_dict().values()):
         assert torch.equal(v, w)
+
+
+def test_an_epoch_is_a_fixed_number_of_steps_whatever_the_rows(monkeypatch):
+    """--dynamics-epoch-steps: pretraining costs epochs x steps, not epochs x rows / batch; the members'
+    shuffles carry on across epochs (every training row is seen once per pass, in each member's order)."""
+    steps = []
+    real_step = torch.optim.Adam.step
+    monkeypatch.setattr(torch.optim.Adam, "step", lambda self, *a, **k: steps.append(1) or real_step(self, *a, **k))
+    for rows, epoch_steps, expected in ((600, 7, 3 * 7), (3000, 7, 3 * 7), (600, None, 3 * 4)):
+        steps.clear()
+        obs, act, nxt = linear_system(rows, 0)  # 600 rows: 480 train / 128 -> 4 steps per pass
+        common.train_dynamics(
+            common.DynamicsEnsemble(3, 2, members=2, elites=1), obs, act, nxt, batch_size=128, max_epochs=3,
+            patience=100, disable_progress=True, epoch_steps=epoch_steps,
+        )  # fmt: skip
+        assert len(steps) == expected, (rows, epoch_steps)
+    batches = common.batches_of_shuffles(torch.arange(10), members=3, batch_size=4)
+    first_pass = torch.cat([next(batches) for _ in range(3)], 1)  # 4 + 4 + 2 rows
+    assert all(sorted(row.tolist()) == list(range(10)) for row in first_pass)
+    assert not torch.equal(first_pass[0], first_pass[1])  # each member its own order
+    assert next(batches).shape == (3, 4)  # and then a fresh shuffle
