@@ -3,7 +3,7 @@
 A golden snapshot detects change, not correctness: every break below must be caught by a test
 that names the math. Run from the repository root (minutes; it works on a copy of the tree):
 
-    python tests/break_losses.py irmirl            # or rmirl; prints the markdown table of docs/<script>.md
+    python tests/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of docs/<script>.md
     python tests/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
 
 tests/test_copies.py checks that every break's source text is still in its script, so the
@@ -18,7 +18,8 @@ import tempfile
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # (what is broken, the exact source text, its broken replacement)
-# the helpers both scripts copy verbatim (tests/test_copies.py): the same break in each
+# the helpers both scripts copy verbatim (tests/test_copies.py) and the lines of their loops that are the
+# same word for word (actor step, adversarial phase, rollouts): the same break in each
 SHARED_BREAKS = [
     ("V(s'): entropy term dropped", "return q_next - alpha * logp_next", "return q_next"),
     (
@@ -37,6 +38,37 @@ SHARED_BREAKS = [
         "return F.relu(grad_inf_norm - target).pow(2).mean()",
         "return F.relu(grad_inf_norm).pow(2).mean()",
     ),
+    (
+        "actor loss: sampled action detached from Q",
+        "q = critic(obs, actions).min(0).values",
+        "q = critic(obs, actions.detach()).min(0).values",
+    ),
+    (
+        "actor step: reads the target critic",
+        "policy_loss_terms(run.actor, run.critic,",
+        "policy_loss_terms(run.actor, run.critic_target,",
+    ),
+    (
+        "adversarial phase: reads the target critic",
+        "run.dynamics, run.actor, run.critic,",
+        "run.dynamics, run.actor, run.critic_target,",
+    ),
+    (
+        "model step: NLL dropped",
+        'model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]',
+        'model_loss = terms["adversarial"] + terms["model_decay"]',
+    ),
+    (
+        "model step: weight decay dropped",
+        'model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]',
+        'model_loss = terms["adversarial"] + terms["model_nll"]',
+    ),
+    (
+        "model step: adversarial term dropped",
+        'model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]',
+        'model_loss = terms["model_nll"] + terms["model_decay"]',
+    ),
+    ("rollouts: the policy's mean", "lambda o: run.actor.sample(o)[0],", "run.actor.act,"),
 ]
 
 IRMIRL_BREAKS = [
@@ -108,6 +140,11 @@ IRMIRL_BREAKS = [
         "scale = args.adv_weight",
     ),
     ("model NLL summed over elites", '"mean" if only_elites else "sum"', '"sum"'),
+    (
+        "advantage: --adv-q-clip ignored",
+        "        if args.adv_q_clip:  # the advantage",
+        "        if False:  # the advantage",
+    ),
 ]
 
 RMIRL_BREAKS = [
@@ -199,7 +236,101 @@ RMIRL_BREAKS = [
     ),
 ]
 
-BREAKS = {"irmirl": IRMIRL_BREAKS + SHARED_BREAKS, "rmirl": RMIRL_BREAKS + SHARED_BREAKS}
+RECOIL_BREAKS = [
+    (
+        "batches: expert and offline sources swapped",
+        "expert = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)\n"
+        "    offline = common.sample_batch(run.offline, args.batch_size, run.generator, BATCH_KEYS)",
+        "expert = common.sample_batch(run.offline, args.batch_size, run.generator, BATCH_KEYS)\n"
+        "    offline = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)",
+    ),
+    (
+        "batches: offline batch from the expert data",
+        "offline = common.sample_batch(run.offline, args.batch_size, run.generator, BATCH_KEYS)",
+        "offline = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)",
+    ),
+]
+
+IBC_BREAKS = [
+    (
+        "uniform negatives: setup builds the box [0, 1]^d",
+        "run.bounds = (-torch.ones(act_dim, device=device), torch.ones(act_dim, device=device))",
+        "run.bounds = (torch.zeros(act_dim, device=device), torch.ones(act_dim, device=device))",
+    ),
+    (
+        "uniform negatives: train_step ignores run.bounds (batch range)",
+        "energy_loss_terms(run.energy, run.actor, batch, run.bounds, args, run.generator)",
+        'energy_loss_terms(run.energy, run.actor, batch, (batch["actions"].amin(0), batch["actions"].amax(0)), '
+        "args, run.generator)",
+    ),
+    (
+        "actor loss: sampled action detached from the energy",
+        "return actor_loss(energy(net, obs, actions, args), logp, alpha), logp",
+        "return actor_loss(energy(net, obs, actions.detach(), args), logp, alpha), logp",
+    ),
+    (
+        "auto-alpha: target entropy +act_dim",
+        "run.target_entropy = -float(act_dim)",
+        "run.target_entropy = float(act_dim)",
+    ),
+    (
+        "auto-alpha: target entropy -act_dim / 2",
+        "run.target_entropy = -float(act_dim)",
+        "run.target_entropy = -float(act_dim) / 2",
+    ),
+]
+
+# the dynamics ensemble of irmirl.py and rmirl.py, in common.py
+DYNAMICS_BREAKS = [
+    ("decay: dropped from pretraining", "            loss = loss + model.decay_loss()\n", "            loss = loss\n"),
+    (
+        "pretraining NLL summed over members",
+        'loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar, "mean")',
+        'loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar, "sum")',
+    ),
+    (
+        "decay: MBPO's 1e-4 on the output layer",
+        "DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)",
+        "DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 1e-4)",
+    ),
+    (
+        "decay: factor 1/2 dropped",
+        "return sum(c * layer.weight.pow(2).sum() / 2 for",
+        "return sum(c * layer.weight.pow(2).sum() for",
+    ),
+    (
+        "log-variance bounds: the old -10 / 0.5",
+        "LOGVAR_BOUNDS_INIT = (math.log(0.04**2), math.log(1.6**2))",
+        "LOGVAR_BOUNDS_INIT = (-10.0, 0.5)",
+    ),
+    (
+        "epoch: one pass whatever epoch_steps",
+        "steps = epoch_steps or -(-train.numel() // batch_size)",
+        "steps = -(-train.numel() // batch_size)",
+    ),
+]
+
+BREAKS = {
+    "dynamics": DYNAMICS_BREAKS,
+    "irmirl": IRMIRL_BREAKS + SHARED_BREAKS,
+    "rmirl": RMIRL_BREAKS + SHARED_BREAKS,
+    "recoil": RECOIL_BREAKS,
+    "ibc": IBC_BREAKS,
+}
+# the file each set of breaks edits (default: <name>.py)
+SOURCE = {"dynamics": "common.py"}
+# the test files each set runs: the model-based scripts' dynamics ensemble is tested in its own file
+TESTS = {
+    "dynamics": ["tests/test_dynamics.py", "tests/test_irmirl.py", "tests/test_rmirl.py"],
+    "irmirl": ["tests/test_irmirl.py", "tests/test_dynamics.py"],
+    "rmirl": ["tests/test_rmirl.py", "tests/test_dynamics.py"],
+}
+
+
+def source_file(name):
+    return SOURCE.get(name, f"{name}.py")
+
+
 SELECT = "not golden and not smoke and not dynamics_path and not non_finite and not benchmark and not bad_flags"
 
 
@@ -213,14 +344,15 @@ def main():
             shutil.copy(path, copy)
         shutil.copytree(ROOT / "tests", copy / "tests")
         shutil.copy(ROOT / "pyproject.toml", copy)
-        source = (copy / f"{script}.py").read_text()
+        target = copy / source_file(script)
+        source = target.read_text()
         print("| break | tests that fail |\n|---|---|")
         for name, old, new in [b for b in BREAKS[script] if word in b[0]]:
             if old not in source:
-                sys.exit(f"error: the source of '{name}' is no longer in {script}.py; update tests/break_losses.py")
-            (copy / f"{script}.py").write_text(source.replace(old, new, 1))
+                sys.exit(f"error: the source of '{name}' is no longer in {target.name}; update tests/break_losses.py")
+            target.write_text(source.replace(old, new, 1))
             cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=no", "-rf",
-                   f"tests/test_{script}.py", "tests/test_dynamics.py", "-k", SELECT]  # fmt: skip
+                   *TESTS.get(script, [f"tests/test_{script}.py"]), "-k", SELECT]  # fmt: skip
             out = subprocess.run(cmd, cwd=copy, capture_output=True, text=True).stdout
             failed = sorted(
                 {

@@ -70,7 +70,7 @@ def test_every_break_of_the_mutation_tool_still_finds_its_source():
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     for script, breaks in tool.BREAKS.items():
-        source = open(os.path.join(ROOT, f"{script}.py")).read()
+        source = open(os.path.join(ROOT, tool.source_file(script))).read()
         for name, old, new in breaks:
-            assert old in source, f"break '{name}': its source is no longer in {script}.py"
+            assert old in source, f"break '{name}': its source is no longer in {tool.source_file(script)}"
             assert old != new, f"break '{name}' changes nothing"

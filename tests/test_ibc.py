@@ -163,6 +163,33 @@ def test_release_uniform_negatives_span_the_batch_expert_action_range():
     assert ((uniform.amin(0) - low) < 0.01 * span).all() and ((high - uniform.amax(0)) < 0.01 * span).all()
 
 
+def test_train_step_uniform_negatives_span_the_action_box_setup_builds(hopper_files, tmp_path, monkeypatch):
+    """Paper (Appendix C): the uniform negatives of a run cover the whole action box of the task,
+    [-1, 1]^d for hopper, the policy's own range: the box setup builds (run.bounds) must be the
+    env's, and train_step must draw from it (a narrower box, or the batch's expert range, leaves
+    the energy untrained on actions the policy can take)."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--num-uniform-negatives", "32", "--gp-weight", "0")
+    run = ibc.setup(args)
+    space = common.make_env(args.env).action_space
+    for bound, edge in zip(run.bounds, (space.low, space.high)):
+        assert bound.tolist() == edge.tolist()
+    seen, original = [], ibc.sample_negatives
+
+    def spy(*a, **k):
+        seen.append(original(*a, **k))
+        return seen[-1]
+
+    monkeypatch.setattr(ibc, "sample_negatives", spy)
+    ibc.train_step(run, args, common.RunningMeans(0))
+    (negatives,) = seen
+    uniform = negatives[args.num_policy_negatives :].reshape(-1, negatives.shape[-1])
+    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+    assert (uniform >= low).all() and (uniform <= high).all()
+    # 1024 draws per dimension: both edges of the box within 1% of its width
+    assert ((uniform.amin(0) - low) < 0.01 * (high - low)).all(), uniform.amin(0)
+    assert ((high - uniform.amax(0)) < 0.01 * (high - low)).all(), uniform.amax(0)
+
+
 # ---------------------------------------------------------------- gradient penalty
 def test_hinge_penalty_is_zero_below_the_target_and_quadratic_above():
     norms = torch.tensor([0.0, 0.5, 1.0, 1.5, 3.0], dtype=f64)
@@ -249,6 +276,42 @@ def test_actor_step_raises_the_energy_of_its_samples():
     torch.testing.assert_close(loss, expected, rtol=1e-12, atol=1e-12)
     assert torch.equal(logp, logp2)
     assert ibc.actor_loss(torch.tensor([1.0, 3.0]), torch.tensor([-2.0, 0.0]), 0.5).item() == pytest.approx(-2.5)
+
+
+def test_actor_gradient_flows_through_the_energy_into_the_sampled_action():
+    """The SAC sampler improves by moving its reparameterised action uphill in E: the gradient
+    must reach the actor through E(s, a(theta)), not only through alpha log pi. With alpha = 0
+    the entropy term carries no gradient, so a detached action leaves the actor with none."""
+    actor, net, batch, _ = tiny_setup()
+    args = tiny_args()
+
+    def loss_at_fixed_noise():  # -mean E(s, a), a ~ pi(.|s) with the same noise each call
+        return ibc.policy_loss_terms(actor, net, batch["observations"], 0.0, args, torch.Generator().manual_seed(0))[0]
+
+    before = loss_at_fixed_noise()
+    grads = torch.autograd.grad(before, list(actor.parameters()))
+    assert sum(g.abs().sum() for g in grads) > 0, "no gradient reaches the actor through the energy"
+    with torch.no_grad():
+        for p, g in zip(actor.parameters(), grads):
+            p -= 1e-3 * g
+    assert loss_at_fixed_noise() < before  # the step raised the energy of the same-noise samples
+
+
+def test_auto_alpha_tunes_toward_the_target_entropy_minus_the_action_dimension(hopper_files, tmp_path, monkeypatch):
+    """--auto-alpha (release): SAC's target entropy -|A| (-3 for hopper), the value the
+    temperature step of train_step reads; a larger target keeps the sampler wider than SAC's."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--auto-alpha")
+    run = ibc.setup(args)
+    seen, original = [], ibc.alpha_loss
+
+    def spy(log_alpha, logp, target_entropy):
+        seen.append(target_entropy)
+        return original(log_alpha, logp, target_entropy)
+
+    monkeypatch.setattr(ibc, "alpha_loss", spy)
+    ibc.train_step(run, args, common.RunningMeans(0))
+    act_dim = run.expert["actions"].shape[1]
+    assert act_dim == 3 and seen == [-3.0]
 
 
 def test_alpha_grows_when_the_entropy_is_below_the_target():

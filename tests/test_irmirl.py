@@ -214,20 +214,25 @@ def tiny_dynamics(seed=3):
     return dynamics
 
 
-@pytest.mark.parametrize("entropy", [False, True])
-def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(entropy, monkeypatch):
-    """Eq. 15: A = gamma Q(s',a') - Q(s,a) (release: gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a)),
-    from the online critic, normalised over the batch; the term is weighted 1/lambda / (obs_dim + 1)."""
+@pytest.mark.parametrize("entropy,q_clip", [(False, None), (True, None), (False, 0.01)])
+def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(entropy, q_clip, monkeypatch):
+    """Eq. 15: A = gamma Q(s',a') - Q(s,a) (release: gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a),
+    and with --adv-q-clip both values clipped at +-q-clip), from the online critic, normalised over
+    the batch; the term is weighted 1/lambda / (obs_dim + 1)."""
     _, critic, _, expert, rollout, _ = tiny_setup()
     actor, dynamics, seen = FixedActor(), tiny_dynamics(), {}
     original = irmirl.reinforce_surrogate
     monkeypatch.setattr(irmirl, "reinforce_surrogate", lambda log_m, adv: seen.update(adv=adv) or original(log_m, adv))
-    args = tiny_args("--gamma", "0.8", "--alpha", "0.3", "--adv-clip", "100", *(["--adv-entropy"] if entropy else []))
+    extra = (["--adv-entropy"] if entropy else []) + (["--adv-q-clip", "--q-clip", str(q_clip)] if q_clip else [])
+    args = tiny_args("--gamma", "0.8", "--alpha", "0.3", "--adv-clip", "100", *extra)
     obs = rollout["observations"]
     terms, next_obs = irmirl.adversarial_loss_terms(dynamics, actor, critic, obs, expert, args)
     with torch.no_grad():
         (act, _), (next_act, next_logp) = actor.sample(obs), actor.sample(next_obs)
         q_now, q_next = critic(obs, act).min(0).values, critic(next_obs, next_act).min(0).values
+        if q_clip:  # a clip this tight must bind on some rows, or the case tests nothing
+            assert (q_now.abs() > q_clip).any() and (q_next.abs() > q_clip).any()
+            q_now, q_next = q_now.clamp(-q_clip, q_clip), q_next.clamp(-q_clip, q_clip)
         raw = 0.8 * (q_next - (0.3 * next_logp if entropy else 0)) - q_now
         expected = (raw - raw.mean()) / (raw.std() + 1e-6)
         mean, logvar = dynamics(obs, act, dynamics.elites)
@@ -476,6 +481,87 @@ def test_train_step_moves_the_target_critic_by_tau_toward_the_updated_critic(tin
         torch.testing.assert_close(new, 0.75 * old + 0.25 * online.detach(), rtol=1e-6, atol=1e-7)
 
 
+def test_the_actor_step_reads_the_online_critic_just_updated(tiny_run, monkeypatch):
+    """Algorithm 1 line 5: SAC's policy step follows the critic this step just updated, not the
+    slow Polyak target: the critic the actor step reads must hold the parameters run.critic has
+    after its update, and they must differ from the ones before the step."""
+    run, args = tiny_run()
+    before = [p.detach().clone() for p in run.critic_params]
+    seen, original = {}, irmirl.policy_loss_terms
+
+    def spy(actor, critic, *a, **k):
+        seen["critic"], seen["params"] = critic, [p.detach().clone() for p in critic.parameters()]
+        return original(actor, critic, *a, **k)
+
+    monkeypatch.setattr(irmirl, "policy_loss_terms", spy)
+    irmirl.train_step(run, args, 1, common.RunningMeans(0))
+    assert seen["critic"] is run.critic, "the actor step read another critic than run.critic"
+    assert all(torch.equal(s, p) for s, p in zip(seen["params"], run.critic_params))
+    assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))  # after the critic's update
+
+
+def spy_adversarial_phase(run, args, monkeypatch):
+    """Run one adversarial phase, recording each model step: the critic adversarial_loss_terms
+    was handed, its terms, and the loss and parameters given to the optimizer of the model."""
+    steps, loss_terms, step = [], irmirl.adversarial_loss_terms, irmirl.optimizer_step
+
+    def terms_spy(dynamics, actor, critic, *a, **k):
+        terms, next_obs = loss_terms(dynamics, actor, critic, *a, **k)
+        steps.append({"critic": critic, "terms": terms})
+        return terms, next_obs
+
+    def step_spy(optimizer, loss, params, *a, **k):
+        if optimizer is run.dynamics_opt:
+            terms = steps[-1]["terms"]
+            names = ("adversarial", "model_nll", "model_decay")
+            grads = torch.autograd.grad(loss, [terms[n] for n in names], retain_graph=True, allow_unused=True)
+            steps[-1] |= {"params": params, "d_loss": dict(zip(names, grads))}
+        return step(optimizer, loss, params, *a, **k)
+
+    monkeypatch.setattr(irmirl, "adversarial_loss_terms", terms_spy)
+    monkeypatch.setattr(irmirl, "optimizer_step", step_spy)
+    irmirl.adversarial_phase(run, args)
+    monkeypatch.undo()
+    assert len(steps) == args.adv_steps
+    return steps
+
+
+def test_the_adversarial_phase_reads_the_online_critic(tiny_run, monkeypatch):
+    """Eq. 14-15: the model is trained against the policy's current value, the online critic
+    (the release's); the target critic lags it by the Polyak average."""
+    run, args = tiny_run()
+    for s in spy_adversarial_phase(run, args, monkeypatch):
+        assert s["critic"] is run.critic, "the adversarial phase read another critic than run.critic"
+
+
+def test_the_model_step_descends_reinforce_plus_nll_plus_weight_decay(tiny_run, monkeypatch):
+    """Eq. 14: each model step minimises the adversarial REINFORCE term + the supervised NLL on
+    D^ES + the release's weight decay, each with weight one (1/lambda is inside the first), on
+    every dynamics parameter. Without the NLL the model drifts from the data; without the
+    adversarial term i-RMIRL is not robust (plain MBPO)."""
+    run, args = tiny_run()
+    for s in spy_adversarial_phase(run, args, monkeypatch):
+        assert len(s["params"]) == len(list(run.dynamics.parameters()))
+        assert all(p is q for p, q in zip(s["params"], run.dynamics.parameters()))
+        for name, grad in s["d_loss"].items():
+            assert grad is not None and grad.item() == 1.0, f"d model loss / d {name} = {grad}, not 1"
+
+
+def test_rollouts_sample_the_stochastic_policy_not_its_mean(tiny_run):
+    """Algorithm 1 line 2: the rollout buffer (the learner pairs of the contrast) holds samples
+    of pi(.|s), not the deterministic tanh(mean): the pre-tanh noise (atanh(a) - mean(s)) / std(s)
+    of the stored actions is standard normal."""
+    run, args = tiny_run()
+    irmirl.refresh_rollouts(run, args)
+    n = run.rollout_buffer.size
+    obs, act = run.rollout_buffer.data["observations"][:n], run.rollout_buffer.data["actions"][:n]
+    with torch.no_grad():
+        mean, log_std = run.actor(obs)
+    noise = (torch.atanh(act.double()) - mean.double()) / log_std.double().exp()
+    assert noise.numel() > 300
+    assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
+
+
 @pytest.mark.parametrize("ratio", ["0", "1"])
 def test_rollouts_start_from_the_states_the_expert_ratio_names(tiny_run, ratio):
     run, args = tiny_run("--expert-ratio", ratio)
@@ -586,7 +672,8 @@ SMOKE_BRANCHES = [
     ("no gradient penalty", ["--gp-weight", "0"]),
     ("single Q", ["--num-q", "1"]),
     ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--grad-clip", "0",
-                         "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4"]),
+                         "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4", "--adv-q-clip",
+                         "--actor-grad-clip", "1000"]),
 ]  # fmt: skip
 
 

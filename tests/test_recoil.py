@@ -416,6 +416,39 @@ def test_train_step_critic_then_awr_on_the_updated_critic_then_polyak(hopper_fil
         torch.testing.assert_close(new, old + args.tau * (online - old), rtol=1e-6, atol=1e-7)  # Polyak, rate tau
 
 
+def test_train_step_draws_the_expert_batch_from_e_and_the_offline_batch_from_d(hopper_files, tmp_path, monkeypatch):
+    """Eq. 3 / the release: the critic's expert term and the AWR expert rows read E (the expert
+    trajectories) and the suboptimal terms read D (offline + expert rows); swapped sources would
+    push Q up on suboptimal pairs. D holds E, so a D batch must also hold rows that are not E's."""
+    args = recoil.parse_args(argv("recoil", hopper_files, tmp_path, tmp_path / "cache"))
+    run = recoil.setup(args)
+    seen = []
+    critic_loss_terms, policy_loss_terms = recoil.critic_loss_terms, recoil.policy_loss_terms
+
+    def critic_spy(critic, target, actor, expert, offline, *a, **k):
+        seen.append(("critic", expert, offline))
+        return critic_loss_terms(critic, target, actor, expert, offline, *a, **k)
+
+    def actor_spy(actor, critic, expert, offline, *a, **k):
+        seen.append(("actor", expert, offline))
+        return policy_loss_terms(actor, critic, expert, offline, *a, **k)
+
+    monkeypatch.setattr(recoil, "critic_loss_terms", critic_spy)
+    monkeypatch.setattr(recoil, "policy_loss_terms", actor_spy)
+    recoil.train_step(run, args, common.RunningMeans(0))
+
+    def rows_in(batch, data):  # per batch row: is it a (state, action, next state) row of `data`?
+        keys = ("observations", "actions", "next_observations")
+        row, pool = (torch.cat([d[k] for k in keys], 1) for d in (batch, data))
+        return (row[:, None] == pool[None]).all(-1).any(1)
+
+    assert [name for name, _, _ in seen] == ["critic", "actor"]
+    for name, expert, offline in seen:
+        assert rows_in(expert, run.expert).all(), f"{name} step: expert batch rows outside E"
+        assert rows_in(offline, run.offline).all(), f"{name} step: offline batch rows outside D"
+        assert not rows_in(offline, run.expert).all(), f"{name} step: offline batch drawn from E only"
+
+
 def test_optimizer_step_clips_the_gradient_norm():
     w = torch.nn.Parameter(torch.zeros(4))
     opt = torch.optim.SGD([w], lr=1.0)

@@ -237,6 +237,26 @@ def test_actor_loss_prefers_higher_q_and_uses_the_min_over_heads():
     assert not logp.requires_grad
 
 
+def test_actor_loss_differentiates_through_q_into_the_sampled_action():
+    """SAC's actor improves by moving its reparameterised action uphill in Q: the gradient must
+    reach the actor through Q(s, a(theta)), not only through alpha log pi. With alpha = 0 the
+    entropy term carries no gradient, so a detached action leaves the actor with none at all."""
+    actor, critic, _, _ = nets()
+    obs = batch(16, 1)["observations"]
+
+    def loss_at_fixed_noise():  # -mean min_k Q_k(s, a), a ~ pi(.|s) with the same noise each call
+        torch.manual_seed(0)
+        return rmirl.policy_loss_terms(actor, critic, obs, 0.0)[0]
+
+    before = loss_at_fixed_noise()
+    grads = torch.autograd.grad(before, list(actor.parameters()))
+    assert sum(g.abs().sum() for g in grads) > 0, "no gradient reaches the actor through Q"
+    with torch.no_grad():
+        for p, g in zip(actor.parameters(), grads):
+            p -= 1e-3 * g
+    assert loss_at_fixed_noise() < before  # the step raised min Q of the same-noise samples
+
+
 @pytest.mark.parametrize("entropy_vs_target", ["below", "above"])
 def test_alpha_loss_drives_the_entropy_toward_its_target(entropy_vs_target):
     """Target entropy -|A|: alpha must grow while the entropy -E[log pi] is below it (more
@@ -588,6 +608,90 @@ def test_one_train_step_moves_the_target_critic_by_tau_toward_the_updated_critic
     for old, new, online in zip(before, run.critic_target.parameters(), run.critic.parameters()):
         assert not torch.equal(online, old)  # the critic stepped first
         torch.testing.assert_close(new, old + 0.25 * (online - old), rtol=1e-6, atol=1e-7)
+
+
+def test_the_actor_step_reads_the_online_critic_just_updated(hopper_files, tmp_path, monkeypatch):
+    """SAC's policy step follows the critic this step just updated (the release's order), not
+    the slow Polyak target: the critic the actor step reads must hold the parameters run.critic
+    has after its update, and they must differ from the ones before the step."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--default-init-critic")
+    run = rmirl.setup(args)
+    before = [p.detach().clone() for p in run.critic.parameters()]
+    seen, original = {}, rmirl.policy_loss_terms
+
+    def spy(actor, critic, *a, **k):
+        seen["critic"], seen["params"] = critic, [p.detach().clone() for p in critic.parameters()]
+        return original(actor, critic, *a, **k)
+
+    monkeypatch.setattr(rmirl, "policy_loss_terms", spy)
+    rmirl.train_step(run, args, 1, common.RunningMeans(0))
+    assert seen["critic"] is run.critic, "the actor step read another critic than run.critic"
+    assert all(torch.equal(s, p) for s, p in zip(seen["params"], run.critic.parameters()))
+    assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))  # after the critic's update
+
+
+def spy_adversarial_phase(run, args, monkeypatch):
+    """Run one adversarial phase, recording each model step: the critic adversarial_loss_terms
+    was handed, its terms, and the loss and parameters given to the optimizer of the model."""
+    steps, loss_terms, step = [], rmirl.adversarial_loss_terms, rmirl.optimizer_step
+
+    def terms_spy(dynamics, actor, critic, *a, **k):
+        terms, next_obs = loss_terms(dynamics, actor, critic, *a, **k)
+        steps.append({"critic": critic, "terms": terms})
+        return terms, next_obs
+
+    def step_spy(optimizer, loss, params, *a, **k):
+        if optimizer is run.dynamics_opt:
+            terms = steps[-1]["terms"]
+            names = ("adversarial", "model_nll", "model_decay")
+            grads = torch.autograd.grad(loss, [terms[n] for n in names], retain_graph=True, allow_unused=True)
+            steps[-1] |= {"params": params, "d_loss": dict(zip(names, grads))}
+        return step(optimizer, loss, params, *a, **k)
+
+    monkeypatch.setattr(rmirl, "adversarial_loss_terms", terms_spy)
+    monkeypatch.setattr(rmirl, "optimizer_step", step_spy)
+    rmirl.adversarial_phase(run, args, torch.tensor(0.1))
+    monkeypatch.undo()
+    assert len(steps) == args.adv_steps
+    return steps
+
+
+def test_the_adversarial_phase_reads_the_online_critic(hopper_files, tmp_path, monkeypatch):
+    """Eq. 14-15: the model is trained against the policy's current value, the online critic
+    (the release's); the target critic lags it by the Polyak average."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
+    run = rmirl.setup(args)
+    for s in spy_adversarial_phase(run, args, monkeypatch):
+        assert s["critic"] is run.critic, "the adversarial phase read another critic than run.critic"
+
+
+def test_the_model_step_descends_reinforce_plus_nll_plus_weight_decay(hopper_files, tmp_path, monkeypatch):
+    """Eq. 14: each model step minimises the adversarial REINFORCE term + the supervised NLL on
+    D^ES + the release's weight decay, each with weight one (the 1/lambda is inside the first),
+    on the dynamics parameters. Without the NLL the model drifts from the data; without the
+    adversarial term RMIRL is plain MBPO."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
+    run = rmirl.setup(args)
+    for s in spy_adversarial_phase(run, args, monkeypatch):
+        assert s["params"] is run.dynamics_params
+        for name, grad in s["d_loss"].items():
+            assert grad is not None and grad.item() == 1.0, f"d model loss / d {name} = {grad}, not 1"
+
+
+def test_rollouts_sample_the_stochastic_policy_not_its_mean(hopper_files, tmp_path):
+    """The rollout buffer holds samples of pi(.|s) (the release's, and what the reward and the
+    critic are trained on), not the deterministic tanh(mean): the pre-tanh noise
+    (atanh(a) - mean(s)) / std(s) of the stored actions is standard normal."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
+    run = rmirl.setup(args)
+    rmirl.refresh_rollouts(run, args)
+    n = run.rollout_buffer.size
+    obs, act = run.rollout_buffer.data["observations"][:n], run.rollout_buffer.data["actions"][:n]
+    with torch.no_grad():
+        mean, log_std = run.actor(obs)
+    noise = (torch.atanh(act.double()) - mean.double()) / log_std.double().exp()
+    assert noise.numel() > 300
+    assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
 
 
 def test_adversarial_rollout_restarts_rows_at_the_obs_limit_and_the_batch_every_horizon(
