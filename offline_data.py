@@ -15,7 +15,9 @@ import contextlib
 import hashlib
 import json
 import os
+import socket
 import sys
+import time
 import zlib
 
 import numpy as np
@@ -36,17 +38,96 @@ class UserError(Exception):
     """A mistake in the user's input: printed as one line, exit code 2, no traceback."""
 
 
+class CorruptFile(UserError):
+    """A file that is there and readable but whose bytes are not the HDF5 file it should be
+    (cut short by a kill or a full disk, overwritten). A cached built-in one is rebuilt."""
+
+    def __init__(self, path, reason):
+        super().__init__(
+            f"{path}: corrupt or truncated hdf5 file, or not HDF5 at all ({reason}); re-download or regenerate it"
+        )
+        self.reason = reason
+
+
+# Temporaries are named <path>.tmp.<pid>.<host>: the host tells a folder shared between machines
+# (a cluster's file system) which process a temporary belongs to.
+_HOST = socket.gethostname()
+
+
 @contextlib.contextmanager
 def atomic_write(path):
     """Yield a temporary path beside `path`; it replaces `path` only if the block
-    finishes, so a killed or failed write never leaves a file that looks complete."""
-    tmp = f"{path}.tmp.{os.getpid()}"
+    finishes, so a killed or failed write never leaves a file that looks complete.
+    What a killed earlier writer left beside `path` is removed first."""
+    remove_stale_temporaries(path)
+    tmp = f"{path}.tmp.{os.getpid()}.{_HOST}"
     try:
         yield tmp
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: it runs, as another user
+        return True
+    return True
+
+
+def remove_stale_temporaries(path):
+    """Delete the temporaries of `path` whose writer, a process of this machine, is gone (killed
+    during a checkpoint or dataset write, which no `finally` survives). Those of live processes
+    and of other machines are left alone."""
+    folder, prefix = os.path.dirname(os.path.abspath(path)), os.path.basename(path) + ".tmp."
+    try:
+        names = [n for n in os.listdir(folder) if n.startswith(prefix)]
+    except OSError:
+        return
+    for name in names:
+        pid, _, host = name[len(prefix) :].partition(".")  # no host: written before temporaries named it
+        if pid.isdigit() and host in ("", _HOST) and not _alive(int(pid)):
+            with contextlib.suppress(OSError):
+                os.remove(os.path.join(folder, name))
+
+
+@contextlib.contextmanager
+def file_lock(path, waiting):
+    """An exclusive lock on `path`.lock (POSIX flock; elsewhere no lock), held for the block: two
+    processes that would write `path` take turns. `waiting` is printed when the other has it."""
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        yield
+        return
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".lock", "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(waiting, file=sys.stderr, flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def folder_problem(path):
+    """Why no run (or cache) folder can be made or written at `path`, or None when one can: the
+    nearest part of `path` that exists must be a folder this process may write in."""
+    existing = os.path.abspath(path)
+    while not os.path.lexists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        return f"{existing} is a file, not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable (permission denied or a read-only file system)"
+    return None
 
 
 def progress_bar(total, initial, desc, disable=False):
@@ -120,26 +201,27 @@ def load_dataset(env, dataset, data_dir=None):
         data = _load_minari(dataset[len("minari:") :])
         source = dataset
     elif dataset in BUILTIN_DATASETS:
-        path = builtin_path(env, dataset, data_dir)
-        if not os.path.exists(path):
-            _build_builtin(env, dataset, path)
-        elif not built_is_current(env, dataset, path):
-            print(
-                f"{path} was built from snapshots that no longer ship or under another simulator than "
-                f"{_simulator()}; rebuilding it",
-                file=sys.stderr,
-                flush=True,
+        source = builtin_path(env, dataset, data_dir)
+        data = _load_builtin(env, dataset, source)
+    elif dataset.endswith((".hdf5", ".h5")) or os.path.sep in dataset or os.path.exists(dataset):
+        if os.path.isdir(dataset):
+            raise UserError(
+                f"{dataset} is a folder, not a dataset file; give a D4RL-layout .hdf5 file "
+                f"or a built-in name ({', '.join(BUILTIN_DATASETS)})"
             )
-            _build_builtin(env, dataset, path)
-        data = read_d4rl_hdf5(path)
-        source = path
-    elif dataset.endswith((".hdf5", ".h5")) or os.path.sep in dataset:
-        if not os.path.isfile(dataset):
+        if not os.path.exists(dataset):
             raise UserError(
                 f"dataset file {dataset} does not exist; give a D4RL-layout .hdf5 path "
                 f"or a built-in name ({', '.join(BUILTIN_DATASETS)})"
             )
+        if not os.path.isfile(dataset):
+            raise UserError(f"{dataset} is not a regular file (a device, a pipe?); give a D4RL-layout .hdf5 file")
         data = read_d4rl_hdf5(dataset)
+        # our builder's files say which env they were rolled out in: walker2d and halfcheetah
+        # data have the same dimensions, and only this tells them apart
+        built_for = _built_for(dataset)
+        if built_for not in (None, ENV_IDS[env]):
+            raise UserError(f"{dataset} was built for {built_for}, not {ENV_IDS[env]}; is --env right?")
         source = dataset
     else:
         raise UserError(
@@ -150,14 +232,50 @@ def load_dataset(env, dataset, data_dir=None):
     return data
 
 
-def _build_builtin(env, dataset, path):
+def _load_builtin(env, dataset, path):
+    """The cached built-in dataset at `path`, built first when it is missing or stale. The cache
+    is ours to repair: a corrupt file is moved aside (one line on stderr) and rebuilt. Checking and
+    building hold a lock on the file, so that two runs that need it build it once. A cache folder
+    this process cannot write (one shared read-only, say) is read as it is."""
+    remove_stale_temporaries(path)
+    if not os.path.isfile(path):
+        _check_buildable(env, dataset)  # before the lock: a refusal writes nothing
+    unwritable = folder_problem(os.path.dirname(os.path.abspath(path)))
+    lock = contextlib.nullcontext() if unwritable else file_lock(path, f"waiting for another run building {path}")
+    with lock:
+        aside, note = None, None
+        if os.path.isfile(path) and not built_is_current(env, dataset, path):
+            note = (
+                f"{path} was built from snapshots that no longer ship or under another simulator than "
+                f"{_simulator()}; rebuilding it"
+            )
+        elif os.path.isfile(path):
+            try:
+                return read_d4rl_hdf5(path)
+            except CorruptFile as e:
+                aside = f"{path}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+                note = f"{path} is corrupt ({e.reason}); moved it aside to {aside}, rebuilding it"
+        if unwritable:
+            raise UserError(
+                f"built-in dataset {path} cannot be built: {unwritable}; "
+                f"give --data-dir (or ${DATA_DIR_ENV}) a writable folder"
+            )
+        _check_buildable(env, dataset)
+        if aside:
+            os.replace(path, aside)
+        if note:
+            print(note, file=sys.stderr, flush=True)
+        build_dataset(env, dataset, path)
+        return read_d4rl_hdf5(path)
+
+
+def _check_buildable(env, dataset):
     # `random` needs no policy, so it builds for every env
     if dataset != "random" and not has_snapshots(env):
         raise UserError(
             f"built-in dataset {env}-{dataset} is not built yet and no policy snapshots for {env} ship in data/; "
             f"pass a D4RL-layout file with --dataset/--expert-dataset PATH.hdf5 (see README, Data)"
         )
-    build_dataset(env, dataset, path)
 
 
 def read_d4rl_hdf5(path):
@@ -170,21 +288,47 @@ def read_d4rl_hdf5(path):
             missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in f]
             if missing:
                 raise UserError(f"{path}: not a D4RL-layout file, missing key(s) {', '.join(missing)}")
-            data = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals")}
-            n = len(data["observations"])
-            data["timeouts"] = f["timeouts"][()] if "timeouts" in f else np.zeros(n, dtype=bool)
-            has_next = "next_observations" in f
-            if has_next:
-                data["next_observations"] = f["next_observations"][()]
+            data = {k: _read_array(f, k, path) for k in D4RL_KEYS if k in f}
     except UserError:
         raise
-    except (OSError, KeyError, ValueError) as e:
-        raise UserError(
-            f"{path}: corrupt or truncated hdf5 file ({str(e).splitlines()[0]}); delete it and rebuild or re-download"
-        )
-    if not has_next:
+    except (OSError, KeyError, ValueError, RuntimeError) as e:
+        raise _unreadable(path, e)
+    data.setdefault("timeouts", np.zeros(len(data["observations"]), dtype=bool))
+    check_rows(data, path)  # before anything indexes one array with another's length
+    if "next_observations" not in data:
         data = _drop_unknown_successors(data)
     return _canonical(data)
+
+
+def _read_array(f, key, path):
+    import h5py
+
+    node = f[key]
+    if not isinstance(node, h5py.Dataset) or node.ndim == 0 or not (node.dtype == bool or node.dtype.kind in "iuf"):
+        raise UserError(f"{path}: not a D4RL-layout file, {key} is not an array of numbers (one row per transition)")
+    return node[()]
+
+
+def _unreadable(path, error):
+    """The UserError of a file h5py cannot open or read: permissions and folders are named as
+    such (and never called corrupt); anything else means its bytes are bad."""
+    if isinstance(error, PermissionError):
+        return UserError(f"{path}: permission denied; make it readable (chmod u+r) or copy it somewhere readable")
+    if isinstance(error, IsADirectoryError):
+        return UserError(f"{path} is a folder, not a dataset file; give a D4RL-layout .hdf5 file")
+    if isinstance(error, FileNotFoundError):
+        return UserError(f"{path} does not exist")
+    return CorruptFile(path, str(error).splitlines()[0] if str(error) else type(error).__name__)
+
+
+def _built_for(path):
+    """The env id our builder (or collect.py) recorded in the file's metadata, or None."""
+    import h5py
+
+    with contextlib.suppress(OSError, KeyError, ValueError, TypeError), h5py.File(path, "r") as f:
+        value = f["metadata/env_id"][()]
+        return value.decode() if isinstance(value, bytes) else str(value)
+    return None
 
 
 def _drop_unknown_successors(data):
@@ -219,14 +363,24 @@ def _canonical(data):
     }
 
 
-def check_dataset(data, env, source):
+def check_rows(data, source):
+    """Every array has one row per transition (and there is at least one)."""
     n = len(data["observations"])
     if n == 0:
         raise UserError(f"{source}: dataset is empty")
-    for k in D4RL_KEYS:
-        if len(data[k]) != n:
-            raise UserError(f"{source}: key {k} has {len(data[k])} rows, observations has {n}")
-    obs_dim, act_dim = _env_dims(env)
+    for k, v in data.items():
+        if len(v) != n:
+            raise UserError(f"{source}: key {k} has {len(v)} rows, observations has {n}; the arrays must align")
+
+
+# D4RL's and Minari's files hold actions clipped to the bounds, a float's round-off past them at most
+ACTION_BOUND_TOLERANCE = 1e-3  # of the half-width of each action dimension's range
+
+
+def check_dataset(data, env, source):
+    check_rows({k: data[k] for k in D4RL_KEYS}, source)
+    n = len(data["observations"])
+    obs_dim, act_dim, low, high = _env_spaces(env)
     if data["observations"].shape[1:] != (obs_dim,) or data["actions"].shape[1:] != (act_dim,):
         raise UserError(
             f"{source}: observation/action dims {data['observations'].shape[1:]}/{data['actions'].shape[1:]} "
@@ -243,17 +397,29 @@ def check_dataset(data, env, source):
             f"{source}: {int(bad.sum())} of {n} rows contain NaN or inf; "
             f"clean the file (first bad row {int(np.flatnonzero(bad)[0])})"
         )
+    # the policies squash into the bounds: an action outside them was recorded in other units
+    # (unnormalised torques, another env) and would be clamped in silence
+    slack = ACTION_BOUND_TOLERANCE * (high - low) / 2
+    outside = ((data["actions"] < low - slack) | (data["actions"] > high + slack)).any(1)
+    if outside.any():
+        raise UserError(
+            f"{source}: {int(outside.sum())} of {n} rows have actions outside {ENV_IDS[env]}'s bounds "
+            f"[{low.min():g}, {high.max():g}] (max |action| {float(np.abs(data['actions']).max()):g}); "
+            "rescale the actions into the bounds, or is --env right?"
+        )
 
 
-_DIMS = {}
+_SPACES = {}
 
 
-def _env_dims(env):
-    if env not in _DIMS:
+def _env_spaces(env):
+    """(obs_dim, act_dim, action low, action high) of `env`."""
+    if env not in _SPACES:
         e = make_env(env)
-        _DIMS[env] = (e.observation_space.shape[0], e.action_space.shape[0])
+        space = e.action_space
+        _SPACES[env] = (e.observation_space.shape[0], space.shape[0], space.low.copy(), space.high.copy())
         e.close()
-    return _DIMS[env]
+    return _SPACES[env]
 
 
 def write_d4rl_hdf5(path, data, attrs=None):
@@ -306,8 +472,10 @@ def _load_minari(dataset_id):
                 trunc = trunc.copy()
                 trunc[-1] = trunc[-1] or not term[-1]
                 parts["timeouts"].append(trunc)
-    except (OSError, KeyError) as e:
-        raise UserError(f"{path}: corrupt or truncated minari file ({str(e).splitlines()[0]})")
+    except KeyError as e:
+        raise UserError(f"{path}: not a Minari dataset (missing {e}); download it again with `minari download`")
+    except (OSError, ValueError) as e:
+        raise _unreadable(path, e)
     if not parts["observations"]:
         raise UserError(f"{path}: minari dataset has no episodes")
     return _canonical({k: np.concatenate(v) for k, v in parts.items()})
@@ -743,13 +911,14 @@ def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=Tru
                 # other-seed build never takes a default file's name), which saves 2M env steps
                 # the next time either is asked for
                 sibling = builtin_path(env, part, os.path.dirname(path))
-                if not _cached_matches(sibling, _metadata(env, part, manifest, seed, size)):
-                    if seed == DEFAULT_SEED and size is None:
-                        build_dataset(env, part, sibling, seed, None, progress, num_envs)
-                    else:
-                        parts.append(_roll_recipe(env, part, manifest, seed, size, progress, num_envs))
-                        continue
-                parts.append(_read_built(sibling))
+                with file_lock(sibling, f"waiting for another run building {sibling}"):
+                    if not _cached_matches(sibling, _metadata(env, part, manifest, seed, size)):
+                        if seed == DEFAULT_SEED and size is None:
+                            build_dataset(env, part, sibling, seed, None, progress, num_envs)
+                        else:
+                            parts.append(_roll_recipe(env, part, manifest, seed, size, progress, num_envs))
+                            continue
+                    parts.append(_read_built(sibling))
             # the medium half's budget-cut last episode must not run into the first
             # expert episode: it ends there, as a timeout (its successor is real)
             parts[0]["timeouts"][-1] |= ~parts[0]["terminals"][-1]

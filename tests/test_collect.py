@@ -525,7 +525,8 @@ def test_medium_expert_at_the_default_size_caches_its_two_halves_first(shipped, 
     above, never writes under their default names."""
     monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)  # "the default size", at test scale
     both = read_all(build(tmp_path, "medium-expert", size=None, name="hopper-medium-expert-v1.hdf5"))
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
+    # (and the locks two runs building them at once would take turns on)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".lock") == [
         "hopper-expert-v1.hdf5",
         "hopper-medium-expert-v1.hdf5",
         "hopper-medium-v1.hdf5",
