@@ -129,7 +129,7 @@ def main(args):
         return benchmark(args)
     run = setup(args)
     modules = {"actor": run.actor, "actor_opt": run.actor_opt}
-    start_step = common.load_training_state(args.resume, modules, run.generator) if args.resume else 0
+    start_step = common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
     run_dir = common.run_dir_for(args, "bc", dataset=args.expert_dataset)
     logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every

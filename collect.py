@@ -40,7 +40,7 @@ from offline_data import ENV_IDS, Actor, UserError, make_env
 def parse_train_args(argv):
     p = common.ArgumentParser(prog="collect.py train", description="Train a SAC expert and save actor snapshots.")
     p.add_argument("--env", choices=sorted(ENV_IDS), required=True, help="environment short name")
-    p.add_argument("--seed", type=int, default=1, help="seed of the SAC run")
+    p.add_argument("--seed", type=common.SEED, default=1, help="seed of the SAC run")
     p.add_argument(
         "--total-steps", type=int, default=1_000_000, help="environment steps (one update every --update-every)"
     )
@@ -369,7 +369,7 @@ def parse_build_args(argv):
     p.add_argument(
         "--data-dir", default=None, help=f"cache folder (default ${offline_data.DATA_DIR_ENV} or ~/.cache/offline-irl)"
     )
-    p.add_argument("--seed", type=int, default=offline_data.DEFAULT_SEED, help="seed of the rollouts")
+    p.add_argument("--seed", type=common.SEED, default=offline_data.DEFAULT_SEED, help="seed of the rollouts")
     p.add_argument(
         "--size", type=int, default=None, help="transitions per recipe instead of the recipe's own (quick looks)"
     )
@@ -505,7 +505,7 @@ def parse_ship_args(argv):
         help="take medium and medium-replay from this slower-learning run (`train --update-every N`), the expert "
         "and the references from --run-dir (docs/data.md)",
     )
-    p.add_argument("--seed", type=int, default=offline_data.DEFAULT_SEED, help="seed of the evaluations")
+    p.add_argument("--seed", type=common.SEED, default=offline_data.DEFAULT_SEED, help="seed of the evaluations")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.env not in ENV_IDS:

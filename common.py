@@ -17,6 +17,8 @@ rmirl.py share it.
 import argparse
 import contextlib
 import hashlib
+import importlib.util
+import itertools
 import json
 import math
 import os
@@ -42,6 +44,8 @@ from offline_data import UserError as UserError
 from offline_data import atomic_write as atomic_write
 from offline_data import builtin_path as builtin_path
 from offline_data import data_dir as data_dir
+from offline_data import file_lock as file_lock
+from offline_data import folder_problem as folder_problem
 from offline_data import load_dataset as load_dataset
 from offline_data import make_env as make_env
 from offline_data import normalized_score as normalized_score
@@ -65,7 +69,19 @@ def run_cli(main, parse_args, argv=None):
 
 # ---------------------------------------------------------------- flags
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with a one-line error message (argparse prints usage + error)."""
+    """argparse with a one-line error message (argparse prints usage + error), and `checks`:
+    functions f(parser, args) run after parsing, for what one flag's type cannot see alone
+    (other flags, the disk, a checkpoint), so that a run refuses before it does any work."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.checks = []
+
+    def parse_args(self, args=None, namespace=None):
+        parsed = super().parse_args(args, namespace)
+        for check in self.checks:
+            check(self, parsed)
+        return parsed
 
     def error(self, message):
         # "argument --x: must be in [0, 1], got 2.0" reads better as "--x must be in [0, 1], got 2.0"
@@ -96,6 +112,7 @@ NON_NEGATIVE_INT = ranged(int, 0)
 NON_NEGATIVE_FLOAT = ranged(float, 0)
 UNIT_FLOAT = ranged(float, 0, 1)
 OPEN_UNIT_FLOAT = ranged(float, 0, 1, low_open=True)  # (0, 1]: gamma, tau
+SEED = ranged(int, 0, 2**32 - 1)  # what numpy's global seed accepts
 
 
 def env_name(text):
@@ -104,7 +121,13 @@ def env_name(text):
     return text
 
 
-def existing_file(text):
+def checkpoint_file(text):
+    """--resume: a checkpoint file, or a run folder standing for the checkpoint.pt in it."""
+    inside = os.path.join(text, "checkpoint.pt")
+    if os.path.isdir(text) and os.path.isfile(inside):
+        return inside
+    if os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{text} is a folder without a checkpoint.pt; give a run's checkpoint.pt")
     if not os.path.isfile(text):
         raise argparse.ArgumentTypeError(f"{text}: no such checkpoint file")
     return text
@@ -135,7 +158,7 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, da
         action="store_true",
         help="expert trajectories may end in a termination (default: full-length ones only, ended by a timeout)",
     )
-    g.add_argument("--seed", type=int, default=1, help="seed of everything: data selection, networks, evaluation")
+    g.add_argument("--seed", type=SEED, default=1, help="seed of everything: data selection, networks, evaluation")
     g.add_argument("--total-steps", type=POSITIVE_INT, default=total_steps, help="gradient steps of the policy")
     g.add_argument("--eval-every", type=POSITIVE_INT, default=eval_every, help="evaluate in the real env every N steps")
     g.add_argument("--eval-episodes", type=POSITIVE_INT, default=10, help="episodes per periodic evaluation")
@@ -154,7 +177,12 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, da
     g.add_argument(
         "--save-model", action="store_true", help="save the final model (+ observation stats) to the run folder"
     )
-    g.add_argument("--resume", type=existing_file, default=None, help="path of a checkpoint.pt to continue from")
+    g.add_argument(
+        "--resume",
+        type=checkpoint_file,
+        default=None,
+        help="a checkpoint.pt (or its run folder) to continue from, with the flags of the run that wrote it",
+    )
     g.add_argument(
         "--checkpoint-every",
         type=POSITIVE_INT,
@@ -170,7 +198,121 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, da
     )
     g.add_argument("--track", action="store_true", help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
+    parser.checks.append(check_run_args)
     return parser
+
+
+# The flags a --resume may give other values than the run that wrote the checkpoint: how long it
+# trains (no schedule depends on --total-steps), what it logs, evaluates and saves (evaluation
+# runs its own envs, on seeds of its own), where and how fast it runs, where data are cached
+# (built-in datasets are the same arrays in any cache; a resumed run loads its dynamics model
+# from the checkpoint, not from --dynamics-path). Any other flag changes the training itself:
+# the resume refuses it, as continuing one run under another run's settings gives numbers of
+# neither. --device may change its spelling (auto, cuda), not the device the run was on.
+RESUME_MAY_CHANGE = frozenset(
+    {
+        "total_steps", "eval_every", "eval_episodes", "final_eval_episodes", "log_every", "checkpoint_every",
+        "save_model", "track", "no_progress", "out", "resume", "threads", "device", "benchmark", "data_dir",
+        "dynamics_path",
+    }
+)  # fmt: skip
+
+
+def check_run_args(parser, args):
+    """What a run checks before any work (parser.checks of every script): a run folder can be
+    written, and a --resume continues the run its checkpoint is from. A --benchmark writes nothing."""
+    if args.benchmark:
+        return
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise UserError("--track needs wandb: pip install wandb")
+    if args.resume:
+        check_resume(parser, args)
+    elif not args.out:
+        raise UserError("--out is empty; give the folder runs are written to")
+    elif problem := folder_problem(args.out):
+        raise UserError(f"--out {args.out}: {problem}; give --out a folder you can write")
+    if hasattr(args, "dynamics_path") and not args.resume:  # irmirl.py and rmirl.py pretrain a model
+        check_dynamics_cache(args)
+
+
+def check_dynamics_cache(args):
+    """The pretrained dynamics model is loaded or saved at --dynamics-path, or in the data dir: that
+    folder must be writable (a lock file is taken there even to load), or pretraining is lost."""
+    if args.dynamics_path and os.path.isdir(args.dynamics_path):
+        raise UserError(f"--dynamics-path {args.dynamics_path} is a folder; give a file name (say model.pt) in it")
+    if args.dynamics_path:
+        problem = folder_problem(os.path.dirname(os.path.abspath(args.dynamics_path)))
+        where = f"--dynamics-path {args.dynamics_path}"
+    else:
+        problem = folder_problem(os.path.join(data_dir(args.data_dir), "dynamics"))
+        where = f"the dynamics model cache in --data-dir {data_dir(args.data_dir)}"
+    if problem:
+        raise UserError(f"{where}: {problem}; give a writable --dynamics-path (or --data-dir)")
+
+
+def _flag(parser, dest):
+    names = [o for a in parser._actions if a.dest == dest for o in a.option_strings if o.startswith("--")]
+    return names[0] if names else "--" + dest.replace("_", "-")
+
+
+def _same_setting(saved, given):
+    # a dataset file named by another path (relative here, absolute there) is the same setting
+    if saved == given:
+        return True
+    paths = isinstance(saved, str) and isinstance(given, str) and os.path.isfile(saved) and os.path.isfile(given)
+    return paths and os.path.samefile(saved, given)
+
+
+def refuse_other_settings(path, saved, given, flag=lambda k: "--" + k.replace("_", "-")):
+    """UserError when a flag outside RESUME_MAY_CHANGE has another value in `given` (this run's
+    arguments) than in `saved` (the checkpoint's); `flag` names a flag from its dest."""
+    changed = [k for k in given if k not in RESUME_MAY_CHANGE and k in saved and not _same_setting(saved[k], given[k])]
+    if changed:
+        diff = "; ".join(f"{flag(k)} {saved[k]!r}, now {given[k]!r}" for k in changed[:4])
+        may = ", ".join(sorted(flag(k) for k in RESUME_MAY_CHANGE if k in saved or k in given))
+        raise UserError(
+            f"--resume {path}: the run was trained with other settings ({diff}); resume it with its own flags "
+            f"(args.json in its folder) or start a new run; a resume may change only {may}"
+        )
+
+
+def check_resume(parser, args):
+    """Refuse a --resume that would not continue the run its checkpoint is from: a file that is no
+    training checkpoint or is another script's, other training settings (RESUME_MAY_CHANGE aside),
+    a --total-steps the run has passed, another device, a run folder that cannot be written."""
+    path = args.resume
+    ckpt = load_checkpoint(path, mmap=True)  # the arguments only: the tensors stay on disk
+    if not isinstance(ckpt, dict) or not {"step", "args", "generator"} <= set(ckpt):
+        raise UserError(f"--resume {path} is not a training checkpoint (a model.pt?); give a run's checkpoint.pt")
+    saved, given = ckpt["args"], vars(args)
+    foreign = ", ".join("--" + k.replace("_", "-") for k in sorted(set(saved) - set(given))[:4])
+    if foreign:
+        raise UserError(
+            f"--resume {path} was written by another script or version (its flags {foreign} are not this "
+            "script's); resume it with the script that wrote it"
+        )
+    # a flag added since the checkpoint was written counts as its default, which was then the behaviour;
+    # one left at a default of None is the script's to fill in after parsing (recoil's --gp-weight
+    # is the env's), and load_training_state compares what it became
+    defaults = {a.dest: a.default for a in parser._actions}
+    known = {k: v for k, v in given.items() if not (v is None and defaults.get(k) is None)}
+    refuse_other_settings(path, {**defaults, **saved}, known, lambda k: _flag(parser, k))
+    if ckpt["step"] > args.total_steps:
+        raise UserError(
+            f"--resume {path} is at step {ckpt['step']}, past --total-steps {args.total_steps}; "
+            f"give --total-steps {ckpt['step']} or more"
+        )
+    device = get_device(args.device).type
+    if ckpt.get("device", device) != device:
+        raise UserError(
+            f"--resume {path} was trained on {ckpt['device']}, this run is on {device}: their random streams "
+            f"differ; resume it with --device {ckpt['device']}"
+        )
+    if problem := folder_problem(os.path.dirname(os.path.abspath(path))):
+        raise UserError(
+            f"--resume {path}: {problem}, and a resumed run goes on writing in its folder; "
+            "copy the run folder somewhere writable and resume from the copy"
+        )
 
 
 # ---------------------------------------------------------------- seeding, device
@@ -327,6 +469,7 @@ class Logger:
 
         self.run_dir = run_dir
         os.makedirs(run_dir, exist_ok=True)
+        self._lock = _lock_run_dir(run_dir)  # before anything is written there
         with open(os.path.join(run_dir, "args.json"), "w") as f:
             json.dump(vars(args), f, indent=1, default=str)
         path = os.path.join(run_dir, "metrics.jsonl")
@@ -359,14 +502,46 @@ class Logger:
         self.jsonl.close()
         if self.wandb is not None:
             self.wandb.finish()
+        if self._lock is not None:
+            os.close(self._lock)
+
+
+def _lock_run_dir(run_dir):
+    """A lock on the run folder itself (flock of the directory; POSIX only), held while a run
+    writes there, so that a second process resuming the same run refuses instead of interleaving
+    its checkpoints and metrics with the first's. Returns the descriptor that holds it, or None."""
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        return None
+    fd = os.open(run_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise UserError(f"{run_dir} is in use by another process running this run; wait for it to end")
+    return fd
 
 
 def run_dir_for(args, script, dataset=None):
-    """<out>/<script>-<env>-<dataset>-s<seed>-<time>; a resumed run keeps its folder."""
+    """<out>/<script>-<env>-<dataset>-s<seed>-<time>, created here; a resumed run keeps its folder.
+    The name has a one-second clock, so two runs started together could pick the same one: the
+    folder is made with an atomic mkdir, and a run that finds its name taken takes <name>-2, -3..."""
     if args.resume:
         return os.path.dirname(os.path.abspath(args.resume))
     tag = os.path.splitext(os.path.basename(dataset or args.dataset))[0].replace(":", "_").replace("/", "_")
-    return os.path.join(args.out, f"{script}-{args.env}-{tag}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    name = os.path.join(args.out, f"{script}-{args.env}-{tag}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        for n in itertools.count(1):
+            path = name if n == 1 else f"{name}-{n}"
+            try:
+                os.mkdir(path)
+                return path
+            except FileExistsError:
+                continue
+    except OSError as e:  # --out was checked at the start; it changed since
+        raise UserError(f"--out {args.out}: cannot make the run folder ({e.strerror}); give a folder you can write")
 
 
 def save_checkpoint(path, state):
@@ -375,9 +550,12 @@ def save_checkpoint(path, state):
         torch.save(state, tmp)
 
 
-def load_checkpoint(path):
+def load_checkpoint(path, mmap=False):
+    """The checkpoint at `path` (mmap: tensors left on disk until read)."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    except PermissionError:
+        raise UserError(f"--resume {path}: permission denied; make it readable (chmod u+r) or copy the run folder")
     except Exception as e:  # a truncated zip raises RuntimeError, a wrong file UnpicklingError
         raise UserError(f"--resume {path}: cannot read checkpoint ({str(e).splitlines()[0]})")
 
@@ -469,13 +647,18 @@ def save_training_state(path, step, modules, generator, **extra):
     """Atomic checkpoint of everything a bit-identical resume needs: each module's or
     optimiser's state_dict under its name, the sampling generator, the global RNGs, the step."""
     state = {name: m.state_dict() for name, m in modules.items()}
-    state.update(step=step, generator=generator.get_state(), rng=rng_state(), **extra)
+    # the device too: a generator's state (hence the resume) is the device kind's own
+    state.update(step=step, generator=generator.get_state(), rng=rng_state(), device=generator.device.type, **extra)
     save_checkpoint(path, state)
 
 
-def load_training_state(path, modules, generator):
-    """Restore what save_training_state wrote into `modules` and `generator`; returns the step."""
+def load_training_state(path, modules, generator, args=None):
+    """Restore what save_training_state wrote into `modules` and `generator`; returns the step.
+    With `args`, the run's arguments as the script filled them in, a resume under other training
+    settings is refused (the flags given were compared when parsed: check_resume)."""
     ckpt = load_checkpoint(path)
+    if args is not None:
+        refuse_other_settings(path, ckpt.get("args", {}), vars(args))
     try:
         for name, m in modules.items():
             m.load_state_dict(ckpt[name])
@@ -788,27 +971,10 @@ def dynamics_fingerprint(config, obs, act, next_obs):
     return h.hexdigest()[:16]
 
 
-@contextlib.contextmanager
 def _exclusive(path):
-    """An exclusive lock on `path`.lock (POSIX flock; elsewhere no lock): two runs that need
-    the same model take turns, so the second loads what the first trained instead of
-    training it again."""
-    try:
-        import fcntl
-    except ImportError:  # Windows
-        yield
-        return
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".lock", "a") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(f"waiting for another run that is pretraining {path}", file=sys.stderr, flush=True)
-            fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+    """An exclusive lock on `path`.lock: two runs that need the same model take turns, so the
+    second loads what the first trained instead of training it again."""
+    return file_lock(path, f"waiting for another run that is pretraining {path}")
 
 
 def pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs, fingerprint=None):

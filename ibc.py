@@ -385,7 +385,7 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    start_step = common.load_training_state(args.resume, run.modules, run.generator) if args.resume else 0
+    start_step = common.load_training_state(args.resume, run.modules, run.generator, args) if args.resume else 0
     run_dir = common.run_dir_for(args, "ibc", dataset=args.expert_dataset)
     logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every

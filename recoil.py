@@ -482,7 +482,7 @@ def main(args):
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "actor_opt": run.actor_opt, "critic_opt": run.critic_opt,
     }  # fmt: skip
-    start_step = common.load_training_state(args.resume, modules, run.generator) if args.resume else 0
+    start_step = common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
     run_dir = common.run_dir_for(args, "recoil")
     logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every

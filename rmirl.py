@@ -589,7 +589,7 @@ def main(args):
     }  # fmt: skip
     start_step, dynamics_info = 0, None
     if args.resume:
-        start_step = common.load_training_state(args.resume, modules, run.generator)
+        start_step = common.load_training_state(args.resume, modules, run.generator, args)
     else:
         dynamics_info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
     run_dir = common.run_dir_for(args, "rmirl")
