@@ -129,10 +129,11 @@ def script_defaults(algo):
 
 def parse_script_args(algo, argv):
     """The script's own parse_args on a run's flags: a bad value stops the sweep before any run
-    starts, with the script's message."""
+    starts, with the script's message. What a run checks on disk before it starts (its --out, its
+    checkpoint: common.check_run_args) is left to the run, where and when it runs."""
     err = io.StringIO()
     try:
-        with contextlib.redirect_stderr(err):
+        with contextlib.redirect_stderr(err), mock.patch.object(common, "check_run_args", lambda parser, args: None):
             return script(algo).parse_args(argv)
     except SystemExit:
         message = err.getvalue().strip().splitlines()[-1].removeprefix("error: ").removesuffix(" (see --help)")
@@ -745,11 +746,7 @@ def run_config(algo, values):
 def collect_runs(sweep_dir):
     """Every run under `sweep_dir`: the sweep's own (sweep.json, started or not) and any other
     run folder found there. Status: finished, in progress, failed or not started."""
-    expected = {}
-    manifest = os.path.join(sweep_dir, "sweep.json")
-    if os.path.isfile(manifest):
-        with open(manifest) as f:
-            expected = json.load(f)["runs"]
+    expected = read_manifest(sweep_dir)["runs"]
     runs, seen = [], set()
 
     def add(key, algo, folder, values, out=None):
@@ -1178,8 +1175,10 @@ def report_main(args):
             import matplotlib  # noqa: F401
         except ImportError:
             raise UserError('the figures need matplotlib: pip install -e ".[report]" (or pass --no-figures)')
-    report = build_report(args.sweep_dir, args.reps, args.curve_reps, args.workers)
     out = args.out or os.path.join(args.sweep_dir, "report")
+    if problem := common.folder_problem(out):
+        raise UserError(f"{out}: {problem}; give the report an --out folder you can write")
+    report = build_report(args.sweep_dir, args.reps, args.curve_reps, args.workers)
     os.makedirs(out, exist_ok=True)
     written = []
     with common.atomic_write(os.path.join(out, "table1.md")) as tmp, open(tmp, "w") as f:
@@ -1230,7 +1229,7 @@ def parse_args(argv=None):
     g.add_argument("--algos", type=csv(str), default=None, help=f"comma list of {', '.join(ALGOS)}")
     g.add_argument("--envs", type=csv(common.env_name), default=None, help=f"comma list of {', '.join(ENVS)}")
     g.add_argument("--datasets", type=csv(str), default=None, help="comma list of built-in names or .hdf5 paths")
-    g.add_argument("--seeds", type=csv(int), default=None, help="comma list, e.g. 1,2,3")
+    g.add_argument("--seeds", type=csv(common.SEED), default=None, help="comma list, e.g. 1,2,3")
     g.add_argument("--set", action="append", default=[], metavar="[ALGO:]FLAG=V1,V2",
                    help="a script flag and its values, one axis of the grid (repeatable)")
     g.add_argument("--budget", type=common.POSITIVE_FLOAT, default=1.0,
@@ -1283,10 +1282,25 @@ def write_manifest(sweep_dir, runs, argv):
     """sweep.json: every run of the sweep and its flags. The same folder with other flags for a
     run (another budget, say) would mix two sweeps' numbers: refused."""
     path = os.path.join(sweep_dir, "sweep.json")
-    manifest = {"runs": {}, "commands": []}
-    if os.path.isfile(path):
+    # two sweeps started at once in one folder: each adds its runs to what the other wrote
+    with common.file_lock(path, f"waiting for another sweep writing {path}"):
+        _update_manifest(path, sweep_dir, runs, argv)
+
+
+def read_manifest(sweep_dir):
+    """sweep.json of a sweep folder ({"runs": {}, "commands": []} when there is none)."""
+    path = os.path.join(sweep_dir, "sweep.json")
+    if not os.path.isfile(path):
+        return {"runs": {}, "commands": []}
+    try:
         with open(path) as f:
-            manifest = json.load(f)
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path} is unreadable ({e}); restore it, or give this sweep another --sweep-dir")
+
+
+def _update_manifest(path, sweep_dir, runs, argv):
+    manifest = read_manifest(sweep_dir)
     for r in runs:
         old = manifest["runs"].get(r["key"])
         same = old is None or old["argv"] == r["argv"]
@@ -1299,7 +1313,6 @@ def write_manifest(sweep_dir, runs, argv):
             )
         manifest["runs"][r["key"]] = {"algo": r["algo"], "argv": r["argv"]}
     manifest["commands"].append({"time": time.strftime("%Y-%m-%d %H:%M:%S"), "argv": argv})
-    os.makedirs(sweep_dir, exist_ok=True)
     with common.atomic_write(path) as tmp, open(tmp, "w") as f:
         json.dump(manifest, f, indent=1)
 
@@ -1307,6 +1320,8 @@ def write_manifest(sweep_dir, runs, argv):
 def main(args):
     if args.command == "report":
         return report_main(args)
+    if not args.dry_run and (problem := common.folder_problem(args.sweep_dir)):
+        raise UserError(f"--sweep-dir {args.sweep_dir}: {problem}; give a folder you can write")
     runs = expand(args)
     if args.dry_run:
         for r in runs:
