@@ -140,15 +140,26 @@ def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tm
 @pytest.mark.parametrize("name", PRESENT)
 def test_updates_per_second_leaves_out_evaluation_and_checkpoints(name, hopper_files, tmp_path, cache, monkeypatch):
     """charts/updates_per_second is training throughput (sweep.py prices the full Table 1
-    with it): the evaluation and checkpoint at step 20, made to take 0.5 s each here, stay
-    out of the period (20, 40]. Counted in, its 20 updates would log under 20 updates/s."""
+    with it): the evaluation and the checkpoint at step 20 stay out of the period (20, 40].
+    On a clock that moves only while they run (1000 s each), that period took no time at all;
+    counted in, its 20 updates would log 20 / 2000 s = 0.01 updates/s. The clock is the test's
+    own, so that the machine's speed and load have no say in the result."""
+    clock = [0.0]
+    monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
+
+    def slow(real):
+        def call(*args, **kwargs):
+            clock[0] += 1000.0
+            return real(*args, **kwargs)
+
+        return call
+
     for fn in ("evaluate", "save_training_state"):
-        real = getattr(common, fn)
-        monkeypatch.setattr(common, fn, lambda *a, real=real, **kw: (time.sleep(0.5), real(*a, **kw))[1])
+        monkeypatch.setattr(common, fn, slow(getattr(common, fn)))
     run(name, hopper_files, tmp_path, cache)
     logged = [json.loads(line) for line in open(os.path.join(only_run_dir(tmp_path), "metrics.jsonl"))]
     speed = {r["step"]: r["charts/updates_per_second"] for r in logged if "charts/updates_per_second" in r}
-    assert speed[40] > 20, speed
+    assert clock[0] >= 2000 and speed[40] > 1e6, speed  # 20 updates over the 1e-9 s floor of a zero period
 
 
 @pytest.mark.parametrize("name", PRESENT)

@@ -29,6 +29,8 @@ import sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REAL = [a for a in ("irmirl", "rmirl", "bc") if a in sweep.present_algos()]  # two share a dynamics model
+# the report's tables need no matplotlib (an optional extra); where it is absent they are tested alone
+NO_FIGURES_WITHOUT_MATPLOTLIB = [] if importlib.util.find_spec("matplotlib") else ["--no-figures"]
 
 
 def tiny_sets(algos):
@@ -431,7 +433,9 @@ def test_slurm_launcher_with_submitits_local_executor(reference, hopper_files, t
 
 def test_report_on_the_real_tiny_runs(reference, tmp_path):
     report = sweep.report_main(
-        sweep.parse_args(["report", str(reference["dir"]), "--out", str(tmp_path), "--reps", "200"])
+        sweep.parse_args(
+            ["report", str(reference["dir"]), "--out", str(tmp_path), "--reps", "200", *NO_FIGURES_WITHOUT_MATPLOTLIB]
+        )
     )
     finals = {k: r["final"][sweep.SCORE] for k, r in reference["results"].items()}
     (row,) = report["table1"]
@@ -455,13 +459,19 @@ def test_a_sweep_kept_in_git_is_skipped_and_reported_without_its_ignored_files(r
     """A sweep under results/ is committed without what .gitignore drops there (checkpoints,
     TensorBoard files, locks): what remains must still mark its runs finished for a restarted
     sweep on another machine, and give the same report."""
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    # the checkout's .gitignore in a repository of its own: a copy of the tree without .git works too
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    shutil.copy(os.path.join(ROOT, ".gitignore"), repo / ".gitignore")
     kept = tmp_path / "kept"
     shutil.copytree(reference["dir"], kept)
     files = [os.path.relpath(os.path.join(d, f), kept) for d, _, fs in os.walk(kept) for f in fs]
     probe = [os.path.join("results", "table1", f) for f in files]
     ignored = subprocess.run(
-        ["git", "-C", repo, "check-ignore", "--no-index", "--stdin"],
+        ["git", "-C", str(repo), "check-ignore", "--no-index", "--stdin"],
         input="\n".join(probe), capture_output=True, text=True,
     ).stdout.split()  # fmt: skip
     assert any(f.endswith("checkpoint.pt") for f in ignored) and any("tfevents" in f for f in ignored)
@@ -473,7 +483,8 @@ def test_a_sweep_kept_in_git_is_skipped_and_reported_without_its_ignored_files(r
     report = {}
     for name, folder in (("reference", reference["dir"]), ("kept", kept)):
         out = tmp_path / f"report-{name}"
-        report[name] = sweep.report_main(sweep.parse_args(["report", str(folder), "--out", str(out), "--reps", "50"]))
+        flags = ["report", str(folder), "--out", str(out), "--reps", "50", *NO_FIGURES_WITHOUT_MATPLOTLIB]
+        report[name] = sweep.report_main(sweep.parse_args(flags))
     assert report["kept"]["table1"] == report["reference"]["table1"]
 
 
