@@ -596,8 +596,10 @@ def main(args):
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
             {
+                "script": "irmirl",  # transfer.py reads the reward from here
                 "actor": run.actor.state_dict(),
                 "critic": run.critic.state_dict(),
+                "critic_target": run.critic_target.state_dict(),  # V(s') of the reward
                 "dynamics": run.dynamics.state_dict(),
                 "obs_mean": run.obs_mean,
                 "obs_std": run.obs_std,

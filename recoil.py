@@ -520,7 +520,13 @@ def main(args):
     if args.save_model:
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
-            {"actor": run.actor.state_dict(), "critic": run.critic.state_dict(), **saved},
+            {
+                "script": "recoil",  # transfer.py reads the implicit reward from here
+                "actor": run.actor.state_dict(),
+                "critic": run.critic.state_dict(),
+                "critic_target": run.critic_target.state_dict(),  # V(s') of the reward
+                **saved,
+            },
         )
     print(
         f"recoil {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "

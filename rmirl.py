@@ -640,9 +640,11 @@ def main(args):
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
             {
+                "script": "rmirl",  # transfer.py reads the reward from here
                 "actor": run.actor.state_dict(),
                 "critic": run.critic.state_dict(),
-                "reward": run.reward.state_dict(),
+                "critic_target": run.critic_target.state_dict(),  # as irmirl.py and recoil.py save it
+                "reward": run.reward.state_dict(),  # the explicit reward r_psi(s,a)
                 "dynamics": run.dynamics.state_dict(),
                 "obs_mean": run.obs_mean,
                 "obs_std": run.obs_std,
