@@ -161,6 +161,10 @@ def parse_args(argv=None):
                    help="runs are written to <out>/transfer-<env>-<reward>-<shift>-s<seed>-<time>")
     g.add_argument("--save-model", action="store_true",
                    help="save the final SAC actor (snapshot format) to the run folder")
+    g.add_argument("--resume", type=common.existing_file, default=None,
+                   help="continue from a checkpoint.pt of this script (same flags; a new episode starts there)")
+    g.add_argument("--checkpoint-every", type=common.POSITIVE_INT, default=None,
+                   help="write checkpoint.pt every N env steps (default: every evaluation)")
     g.add_argument("--log-every", type=common.POSITIVE_INT, default=1000, help="log losses every N steps")
     g.add_argument("--benchmark", type=common.NON_NEGATIVE_INT, default=0,
                    help="time N SAC iterations (env step, reward, update), print updates/s, write nothing")
@@ -473,6 +477,7 @@ def setup(args):
     obs_dim = run.env.observation_space.shape[0]
     run.sac = make_sac(obs_dim, space.shape[0], space.low, space.high, args, device)
     run.obs, _ = run.env.reset(seed=args.seed)
+    run.episodes = 0  # finished so far
     run.episode = {"return": 0.0, "reward_return": 0.0, "length": 0}
     run.finished = []  # (true return, return under SAC's reward, length) of the episodes of this log period
     return run
@@ -499,6 +504,7 @@ def train_step(run, args, step):
     run.obs = next_obs
     if term or trunc:
         run.finished.append(tuple(run.episode.values()))
+        run.episodes += 1
         run.episode = {"return": 0.0, "reward_return": 0.0, "length": 0}
         run.obs, _ = env.reset()
     if step >= args.learning_starts:
@@ -546,6 +552,51 @@ def evaluate_sac(run, args, episodes, step):
     return metrics
 
 
+# what a resumed run must share with the run that wrote the checkpoint
+RESUME_FLAGS = ("env", "run", "reward", "shift", "seed", "alive_bonus", "buffer_size", "batch_size", "gamma", "tau")
+SAC_MODULES = ("actor", "qf", "qf_target", "q_opt", "actor_opt", "alpha_opt")
+
+
+def save_state(path, run, args, step, zero_shot_metrics):
+    """SAC's networks, optimisers, temperature, the filled part of the replay buffer, the random
+    states and the zero-shot metrics, atomically. The env's own state is not saved: a resumed
+    run starts a new episode (as collect.py train does)."""
+    sac = run.sac
+    state = {name: getattr(sac, name).state_dict() for name in SAC_MODULES}
+    state |= {
+        "step": step, "episodes": run.episodes, "log_alpha": sac.log_alpha.detach().clone(), "last": sac.last,
+        "buffer": {k: v[: min(step, sac.cap)].clone() for k, v in sac.buf.items()},
+        "rng": common.rng_state(), "action_rng": run.env.action_space.np_random.bit_generator.state,
+        "zero_shot": zero_shot_metrics, "args": vars(args),
+    }  # fmt: skip
+    common.save_checkpoint(path, state)
+
+
+def load_state(path, run, args):
+    """Restore what save_state wrote -> (step, zero-shot metrics); refuses other flags."""
+    ck = common.load_checkpoint(path)
+    saved = ck.get("args", {}) if isinstance(ck, dict) else {}
+    differ = [f"--{f.replace('_', '-')}" for f in RESUME_FLAGS if saved.get(f) != vars(args)[f]]
+    if differ or "buffer" not in ck:
+        raise common.UserError(
+            f"--resume {path}: not a transfer.py checkpoint of these flags ({', '.join(differ) or 'no SAC state'} "
+            "differ); resume with the flags of the run that wrote it"
+        )
+    sac = run.sac
+    for name in SAC_MODULES:
+        getattr(sac, name).load_state_dict(ck[name])
+    with torch.no_grad():
+        sac.log_alpha.copy_(ck["log_alpha"])
+    for k, v in ck["buffer"].items():
+        sac.buf[k][: len(v)] = v.to(sac.buf[k].device)
+    sac.last = ck["last"]
+    common.set_rng_state(ck["rng"])
+    run.env.action_space.np_random.bit_generator.state = ck["action_rng"]
+    run.episodes = ck["episodes"]
+    run.obs, _ = run.env.reset(seed=args.seed + 1000 * run.episodes)
+    return ck["step"], ck["zero_shot"]
+
+
 def main(args):
     """Zero-shot evaluations in the shifted env, then SAC on --reward for --total-steps env
     steps with periodic true-reward evaluations; returns the final metrics (IQM over
@@ -553,16 +604,19 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    run_dir = run_folder(args, run)
-    logger = common.Logger(run_dir, args, args.track)
-    with open(os.path.join(run_dir, "shift.json"), "w") as f:
-        json.dump({"env": args.env, "shift": dict(args.shift), "reward": args.reward, "run": args.run}, f, indent=1)
-    final = zero_shot(run, args)
-    logger.log(final, 0)
+    start, zero = load_state(args.resume, run, args) if args.resume else (0, None)
+    run_dir = os.path.dirname(os.path.abspath(args.resume)) if args.resume else run_folder(args, run)
+    logger = common.Logger(run_dir, args, args.track, start)
+    if zero is None:
+        with open(os.path.join(run_dir, "shift.json"), "w") as f:
+            json.dump({"env": args.env, "shift": dict(args.shift), "reward": args.reward, "run": args.run}, f, indent=1)
+        zero = zero_shot(run, args)
+        logger.log(zero, 0)
+    final, checkpoint_every = zero, args.checkpoint_every or args.eval_every
     if args.reward != "none":
-        bar = common.progress(args.total_steps, 0, f"transfer {args.env} {args.reward}", args.no_progress)
+        bar = common.progress(args.total_steps, start, f"transfer {args.env} {args.reward}", args.no_progress)
         means, logged = None, {}
-        for step in range(args.total_steps):
+        for step in range(start, args.total_steps):
             losses = train_step(run, args, step)
             if losses is not None:
                 means = means or common.RunningMeans(step)
@@ -571,14 +625,18 @@ def main(args):
             if done % args.log_every == 0 or done == args.total_steps:
                 logged = (means.flush(done) if means and means.count else {}) | episode_metrics(run)
                 logger.log(logged, done)
+            # evaluation and checkpoints stay out of updates/s
             if done % args.eval_every == 0 and done != args.total_steps:
-                with means.paused() if means else contextlib.nullcontext():  # evaluation stays out of updates/s
+                with means.paused() if means else contextlib.nullcontext():
                     result = evaluate_sac(run, args, args.eval_episodes, done)
                 logger.log(result, done)
                 bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
+            if done % checkpoint_every == 0 or done == args.total_steps:
+                with means.paused() if means else contextlib.nullcontext():
+                    save_state(os.path.join(run_dir, "checkpoint.pt"), run, args, done, zero)
             bar.update(1)
         bar.close()
-        final = logged | evaluate_sac(run, args, args.final_eval_episodes, args.total_steps) | final
+        final = logged | evaluate_sac(run, args, args.final_eval_episodes, args.total_steps) | zero
         logger.log(final, args.total_steps)
     logger.close()
     if args.save_model and args.reward != "none":

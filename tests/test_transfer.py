@@ -286,6 +286,35 @@ def test_same_seed_same_metrics(irl_runs, tmp_path):
     assert a == b
 
 
+def test_resume_continues_from_the_checkpoint_with_the_same_flags(irl_runs, tmp_path, capsys):
+    """--resume restores SAC, its buffer and the zero-shot metrics and runs on to --total-steps in
+    the same folder (a new episode starts there: not bit-identical to an uninterrupted run);
+    other flags are refused in one line."""
+    flags = ("--run", irl_runs["rmirl"], "--shift", "gear=0.75", "--out", str(tmp_path / "out"))
+    first = transfer_run(*flags, "--total-steps", "30")
+    folder = only_run_dir(tmp_path / "out")
+    checkpoint = os.path.join(folder, "checkpoint.pt")
+    at30 = torch.load(checkpoint, weights_only=False)
+    assert at30["step"] == 30 and at30["buffer"]["obs"].shape == (30, 11)
+    with pytest.raises(SystemExit) as exit_:
+        common.run_cli(
+            transfer.main, transfer.parse_args, [*TINY_FLAGS, *flags[:3], "gear=0.5", "--resume", checkpoint]
+        )
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.strip().startswith(f"error: --resume {checkpoint}: not a transfer.py checkpoint")
+    final = transfer_run(*flags, "--resume", checkpoint)
+    assert only_run_dir(tmp_path / "out") == folder
+    at60 = torch.load(checkpoint, weights_only=False)
+    assert at60["step"] == 60
+    for k, v in at30["buffer"].items():
+        assert torch.equal(at60["buffer"][k][:30], v), k
+    assert {k: v for k, v in final.items() if k.startswith("zero_shot/")} == at30["zero_shot"]
+    assert final["zero_shot/expert/return"] == first["zero_shot/expert/return"]
+    logged = [json.loads(line) for line in open(os.path.join(folder, "metrics.jsonl"))]
+    assert [r["step"] for r in logged if "eval/return" in r] == [30, 60]
+    assert [r["step"] for r in logged if "zero_shot/expert/return" in r] == [0, 30, 60]
+
+
 def test_zero_shot_only_and_the_baselines(irl_runs, tmp_path):
     none = transfer_run("--reward", "none", "--run", irl_runs["irmirl"], "--shift", "gravity=0.8",
                         "--out", str(tmp_path / "none"))  # fmt: skip
@@ -311,10 +340,11 @@ def test_shared_flags_have_the_other_scripts_names_and_defaults():
     """transfer.py has the shared flags that apply to it (no data flags: it reads no dataset),
     with the same defaults; --env defaults to the run's, --total-steps to SAC's env steps."""
     args = vars(transfer.parse_args([]))
-    not_here = {"dataset", "expert_dataset", "num_expert_trajs", "allow_terminated_demos", "data_dir", "resume",
-                "checkpoint_every", "env", "total_steps"}  # fmt: skip
+    not_here = {"dataset", "expert_dataset", "num_expert_trajs", "allow_terminated_demos", "data_dir"}
+    for flag in not_here:
+        assert flag not in args, flag
     for flag, default in SHARED_FLAGS.items():
-        if flag not in not_here:
+        if flag not in not_here | {"env", "total_steps"}:
             assert args[flag] == default, (flag, args[flag], default)
     assert args["env"] is None and args["reward"] == "true"
 
