@@ -31,6 +31,7 @@ import os
 import time
 from types import SimpleNamespace
 
+import mujoco
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -50,83 +51,6 @@ REWARD_NETS = {
     "rmirl": ("reward",),
     "recoil": ("critic", "critic_target", "actor"),
 }
-
-
-# ---------------------------------------------------------------- shifted dynamics
-# Every shift multiplies MuJoCo model fields of the gymnasium v5 env by a factor; the
-# names an env offers come from its model (hopper: torso-mass thigh-mass leg-mass foot-mass).
-GLOBAL_SHIFTS = {
-    "friction": "sliding friction of every geom (a contact's is the larger of its two geoms')",
-    "gravity": "the gravity vector",
-    "damping": "every joint's damping",
-    "gear": "every actuator's gear (the strength of the motors)",
-}
-
-
-def body_names(model):
-    import mujoco
-
-    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, model.nbody)]
-
-
-def shift_names(model):
-    """The shift names an env offers: `<body>-mass` for each body, then the global fields."""
-    return [f"{b}-mass" for b in body_names(model)] + list(GLOBAL_SHIFTS)
-
-
-def parse_shift(text):
-    """`NAME=FACTOR` -> (name, factor), as an argparse type: FACTOR a positive finite number.
-    Whether NAME exists depends on the env; apply_shifts checks it."""
-    name, sep, value = text.partition("=")
-    try:
-        factor = float(value)
-    except ValueError:
-        factor = math.nan
-    if not sep or not name or not (math.isfinite(factor) and factor > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=FACTOR with a positive factor, e.g. torso-mass=1.5")
-    return name.lower(), factor
-
-
-def apply_shifts(model, data, shifts):
-    """Scale the model's fields in place; a body's mass scales with its inertia (the same
-    shape, denser), and mj_setConst recomputes what MuJoCo derives from them (subtree masses)."""
-    import mujoco
-
-    names = shift_names(model)
-    seen = set()
-    for name, factor in shifts:
-        if name not in names:
-            raise common.UserError(f"--shift {name}: unknown for this env; choose from: {', '.join(names)}")
-        if name in seen:
-            raise common.UserError(f"--shift {name} is given twice")
-        seen.add(name)
-        if name.endswith("-mass"):
-            body = body_names(model).index(name[: -len("-mass")]) + 1
-            model.body_mass[body] *= factor
-            model.body_inertia[body] *= factor
-        elif name == "friction":
-            model.geom_friction[:, 0] *= factor
-        elif name == "gravity":
-            model.opt.gravity[:] *= factor
-        elif name == "damping":
-            model.dof_damping[:] *= factor
-        elif name == "gear":
-            model.actuator_gear[:, 0] *= factor
-    mujoco.mj_setConst(model, data)
-
-
-def make_shifted_env(env, shifts, seed=None):
-    """The gymnasium v5 env of `env` with its model's fields scaled by `shifts`."""
-    e = common.make_env(env)
-    apply_shifts(e.unwrapped.model, e.unwrapped.data, shifts)
-    if seed is not None:
-        e.reset(seed=seed)
-        e.action_space.seed(seed)
-    return e
-
-
-def shift_tag(shifts):
-    return "_".join(f"{n}{f:g}" for n, f in shifts) or "unshifted"
 
 
 # ---------------------------------------------------------------- flags
@@ -190,6 +114,79 @@ def parse_args(argv=None):
     return args
 
 
+# ---------------------------------------------------------------- shifted dynamics
+# Every shift multiplies MuJoCo model fields of the gymnasium v5 env by a factor; the
+# names an env offers come from its model (hopper: torso-mass thigh-mass leg-mass foot-mass).
+GLOBAL_SHIFTS = {
+    "friction": "sliding friction of every geom (a contact's is the larger of its two geoms')",
+    "gravity": "the gravity vector",
+    "damping": "every joint's damping",
+    "gear": "every actuator's gear (the strength of the motors)",
+}
+
+
+def body_names(model):
+    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, model.nbody)]
+
+
+def shift_names(model):
+    """The shift names an env offers: `<body>-mass` for each body, then the global fields."""
+    return [f"{b}-mass" for b in body_names(model)] + list(GLOBAL_SHIFTS)
+
+
+def parse_shift(text):
+    """`NAME=FACTOR` -> (name, factor), as an argparse type: FACTOR a positive finite number.
+    Whether NAME exists depends on the env; apply_shifts checks it."""
+    name, sep, value = text.partition("=")
+    try:
+        factor = float(value)
+    except ValueError:
+        factor = math.nan
+    if not sep or not name or not (math.isfinite(factor) and factor > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=FACTOR with a positive factor, e.g. torso-mass=1.5")
+    return name.lower(), factor
+
+
+def apply_shifts(model, data, shifts):
+    """Scale the model's fields in place; a body's mass scales with its inertia (the same
+    shape, denser), and mj_setConst recomputes what MuJoCo derives from them (subtree masses)."""
+    names = shift_names(model)
+    seen = set()
+    for name, factor in shifts:
+        if name not in names:
+            raise common.UserError(f"--shift {name}: unknown for this env; choose from: {', '.join(names)}")
+        if name in seen:
+            raise common.UserError(f"--shift {name} is given twice")
+        seen.add(name)
+        if name.endswith("-mass"):
+            body = body_names(model).index(name[: -len("-mass")]) + 1
+            model.body_mass[body] *= factor
+            model.body_inertia[body] *= factor
+        elif name == "friction":
+            model.geom_friction[:, 0] *= factor
+        elif name == "gravity":
+            model.opt.gravity[:] *= factor
+        elif name == "damping":
+            model.dof_damping[:] *= factor
+        elif name == "gear":
+            model.actuator_gear[:, 0] *= factor
+    mujoco.mj_setConst(model, data)
+
+
+def make_shifted_env(env, shifts, seed=None):
+    """The gymnasium v5 env of `env` with its model's fields scaled by `shifts`."""
+    e = common.make_env(env)
+    apply_shifts(e.unwrapped.model, e.unwrapped.data, shifts)
+    if seed is not None:
+        e.reset(seed=seed)
+        e.action_space.seed(seed)
+    return e
+
+
+def shift_tag(shifts):
+    return "_".join(f"{n}{f:g}" for n, f in shifts) or "unshifted"
+
+
 # ---------------------------------------------------------------- rewards (eq. 10/16; RMIRL's r)
 # Inputs are the IRL run's normalised observations. Each is what that script's training
 # computes on the same batch (tests/test_transfer.py): Q-head averaged where Q has heads.
@@ -240,6 +237,11 @@ def load_model(run, flag, device):
         raise common.UserError(f"{flag} {path}: cannot read the model ({str(e).splitlines()[0]})")
 
 
+def env_dims(env):
+    e = common.make_env(env)
+    return e.observation_space.shape[0], e.action_space.shape[0]
+
+
 def load_irl_run(run, device):
     """The IRL run's reward networks, policy and observation statistics."""
     model = load_model(run, "--run", device)
@@ -251,7 +253,7 @@ def load_irl_run(run, device):
         )
     module = {"irmirl": irmirl, "rmirl": rmirl, "recoil": recoil}[script]
     run_args = SimpleNamespace(**model["args"])
-    obs_dim, act_dim = len(model["obs_mean"]), model["actor"]["head.weight"].shape[0] // 2
+    obs_dim, act_dim = env_dims(run_args.env)
     out = SimpleNamespace(script=script, args=run_args, obs_mean=model["obs_mean"], obs_std=model["obs_std"])
     out.actor = module.Actor(obs_dim, act_dim).to(device)
     out.actor.load_state_dict(model["actor"])
@@ -323,8 +325,11 @@ def zero_shot_policies(args, irl_run, device):
             raise common.UserError(
                 f"--bc-run {args.bc_run}: model.pt holds no BC actor; train it with bc.py --save-model"
             )
-        obs_dim, act_dim = len(model["obs_mean"]), model["actor"]["head.weight"].shape[0] // 2
-        actor = bc.Actor(obs_dim, act_dim).to(device)
+        if model.get("args", {}).get("env") != args.env:
+            raise common.UserError(
+                f"--bc-run {args.bc_run}: BC learned {model.get('args', {}).get('env')}, not {args.env}"
+            )
+        actor = bc.Actor(*env_dims(args.env)).to(device)
         actor.load_state_dict(model["actor"])
         policies["bc"] = policy_fn(actor, model["obs_mean"], model["obs_std"], device)
     return policies
@@ -644,10 +649,12 @@ def main(args):
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"), payload | {"shift": dict(args.shift), "args": vars(args)}
         )
-    shown = {k: v for k, v in final.items() if k.endswith("/return")}
+    # e.g. "true returns: SAC 2841.3, zero-shot expert 885.2, zero-shot recoil 3102.8"
+    shown = {k.removesuffix("/return").replace("eval", "SAC").replace("zero_shot/", "zero-shot "): v
+             for k, v in final.items() if k.endswith("/return")}  # fmt: skip
     print(
-        f"transfer {args.env} {shift_tag(args.shift)} reward {args.reward}: true returns "
-        + ", ".join(f"{k.split('/')[0]} {v:.1f}" for k, v in shown.items())
+        f"transfer {args.env} {shift_tag(args.shift)} reward {args.reward}: true returns: "
+        + ", ".join(f"{name} {v:.1f}" for name, v in shown.items())
         + f"; run folder {run_dir}"
     )
     return final

@@ -177,6 +177,17 @@ def test_a_factor_of_one_is_the_unshifted_env_and_a_shift_changes_the_dynamics()
         assert not np.allclose(shifted[:n], plain[:n]), shift
 
 
+def test_evaluation_without_a_shift_is_the_projects_evaluation():
+    """transfer.evaluate (shifted envs, raw observations) with no shift returns what
+    common.evaluate (the scripts' evaluation, normalised observations) returns on the same seeds."""
+    torch.manual_seed(0)
+    actor = irmirl.Actor(11, 3)
+    mean, std = np.linspace(-1, 1, 11).astype(np.float32), np.linspace(0.5, 2, 11).astype(np.float32)
+    expected = common.evaluate(actor.act, "hopper", 3, 77, mean, std, torch.device("cpu"))["returns"]
+    returns, _ = transfer.evaluate(transfer.policy_fn(actor, mean, std, torch.device("cpu")), "hopper", [], 3, 77)
+    np.testing.assert_array_equal(returns, expected)
+
+
 # ---------------------------------------------------------------- runs to transfer, end to end
 @pytest.fixture(scope="module")
 def irl_runs(hopper_files, tmp_path_factory):
@@ -365,6 +376,7 @@ def bad_input_cases(runs):
         (["--run", runs["irmirl"], "--env", "walker2d"], "--env walker2d: the run"),
         (["--bc-run", "/nonexistent/bc"], "--bc-run /nonexistent/bc: no model.pt there"),
         (["--bc-run", os.path.join(runs["rmirl"], "args.json")], "--bc-run"),
+        (["--env", "walker2d", "--bc-run", runs["bc"]], f"--bc-run {runs['bc']}: BC learned hopper, not walker2d"),
         (["--total-steps", "0"], "--total-steps must be in (0, inf], got 0"),
         (["--reward", "sparse"], "invalid choice: 'sparse'"),
     ]
