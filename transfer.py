@@ -393,7 +393,7 @@ def make_sac(obs_dim, act_dim, low, high, args, device):
         "rewards": torch.zeros(sac.cap, device=device),
         "terminals": torch.zeros(sac.cap, device=device),
     }
-    sac.last = {"losses/actor": torch.zeros(()), "losses/alpha": torch.zeros(())}  # of the latest actor step
+    sac.last = {"losses/actor": torch.zeros((), device=device), "losses/alpha": torch.zeros((), device=device)}
     return sac
 
 
