@@ -25,6 +25,7 @@ evaluates, zero-shot in the shifted env, the shipped expert, the IRL run's own p
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -72,7 +73,7 @@ def parse_args(argv=None):
     g = p.add_argument_group("shared (same names and defaults as the other scripts)")
     g.add_argument("--env", type=common.env_name, default=None,
                    help=f"one of {', '.join(common.ENV_IDS)} (default: the run's env, else hopper)")
-    g.add_argument("--seed", type=int, default=1, help="seed of SAC, its env and the evaluations")
+    g.add_argument("--seed", type=common.SEED, default=1, help="seed of SAC, its env and the evaluations")
     g.add_argument("--total-steps", type=common.POSITIVE_INT, default=300_000,
                    help="env steps of SAC (one update per step after --learning-starts)")
     g.add_argument("--eval-every", type=common.POSITIVE_INT, default=10_000, help="evaluate every N env steps")
@@ -85,8 +86,9 @@ def parse_args(argv=None):
                    help="runs are written to <out>/transfer-<env>-<reward>-<shift>-s<seed>-<time>")
     g.add_argument("--save-model", action="store_true",
                    help="save the final SAC actor (snapshot format) to the run folder")
-    g.add_argument("--resume", type=common.existing_file, default=None,
-                   help="continue from a checkpoint.pt of this script (same flags; a new episode starts there)")
+    g.add_argument("--resume", type=common.checkpoint_file, default=None,
+                   help="continue from a checkpoint.pt (or its run folder) of this script, with the same flags "
+                   "(a new episode starts there)")
     g.add_argument("--checkpoint-every", type=common.POSITIVE_INT, default=None,
                    help="write checkpoint.pt every N env steps (default: every evaluation)")
     g.add_argument("--log-every", type=common.POSITIVE_INT, default=1000, help="log losses every N steps")
@@ -106,12 +108,23 @@ def parse_args(argv=None):
     g.add_argument("--policy-frequency", type=common.POSITIVE_INT, default=2,
                    help="actor update period (delayed, TD3-style; that many actor steps each time)")
     # fmt: on
-    args = p.parse_args(argv)
+    p.checks.append(check_args)
+    return p.parse_args(argv)
+
+
+def check_args(parser, args):
+    """After parsing, before any work: the default reward, and a folder the run can write."""
     if args.reward is None:
         args.reward = "learned" if args.run else "true"
     if args.reward == "learned" and not args.run:
-        p.error("--reward learned needs --run RUN (a run folder of irmirl.py, rmirl.py or recoil.py)")
-    return args
+        parser.error("--reward learned needs --run RUN (a run folder of irmirl.py, rmirl.py or recoil.py)")
+    if args.resume and not args.benchmark:
+        check_resume(args)
+    where = os.path.dirname(os.path.abspath(args.resume)) if args.resume else args.out
+    if not args.benchmark and (problem := common.folder_problem(where)):
+        raise common.UserError(
+            f"{'--resume' if args.resume else '--out'} {where}: {problem}; give a folder you can write"
+        )
 
 
 # ---------------------------------------------------------------- shifted dynamics
@@ -531,10 +544,18 @@ def episode_metrics(run):
 
 
 def run_folder(args, run):
-    """<out>/transfer-<env>-<reward>-<shift>-s<seed>-<time>; a learned reward is named by its script."""
+    """<out>/transfer-<env>-<reward>-<shift>-s<seed>-<time>, created here (a learned reward is named
+    by its script); as common.run_dir_for, an atomic mkdir, and -2, -3... when the name is taken."""
     label = run.irl.script if args.reward == "learned" else args.reward
     name = f"transfer-{args.env}-{label}-{shift_tag(args.shift)}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    return os.path.join(args.out, name)
+    os.makedirs(args.out, exist_ok=True)
+    for n in itertools.count(1):
+        path = os.path.join(args.out, name if n == 1 else f"{name}-{n}")
+        try:
+            os.mkdir(path)
+            return path
+        except FileExistsError:
+            continue
 
 
 def zero_shot(run, args):
@@ -562,6 +583,27 @@ RESUME_FLAGS = ("env", "run", "reward", "shift", "seed", "alive_bonus", "buffer_
 SAC_MODULES = ("actor", "qf", "qf_target", "q_opt", "actor_opt", "alpha_opt")
 
 
+def check_resume(args):
+    """Refuse, before any work, a --resume that would not continue the run of its checkpoint: a
+    file that is not a transfer.py checkpoint, other settings, a --total-steps it has passed."""
+    ck = common.load_checkpoint(args.resume, mmap=True)  # the arguments only: the tensors stay on disk
+    if not isinstance(ck, dict) or not {"qf", "buffer", "args"} <= set(ck):
+        raise common.UserError(f"--resume {args.resume} is not a transfer.py checkpoint; give one of its run folders")
+    given = vars(args) | ({"env": ck["args"]["env"]} if args.env is None and args.run else {})  # the run's env
+    differ = [f for f in RESUME_FLAGS if ck["args"].get(f) != given[f]]
+    if differ:
+        diff = "; ".join(f"--{f.replace('_', '-')} {ck['args'].get(f)!r}, now {given[f]!r}" for f in differ[:4])
+        raise common.UserError(
+            f"--resume {args.resume}: the run was trained with other settings ({diff}); resume it with its own flags "
+            "(args.json in its folder)"
+        )
+    if ck["step"] > args.total_steps:
+        raise common.UserError(
+            f"--resume {args.resume} is at step {ck['step']}, past --total-steps {args.total_steps}; "
+            f"give --total-steps {ck['step']} or more"
+        )
+
+
 def save_state(path, run, args, step, zero_shot_metrics):
     """SAC's networks, optimisers, temperature, the filled part of the replay buffer, the random
     states and the zero-shot metrics, atomically. The env's own state is not saved: a resumed
@@ -578,15 +620,8 @@ def save_state(path, run, args, step, zero_shot_metrics):
 
 
 def load_state(path, run, args):
-    """Restore what save_state wrote -> (step, zero-shot metrics); refuses other flags."""
+    """Restore what save_state wrote -> (step, zero-shot metrics); check_resume vetted the file."""
     ck = common.load_checkpoint(path)
-    saved = ck.get("args", {}) if isinstance(ck, dict) else {}
-    differ = [f"--{f.replace('_', '-')}" for f in RESUME_FLAGS if saved.get(f) != vars(args)[f]]
-    if differ or "buffer" not in ck:
-        raise common.UserError(
-            f"--resume {path}: not a transfer.py checkpoint of these flags ({', '.join(differ) or 'no SAC state'} "
-            "differ); resume with the flags of the run that wrote it"
-        )
     sac = run.sac
     for name in SAC_MODULES:
         getattr(sac, name).load_state_dict(ck[name])

@@ -312,7 +312,13 @@ def test_resume_continues_from_the_checkpoint_with_the_same_flags(irl_runs, tmp_
             transfer.main, transfer.parse_args, [*TINY_FLAGS, *flags[:3], "gear=0.5", "--resume", checkpoint]
         )
     assert exit_.value.code == 2
-    assert capsys.readouterr().err.strip().startswith(f"error: --resume {checkpoint}: not a transfer.py checkpoint")
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: --resume {checkpoint}: the run was trained with other settings (--shift ")
+    with pytest.raises(SystemExit):
+        common.run_cli(
+            transfer.main, transfer.parse_args, [*TINY_FLAGS, *flags, "--resume", folder, "--total-steps", "20"]
+        )
+    assert "is at step 30, past --total-steps 20" in capsys.readouterr().err
     final = transfer_run(*flags, "--resume", checkpoint)
     assert only_run_dir(tmp_path / "out") == folder
     at60 = torch.load(checkpoint, weights_only=False)
@@ -378,6 +384,9 @@ def bad_input_cases(runs):
         (["--bc-run", os.path.join(runs["rmirl"], "args.json")], "--bc-run"),
         (["--env", "walker2d", "--bc-run", runs["bc"]], f"--bc-run {runs['bc']}: BC learned hopper, not walker2d"),
         (["--total-steps", "0"], "--total-steps must be in (0, inf], got 0"),
+        (["--seed", "-1"], "--seed must be in [0, 4294967295], got -1"),
+        (["--resume", runs["bc"]], "checkpoint.pt is not a transfer.py checkpoint; give one of its run folders"),
+        (["--resume", runs["bc"] + "/model.pt"], "is not a transfer.py checkpoint"),
         (["--reward", "sparse"], "invalid choice: 'sparse'"),
     ]
 
