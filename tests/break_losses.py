@@ -21,6 +21,11 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # the helpers both scripts copy verbatim (tests/test_copies.py) and the lines of their loops that are the
 # same word for word (actor step, adversarial phase, rollouts): the same break in each
 SHARED_BREAKS = [
+    (
+        "adversarial step: the policy's mean fed to the model",
+        "    with torch.no_grad():\n        act = actor.sample(obs)[0]\n",
+        "    with torch.no_grad():\n        act = actor.act(obs)\n",
+    ),
     ("V(s'): entropy term dropped", "return q_next - alpha * logp_next", "return q_next"),
     (
         "Polyak: 1 - tau",

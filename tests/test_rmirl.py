@@ -767,3 +767,19 @@ def test_bad_flags_are_clear_one_line_errors(flags, message, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, err
+
+
+def test_the_adversarial_step_feeds_the_model_policy_samples_not_the_mean(hopper_files, tmp_path, monkeypatch):
+    """Eq. 14-15: the actions the adversarial step feeds the model at its rollout states are samples
+    of pi(.|s), not tanh(mean): their pre-tanh noise is standard normal."""
+    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
+    run = rmirl.setup(args)
+    obs = rmirl.start_states(run, args, 512)
+    data = common.sample_batch(run.model_data, 64, run.generator)
+    seen, forward = [], run.dynamics.forward
+    monkeypatch.setattr(run.dynamics, "forward", lambda o, a, *m: seen.append(a[:512].detach()) or forward(o, a, *m))
+    rmirl.adversarial_loss_terms(run.dynamics, run.actor, run.critic, run.reward, obs, data, args, torch.tensor(0.1))
+    with torch.no_grad():
+        mean, log_std = run.actor(obs)
+    noise = (torch.atanh(seen[0].double()) - mean.double()) / log_std.double().exp()
+    assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
