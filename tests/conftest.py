@@ -96,3 +96,30 @@ def hopper_files(tmp_path_factory):
         # timeout and count as full-length demonstrations
         common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12))
     return paths
+
+
+def spy_adversarial_phase(script, run, args, monkeypatch, *phase_args):
+    """Run one adversarial phase of `script` (irmirl or rmirl), recording each model step: the
+    critic adversarial_loss_terms was handed, its terms, and the loss and parameters given to
+    the optimizer of the model (as d loss / d term, for each of its three terms)."""
+    steps, loss_terms, step = [], script.adversarial_loss_terms, script.optimizer_step
+
+    def terms_spy(dynamics, actor, critic, *a, **k):
+        terms, next_obs = loss_terms(dynamics, actor, critic, *a, **k)
+        steps.append({"critic": critic, "terms": terms})
+        return terms, next_obs
+
+    def step_spy(optimizer, loss, params, *a, **k):
+        if optimizer is run.dynamics_opt:
+            terms = steps[-1]["terms"]
+            names = ("adversarial", "model_nll", "model_decay")
+            grads = torch.autograd.grad(loss, [terms[n] for n in names], retain_graph=True, allow_unused=True)
+            steps[-1] |= {"params": params, "d_loss": dict(zip(names, grads))}
+        return step(optimizer, loss, params, *a, **k)
+
+    monkeypatch.setattr(script, "adversarial_loss_terms", terms_spy)
+    monkeypatch.setattr(script, "optimizer_step", step_spy)
+    script.adversarial_phase(run, args, *phase_args)
+    monkeypatch.undo()
+    assert len(steps) == args.adv_steps
+    return steps

@@ -15,6 +15,7 @@ import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from conftest import spy_adversarial_phase
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_scripts import argv
@@ -500,37 +501,11 @@ def test_the_actor_step_reads_the_online_critic_just_updated(tiny_run, monkeypat
     assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))  # after the critic's update
 
 
-def spy_adversarial_phase(run, args, monkeypatch):
-    """Run one adversarial phase, recording each model step: the critic adversarial_loss_terms
-    was handed, its terms, and the loss and parameters given to the optimizer of the model."""
-    steps, loss_terms, step = [], irmirl.adversarial_loss_terms, irmirl.optimizer_step
-
-    def terms_spy(dynamics, actor, critic, *a, **k):
-        terms, next_obs = loss_terms(dynamics, actor, critic, *a, **k)
-        steps.append({"critic": critic, "terms": terms})
-        return terms, next_obs
-
-    def step_spy(optimizer, loss, params, *a, **k):
-        if optimizer is run.dynamics_opt:
-            terms = steps[-1]["terms"]
-            names = ("adversarial", "model_nll", "model_decay")
-            grads = torch.autograd.grad(loss, [terms[n] for n in names], retain_graph=True, allow_unused=True)
-            steps[-1] |= {"params": params, "d_loss": dict(zip(names, grads))}
-        return step(optimizer, loss, params, *a, **k)
-
-    monkeypatch.setattr(irmirl, "adversarial_loss_terms", terms_spy)
-    monkeypatch.setattr(irmirl, "optimizer_step", step_spy)
-    irmirl.adversarial_phase(run, args)
-    monkeypatch.undo()
-    assert len(steps) == args.adv_steps
-    return steps
-
-
 def test_the_adversarial_phase_reads_the_online_critic(tiny_run, monkeypatch):
     """Eq. 14-15: the model is trained against the policy's current value, the online critic
     (the release's); the target critic lags it by the Polyak average."""
     run, args = tiny_run()
-    for s in spy_adversarial_phase(run, args, monkeypatch):
+    for s in spy_adversarial_phase(irmirl, run, args, monkeypatch):
         assert s["critic"] is run.critic, "the adversarial phase read another critic than run.critic"
 
 
@@ -540,7 +515,7 @@ def test_the_model_step_descends_reinforce_plus_nll_plus_weight_decay(tiny_run, 
     every dynamics parameter. Without the NLL the model drifts from the data; without the
     adversarial term i-RMIRL is not robust (plain MBPO)."""
     run, args = tiny_run()
-    for s in spy_adversarial_phase(run, args, monkeypatch):
+    for s in spy_adversarial_phase(irmirl, run, args, monkeypatch):
         assert len(s["params"]) == len(list(run.dynamics.parameters()))
         assert all(p is q for p, q in zip(s["params"], run.dynamics.parameters()))
         for name, grad in s["d_loss"].items():

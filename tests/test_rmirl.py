@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import spy_adversarial_phase
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_scripts import argv
@@ -630,38 +631,12 @@ def test_the_actor_step_reads_the_online_critic_just_updated(hopper_files, tmp_p
     assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))  # after the critic's update
 
 
-def spy_adversarial_phase(run, args, monkeypatch):
-    """Run one adversarial phase, recording each model step: the critic adversarial_loss_terms
-    was handed, its terms, and the loss and parameters given to the optimizer of the model."""
-    steps, loss_terms, step = [], rmirl.adversarial_loss_terms, rmirl.optimizer_step
-
-    def terms_spy(dynamics, actor, critic, *a, **k):
-        terms, next_obs = loss_terms(dynamics, actor, critic, *a, **k)
-        steps.append({"critic": critic, "terms": terms})
-        return terms, next_obs
-
-    def step_spy(optimizer, loss, params, *a, **k):
-        if optimizer is run.dynamics_opt:
-            terms = steps[-1]["terms"]
-            names = ("adversarial", "model_nll", "model_decay")
-            grads = torch.autograd.grad(loss, [terms[n] for n in names], retain_graph=True, allow_unused=True)
-            steps[-1] |= {"params": params, "d_loss": dict(zip(names, grads))}
-        return step(optimizer, loss, params, *a, **k)
-
-    monkeypatch.setattr(rmirl, "adversarial_loss_terms", terms_spy)
-    monkeypatch.setattr(rmirl, "optimizer_step", step_spy)
-    rmirl.adversarial_phase(run, args, torch.tensor(0.1))
-    monkeypatch.undo()
-    assert len(steps) == args.adv_steps
-    return steps
-
-
 def test_the_adversarial_phase_reads_the_online_critic(hopper_files, tmp_path, monkeypatch):
     """Eq. 14-15: the model is trained against the policy's current value, the online critic
     (the release's); the target critic lags it by the Polyak average."""
     args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
     run = rmirl.setup(args)
-    for s in spy_adversarial_phase(run, args, monkeypatch):
+    for s in spy_adversarial_phase(rmirl, run, args, monkeypatch, torch.tensor(0.1)):
         assert s["critic"] is run.critic, "the adversarial phase read another critic than run.critic"
 
 
@@ -672,7 +647,7 @@ def test_the_model_step_descends_reinforce_plus_nll_plus_weight_decay(hopper_fil
     adversarial term RMIRL is plain MBPO."""
     args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
     run = rmirl.setup(args)
-    for s in spy_adversarial_phase(run, args, monkeypatch):
+    for s in spy_adversarial_phase(rmirl, run, args, monkeypatch, torch.tensor(0.1)):
         assert s["params"] is run.dynamics_params
         for name, grad in s["d_loss"].items():
             assert grad is not None and grad.item() == 1.0, f"d model loss / d {name} = {grad}, not 1"
