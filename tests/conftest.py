@@ -123,3 +123,37 @@ def spy_adversarial_phase(script, run, args, monkeypatch, *phase_args):
     monkeypatch.undo()
     assert len(steps) == args.adv_steps
     return steps
+
+
+def critic_read_by_the_actor_step(script, run, args, monkeypatch, *step_args):
+    """One train_step of `script`, spying on its policy_loss_terms: (the critic the actor step was
+    handed, that critic's parameters at that moment)."""
+    seen, original = {}, script.policy_loss_terms
+
+    def spy(actor, critic, *a, **k):
+        seen["critic"], seen["params"] = critic, [p.detach().clone() for p in critic.parameters()]
+        return original(actor, critic, *a, **k)
+
+    monkeypatch.setattr(script, "policy_loss_terms", spy)
+    script.train_step(run, args, 1, *step_args)
+    monkeypatch.undo()
+    return seen["critic"], seen["params"]
+
+
+def pre_tanh_noise(actor, obs, act):
+    """(atanh(a) - mean(s)) / std(s) of the tanh-Normal `actor`, in float64: standard normal for
+    samples of pi(.|s), ~0 for its deterministic tanh(mean)."""
+    with torch.no_grad():
+        mean, log_std = actor(obs)
+    return (torch.atanh(act.double()) - mean.double()) / log_std.double().exp()
+
+
+def descends(loss_fn, params, lr=1e-3):
+    """(the gradient of loss_fn() reaches `params`, one plain gradient step lowers loss_fn())."""
+    before = loss_fn()
+    grads = torch.autograd.grad(before, params)
+    reaches = sum(g.abs().sum() for g in grads) > 0
+    with torch.no_grad():
+        for p, g in zip(params, grads):
+            p -= lr * g
+    return reaches, loss_fn() < before

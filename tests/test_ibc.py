@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import descends
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_scripts import argv
@@ -288,13 +289,9 @@ def test_actor_gradient_flows_through_the_energy_into_the_sampled_action():
     def loss_at_fixed_noise():  # -mean E(s, a), a ~ pi(.|s) with the same noise each call
         return ibc.policy_loss_terms(actor, net, batch["observations"], 0.0, args, torch.Generator().manual_seed(0))[0]
 
-    before = loss_at_fixed_noise()
-    grads = torch.autograd.grad(before, list(actor.parameters()))
-    assert sum(g.abs().sum() for g in grads) > 0, "no gradient reaches the actor through the energy"
-    with torch.no_grad():
-        for p, g in zip(actor.parameters(), grads):
-            p -= 1e-3 * g
-    assert loss_at_fixed_noise() < before  # the step raised the energy of the same-noise samples
+    reaches, lowered = descends(loss_at_fixed_noise, list(actor.parameters()))
+    assert reaches, "no gradient reaches the actor through the energy"
+    assert lowered  # the step raised the energy of the same-noise samples
 
 
 def test_auto_alpha_tunes_toward_the_target_entropy_minus_the_action_dimension(hopper_files, tmp_path, monkeypatch):

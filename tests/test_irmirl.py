@@ -15,7 +15,7 @@ import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from conftest import spy_adversarial_phase
+from conftest import critic_read_by_the_actor_step, pre_tanh_noise, spy_adversarial_phase
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_scripts import argv
@@ -488,14 +488,8 @@ def test_the_actor_step_reads_the_online_critic_just_updated(tiny_run, monkeypat
     after its update, and they must differ from the ones before the step."""
     run, args = tiny_run()
     before = [p.detach().clone() for p in run.critic_params]
-    seen, original = {}, irmirl.policy_loss_terms
-
-    def spy(actor, critic, *a, **k):
-        seen["critic"], seen["params"] = critic, [p.detach().clone() for p in critic.parameters()]
-        return original(actor, critic, *a, **k)
-
-    monkeypatch.setattr(irmirl, "policy_loss_terms", spy)
-    irmirl.train_step(run, args, 1, common.RunningMeans(0))
+    critic, params = critic_read_by_the_actor_step(irmirl, run, args, monkeypatch, common.RunningMeans(0))
+    seen = {"critic": critic, "params": params}
     assert seen["critic"] is run.critic, "the actor step read another critic than run.critic"
     assert all(torch.equal(s, p) for s, p in zip(seen["params"], run.critic_params))
     assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))  # after the critic's update
@@ -530,9 +524,7 @@ def test_rollouts_sample_the_stochastic_policy_not_its_mean(tiny_run):
     irmirl.refresh_rollouts(run, args)
     n = run.rollout_buffer.size
     obs, act = run.rollout_buffer.data["observations"][:n], run.rollout_buffer.data["actions"][:n]
-    with torch.no_grad():
-        mean, log_std = run.actor(obs)
-    noise = (torch.atanh(act.double()) - mean.double()) / log_std.double().exp()
+    noise = pre_tanh_noise(run.actor, obs, act)
     assert noise.numel() > 300
     assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
 
@@ -734,7 +726,5 @@ def test_the_adversarial_step_feeds_the_model_policy_samples_not_the_mean(tiny_r
     seen, forward = [], run.dynamics.forward
     monkeypatch.setattr(run.dynamics, "forward", lambda o, a, *m: seen.append(a[:512].detach()) or forward(o, a, *m))
     irmirl.adversarial_loss_terms(run.dynamics, run.actor, run.critic, obs, data, args)
-    with torch.no_grad():
-        mean, log_std = run.actor(obs)
-    noise = (torch.atanh(seen[0].double()) - mean.double()) / log_std.double().exp()
+    noise = pre_tanh_noise(run.actor, obs, seen[0])
     assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())

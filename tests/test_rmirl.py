@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import spy_adversarial_phase
+from conftest import critic_read_by_the_actor_step, descends, pre_tanh_noise, spy_adversarial_phase
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_scripts import argv
@@ -249,13 +249,9 @@ def test_actor_loss_differentiates_through_q_into_the_sampled_action():
         torch.manual_seed(0)
         return rmirl.policy_loss_terms(actor, critic, obs, 0.0)[0]
 
-    before = loss_at_fixed_noise()
-    grads = torch.autograd.grad(before, list(actor.parameters()))
-    assert sum(g.abs().sum() for g in grads) > 0, "no gradient reaches the actor through Q"
-    with torch.no_grad():
-        for p, g in zip(actor.parameters(), grads):
-            p -= 1e-3 * g
-    assert loss_at_fixed_noise() < before  # the step raised min Q of the same-noise samples
+    reaches, lowered = descends(loss_at_fixed_noise, list(actor.parameters()))
+    assert reaches, "no gradient reaches the actor through Q"
+    assert lowered  # the step raised min Q of the same-noise samples
 
 
 @pytest.mark.parametrize("entropy_vs_target", ["below", "above"])
@@ -618,14 +614,8 @@ def test_the_actor_step_reads_the_online_critic_just_updated(hopper_files, tmp_p
     args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--default-init-critic")
     run = rmirl.setup(args)
     before = [p.detach().clone() for p in run.critic.parameters()]
-    seen, original = {}, rmirl.policy_loss_terms
-
-    def spy(actor, critic, *a, **k):
-        seen["critic"], seen["params"] = critic, [p.detach().clone() for p in critic.parameters()]
-        return original(actor, critic, *a, **k)
-
-    monkeypatch.setattr(rmirl, "policy_loss_terms", spy)
-    rmirl.train_step(run, args, 1, common.RunningMeans(0))
+    critic, params = critic_read_by_the_actor_step(rmirl, run, args, monkeypatch, common.RunningMeans(0))
+    seen = {"critic": critic, "params": params}
     assert seen["critic"] is run.critic, "the actor step read another critic than run.critic"
     assert all(torch.equal(s, p) for s, p in zip(seen["params"], run.critic.parameters()))
     assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))  # after the critic's update
@@ -662,9 +652,7 @@ def test_rollouts_sample_the_stochastic_policy_not_its_mean(hopper_files, tmp_pa
     rmirl.refresh_rollouts(run, args)
     n = run.rollout_buffer.size
     obs, act = run.rollout_buffer.data["observations"][:n], run.rollout_buffer.data["actions"][:n]
-    with torch.no_grad():
-        mean, log_std = run.actor(obs)
-    noise = (torch.atanh(act.double()) - mean.double()) / log_std.double().exp()
+    noise = pre_tanh_noise(run.actor, obs, act)
     assert noise.numel() > 300
     assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
 
@@ -754,7 +742,5 @@ def test_the_adversarial_step_feeds_the_model_policy_samples_not_the_mean(hopper
     seen, forward = [], run.dynamics.forward
     monkeypatch.setattr(run.dynamics, "forward", lambda o, a, *m: seen.append(a[:512].detach()) or forward(o, a, *m))
     rmirl.adversarial_loss_terms(run.dynamics, run.actor, run.critic, run.reward, obs, data, args, torch.tensor(0.1))
-    with torch.no_grad():
-        mean, log_std = run.actor(obs)
-    noise = (torch.atanh(seen[0].double()) - mean.double()) / log_std.double().exp()
+    noise = pre_tanh_noise(run.actor, obs, seen[0])
     assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
