@@ -620,16 +620,20 @@ def test_report_cis_are_the_same_every_time_and_leave_numpys_rng_alone():
 
 @pytest.mark.parametrize("sweep_name", ["hopper-b0.05", "table1-b0.01"])
 def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
-    """The run folders committed under results/ give the committed table again, and the
-    README quotes that table verbatim: no number there drifts from the code or the runs."""
+    """The run folders committed under results/ give the committed table again, and
+    docs/results.md (and, for the hopper sweep, the README) quotes that table verbatim: no
+    number there drifts from the code or the runs."""
     pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[report]")')
     folder = os.path.join(ROOT, "results", sweep_name)
     with open(os.path.join(folder, "report", "table1.md")) as f:
         committed = f.read().strip()
     report = sweep.build_report(folder, curve_reps=10)  # the curves' bootstrap is not in the table
     assert report["markdown"].strip() == committed
-    with open(os.path.join(ROOT, "README.md")) as f:
+    with open(os.path.join(ROOT, "docs", "results.md")) as f:
         assert committed in f.read()
+    if sweep_name == "hopper-b0.05":
+        with open(os.path.join(ROOT, "README.md")) as f:
+            assert committed in f.read()
 
 
 def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
