@@ -333,6 +333,21 @@ def get_device(name="auto"):
     return torch.device(name)
 
 
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
+_COMPILED = {}
+
+
+def compiled(fn, mode="off"):
+    """`fn` itself (mode "off"), or its torch.compile'd form in `mode`, built once per function
+    and mode. Looked up at every call, so a test that replaces `fn` sees its replacement run.
+    Static shapes: a training run's batches never change size, and dynamic ones break randn."""
+    if mode == "off":
+        return fn
+    if (fn, mode) not in _COMPILED:
+        _COMPILED[fn, mode] = torch.compile(fn, mode=None if mode == "default" else mode, dynamic=False)
+    return _COMPILED[fn, mode]
+
+
 def adam_kwargs(device):
     """Fused Adam (one kernel for all parameters) on CPU and CUDA; foreach elsewhere."""
     return {"fused": True} if device.type in ("cpu", "cuda") else {"foreach": True}

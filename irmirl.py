@@ -102,6 +102,10 @@ def parse_args(argv=None):
                    help="gradient-norm clip of the critic and dynamics updates (release: 1000; 0 = off)")
     g.add_argument("--actor-grad-clip", type=non_negative, default=0.0,
                    help="gradient-norm clip of the actor update (release: none, unlike its RMIRL; 0 = off)")
+    g = p.add_argument_group("speed")
+    g.add_argument("--compile", default="off", choices=common.COMPILE_MODES,
+                   help="torch.compile the critic and actor losses in this mode (docs/irmirl.md: +~20%% updates/s "
+                   "on one CPU core after a ~1 min compile; reduce-overhead adds CUDA graphs)")
     # fmt: on
     common.add_dynamics_args(p)
     args = p.parse_args(argv)
@@ -264,6 +268,26 @@ class Critic(nn.Module):
 
 
 # ---------------------------------------------------------------- objectives on batches
+def critic_with_input_grad(critic, obs, act, rows):
+    """(Q [heads, batch], dQ/d(s,a) [heads, rows, obs+act dims] of each head at the first
+    `rows` rows): backpropagation written forward through the critic's SiLU layers, with
+    silu'(h) = s (1 + h (1 - s)), s = sigmoid(h). It equals autograd.grad(create_graph=True)
+    (tests), but its graph is first-order, which torch.compile can trace and fuse (--compile);
+    a double backward it refuses."""
+    x = torch.cat([obs, act], -1)
+    slopes = []
+    for layer in critic.layers[:-1]:
+        h = layer(x)
+        x = F.silu(h)
+        s = torch.sigmoid(h[..., :rows, :])
+        slopes.append(s * (1 + h[..., :rows, :] * (1 - s)))
+    last = critic.layers[-1]
+    grad = last.weight.transpose(1, 2) * slopes[-1]  # dQ/dh of the last hidden layer
+    for layer, slope in zip(critic.layers[-2:0:-1], slopes[-2::-1]):
+        grad = torch.bmm(grad, layer.weight.transpose(1, 2)) * slope
+    return last(x).squeeze(-1), torch.bmm(grad, critic.layers[0].weight.transpose(1, 2))
+
+
 def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_batch=None):
     """Eq. 13 (negated), every term separately, from ONE critic forward over the rows
     [expert | rollout | the release's separate TD rows | expert states with policy actions]
@@ -288,13 +312,20 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     td_rows = [td_expert, td_rollout] if separate else []
     obs = torch.cat([expert["observations"], rollout["observations"], *(b["observations"] for b in td_rows), bc_obs])
     act = torch.cat([expert["actions"], rollout["actions"], *(b["actions"] for b in td_rows), bc_actions])
-    if args.gp_weight > 0:
+    n = n_expert + n_rollout  # the penalised rows
+    # under torch.compile (--compile) the penalty's input gradient is written forward (compile
+    # refuses a double backward); eager, autograd takes it off the same forward
+    explicit_grad = args.gp_weight > 0 and torch.compiler.is_compiling()
+    if args.gp_weight > 0 and not explicit_grad:
         # the penalty reads dQ/d(s,a) off this same forward (a second forward of the penalised rows
         # cost ~20% of the update): each head gets its own copy of the inputs, so autograd returns
         # each head's gradient rather than their sum
         heads = critic.layers[0].weight.shape[0]
         obs, act = (x.expand(heads, -1, -1).clone().requires_grad_(True) for x in (obs, act))
-    q = critic(obs, act)
+    if explicit_grad:
+        q, grad_input = critic_with_input_grad(critic, obs, act, n)
+    else:
+        q = critic(obs, act)
     sizes = [n_expert, n_rollout, td_next.shape[0] if separate else 0, bc_obs.shape[0]]
     q_expert, q_rollout, q_td_rows, q_bc = q.split(sizes, dim=1)
     q_td = q_td_rows if separate else torch.cat([q_expert, q_rollout], 1)
@@ -310,9 +341,11 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     diagnostics = {}
     if args.gp_weight > 0:
         # the release's penalty: at every expert and rollout pair of the batch, per head, averaged
-        n = n_expert + n_rollout
-        grad_obs, grad_act = torch.autograd.grad(q[:, :n].sum(), (obs, act), create_graph=True)
-        norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))
+        if explicit_grad:
+            norm = grad_input.abs().amax(-1)
+        else:
+            grad_obs, grad_act = torch.autograd.grad(q[:, :n].sum(), (obs, act), create_graph=True)
+            norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
         total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()
@@ -522,11 +555,13 @@ def train_step(run, args, step, means):
     # line 5, critic: one gradient step on eq. 13 (negated), cosine-annealed learning rate
     for group in run.critic_opt.param_groups:
         group["lr"] = critic_lr(step, args)
-    terms, diagnostics = critic_loss_terms(run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch)
+    terms, diagnostics = common.compiled(critic_loss_terms, args.compile)(
+        run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch
+    )
     optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # line 5, actor: SAC's policy step against the updated critic, on the batch's expert and rollout states
     policy_obs = torch.cat([expert["observations"], rollout["observations"]])
-    loss_actor, entropy = policy_loss_terms(run.actor, run.critic, policy_obs, args)
+    loss_actor, entropy = common.compiled(policy_loss_terms, args.compile)(run.actor, run.critic, policy_obs, args)
     optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)  # no gradient into the critic
     # line 5, target critic: Polyak averaging with rate tau
     with torch.no_grad():

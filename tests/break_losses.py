@@ -49,11 +49,6 @@ SHARED_BREAKS = [
         "q = critic(obs, actions.detach()).min(0).values",
     ),
     (
-        "actor step: reads the target critic",
-        "policy_loss_terms(run.actor, run.critic,",
-        "policy_loss_terms(run.actor, run.critic_target,",
-    ),
-    (
         "adversarial phase: reads the target critic",
         "run.dynamics, run.actor, run.critic,",
         "run.dynamics, run.actor, run.critic_target,",
@@ -77,6 +72,21 @@ SHARED_BREAKS = [
 ]
 
 IRMIRL_BREAKS = [
+    (
+        "actor step: reads the target critic",
+        "policy_loss_terms, args.compile)(run.actor, run.critic,",
+        "policy_loss_terms, args.compile)(run.actor, run.critic_target,",
+    ),
+    (
+        "penalty, written-out gradient (--compile): a layer's SiLU slope dropped",
+        "grad = torch.bmm(grad, layer.weight.transpose(1, 2)) * slope",
+        "grad = torch.bmm(grad, layer.weight.transpose(1, 2))",
+    ),
+    (
+        "penalty, written-out gradient (--compile): silu' taken as sigmoid",
+        "slopes.append(s * (1 + h[..., :rows, :] * (1 - s)))",
+        "slopes.append(s)",
+    ),
     (
         "V(s') from the online critic",
         "q_next = critic_target(td_next, next_actions)",
@@ -153,6 +163,11 @@ IRMIRL_BREAKS = [
 ]
 
 RMIRL_BREAKS = [
+    (
+        "actor step: reads the target critic",
+        "policy_loss_terms(run.actor, run.critic,",
+        "policy_loss_terms(run.actor, run.critic_target,",
+    ),
     (
         "reward contrast: sign flipped",
         "return r_rollout.mean() - r_expert.mean()",

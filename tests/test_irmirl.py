@@ -433,6 +433,57 @@ def test_gradient_penalty_is_differentiated_through_per_head():
     assert irmirl.hinge_gradient_penalty(torch.tensor([0.5, 2.0, 4.0]), 1.0).item() == pytest.approx((1 + 9) / 3)
 
 
+@given(seed=st.integers(0, 1000), rows=st.integers(1, 6), shared=st.booleans())
+@settings(max_examples=25, deadline=None)
+def test_the_written_out_input_gradient_equals_autograds(seed, rows, shared):
+    """critic_with_input_grad (the penalty's path under --compile) returns the same Q and,
+    per head, the same dQ/d(s,a) at the first `rows` rows as double-backward autograd, and so the
+    same parameter gradient of a loss on that input gradient."""
+    actor, critic, target, expert, rollout, _ = tiny_setup(seed=seed)
+    obs, act = expert["observations"], expert["actions"]
+    if not shared:  # one slice of rows per head, as the eager penalty feeds it
+        obs, act = obs.expand(2, -1, -1) + 0.1 * torch.randn(2, *obs.shape, dtype=f64), act.expand(2, -1, -1)
+    q, grad = irmirl.critic_with_input_grad(critic, obs, act, rows)
+    heads = [o.clone().requires_grad_() for o in (obs.expand(2, -1, -1), act.expand(2, -1, -1))]
+    q_ref = critic(*heads)
+    reference = torch.cat(torch.autograd.grad(q_ref[:, :rows].sum(), heads, create_graph=True), -1)[:, :rows]
+    torch.testing.assert_close(q, q_ref, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(grad, reference, rtol=1e-10, atol=1e-14)
+    params = list(critic.parameters())[:-1]  # the last bias moves no input gradient
+    ours = torch.autograd.grad(grad.pow(2).sum() + q.sum(), params)
+    theirs = torch.autograd.grad(reference.pow(2).sum() + q_ref.sum(), params)
+    for g, r in zip(ours, theirs):
+        torch.testing.assert_close(g, r, rtol=1e-9, atol=1e-12)
+
+
+def test_compiled_losses_equal_the_eager_ones():
+    """--compile: torch.compile'd critic_loss_terms (the written-out penalty gradient) and
+    policy_loss_terms give the eager terms and parameter gradients, in float64, same noise."""
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    args = tiny_args("--gp-target", "0.005")
+    params = list(critic.parameters())
+    results = []
+    for fn in (irmirl.critic_loss_terms, common.compiled(irmirl.critic_loss_terms, "default")):
+        torch.manual_seed(5)
+        with torch._inductor.config.patch(fallback_random=True):  # eager's random numbers
+            terms, diagnostics = fn(critic, target, actor, expert, rollout, args)
+        grads = torch.autograd.grad(terms["critic_total"], params, allow_unused=True)
+        results.append((terms | diagnostics, grads))
+    (eager, eager_grads), (ours, our_grads) = results
+    assert set(eager) == set(ours) and eager["gradient_penalty"] > 0
+    for k in eager:
+        torch.testing.assert_close(ours[k], eager[k], rtol=1e-9, atol=1e-12, msg=k)
+    for g, r in zip(our_grads, eager_grads):
+        torch.testing.assert_close(g, r, rtol=1e-9, atol=1e-12)
+    obs = expert["observations"]
+    actor_losses = []
+    for fn in (irmirl.policy_loss_terms, common.compiled(irmirl.policy_loss_terms, "default")):
+        torch.manual_seed(6)
+        with torch._inductor.config.patch(fallback_random=True):
+            actor_losses.append(fn(actor, critic, obs, args)[0])
+    torch.testing.assert_close(actor_losses[1], actor_losses[0], rtol=1e-9, atol=1e-12)
+
+
 def test_critic_lr_cosine_schedule():
     args = tiny_args("--critic-lr", "3e-4", "--critic-lr-min", "1e-5", "--critic-lr-anneal-epochs", "300")
     t = 300 * 1000
@@ -641,6 +692,7 @@ SMOKE_BRANCHES = [
     ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--grad-clip", "0",
                          "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4", "--adv-q-clip",
                          "--actor-grad-clip", "1000"]),
+    ("torch.compile", ["--compile", "default"]),
 ]  # fmt: skip
 
 

@@ -271,3 +271,20 @@ def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name,
     assert "--allow-terminated-demos" in capsys.readouterr().err
     metrics = run(name, files, tmp_path / "b", tmp_path / "cache", "--allow-terminated-demos", "--total-steps", "20")
     assert np.isfinite(metrics["eval/return"])
+
+
+def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path):
+    """bench/gpu_bench.py (the GPU check's timing table) on the CPU: every script and i-RMIRL
+    under --compile time a few steps and land in its table; without CUDA it refuses 'cuda'."""
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import gpu_bench
+
+    out = tmp_path / "table.json"
+    rows = gpu_bench.main(["--device", "cpu", "--steps", "2", "--compile-modes", "default", "--out", str(out)])
+    assert [(r["script"], r["flags"]) for r in rows] == [(s, "") for s in gpu_bench.SCRIPTS] + [
+        ("irmirl", "--compile default")
+    ]
+    assert all(r["updates_per_second"] > 0 for r in rows) and json.loads(out.read_text()) == rows
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit):
+            gpu_bench.parse_args([])
