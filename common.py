@@ -1062,7 +1062,7 @@ def add_dynamics_args(parser):
     g.add_argument("--num-elites", type=POSITIVE_INT, default=5, help="members kept by held-out error")
     g.add_argument("--dynamics-path", default=None,
                    help="load the pretrained ensemble from this file, or pretrain and save it there")
-    g.add_argument("--dynamics-pretrain-lr", type=POSITIVE_FLOAT, default=3e-3,
+    g.add_argument("--dynamics-pretrain-lr", type=POSITIVE_FLOAT, default=6e-3,
                    help="Adam learning rate of supervised pretraining (docs/irmirl.md: measured choice)")
     g.add_argument("--dynamics-final-lr", type=POSITIVE_FLOAT, default=None,
                    help="cosine-anneal the pretraining learning rate to this over --dynamics-max-epochs (default: "
@@ -1070,10 +1070,12 @@ def add_dynamics_args(parser):
     g.add_argument("--dynamics-batch-size", type=POSITIVE_INT, default=256, help="pretraining minibatch per member")
     g.add_argument("--dynamics-patience", type=POSITIVE_INT, default=5,
                    help="stop pretraining after N epochs without a >1%% held-out gain")
-    g.add_argument("--dynamics-epoch-steps", type=NON_NEGATIVE_INT, default=0,
-                   help="gradient steps per pretraining epoch, between held-out checks (0 = one pass over the rows)")
-    g.add_argument("--dynamics-max-epochs", type=POSITIVE_INT, default=60,
-                   help="cap on pretraining epochs, the length of the annealing (release: 500)")
+    # a budget of gradient steps, not of passes: the same cost for 100k rows or 2M (docs/irmirl.md)
+    g.add_argument("--dynamics-epoch-steps", type=NON_NEGATIVE_INT, default=1000,
+                   help="gradient steps per pretraining epoch, between held-out checks (0 = one pass over the rows, "
+                   "MBPO's epoch)")
+    g.add_argument("--dynamics-max-epochs", type=POSITIVE_INT, default=20,
+                   help="cap on pretraining epochs, the length of the annealing (release: 500 passes)")
     g.add_argument("--dynamics-time-budget", type=POSITIVE_FLOAT, default=None,
                    help="stop pretraining after this many seconds, keeping the best members so far")
     g.add_argument("--no-dynamics-expert-data", dest="dynamics_expert_data", action="store_false",

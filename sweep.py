@@ -188,7 +188,8 @@ def flag_values(algo, flag, values):
     return [(fragment, parsed != action.default, label) for fragment, parsed, label in out]
 
 
-SCALED_EPOCH_FLAGS = ("dynamics-max-epochs", "critic-lr-anneal-epochs")  # x budget, at least 1
+# x budget, at least 1 (pretraining is a budget of gradient steps, docs/irmirl.md: not scaled)
+SCALED_EPOCH_FLAGS = ("critic-lr-anneal-epochs",)
 
 
 def step_flags(algo, budget, ns, given):
@@ -209,8 +210,7 @@ def step_flags(algo, budget, ns, given):
         every = max(log_every, round(every / log_every) * log_every)
         flags += ["--eval-every", str(every)]
         flags += ["--log-every", str(log_every)] if log_every != ns.log_every else []
-    # schedules counted in epochs shrink with the steps, so a reduced run has the full run's
-    # shape: pretraining (which would otherwise dominate a 1% sweep) and the critic's anneal
+    # schedules counted in epochs shrink with the steps, so a reduced run has the full run's shape
     for flag in SCALED_EPOCH_FLAGS:
         dest = flag.replace("-", "_")
         if dest in defaults and flag not in given:

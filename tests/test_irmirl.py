@@ -652,7 +652,7 @@ def test_golden_values():
 TINY_FLAGS = [
     "--steps-per-epoch", "20", "--batch-size", "32", "--gp-target", "0.01",
     "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10", "--adv-every", "20",
-    "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2",
+    "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2", "--dynamics-epoch-steps", "0",
 ]  # fmt: skip
 METRICS = (
     "losses/contrastive", "losses/td", "losses/critic_total", "losses/actor", "losses/model_nll",

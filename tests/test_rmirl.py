@@ -508,7 +508,7 @@ TINY_FLAGS = [
     "--batch-size", "32", "--reward-batch-size", "16", "--reward-every", "5",
     "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10", "--rollout-buffer-size", "2000",
     "--adv-every", "20", "--adv-steps", "3", "--adv-batch-size", "32", "--adv-rollout-length", "2",
-    "--dynamics-max-epochs", "2",
+    "--dynamics-max-epochs", "2", "--dynamics-epoch-steps", "0",
 ]  # fmt: skip
 METRICS = (
     "losses/critic", "losses/actor", "losses/alpha", "losses/reward_contrast", "losses/reward_gradient_penalty",

@@ -155,9 +155,10 @@ def test_budget_scales_steps_and_evaluations():
     if "irmirl" in runs:  # 1M -> 10k steps; evaluations capped at MAX_EVALS
         assert (flag("irmirl", "--total-steps"), flag("irmirl", "--eval-every")) == (10_000, 500)
         assert runs["irmirl"]["total_steps"] == 10_000
-        # the epoch schedules shrink with the steps: pretraining 60 -> 1 epoch, the critic's anneal 300 -> 3
-        assert (flag("irmirl", "--dynamics-max-epochs"), flag("irmirl", "--critic-lr-anneal-epochs")) == (1, 3)
-        assert flag("rmirl", "--dynamics-max-epochs") == 1 and flag("bc", "--dynamics-max-epochs") is None
+        # the critic's anneal shrinks with the steps (300 -> 3 epochs); pretraining, a budget of
+        # gradient steps that does not grow with the data, stays as it is
+        assert (flag("irmirl", "--dynamics-max-epochs"), flag("irmirl", "--critic-lr-anneal-epochs")) == (None, 3)
+        assert flag("rmirl", "--dynamics-max-epochs") is None and flag("bc", "--critic-lr-anneal-epochs") is None
         # RMIRL shares i-RMIRL's model at the same budget: one pretraining, not two
         model = {a: {r for r in runs[a]["resources"] if r.startswith("dynamics:")} for a in ("irmirl", "rmirl")}
         assert runs["irmirl"]["key"].replace("irmirl", "rmirl") == runs["rmirl"]["key"]
