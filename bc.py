@@ -22,7 +22,8 @@ import torch.nn.functional as F
 import common
 
 
-def parse_args(argv=None):
+def build_parser():
+    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(p, total_steps=200_000, num_expert_trajs=20)
     g = p.add_argument_group("bc (paper Appendix C)")
@@ -34,7 +35,11 @@ def parse_args(argv=None):
         default=1000.0,
         help="gradient-norm clip of the policy update (release: 1000; 0 = off)",
     )
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
 
 
 # ---------------------------------------------------------------- loss

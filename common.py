@@ -69,16 +69,48 @@ def run_cli(main, parse_args, argv=None):
 
 # ---------------------------------------------------------------- flags
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with a one-line error message (argparse prints usage + error), and `checks`:
-    functions f(parser, args) run after parsing, for what one flag's type cannot see alone
-    (other flags, the disk, a checkpoint), so that a run refuses before it does any work."""
+    """argparse with a one-line error message (argparse prints usage + error), a record of its
+    flags (`actions`, `option`), and checks f(parser, args) run after parsing, for what one flag's
+    type cannot see alone: first `run_checks`, what a run checks before any work (the disk, a
+    checkpoint), then `checks`, how flags fit together (and defaults that depend on other flags),
+    so that a run refuses before it does any work. `parse_flags` leaves the run checks out."""
 
     def __init__(self, *args, **kwargs):
+        self.actions = []  # every argparse.Action added, through argument groups too (argparse adds -h first)
         super().__init__(*args, **kwargs)
-        self.checks = []
+        self.checks, self.run_checks = [], []
+
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        self.actions.append(action)
+        return action
+
+    def add_argument_group(self, *args, **kwargs):
+        group = super().add_argument_group(*args, **kwargs)
+        add = group.add_argument
+
+        def add_argument(*a, **k):
+            action = add(*a, **k)
+            self.actions.append(action)
+            return action
+
+        group.add_argument = add_argument
+        return group
+
+    def option(self, flag):
+        """The argparse.Action of `flag` (say "--td-weight"), or None."""
+        return next((a for a in self.actions if flag in a.option_strings), None)
 
     def parse_args(self, args=None, namespace=None):
         parsed = super().parse_args(args, namespace)
+        for check in self.run_checks + self.checks:
+            check(self, parsed)
+        return parsed
+
+    def parse_flags(self, args):
+        """parse_args without the run checks: the flags and how they fit together, as sweep.py
+        checks a run it starts later, maybe on another machine, which checks its own disk then."""
+        parsed = super().parse_args(args)
         for check in self.checks:
             check(self, parsed)
         return parsed
@@ -198,7 +230,7 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, da
     )
     g.add_argument("--track", action="store_true", help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
-    parser.checks.append(check_run_args)
+    parser.run_checks.append(check_run_args)
     return parser
 
 
@@ -219,7 +251,7 @@ RESUME_MAY_CHANGE = frozenset(
 
 
 def check_run_args(parser, args):
-    """What a run checks before any work (parser.checks of every script): a run folder can be
+    """What a run checks before any work (parser.run_checks of every script): a run folder can be
     written, and a --resume continues the run its checkpoint is from. A --benchmark writes nothing."""
     if args.benchmark:
         return
@@ -251,7 +283,7 @@ def check_dynamics_cache(args):
 
 
 def _flag(parser, dest):
-    names = [o for a in parser._actions if a.dest == dest for o in a.option_strings if o.startswith("--")]
+    names = [o for a in parser.actions if a.dest == dest for o in a.option_strings if o.startswith("--")]
     return names[0] if names else "--" + dest.replace("_", "-")
 
 
@@ -294,7 +326,7 @@ def check_resume(parser, args):
     # a flag added since the checkpoint was written counts as its default, which was then the behaviour;
     # one left at a default of None is the script's to fill in after parsing (recoil's --gp-weight
     # is the env's), and load_training_state compares what it became
-    defaults = {a.dest: a.default for a in parser._actions}
+    defaults = {a.dest: a.default for a in parser.actions}
     known = {k: v for k, v in given.items() if not (v is None and defaults.get(k) is None)}
     refuse_other_settings(path, {**defaults, **saved}, known, lambda k: _flag(parser, k))
     if ckpt["step"] > args.total_steps:
@@ -1120,12 +1152,11 @@ def check_dynamics_args(parser, args):
         parser.error(f"--num-elites must be at most --num-members ({args.num_members}), got {args.num_elites}")
 
 
-def pretrain_dynamics(args, model, data, device):
-    """Supervised MBPO pretraining of `model` on D^ES (`data`: normalised observations,
-    actions, next observations), cached per (env, dataset, seed, exact data, settings) under
-    the data dir or at --dynamics-path: a second run with the same data and flags, of
-    irmirl.py or rmirl.py, loads the model at once. Returns the training diagnostics."""
-    config = {
+def dynamics_config(args):
+    """The settings a pretrained model depends on beside its training rows: pretrain_dynamics's
+    cache key hashes it with the rows themselves; sweep.py adds DYNAMICS_SOURCE_FLAGS to name the
+    model two runs share (and wait for) without loading the data."""
+    return {
         "format": DYNAMICS_FORMAT,
         "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset, "seed": args.seed,
         "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
@@ -1134,6 +1165,21 @@ def pretrain_dynamics(args, model, data, device):
         "final_lr": args.dynamics_final_lr, "time_budget": args.dynamics_time_budget,
         "epoch_steps": args.dynamics_epoch_steps,
     }  # fmt: skip
+
+
+# the other flags that decide which model file a run loads or writes: those that choose its training
+# rows (load_irl_data) beside dynamics_config's, then where the file is
+DYNAMICS_SOURCE_FLAGS = (
+    "allow_terminated_demos", "dynamics_expert_data", "max_suboptimal", "data_dir", "dynamics_path",
+)  # fmt: skip
+
+
+def pretrain_dynamics(args, model, data, device):
+    """Supervised MBPO pretraining of `model` on D^ES (`data`: normalised observations,
+    actions, next observations), cached per (env, dataset, seed, exact data, settings) under
+    the data dir or at --dynamics-path: a second run with the same data and flags, of
+    irmirl.py or rmirl.py, loads the model at once. Returns the training diagnostics."""
+    config = dynamics_config(args)
     obs, act, next_obs = data["observations"], data["actions"], data["next_observations"]
     fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
     tag = os.path.splitext(os.path.basename(args.dataset))[0].replace(":", "_").replace("/", "_")

@@ -24,12 +24,13 @@ import torch.nn.functional as F
 import common
 
 
-def parse_args(argv=None):
+def build_parser():
+    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(p, total_steps=500_000, num_expert_trajs=20)
     # the shared vocabulary keeps --dataset in every script; IBC never reads it
-    next(a for a in p._actions if a.dest == "dataset").help = (
+    p.option("--dataset").help = (
         "ignored: IBC learns from the expert trajectories only (the flag exists in every script)"
     )
     positive, non_negative = common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
@@ -62,10 +63,17 @@ def parse_args(argv=None):
     g.add_argument("--alpha-init", type=positive, default=0.2, help="initial alpha of --auto-alpha (release)")
     g.add_argument("--alpha-lr", type=positive, default=3e-4, help="Adam learning rate of log alpha (--auto-alpha)")
     # fmt: on
-    args = p.parse_args(argv)
+    p.checks.append(check_negatives)
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
+
+
+def check_negatives(parser, args):
     if args.num_policy_negatives + args.num_uniform_negatives == 0:
-        p.error("info-NCE needs at least one negative: --num-policy-negatives + --num-uniform-negatives >= 1")
-    return args
+        parser.error("info-NCE needs at least one negative: --num-policy-negatives + --num-uniform-negatives >= 1")
 
 
 # ---------------------------------------------------------------- losses

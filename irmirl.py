@@ -30,7 +30,8 @@ import common
 GP_TARGETS = {"hopper": 600.0, "halfcheetah": 600.0, "walker2d": 100.0}
 
 
-def parse_args(argv=None):
+def build_parser():
+    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(p, total_steps=1_000_000, num_expert_trajs=10)
@@ -108,11 +109,18 @@ def parse_args(argv=None):
                    "on one CPU core after a ~1 min compile; reduce-overhead adds CUDA graphs)")
     # fmt: on
     common.add_dynamics_args(p)
-    args = p.parse_args(argv)
-    common.check_dynamics_args(p, args)
+    p.checks += [common.check_dynamics_args, default_gp_target]
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
+
+
+def default_gp_target(parser, args):
+    """--gp-target left out is the env's (after the resume check, which leaves a None to the script)."""
     if args.gp_target is None:
         args.gp_target = GP_TARGETS[args.env]
-    return args
 
 
 # ---------------------------------------------------------------- losses (eq. 3, 10-16)

@@ -33,7 +33,8 @@ import common
 GP_WEIGHTS = {"hopper": 0.0, "halfcheetah": 10.0, "walker2d": 0.0}
 
 
-def parse_args(argv=None):
+def build_parser():
+    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(p, total_steps=500_000, num_expert_trajs=20)
@@ -78,10 +79,18 @@ def parse_args(argv=None):
     g.add_argument("--q-clip", type=positive, default=None,
                    help="clip the target values Q_targ(s',a') to [-q-clip, q-clip] (release: off); never the online Q")
     # fmt: on
-    args = p.parse_args(argv)
+    p.checks.append(default_gp_weight)
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
+
+
+def default_gp_weight(parser, args):
+    """--gp-weight left out is the env's (after the resume check, which leaves a None to the script)."""
     if args.gp_weight is None:
         args.gp_weight = GP_WEIGHTS[args.env]
-    return args
 
 
 # ---------------------------------------------------------------- losses (eq. 3's form, eq. 17)

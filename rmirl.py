@@ -29,7 +29,8 @@ import torch.nn.functional as F
 import common
 
 
-def parse_args(argv=None):
+def build_parser():
+    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(p, total_steps=1_000_000, num_expert_trajs=10)
@@ -102,9 +103,12 @@ def parse_args(argv=None):
                    help="draw the data half of each policy batch from D^ES, suboptimal + expert rows (release)")
     # fmt: on
     common.add_dynamics_args(p)
-    args = p.parse_args(argv)
-    common.check_dynamics_args(p, args)
-    return args
+    p.checks.append(common.check_dynamics_args)
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
 
 
 # ---------------------------------------------------------------- losses (eq. 2/9, 14-15, SAC)

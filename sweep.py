@@ -34,7 +34,6 @@ import time
 import warnings
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
-from unittest import mock
 
 import numpy as np
 
@@ -103,38 +102,21 @@ def present_algos():
     return [a for a in ALGOS if os.path.isfile(os.path.join(ROOT, f"{a}.py"))]
 
 
-class _Borrowed(Exception):
-    pass
-
-
 def script_parser(algo):
-    """The argparse parser of `algo`.py. The scripts build it inside parse_args(); it is
-    borrowed by making parse_args stop at once, to learn each flag's kind and default."""
+    """The command line of `algo`.py (its build_parser()): each flag's kind and default."""
     if algo not in _parsers:
-
-        def grab(parser, *args, **kwargs):
-            raise _Borrowed(parser)
-
-        with mock.patch.object(argparse.ArgumentParser, "parse_args", grab):
-            try:
-                script(algo).parse_args([])
-            except _Borrowed as borrowed:
-                _parsers[algo] = borrowed.args[0]
+        _parsers[algo] = script(algo).build_parser()
     return _parsers[algo]
 
 
-def script_defaults(algo):
-    return {a.dest: a.default for a in script_parser(algo)._actions}
-
-
 def parse_script_args(algo, argv):
-    """The script's own parse_args on a run's flags: a bad value stops the sweep before any run
-    starts, with the script's message. What a run checks on disk before it starts (its --out, its
-    checkpoint: common.check_run_args) is left to the run, where and when it runs."""
+    """The script's own flags and checks on a run's flags: a bad value stops the sweep before any
+    run starts, with the script's message. What a run checks on disk before it starts (its --out,
+    its checkpoint: the parser's run_checks) is left to the run, where and when it runs."""
     err = io.StringIO()
     try:
-        with contextlib.redirect_stderr(err), mock.patch.object(common, "check_run_args", lambda parser, args: None):
-            return script(algo).parse_args(argv)
+        with contextlib.redirect_stderr(err):
+            return script_parser(algo).parse_flags(argv)
     except SystemExit:
         message = err.getvalue().strip().splitlines()[-1].removeprefix("error: ").removesuffix(" (see --help)")
         raise UserError(f"{algo}.py rejects a flag of the sweep: {message}")
@@ -167,9 +149,9 @@ def parse_set(text):
 
 
 def flag_values(algo, flag, values):
-    """(argv fragment, whether it differs from the default, label for the run key) for each value
-    of one --set flag."""
-    action = script_parser(algo)._option_string_actions[f"--{flag}"]
+    """(argv fragment, parsed value, whether it differs from the default, label for the run key)
+    for each value of one --set flag."""
+    action = script_parser(algo).option(f"--{flag}")
     out = []
     for v in values:
         if action.nargs == 0:  # a switch such as --use-terminals: true adds it, false leaves it out
@@ -185,51 +167,49 @@ def flag_values(algo, flag, values):
             except ValueError:
                 raise UserError(f"--set {flag}={v}: invalid {action.type.__name__} value {v!r}")
             out.append(([f"--{flag}", v], parsed, v))
-    return [(fragment, parsed != action.default, label) for fragment, parsed, label in out]
+    return [(fragment, parsed, parsed != action.default, label) for fragment, parsed, label in out]
 
 
 # x budget, at least 1 (pretraining is a budget of gradient steps, docs/irmirl.md: not scaled)
 SCALED_EPOCH_FLAGS = ("critic-lr-anneal-epochs",)
 
 
-def step_flags(algo, budget, ns, given):
+def step_flags(algo, budget, given):
     """--total-steps, --eval-every, --log-every and the epoch schedules (SCALED_EPOCH_FLAGS) of a
-    run at `budget` x the script's default length (flags given with --set stay as given). A
+    run at `budget` x the script's default length (flags given with --set, `given` {flag: parsed
+    value}, stay as given). A
     reduced budget scales the evaluation period alike but evaluates at most MAX_EVALS times;
     logging (and so the averaging window of the logged losses) divides the evaluation period,
     which is also the checkpoint period, so that a resumed run logs the same numbers as an
     uninterrupted one."""
     if budget == 1:
         return []
-    defaults = script_defaults(algo)
-    total = ns.total_steps if "total-steps" in given else max(1, round(defaults["total_steps"] * budget))
+    parser = script_parser(algo)
+    default = parser.get_default
+    total = given["total-steps"] if "total-steps" in given else max(1, round(default("total_steps") * budget))
     flags = [] if "total-steps" in given else ["--total-steps", str(total)]
     if "eval-every" not in given:
-        every = max(round(defaults["eval_every"] * budget), math.ceil(total / MAX_EVALS), 1)
-        log_every = ns.log_every if "log-every" in given else min(defaults["log_every"], every)
+        every = max(round(default("eval_every") * budget), math.ceil(total / MAX_EVALS), 1)
+        logs = given.get("log-every", default("log_every"))
+        log_every = logs if "log-every" in given else min(logs, every)
         every = max(log_every, round(every / log_every) * log_every)
         flags += ["--eval-every", str(every)]
-        flags += ["--log-every", str(log_every)] if log_every != ns.log_every else []
+        flags += ["--log-every", str(log_every)] if log_every != logs else []
     # schedules counted in epochs shrink with the steps, so a reduced run has the full run's shape
     for flag in SCALED_EPOCH_FLAGS:
-        dest = flag.replace("-", "_")
-        if dest in defaults and flag not in given:
-            flags += [f"--{flag}", str(max(1, round(defaults[dest] * budget)))]
+        if parser.option(f"--{flag}") and flag not in given:
+            flags += [f"--{flag}", str(max(1, round(default(flag.replace("-", "_")) * budget)))]
     return flags
 
 
 def dynamics_key(ns):
-    """What the cached pretrained dynamics model depends on (common.pretrain_dynamics: its
-    config and its data), or None for a script without one."""
+    """The pretrained dynamics model a run loads or pretrains, by what its cache key depends on
+    (common.dynamics_config, and the flags that choose its data and its file), or None for a
+    script without one."""
     if not hasattr(ns, "dynamics_patience"):
         return None
-    names = (
-        "env", "dataset", "expert_dataset", "seed", "num_expert_trajs", "num_members", "num_elites",
-        "dynamics_pretrain_lr", "dynamics_batch_size", "dynamics_patience", "dynamics_max_epochs",
-        "dynamics_epoch_steps", "dynamics_final_lr", "dynamics_time_budget",
-        "dynamics_expert_data", "max_suboptimal", "dynamics_path", "data_dir",
-    )  # fmt: skip
-    return "dynamics:" + json.dumps([getattr(ns, n) for n in names], default=str)
+    source = [getattr(ns, n) for n in common.DYNAMICS_SOURCE_FLAGS]
+    return "dynamics:" + json.dumps([common.dynamics_config(ns), source], default=str)
 
 
 def expand(args):
@@ -241,16 +221,15 @@ def expand(args):
     for scope, flag, _ in sets:
         if scope is not None and scope not in args.algos:
             raise UserError(f"--set {scope}:{flag}: {scope} is not among --algos ({','.join(args.algos)})")
-        if not any(scope in (None, a) and f"--{flag}" in script_parser(a)._option_string_actions for a in args.algos):
+        if not any(scope in (None, a) and script_parser(a).option(f"--{flag}") for a in args.algos):
             where = f"{scope}.py" if scope else ", ".join(f"{a}.py" for a in args.algos)
             raise UserError(f"--set {flag}: no flag --{flag} in {where}")
     data_dir = os.path.abspath(common.data_dir(args.data_dir))
     runs = {}
     for algo in args.algos:
-        options = script_parser(algo)._option_string_actions
+        parser = script_parser(algo)
         mine = [(flag, flag_values(algo, flag, values)) for scope, flag, values in sets
-                if scope in (None, algo) and f"--{flag}" in options]  # fmt: skip
-        given = {flag for flag, _ in mine}
+                if scope in (None, algo) and parser.option(f"--{flag}")]  # fmt: skip
         for env in args.envs:
             # BC and IBC: one run per env and seed, whatever --datasets says
             for dataset in [None] if algo in IGNORES_DATASET else args.datasets:
@@ -258,15 +237,16 @@ def expand(args):
                     for combo in _product([axis for _, axis in mine]):
                         argv = ["--env", env] + (["--dataset", dataset] if dataset else [])
                         argv += ["--seed", str(seed), "--data-dir", data_dir]
-                        labels = []
-                        for (flag, axis), (fragment, differs, label) in zip(mine, combo):
+                        labels, given = [], {}
+                        for (flag, axis), (fragment, parsed, differs, label) in zip(mine, combo):
                             argv += fragment
+                            given[flag] = parsed
                             # the key names the grid's axes; a default value leaves it alone, so that
                             # Fig. 2's cell at the defaults is Table 1's run
                             if differs and len(axis) > 1:
                                 labels.append(f"{flag}={key_part(label)}")
                         argv += ["--threads", str(args.cpus_per_run), "--no-progress"]
-                        argv += step_flags(algo, args.budget, parse_script_args(algo, argv), given)
+                        argv += step_flags(algo, args.budget, given)
                         ns = parse_script_args(algo, argv)
                         tag = dataset_tag(ns.expert_dataset if algo in IGNORES_DATASET else ns.dataset)
                         key = "-".join([algo, env, tag, f"s{seed}", *sorted(labels)])
@@ -736,12 +716,32 @@ RUN_CONTROL = {
 _defaults = {}
 
 
-def run_config(algo, values):
-    """The flags of a run that differ from its script's defaults (for its env), run control aside."""
+def run_config(algo, values, named=None):
+    """The flags of a run that differ from its script's defaults (for its env), run control aside;
+    with `named`, only those (the flags its sweep gave it)."""
     if (algo, values["env"]) not in _defaults:
         _defaults[(algo, values["env"])] = vars(parse_script_args(algo, ["--env", values["env"]]))
     defaults = _defaults[(algo, values["env"])]
-    return {k: v for k, v in sorted(values.items()) if k not in RUN_CONTROL and k in defaults and v != defaults[k]}
+    return {
+        k: v
+        for k, v in sorted(values.items())
+        if k not in RUN_CONTROL and k in defaults and v != defaults[k] and (named is None or k in named)
+    }
+
+
+def saved_args(folder):
+    """The arguments a run was started with (args.json in its run folder), or None."""
+    path = os.path.join(folder or "", "args.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def named_flags(algo, argv):
+    """The dests of the flags in `argv`."""
+    options = [script_parser(algo).option(a) for a in argv if a.startswith("--")]
+    return {a.dest for a in options if a is not None}
 
 
 def collect_runs(sweep_dir):
@@ -750,7 +750,7 @@ def collect_runs(sweep_dir):
     expected = read_manifest(sweep_dir)["runs"]
     runs, seen = [], set()
 
-    def add(key, algo, folder, values, out=None):
+    def add(key, algo, folder, values, out=None, named=None):
         rows = read_metrics(folder)
         final = rows.get(values["total_steps"], {})
         status = "finished" if "eval/normalized_score" in final else ("in progress" if folder else "not started")
@@ -766,7 +766,7 @@ def collect_runs(sweep_dir):
         runs.append({
             "key": key, "algo": algo, "env": values["env"], "seed": values["seed"],
             "dataset": None if algo in IGNORES_DATASET else dataset_tag(values["dataset"]),
-            "config": run_config(algo, values), "total_steps": values["total_steps"],
+            "config": run_config(algo, values, named), "total_steps": values["total_steps"],
             "final_eval_episodes": values["final_eval_episodes"], "status": status, "folder": folder,
             "final": final.get(SCORE) if status == "finished" else None,
             "final_ours": final.get("eval/normalized_score") if status == "finished" else None,
@@ -778,15 +778,17 @@ def collect_runs(sweep_dir):
 
     for key, spec in expected.items():
         folder = run_folder(os.path.join(sweep_dir, key))
-        values = vars(parse_script_args(spec["algo"], spec["argv"]))
-        add(key, spec["algo"], folder, values, os.path.join(sweep_dir, key))
+        # what the run was started with; a run not started yet, what it will be. Its setting: the
+        # flags its sweep gave it (a default may have changed since, which its args.json shows)
+        values = saved_args(folder) or vars(parse_script_args(spec["algo"], spec["argv"]))
+        named = named_flags(spec["algo"], spec["argv"])
+        add(key, spec["algo"], folder, values, os.path.join(sweep_dir, key), named)
     for parent, dirs, files in os.walk(sweep_dir):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
         name = os.path.basename(parent)
         algo = name.split("-")[0]
         if "args.json" in files and algo in ALGOS and os.path.abspath(parent) not in seen:
-            with open(os.path.join(parent, "args.json")) as f:
-                values = json.load(f)
+            values = saved_args(parent)
             # a run in a folder of its own (<sweep>/<key>/<run folder>) is named by that folder
             holder = os.path.dirname(parent)
             key = os.path.relpath(
@@ -946,7 +948,7 @@ def cost_data(runs, workers):
         done = [r for r in runs if r["algo"] == algo and r["status"] == "finished" and r["updates_per_second"]]
         if not done:
             continue
-        steps = script_defaults(algo)["total_steps"]
+        steps = script_parser(algo).get_default("total_steps")
         count = len(preset["envs"]) * len(preset["seeds"]) * (1 if algo in IGNORES_DATASET else len(preset["datasets"]))
         ups = float(np.median([r["updates_per_second"] for r in done]))
         walls = [r["wall_seconds"] * steps / r["total_steps"] / 3600 for r in done if r["wall_seconds"]]
@@ -1063,7 +1065,8 @@ def fig2_data(groups):
         if algo != "irmirl":
             continue
         config = json.loads(config)
-        td, ratio = config.pop("td_weight", 0.5), config.pop("expert_ratio", 0.5)  # irmirl.py's defaults
+        defaults = script_parser("irmirl").get_default
+        td, ratio = config.pop("td_weight", defaults("td_weight")), config.pop("expert_ratio", defaults("expert_ratio"))
         scores = [r["final"] for r in group if r["status"] == "finished"]
         grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
             "iqm": common.iqm(scores) if scores else None, "finished": len(scores), "runs": len(group),

@@ -55,7 +55,8 @@ REWARD_NETS = {
 
 
 # ---------------------------------------------------------------- flags
-def parse_args(argv=None):
+def build_parser():
+    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.splitlines()[0])
     g = p.add_argument_group("transfer")
@@ -109,7 +110,11 @@ def parse_args(argv=None):
                    help="actor update period (delayed, TD3-style; that many actor steps each time)")
     # fmt: on
     p.checks.append(check_args)
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
 
 
 def check_args(parser, args):

@@ -121,6 +121,25 @@ def test_shared_flags_have_one_name_and_default(name):
 
 
 @pytest.mark.parametrize("name", PRESENT)
+def test_parse_args_is_build_parser_and_parse_flags_leaves_the_disk_alone(name, tmp_path):
+    """parse_args(argv) is build_parser().parse_args(argv); parse_flags (sweep.py's) runs the
+    checks across flags and the env's defaults, not what a run checks on its disk."""
+    parser = script(name).build_parser()
+    argv = ["--env", "walker2d", "--out", str(tmp_path)]
+    assert vars(parser.parse_args(argv)) == vars(script(name).parse_args(argv))
+    assert vars(parser.parse_flags(argv)) == vars(script(name).parse_args(argv))
+    assert (
+        parser.option("--total-steps").default == parser.get_default("total_steps") == SHARED_FLAGS["total_steps"][name]
+    )
+    assert parser.option("--no-such-flag") is None
+    (tmp_path / "file").write_text("")
+    unwritable = ["--out", str(tmp_path / "file" / "runs")]
+    assert parser.parse_flags(unwritable).out == unwritable[1]
+    with pytest.raises(common.UserError, match="--out"):
+        parser.parse_args(unwritable)
+
+
+@pytest.mark.parametrize("name", PRESENT)
 def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tmp_path, cache):
     metrics = run(name, hopper_files, tmp_path, cache, "--save-model")
     losses = {k: v for k, v in metrics.items() if k.startswith("losses/")}

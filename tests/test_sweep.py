@@ -650,7 +650,7 @@ def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
     cost = sweep.build_report(root, reps=50, curve_reps=20, workers=(1, 2, 36))["cost"]
     irmirl, bc = cost["algos"]["irmirl"], cost["algos"]["bc"]
     assert irmirl["updates_per_second"] == pytest.approx(40.0) and irmirl["finished_runs"] == 3
-    paper = {a: sweep.script_defaults(a)["total_steps"] for a in ("irmirl", "bc")}
+    paper = {a: sweep.script_parser(a).get_default("total_steps") for a in ("irmirl", "bc")}
     assert paper == {"irmirl": 1_000_000, "bc": 200_000}
     assert irmirl["hours_per_run"] == pytest.approx(1e6 / 40 / 3600) and irmirl["table1_runs"] == 18
     assert bc["table1_runs"] == 9 and bc["core_hours"] == pytest.approx(9 * 2e5 / 500 / 3600)
