@@ -24,6 +24,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
+import dynamics
 
 # gradient-penalty targets of the authors' release, per env (Appendix C: a target that is
 # too small hurts; walker2d needs the tighter one)
@@ -104,12 +105,12 @@ def build_parser():
     g.add_argument("--actor-grad-clip", type=non_negative, default=0.0,
                    help="gradient-norm clip of the actor update (release: none, unlike its RMIRL; 0 = off)")
     g = p.add_argument_group("speed")
-    g.add_argument("--compile", default="off", choices=common.COMPILE_MODES,
+    g.add_argument("--compile", default="off", choices=COMPILE_MODES,
                    help="torch.compile the critic and actor losses in this mode (docs/irmirl.md: +~20%% updates/s "
                    "on one CPU core after a ~1 min compile; reduce-overhead adds CUDA graphs)")
     # fmt: on
-    common.add_dynamics_args(p)
-    p.checks += [common.check_dynamics_args, default_gp_target]
+    dynamics.add_dynamics_args(p)
+    p.checks.append(default_gp_target)
     return p
 
 
@@ -376,7 +377,7 @@ def policy_loss_terms(actor, critic, obs, args):
     return actor_loss(q, logp, args.alpha), -logp.detach().mean()
 
 
-def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn=None):
+def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=None):
     """Eq. 14: (1/lambda) E_{d_M^pi}[Q] by eq. 15's REINFORCE + the supervised NLL on a
     D^ES batch `data`. `obs` are the current states of the branched rollout (Rigter et
     al. 2022); one model step is taken from them. The adversarial and NLL rows go through
@@ -386,15 +387,15 @@ def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn
     with torch.no_grad():
         act = actor.sample(obs)[0]
     only_elites = args.model_nll_members == "elites"
-    members = dynamics.elites if only_elites else None
-    mean, logvar = dynamics(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), members)
-    elites = torch.arange(dynamics.elites.numel(), device=obs.device) if only_elites else dynamics.elites
+    members = model.elites if only_elites else None
+    mean, logvar = model(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), members)
+    elites = torch.arange(model.elites.numel(), device=obs.device) if only_elites else model.elites
     with torch.no_grad():
         # s' ~ M: a uniformly chosen elite per row, then its Gaussian
         member = elites[torch.randint(0, elites.numel(), (n,), device=obs.device)]
         rows = torch.arange(n, device=obs.device)
         z = mean[member, rows] + torch.randn_like(obs) * (0.5 * logvar[member, rows]).exp()
-        next_obs = dynamics.next_obs(obs, z)
+        next_obs = model.next_obs(obs, z)
         next_act, next_logp = actor.sample(next_obs)
         q_now, q_next = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
         if args.adv_q_clip:  # the advantage is standardised and clipped anyway; this only caps outliers first
@@ -404,17 +405,17 @@ def adversarial_loss_terms(dynamics, actor, critic, obs, data, args, terminal_fn
         if terminal_fn is not None:
             q_next = q_next * (~terminal_fn(next_obs)).float()
         advantage = normalise_advantage(model_advantage(q_next, q_now, args.gamma), args.adv_clip)
-    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, elites)
+    log_m = dynamics.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, elites)
     # the release divides the surrogate by the model's output size (obs_dim + its reward head)
     scale = args.adv_weight / (obs_dim + 1) if args.adv_dim_scale else args.adv_weight
-    target = dynamics.target(data["observations"], data["next_observations"])
-    nll = common.dynamics_nll(
-        mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar, "mean" if only_elites else "sum"
+    target = model.target(data["observations"], data["next_observations"])
+    nll = dynamics.dynamics_nll(
+        mean[:, n:], logvar[:, n:], target, model.max_logvar, model.min_logvar, "mean" if only_elites else "sum"
     )
     terms = {
         "adversarial": scale * reinforce_surrogate(log_m, advantage),
         "model_nll": nll,
-        "model_decay": dynamics.decay_loss(),
+        "model_decay": model.decay_loss(),
     }
     return terms, next_obs
 
@@ -445,15 +446,15 @@ def setup(args):
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-    run = common.load_irl_data(args, device)  # D^E (10 random full trajectories), D^S, D^ES, obs statistics
+    run = dynamics.load_irl_data(args, device)  # D^E (10 random full trajectories), D^S, D^ES, obs statistics
     run.device = device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = common.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+    run.terminal_fn = dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
 
     run.actor = Actor(obs_dim, act_dim).to(device)
     run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(device)
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
-    run.dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
+    run.dynamics = dynamics.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
@@ -465,7 +466,7 @@ def setup(args):
     refreshes_per_epoch = math.ceil(args.steps_per_epoch / args.rollout_every)
     retained = args.model_retain_epochs * refreshes_per_epoch * args.rollout_batch_size * args.rollout_length
     capacity = min(retained, args.rollout_buffer_size)
-    run.rollout_buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
+    run.rollout_buffer = dynamics.TransitionBuffer(capacity, obs_dim, act_dim, device)
     return run
 
 
@@ -476,7 +477,7 @@ def start_states(run, args, n):
 
 def refresh_rollouts(run, args):
     """Algorithm 1 line 2: --rollout-batch-size model rollouts of pi from D^ES_kappa, added to the buffer."""
-    rollout = common.model_rollout(
+    rollout = dynamics.model_rollout(
         run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
         args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
     )  # fmt: skip
@@ -552,6 +553,22 @@ def evaluate(run, args, episodes, step):
     return metrics | {"diagnostics/reward_correlation": reward_correlation(run, args)}
 
 
+# --compile: torch.compile of the critic and actor losses (docs/irmirl.md)
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
+_COMPILED = {}
+
+
+def compiled(fn, mode="off"):
+    """`fn` itself (mode "off"), or its torch.compile'd form in `mode`, built once per function
+    and mode. Looked up at every call, so a test that replaces `fn` sees its replacement run.
+    Static shapes: a training run's batches never change size, and dynamic ones break randn."""
+    if mode == "off":
+        return fn
+    if (fn, mode) not in _COMPILED:
+        _COMPILED[fn, mode] = torch.compile(fn, mode=None if mode == "default" else mode, dynamic=False)
+    return _COMPILED[fn, mode]
+
+
 def train_step(run, args, step, means):
     """One iteration of Algorithm 1, its lines in order; per-step metrics go to `means`
     (common.RunningMeans) without a host sync. main and benchmark both run this."""
@@ -563,13 +580,13 @@ def train_step(run, args, step, means):
     # line 5, critic: one gradient step on eq. 13 (negated), cosine-annealed learning rate
     for group in run.critic_opt.param_groups:
         group["lr"] = critic_lr(step, args)
-    terms, diagnostics = common.compiled(critic_loss_terms, args.compile)(
+    terms, diagnostics = compiled(critic_loss_terms, args.compile)(
         run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch
     )
     optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # line 5, actor: SAC's policy step against the updated critic, on the batch's expert and rollout states
     policy_obs = torch.cat([expert["observations"], rollout["observations"]])
-    loss_actor, entropy = common.compiled(policy_loss_terms, args.compile)(run.actor, run.critic, policy_obs, args)
+    loss_actor, entropy = compiled(policy_loss_terms, args.compile)(run.actor, run.critic, policy_obs, args)
     optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)  # no gradient into the critic
     # line 5, target critic: Polyak averaging with rate tau
     with torch.no_grad():
@@ -598,7 +615,7 @@ def main(args):
     if args.resume:
         start_step = common.load_training_state(args.resume, modules, run.generator, args)
     else:
-        dynamics_info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
+        dynamics_info = dynamics.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
     run_dir = common.run_dir_for(args, "irmirl")
     logger = common.Logger(run_dir, args, args.track, start_step)
     if dynamics_info:

@@ -27,6 +27,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
+import dynamics
 
 
 def build_parser():
@@ -102,8 +103,7 @@ def build_parser():
     g.add_argument("--policy-data-with-expert", action="store_true",
                    help="draw the data half of each policy batch from D^ES, suboptimal + expert rows (release)")
     # fmt: on
-    common.add_dynamics_args(p)
-    p.checks.append(common.check_dynamics_args)
+    dynamics.add_dynamics_args(p)
     return p
 
 
@@ -367,39 +367,39 @@ def policy_loss_terms(actor, critic, obs, alpha):
     return actor_loss(q, logp, alpha), logp.detach()
 
 
-def adversarial_loss_terms(dynamics, actor, critic, reward_net, obs, data, args, alpha, terminal_fn=None):
+def adversarial_loss_terms(model, actor, critic, reward_net, obs, data, args, alpha, terminal_fn=None):
     """Eq. 14 for RMIRL: (1/lambda) E_{d_M^pi}[...] by eq. 15's REINFORCE, with the advantage
     r(s,a) + gamma V(s') - Q(s,a) (online critic, min over heads, V(s') soft), + the supervised
     NLL averaged over the elites on a D^ES batch `data`. Only the elites run (the release keeps
     no others): the adversarial and NLL rows go through them in one forward. `obs` are the
     current states of the branched rollout; one model step is taken. Returns (terms, next_obs)."""
-    n, elites = obs.shape[0], dynamics.elites
+    n, elites = obs.shape[0], model.elites
     with torch.no_grad():
         act = actor.sample(obs)[0]
         reward = learned_reward(reward_net, obs, act, args.reward_clip)
-    mean, logvar = dynamics(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), elites)
+    mean, logvar = model(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), elites)
     with torch.no_grad():
         # s' ~ M: a uniformly chosen elite per row, then its Gaussian
         member = torch.randint(0, elites.numel(), (n,), device=obs.device)
         rows = torch.arange(n, device=obs.device)
         z = mean[member, rows] + torch.randn_like(obs) * (0.5 * logvar[member, rows]).exp()
-        next_obs = dynamics.next_obs(obs, z)
+        next_obs = model.next_obs(obs, z)
         next_act, next_logp = actor.sample(next_obs)
         q_now, q_next = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
         v_next = soft_value(q_next.clamp(-args.q_clip, args.q_clip), next_logp, alpha)
         if terminal_fn is not None:
             v_next = v_next * (~terminal_fn(next_obs)).float()
         advantage = normalise_advantage(model_advantage(reward, v_next, q_now, args.gamma), args.adv_clip)
-    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel()))
-    target = dynamics.target(data["observations"], data["next_observations"])
-    nll = common.dynamics_nll(mean[:, n:], logvar[:, n:], target, dynamics.max_logvar, dynamics.min_logvar, "mean")
+    log_m = dynamics.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel()))
+    target = model.target(data["observations"], data["next_observations"])
+    nll = dynamics.dynamics_nll(mean[:, n:], logvar[:, n:], target, model.max_logvar, model.min_logvar, "mean")
     # the release divides by its model's output size, obs_dim + 1 (it also predicted the reward):
     # log M sums obs_dim log-densities, the NLL averages them
     weight = args.adv_weight / (obs.shape[1] + 1 if args.adv_dim_scale else 1)
     terms = {
         "adversarial": weight * reinforce_surrogate(log_m, advantage),
         "model_nll": nll,
-        "model_decay": dynamics.decay_loss(),
+        "model_decay": model.decay_loss(),
     }
     return terms, next_obs
 
@@ -423,10 +423,10 @@ def setup(args):
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-    run = common.load_irl_data(args, device)  # D^E (10 random full trajectories), D^S, D^ES, obs statistics
+    run = dynamics.load_irl_data(args, device)  # D^E (10 random full trajectories), D^S, D^ES, obs statistics
     run.device = device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = common.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+    run.terminal_fn = dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
     run.target_entropy = -float(act_dim) if args.target_entropy is None else args.target_entropy
     # the data half of each policy batch: D^S (default) or D^ES with its terminal flags (the release's T)
     data_sources = (run.expert, run.subopt) if args.policy_data_with_expert else (run.subopt,)
@@ -437,7 +437,7 @@ def setup(args):
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
     run.reward = Critic(obs_dim, act_dim, heads=1).to(device)
     run.log_alpha = LogAlpha(args.alpha).to(device)
-    run.dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
+    run.dynamics = dynamics.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
@@ -448,7 +448,7 @@ def setup(args):
     run.actor_params, run.reward_params = list(run.actor.parameters()), list(run.reward.parameters())
     run.dynamics_params = [p for group in run.dynamics_opt.param_groups for p in group["params"]]
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
-    run.rollout_buffer = common.TransitionBuffer(args.rollout_buffer_size, obs_dim, act_dim, device)
+    run.rollout_buffer = dynamics.TransitionBuffer(args.rollout_buffer_size, obs_dim, act_dim, device)
     run.reward_means = common.RunningMeans(0)  # the reward step's metrics, averaged over its own steps
     return run
 
@@ -460,7 +460,7 @@ def start_states(run, args, n):
 def refresh_rollouts(run, args):
     """--rollout-batch-size model rollouts of the stochastic policy, half from expert states
     (Appendix C), --rollout-length steps, restarted at the obs limit; added to the buffer."""
-    rollout = common.model_rollout(
+    rollout = dynamics.model_rollout(
         run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
         args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
     )  # fmt: skip
@@ -606,7 +606,7 @@ def main(args):
     if args.resume:
         start_step = common.load_training_state(args.resume, modules, run.generator, args)
     else:
-        dynamics_info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
+        dynamics_info = dynamics.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
     run_dir = common.run_dir_for(args, "rmirl")
     logger = common.Logger(run_dir, args, args.track, start_step)
     if dynamics_info:

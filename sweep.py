@@ -38,6 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 import common
+import dynamics
 from common import UserError
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
@@ -204,12 +205,12 @@ def step_flags(algo, budget, given):
 
 def dynamics_key(ns):
     """The pretrained dynamics model a run loads or pretrains, by what its cache key depends on
-    (common.dynamics_config, and the flags that choose its data and its file), or None for a
+    (dynamics.dynamics_config, and the flags that choose its data and its file), or None for a
     script without one."""
     if not hasattr(ns, "dynamics_patience"):
         return None
-    source = [getattr(ns, n) for n in common.DYNAMICS_SOURCE_FLAGS]
-    return "dynamics:" + json.dumps([common.dynamics_config(ns), source], default=str)
+    source = [getattr(ns, n) for n in dynamics.DYNAMICS_SOURCE_FLAGS]
+    return "dynamics:" + json.dumps([dynamics.dynamics_config(ns), source], default=str)
 
 
 def expand(args):

@@ -246,8 +246,8 @@ RMIRL_BREAKS = [
     ),
     (
         "model NLL summed over elites",
-        'dynamics.max_logvar, dynamics.min_logvar, "mean")',
-        'dynamics.max_logvar, dynamics.min_logvar, "sum")',
+        'model.max_logvar, model.min_logvar, "mean")',
+        'model.max_logvar, model.min_logvar, "sum")',
     ),
     (
         "kappa: inverted",
@@ -300,7 +300,7 @@ IBC_BREAKS = [
     ),
 ]
 
-# the dynamics ensemble of irmirl.py and rmirl.py, in common.py
+# the dynamics ensemble of irmirl.py and rmirl.py, in dynamics.py
 DYNAMICS_BREAKS = [
     ("decay: dropped from pretraining", "            loss = loss + model.decay_loss()\n", "            loss = loss\n"),
     (
@@ -338,7 +338,7 @@ BREAKS = {
     "ibc": IBC_BREAKS,
 }
 # the file each set of breaks edits (default: <name>.py)
-SOURCE = {"dynamics": "common.py"}
+SOURCE = {"dynamics": "dynamics.py"}
 # the test files each set runs: the model-based scripts' dynamics ensemble is tested in its own file
 TESTS = {
     "dynamics": ["tests/test_dynamics.py", "tests/test_irmirl.py", "tests/test_rmirl.py"],

@@ -396,6 +396,15 @@ def test_project_imports_are_acyclic():
     graph = project_imports()
     assert {"offline_data", "common", "collect"} <= set(graph)
     assert graph["offline_data"] == set()  # the data layer imports nothing from the project
+    # scripts -> dynamics -> common -> offline_data: the ensemble is the model-based scripts' alone,
+    # so bc.py, recoil.py and ibc.py run (and copy) with common.py and offline_data.py only
+    assert graph["dynamics"] == {"common"} and graph["common"] == {"offline_data"}
+    for script in ("bc", "recoil", "ibc"):
+        if script in graph:
+            assert graph[script] == {"common"}, (script, graph[script])
+    for script in ("irmirl", "rmirl"):
+        if script in graph:
+            assert graph[script] == {"common", "dynamics"}, (script, graph[script])
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
 
 

@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from test_scripts import argv
 
 import common
+import dynamics
 import irmirl
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -210,9 +211,9 @@ def test_reinforce_surrogate_passes_no_gradient_into_the_advantage():
 
 def tiny_dynamics(seed=3):
     torch.manual_seed(seed)
-    dynamics = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
-    dynamics.elites.copy_(torch.tensor([2, 0]))
-    return dynamics
+    model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    model.elites.copy_(torch.tensor([2, 0]))
+    return model
 
 
 @pytest.mark.parametrize("entropy,q_clip", [(False, None), (True, None), (False, 0.01)])
@@ -221,13 +222,13 @@ def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(entropy,
     and with --adv-q-clip both values clipped at +-q-clip), from the online critic, normalised over
     the batch; the term is weighted 1/lambda / (obs_dim + 1)."""
     _, critic, _, expert, rollout, _ = tiny_setup()
-    actor, dynamics, seen = FixedActor(), tiny_dynamics(), {}
+    actor, model, seen = FixedActor(), tiny_dynamics(), {}
     original = irmirl.reinforce_surrogate
     monkeypatch.setattr(irmirl, "reinforce_surrogate", lambda log_m, adv: seen.update(adv=adv) or original(log_m, adv))
     extra = (["--adv-entropy"] if entropy else []) + (["--adv-q-clip", "--q-clip", str(q_clip)] if q_clip else [])
     args = tiny_args("--gamma", "0.8", "--alpha", "0.3", "--adv-clip", "100", *extra)
     obs = rollout["observations"]
-    terms, next_obs = irmirl.adversarial_loss_terms(dynamics, actor, critic, obs, expert, args)
+    terms, next_obs = irmirl.adversarial_loss_terms(model, actor, critic, obs, expert, args)
     with torch.no_grad():
         (act, _), (next_act, next_logp) = actor.sample(obs), actor.sample(next_obs)
         q_now, q_next = critic(obs, act).min(0).values, critic(next_obs, next_act).min(0).values
@@ -236,32 +237,30 @@ def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(entropy,
             q_now, q_next = q_now.clamp(-q_clip, q_clip), q_next.clamp(-q_clip, q_clip)
         raw = 0.8 * (q_next - (0.3 * next_logp if entropy else 0)) - q_now
         expected = (raw - raw.mean()) / (raw.std() + 1e-6)
-        mean, logvar = dynamics(obs, act, dynamics.elites)
-        log_m = common.elite_log_likelihood(mean, logvar, dynamics.target(obs, next_obs), torch.arange(2))
+        mean, logvar = model(obs, act, model.elites)
+        log_m = dynamics.elite_log_likelihood(mean, logvar, model.target(obs, next_obs), torch.arange(2))
     torch.testing.assert_close(seen["adv"], expected, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(terms["adversarial"], 0.05 / 4 * (expected * log_m).mean(), rtol=1e-9, atol=1e-12)
 
 
 def test_adversarial_model_nll_averages_the_elites_only():
     _, critic, _, expert, rollout, _ = tiny_setup()
-    dynamics = tiny_dynamics()
-    terms, _ = irmirl.adversarial_loss_terms(
-        dynamics, FixedActor(), critic, rollout["observations"], expert, tiny_args()
-    )
-    target = dynamics.target(expert["observations"], expert["next_observations"])
+    model = tiny_dynamics()
+    terms, _ = irmirl.adversarial_loss_terms(model, FixedActor(), critic, rollout["observations"], expert, tiny_args())
+    target = model.target(expert["observations"], expert["next_observations"])
     per_member = []
     for m in (2, 0):  # the elites, one at a time
-        mean, logvar = dynamics(expert["observations"], expert["actions"], torch.tensor([m]))
+        mean, logvar = model(expert["observations"], expert["actions"], torch.tensor([m]))
         per_member.append(((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean())
-    bounds = 1e-3 * (dynamics.max_logvar.sum() - dynamics.min_logvar.sum())
+    bounds = 1e-3 * (model.max_logvar.sum() - model.min_logvar.sum())
     torch.testing.assert_close(terms["model_nll"], torch.stack(per_member).mean() + bounds, rtol=1e-12, atol=0)
-    decays = zip(dynamics.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))  # the release's, on every layer's weights
+    decays = zip(model.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))  # the release's, on every layer's weights
     torch.testing.assert_close(terms["model_decay"], sum(c * (layer.weight**2).sum() / 2 for layer, c in decays))
     # --model-nll-members all: MBPO's sum over every member
     terms, _ = irmirl.adversarial_loss_terms(
-        dynamics, FixedActor(), critic, rollout["observations"], expert, tiny_args("--model-nll-members", "all")
+        model, FixedActor(), critic, rollout["observations"], expert, tiny_args("--model-nll-members", "all")
     )
-    mean, logvar = dynamics(expert["observations"], expert["actions"])
+    mean, logvar = model(expert["observations"], expert["actions"])
     everyone = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean((1, 2)).sum()
     torch.testing.assert_close(terms["model_nll"], everyone + bounds, rtol=1e-12, atol=0)
 
@@ -347,7 +346,7 @@ def reinforce_gradient(baseline, n=400_000, seed=0):
     g = torch.Generator().manual_seed(seed)
     s_next = (mu + sigma * torch.randn(n, 3, generator=g, dtype=f64)).detach()
     logvar = (2 * sigma.log()).expand(1, n, 3)
-    log_m = common.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
+    log_m = dynamics.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
     advantage = irmirl.model_advantage(quadratic(s_next), baseline, GAMMA)
     grad = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, advantage), (mu, sigma))
     score_mu = (s_next - mu) / sigma**2
@@ -463,7 +462,7 @@ def test_compiled_losses_equal_the_eager_ones():
     args = tiny_args("--gp-target", "0.005")
     params = list(critic.parameters())
     results = []
-    for fn in (irmirl.critic_loss_terms, common.compiled(irmirl.critic_loss_terms, "default")):
+    for fn in (irmirl.critic_loss_terms, irmirl.compiled(irmirl.critic_loss_terms, "default")):
         torch.manual_seed(5)
         with torch._inductor.config.patch(fallback_random=True):  # eager's random numbers
             terms, diagnostics = fn(critic, target, actor, expert, rollout, args)
@@ -477,7 +476,7 @@ def test_compiled_losses_equal_the_eager_ones():
         torch.testing.assert_close(g, r, rtol=1e-9, atol=1e-12)
     obs = expert["observations"]
     actor_losses = []
-    for fn in (irmirl.policy_loss_terms, common.compiled(irmirl.policy_loss_terms, "default")):
+    for fn in (irmirl.policy_loss_terms, irmirl.compiled(irmirl.policy_loss_terms, "default")):
         torch.manual_seed(6)
         with torch._inductor.config.patch(fallback_random=True):
             actor_losses.append(fn(actor, critic, obs, args)[0])
@@ -607,19 +606,19 @@ def golden_values():
     loss, entropy = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args())
     values.update({"actor/loss": loss.item(), "actor/entropy": entropy.item()})
     torch.manual_seed(3)
-    dynamics = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
-    dynamics.elites.copy_(torch.tensor([2, 0]))
+    model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    model.elites.copy_(torch.tensor([2, 0]))
     for name, extra in (("model", []), ("model_release", ["--adv-entropy", "--model-nll-members", "all"])):
         torch.manual_seed(3)
         terms, next_obs = irmirl.adversarial_loss_terms(
-            dynamics, actor, critic, rollout["observations"], expert, tiny_args(*extra)
+            model, actor, critic, rollout["observations"], expert, tiny_args(*extra)
         )
         values.update({f"{name}/{k}": v.item() for k, v in terms.items()})
         values[f"{name}/next_obs_sum"] = next_obs.sum().item()
-    mean, logvar = dynamics(expert["observations"], expert["actions"])
-    target_z = dynamics.target(expert["observations"], expert["next_observations"])
+    mean, logvar = model(expert["observations"], expert["actions"])
+    target_z = model.target(expert["observations"], expert["next_observations"])
     values["model/elite_log_likelihood"] = (
-        common.elite_log_likelihood(mean, logvar, target_z, dynamics.elites).sum().item()
+        dynamics.elite_log_likelihood(mean, logvar, target_z, model.elites).sum().item()
     )
     return values
 
@@ -719,7 +718,7 @@ def test_dynamics_path_is_loaded_not_retrained(hopper_files, tmp_path, cache_dir
     def no_training(*a, **k):
         raise AssertionError("retrained a cached dynamics model")
 
-    monkeypatch.setattr(common, "train_dynamics", no_training)
+    monkeypatch.setattr(dynamics, "train_dynamics", no_training)
     irmirl.main(smoke_args(hopper_files, tmp_path / "b", cache_dir, "--total-steps", "10", "--dynamics-path", path))
     assert f"loaded {path}" in capsys.readouterr().out
 

@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 from test_scripts import argv
 
 import common
+import dynamics
 import irmirl
 import rmirl
 
@@ -297,9 +298,9 @@ def test_normalised_advantage_is_standardised_and_clipped():
 
 def tiny_dynamics(seed=3):
     torch.manual_seed(seed)
-    dynamics = common.DynamicsEnsemble(OBS, ACT, members=3, elites=2).double()
-    dynamics.elites.copy_(torch.tensor([2, 0]))  # member 1 is not an elite
-    return dynamics
+    model = dynamics.DynamicsEnsemble(OBS, ACT, members=3, elites=2).double()
+    model.elites.copy_(torch.tensor([2, 0]))  # member 1 is not an elite
+    return model
 
 
 def gaussian_log_density(x, mean, logvar):
@@ -313,21 +314,21 @@ def test_adversarial_loss_matches_an_independent_float64_computation(extra):
     actor, critic, _, reward = nets()
     with torch.no_grad():
         reward.layers[-1].bias.fill_(0.3)
-    dynamics = tiny_dynamics()
+    model = tiny_dynamics()
     args = tiny_args("--gamma", "0.9", "--adv-clip", "1.5", *extra)
     obs, data, alpha = batch(8, 1)["observations"], batch(8, 2), torch.tensor(0.2, dtype=f64)
     terminal_fn = (lambda o: o[:, 0] > 0.5) if args.use_terminals else None  # noqa: E731
     torch.manual_seed(7)
-    terms, next_obs = rmirl.adversarial_loss_terms(dynamics, actor, critic, reward, obs, data, args, alpha, terminal_fn)
+    terms, next_obs = rmirl.adversarial_loss_terms(model, actor, critic, reward, obs, data, args, alpha, terminal_fn)
     torch.manual_seed(7)  # replay the same draws: a ~ pi(s), the elite per row, the Gaussian noise, a' ~ pi(s')
     with torch.no_grad():
         a = actor.sample(obs)[0]
-    mean, logvar = dynamics(obs, a)  # all three members, independently of the script's elite-only forward
+    mean, logvar = model(obs, a)  # all three members, independently of the script's elite-only forward
     with torch.no_grad():
         member = torch.randint(0, 2, (8,))
-        elite = dynamics.elites[member]
+        elite = model.elites[member]
         z = mean[elite, torch.arange(8)] + torch.randn(8, OBS, dtype=f64) * (0.5 * logvar[elite, torch.arange(8)]).exp()
-        s_next = obs + dynamics.delta_mean + dynamics.delta_std * z
+        s_next = obs + model.delta_mean + model.delta_std * z
         a_next, logp_next = actor.sample(s_next)
         q_min = lambda o, act: torch.minimum(mlp(critic, o, act, 0), mlp(critic, o, act, 1))  # noqa: E731
         v_next = q_min(s_next, a_next).clamp(-args.q_clip, args.q_clip) - 0.2 * logp_next
@@ -339,23 +340,23 @@ def test_adversarial_loss_matches_an_independent_float64_computation(extra):
     log_m = torch.logsumexp(torch.stack([gaussian_log_density(z, mean[k], logvar[k]) for k in (2, 0)]), 0) - math.log(2)
     scale = 0.05 / (1 if "--no-adv-dim-scale" in extra else OBS + 1)
     expected_adv = scale * (adv * log_m).mean()
-    m_data, lv_data = dynamics(data["observations"], data["actions"])
-    y = (data["next_observations"] - data["observations"] - dynamics.delta_mean) / dynamics.delta_std
+    m_data, lv_data = model(data["observations"], data["actions"])
+    y = (data["next_observations"] - data["observations"] - model.delta_mean) / model.delta_std
     per_member = ((m_data - y) ** 2 * torch.exp(-lv_data) + lv_data).mean((1, 2))
-    bounds = dynamics.max_logvar.sum() - dynamics.min_logvar.sum()
-    expected_nll = (per_member[2] + per_member[0]) / 2 + common.LOGVAR_BOUND_WEIGHT * bounds
+    bounds = model.max_logvar.sum() - model.min_logvar.sum()
+    expected_nll = (per_member[2] + per_member[0]) / 2 + dynamics.LOGVAR_BOUND_WEIGHT * bounds
     torch.testing.assert_close(terms["adversarial"], expected_adv, rtol=1e-10, atol=1e-14)
     torch.testing.assert_close(terms["model_nll"], expected_nll, rtol=1e-12, atol=1e-14)
     # the release's weight decay, a loss term on every layer's weights: 2.5e-5, 5e-5, 7.5e-5, 7.5e-5
-    decays = zip(dynamics.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))
+    decays = zip(model.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))
     torch.testing.assert_close(terms["model_decay"], sum(c * (layer.weight**2).sum() / 2 for layer, c in decays))
-    params = list(dynamics.parameters())
+    params = list(model.parameters())
     got = torch.autograd.grad(terms["adversarial"] + terms["model_nll"], params, allow_unused=True)
     expected = torch.autograd.grad(expected_adv + expected_nll, params, allow_unused=True)
     for g, e in zip(got, expected):
         g = torch.zeros_like(e) if g is None else g
         torch.testing.assert_close(g, e, rtol=1e-9, atol=1e-12)
-    first_layer = got[[p is dynamics.layers[0].weight for p in params].index(True)]
+    first_layer = got[[p is model.layers[0].weight for p in params].index(True)]
     assert (first_layer[1] == 0).all() and (first_layer[0] != 0).any()  # the non-elite member 1 gets no gradient
 
 
@@ -390,7 +391,7 @@ def reinforce_gradient(reward, baseline, seed=0):
     mu = torch.tensor(MU, dtype=f64, requires_grad=True)
     sigma = torch.tensor(SIGMA, dtype=f64, requires_grad=True)
     s_next = (mu + sigma * torch.randn(N, 3, generator=torch.Generator().manual_seed(seed), dtype=f64)).detach()
-    log_m = common.elite_log_likelihood(
+    log_m = dynamics.elite_log_likelihood(
         mu.expand(1, N, 3), (2 * sigma.log()).expand(1, N, 3), s_next, torch.tensor([0])
     )
     advantage = rmirl.model_advantage(reward, quadratic(s_next), baseline, GAMMA)
@@ -543,7 +544,7 @@ def test_loads_the_dynamics_model_irmirl_pretrained(hopper_files, tmp_path, monk
     def no_training(*a, **k):
         raise AssertionError("rmirl retrained a dynamics model irmirl had cached")
 
-    monkeypatch.setattr(common, "train_dynamics", no_training)
+    monkeypatch.setattr(dynamics, "train_dynamics", no_training)
     metrics = rmirl.main(smoke_args(hopper_files, tmp_path / "r", cache_dir))
     assert f"loaded {saved}" in capsys.readouterr().out
     for key in METRICS:
@@ -667,7 +668,7 @@ def test_adversarial_rollout_restarts_rows_at_the_obs_limit_and_the_batch_every_
     run = rmirl.setup(args)
     seen = []
 
-    def fake_step(dynamics, actor, critic, reward, obs, data, args, alpha, terminal_fn):
+    def fake_step(model, actor, critic, reward, obs, data, args, alpha, terminal_fn):
         seen.append(obs.clone())
         next_obs = obs + 0.5
         next_obs[0, 0] = 31.0  # row 0 leaves the limit
