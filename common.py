@@ -459,12 +459,37 @@ def bootstrap_iqm_ci(scores_per_seed, reps=2000, alpha=0.05, seed=0):
 
 
 # ---------------------------------------------------------------- logging, checkpoints
+def metrics_row(line):
+    """One line of metrics.jsonl as a dict with its "step"; None for a line a kill cut short."""
+    try:
+        row = json.loads(line)
+    except ValueError:
+        return None
+    return row if isinstance(row, dict) and "step" in row else None
+
+
+def read_metrics(run_dir):
+    """metrics.jsonl of a run folder as {step: that step's rows merged}: a resumed run logs some
+    steps twice (the last wins), and a killed one may have left a half-written last line
+    (skipped). {} when there is none (run_dir None: a run not started)."""
+    rows = {}
+    path = os.path.join(run_dir, "metrics.jsonl") if run_dir else ""
+    if os.path.isfile(path):
+        with open(path) as f:
+            for row in filter(None, map(metrics_row, f)):
+                rows.setdefault(row["step"], {}).update(row)
+    return rows
+
+
+def dataset_tag(name):
+    """A --dataset's short name in run folder and file names: a path's file stem, `:` and `/` as `_`."""
+    return os.path.splitext(os.path.basename(name))[0].replace(":", "_").replace("/", "_")
+
+
 def _logged_step(line):
     """The step of one metrics.jsonl row; inf for a line cut short by a kill (dropped on resume)."""
-    try:
-        return json.loads(line)["step"]
-    except (ValueError, KeyError):
-        return math.inf
+    row = metrics_row(line)
+    return math.inf if row is None else row["step"]
 
 
 class Logger:
@@ -538,7 +563,7 @@ def run_dir_for(args, script, dataset=None):
     folder is made with an atomic mkdir, and a run that finds its name taken takes <name>-2, -3..."""
     if args.resume:
         return os.path.dirname(os.path.abspath(args.resume))
-    tag = os.path.splitext(os.path.basename(dataset or args.dataset))[0].replace(":", "_").replace("/", "_")
+    tag = dataset_tag(dataset or args.dataset)
     name = os.path.join(args.out, f"{script}-{args.env}-{tag}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
         os.makedirs(args.out, exist_ok=True)

@@ -32,6 +32,7 @@ from common import (
     UserError,
     adam_kwargs,
     data_dir,
+    dataset_tag,
     file_lock,
     folder_problem,
     load_dataset,
@@ -504,8 +505,7 @@ def pretrain_dynamics(args, model, data, device):
     config = dynamics_config(args)
     obs, act, next_obs = data["observations"], data["actions"], data["next_observations"]
     fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
-    tag = os.path.splitext(os.path.basename(args.dataset))[0].replace(":", "_").replace("/", "_")
-    name = f"{args.env}-{tag}-s{args.seed}-{fingerprint}.pt"
+    name = f"{args.env}-{dataset_tag(args.dataset)}-s{args.seed}-{fingerprint}.pt"
     path = args.dynamics_path or os.path.join(data_dir(args.data_dir), "dynamics", name)
     train_kwargs = {
         "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,

@@ -39,7 +39,7 @@ import numpy as np
 
 import common
 import dynamics
-from common import UserError
+from common import UserError, dataset_tag, read_metrics
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 ALGOS = ("irmirl", "rmirl", "recoil", "ibc", "bc")
@@ -127,11 +127,6 @@ def key_part(value):
     """A flag value as a piece of a run key: a path's file stem, no characters a shell would mind."""
     value = dataset_tag(value) if os.sep in value else value
     return re.sub(r"[^A-Za-z0-9._+-]", "_", value)
-
-
-def dataset_tag(name):
-    """A dataset's short name, as the scripts name their run folders (a path's file stem)."""
-    return os.path.splitext(os.path.basename(name))[0].replace(":", "_").replace("/", "_")
 
 
 # ================================================================ the grid
@@ -294,22 +289,6 @@ def run_folder(out):
     )
     with_checkpoint = [f for f in folders if os.path.isfile(os.path.join(f, "checkpoint.pt"))]
     return (with_checkpoint or folders or [None])[-1]
-
-
-def read_metrics(folder):
-    """metrics.jsonl as {step: merged row}; a resumed run logs some steps twice (the last wins),
-    and a killed one may have left a half-written last line (skipped)."""
-    rows = {}
-    path = os.path.join(folder, "metrics.jsonl") if folder else ""
-    if os.path.isfile(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                rows.setdefault(row["step"], {}).update(row)
-    return rows
 
 
 def logged_speeds(rows):

@@ -309,6 +309,21 @@ def test_logger_writes_jsonl_and_tensorboard(tmp_path):
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "run"))
 
 
+def test_read_metrics_merges_steps_and_skips_a_cut_line_and_dataset_tags(tmp_path):
+    """The one reader of metrics.jsonl (the sweep, the report and its curves use it): a step
+    logged twice (a resumed run) merges, the last value winning; a line a kill cut short is
+    skipped. And the one rule that shortens a --dataset for file names."""
+    (tmp_path / "metrics.jsonl").write_text(
+        '{"step": 10, "a": 1.0}\n{"step": 20, "a": 2.0}\n{"step": 10, "a": 3.0, "b": 4.0}\n{"step": 30, "a'
+    )
+    assert common.read_metrics(str(tmp_path)) == {10: {"step": 10, "a": 3.0, "b": 4.0}, 20: {"step": 20, "a": 2.0}}
+    assert common.read_metrics(str(tmp_path / "none")) == common.read_metrics(None) == {}
+    assert common.dataset_tag("medium-replay") == "medium-replay"
+    assert common.dataset_tag("/data/hopper-medium-v2.hdf5") == "hopper-medium-v2"
+    assert common.dataset_tag("minari:mujoco/hopper/expert-v0") == "expert-v0"
+    assert common.dataset_tag("minari:hopper-expert-v0") == "minari_hopper-expert-v0"
+
+
 def test_checkpoint_is_atomic(tmp_path, monkeypatch):
     path = str(tmp_path / "checkpoint.pt")
     common.save_checkpoint(path, {"step": 1})

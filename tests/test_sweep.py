@@ -66,7 +66,7 @@ def final_rows(sweep_dir):
     for key in os.listdir(sweep_dir):
         folder = sweep.run_folder(os.path.join(sweep_dir, key))
         if folder:
-            rows = sweep.read_metrics(folder)
+            rows = common.read_metrics(folder)
             out[key] = {s: {k: v for k, v in r.items() if k != "charts/updates_per_second"} for s, r in rows.items()}
     return out
 
@@ -448,7 +448,7 @@ def test_report_on_the_real_tiny_runs(reference, tmp_path):
     # an uninterrupted run's wall time is that of its one attempt; its speed, what it logged
     for run in report["runs"]:
         assert run["wall_seconds"] == reference["results"][run["key"]]["seconds"] > 0
-        logged = [r["charts/updates_per_second"] for r in sweep.read_metrics(run["folder"]).values()
+        logged = [r["charts/updates_per_second"] for r in common.read_metrics(run["folder"]).values()
                   if "charts/updates_per_second" in r]  # fmt: skip
         assert run["updates_per_second"] == pytest.approx(np.median(logged))
     assert set(report["cost"]["algos"]) == set(REAL)
