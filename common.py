@@ -2,8 +2,8 @@
 
 The shared command-line flags and one-line error handling, seeding and device,
 expert-trajectory sampling, observation statistics, tensors and a device-resident
-batch sampler, evaluation of a policy in the real environment, IQM and its
-bootstrap, logging and checkpoints. Datasets come from offline_data.py (readers,
+batch sampler, evaluation of a policy in the real environment and its IQM,
+logging (and reading back metrics.jsonl) and checkpoints. Datasets come from offline_data.py (readers,
 checks, the built-in dataset builder); the names the scripts call as `common.X`
 (load_dataset, UserError, ENV_IDS, make_env, normalized_score, ...) are
 re-exported here, so a script imports only this module. The batched linear layer
@@ -447,15 +447,6 @@ def iqm(x):
     x = np.sort(np.asarray(x, np.float64).reshape(-1))
     cut = int(0.25 * len(x))
     return float(x[cut : len(x) - cut].mean())
-
-
-def bootstrap_iqm_ci(scores_per_seed, reps=2000, alpha=0.05, seed=0):
-    """IQM across seeds (all episodes pooled) with a stratified bootstrap CI."""
-    rng = np.random.default_rng(seed)
-    runs = [np.asarray(s, np.float64) for s in scores_per_seed]
-    point = iqm(np.concatenate(runs))
-    stats = [iqm(np.concatenate([r[rng.integers(0, len(r), len(r))] for r in runs])) for _ in range(reps)]
-    return point, float(np.quantile(stats, alpha / 2)), float(np.quantile(stats, 1 - alpha / 2))
 
 
 # ---------------------------------------------------------------- logging, checkpoints

@@ -1,17 +1,19 @@
-"""Sweeps: a grid of runs of the unchanged scripts, on this machine, Ray or Slurm, and the report.
+"""Sweeps: a grid of runs of the unchanged scripts, on this machine, Ray or Slurm.
 
     python sweep.py --preset table1 --budget 0.01 --jobs 2        # Table 1 at 1% of the paper's steps
     python sweep.py --preset fig2 --launcher ray --address auto    # Fig. 2 on an existing Ray cluster
     python sweep.py --algos irmirl --envs hopper --datasets medium-expert --seeds 1,2,3 \\
         --set td-weight=0.5,1,2 --set expert-ratio=0,0.5,1 --launcher slurm --partition cpu --time 600
-    python sweep.py report runs/sweep-table1-b0.01                 # Table 1 (markdown, JSON), Fig. 2, Fig. 3
+    python report.py runs/sweep-table1-b0.01     # Table 1 (markdown, JSON), Fig. 2, Fig. 3 (also: sweep.py report)
 
 Every run is `python <algo>.py ...` in its own process with one thread and its own folder
 `<sweep-dir>/<run key>/`; the script writes its usual run folder inside it. Started again
 with the same command, a sweep skips finished runs and resumes the others from their
 checkpoints (bit-identical, as every script resumes). Runs that need the same pretrained
 dynamics model (irmirl.py, rmirl.py) or the same not-yet-built dataset wait for the first
-of them to prepare it instead of racing into the same cache file. Docs: docs/sweep.md.
+of them to prepare it instead of racing into the same cache file. report.py reads what a
+sweep wrote (sweep.json, the run folders); `python sweep.py report ...` runs it. Docs:
+docs/sweep.md.
 """
 
 import argparse
@@ -31,7 +33,6 @@ import subprocess
 import sys
 import threading
 import time
-import warnings
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 
@@ -64,20 +65,6 @@ PRESETS = {
         "set": ("td-weight=0.5,1,2", "expert-ratio=0,0.5,1"),
     },
 }
-
-# The paper's Table 1 (mean +- std over 3 seeds of each run's 30-episode IQM, D4RL-normalised).
-PAPER_ALGOS = ("bc", "ibc", "recoil", "rmirl", "irmirl")
-ALGO_NAMES = {"bc": "BC", "ibc": "IBC", "recoil": "RECOIL", "rmirl": "RMIRL", "irmirl": "i-RMIRL"}
-PAPER_TABLE1 = {
-    ("halfcheetah", "medium-expert"): ((40.02, 16.98), (29.31, 9.26), (104.14, 0.93), (106.67, 1.05), (103.07, 0.80)),
-    ("halfcheetah", "medium-replay"): ((40.02, 16.98), (29.31, 9.26), (77.80, 9.22), (100.04, 1.49), (94.50, 3.05)),
-    ("hopper", "medium-expert"): ((89.76, 10.85), (56.78, 6.31), (98.92, 3.21), (96.82, 5.30), (96.74, 4.02)),
-    ("hopper", "medium-replay"): ((89.76, 10.85), (56.78, 6.31), (81.28, 15.77), (99.12, 0.30), (100.18, 0.28)),
-    ("walker2d", "medium-expert"): ((99.46, 0.22), (78.35, 18.42), (100.27, 0.20), (99.14, 0.33), (99.98, 0.32)),
-    ("walker2d", "medium-replay"): ((99.46, 0.22), (78.35, 18.42), (99.95, 0.34), (95.56, 8.15), (99.23, 0.58)),
-}
-ENV_ORDER = ("halfcheetah", "hopper", "walker2d")  # the paper's row order
-DATASET_ORDER = ("medium-expert", "medium-replay")
 
 # Updates/s of each script on one thread (hopper, `python <algo>.py --env hopper --benchmark 300
 # --threads 1` on the project's 2-core CPU under a load of ~10; docs/sweep.md): the ETA's guess
@@ -685,499 +672,6 @@ def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60):
     return results
 
 
-# ================================================================ the report
-RUN_CONTROL = {
-    "env", "dataset", "expert_dataset", "seed", "total_steps", "eval_every", "eval_episodes", "final_eval_episodes",
-    "log_every", "checkpoint_every", "threads", "device", "data_dir", "out", "resume", "save_model", "benchmark",
-    "track", "no_progress",
-}  # fmt: skip
-
-
-_defaults = {}
-
-
-def run_config(algo, values, named=None):
-    """The flags of a run that differ from its script's defaults (for its env), run control aside;
-    with `named`, only those (the flags its sweep gave it)."""
-    if (algo, values["env"]) not in _defaults:
-        _defaults[(algo, values["env"])] = vars(parse_script_args(algo, ["--env", values["env"]]))
-    defaults = _defaults[(algo, values["env"])]
-    return {
-        k: v
-        for k, v in sorted(values.items())
-        if k not in RUN_CONTROL and k in defaults and v != defaults[k] and (named is None or k in named)
-    }
-
-
-def saved_args(folder):
-    """The arguments a run was started with (args.json in its run folder), or None."""
-    path = os.path.join(folder or "", "args.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
-
-
-def named_flags(algo, argv):
-    """The dests of the flags in `argv`."""
-    options = [script_parser(algo).option(a) for a in argv if a.startswith("--")]
-    return {a.dest for a in options if a is not None}
-
-
-def collect_runs(sweep_dir):
-    """Every run under `sweep_dir`: the sweep's own (sweep.json, started or not) and any other
-    run folder found there. Status: finished, in progress, failed or not started."""
-    expected = read_manifest(sweep_dir)["runs"]
-    runs, seen = [], set()
-
-    def add(key, algo, folder, values, out=None, named=None):
-        rows = read_metrics(folder)
-        final = rows.get(values["total_steps"], {})
-        status = "finished" if "eval/normalized_score" in final else ("in progress" if folder else "not started")
-        status_file, recorded = os.path.join(out or "", "status.json"), None
-        if out and os.path.isfile(status_file):
-            with contextlib.suppress(OSError, ValueError), open(status_file) as f:
-                recorded = json.load(f)
-        if status != "finished" and recorded is not None:
-            status = "failed" if recorded.get("status", "failed") == "failed" else "in progress"
-        evals = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
-        speed = logged_speeds(rows.values())
-        wall = recorded.get("seconds_total") if status == "finished" and recorded else None
-        runs.append({
-            "key": key, "algo": algo, "env": values["env"], "seed": values["seed"],
-            "dataset": None if algo in IGNORES_DATASET else dataset_tag(values["dataset"]),
-            "config": run_config(algo, values, named), "total_steps": values["total_steps"],
-            "final_eval_episodes": values["final_eval_episodes"], "status": status, "folder": folder,
-            "final": final.get(SCORE) if status == "finished" else None,
-            "final_ours": final.get("eval/normalized_score") if status == "finished" else None,
-            "curve": evals, "last_step": max(rows, default=0),
-            "updates_per_second": float(np.median(speed)) if speed else None, "wall_seconds": wall,
-        })  # fmt: skip
-        if folder:
-            seen.add(os.path.abspath(folder))
-
-    for key, spec in expected.items():
-        folder = run_folder(os.path.join(sweep_dir, key))
-        # what the run was started with; a run not started yet, what it will be. Its setting: the
-        # flags its sweep gave it (a default may have changed since, which its args.json shows)
-        values = saved_args(folder) or vars(parse_script_args(spec["algo"], spec["argv"]))
-        named = named_flags(spec["algo"], spec["argv"])
-        add(key, spec["algo"], folder, values, os.path.join(sweep_dir, key), named)
-    for parent, dirs, files in os.walk(sweep_dir):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        name = os.path.basename(parent)
-        algo = name.split("-")[0]
-        if "args.json" in files and algo in ALGOS and os.path.abspath(parent) not in seen:
-            values = saved_args(parent)
-            # a run in a folder of its own (<sweep>/<key>/<run folder>) is named by that folder
-            holder = os.path.dirname(parent)
-            key = os.path.relpath(
-                holder if os.path.abspath(holder) != os.path.abspath(sweep_dir) else parent, sweep_dir
-            )
-            add(key, algo, parent, values, holder)
-    if not runs:
-        raise UserError(f"{sweep_dir}: no runs found (no sweep.json, no run folders with args.json)")
-    return runs
-
-
-def group_runs(runs):
-    """{(algo, env, dataset, config, total steps): runs}, the seeds of one setting."""
-    groups = defaultdict(list)
-    for r in runs:
-        groups[(r["algo"], r["env"], r["dataset"], json.dumps(r["config"], default=str), r["total_steps"])].append(r)
-    return groups
-
-
-@contextlib.contextmanager
-def numpy_global_seed(seed):
-    """rliable 1.2 draws its bootstrap indices from numpy's global RNG and ignores the
-    `random_state` it is given (StratifiedBootstrap.update_indices), so a report's CIs
-    changed from one run to the next. Seed the global RNG for the call, then put it back."""
-    state = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
-
-
-def aggregate_iqm(matrix, reps, seed=0):
-    """IQM over runs x tasks with a stratified bootstrap 95% CI (runs resampled within each
-    task), by rliable (Agarwal et al. 2021) when installed, else by common.bootstrap_iqm_ci
-    (the same statistic). Returns (point, low, high, method)."""
-    matrix = np.asarray(matrix, np.float64)
-    try:
-        from rliable import library as rly
-        from rliable import metrics
-    except ImportError:
-        point, low, high = common.bootstrap_iqm_ci(list(matrix.T), reps=reps, seed=seed)
-        return point, low, high, "common.bootstrap_iqm_ci (rliable not installed)"
-    with warnings.catch_warnings(), numpy_global_seed(seed):  # arch: it will stop taking a RandomState
-        warnings.simplefilter("ignore", FutureWarning)
-        point, ci = rly.get_interval_estimates(
-            {"x": matrix}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
-            random_state=np.random.RandomState(seed),
-        )  # fmt: skip
-    return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0]), "rliable stratified bootstrap"
-
-
-def iqm_curve(values, reps, seed=0):
-    """Per column (evaluation step) of `values` [runs, steps]: IQM across runs and a bootstrap 95% CI."""
-    values = np.asarray(values, np.float64)
-    try:
-        from rliable import library as rly
-        from rliable import metrics
-    except ImportError:
-        cis = [common.bootstrap_iqm_ci([col], reps=reps, seed=seed) for col in values.T]
-        return tuple(np.array(c) for c in zip(*cis))
-
-    def per_step(s):
-        return np.array([metrics.aggregate_iqm(s[..., j]) for j in range(s.shape[-1])])
-
-    with warnings.catch_warnings(), numpy_global_seed(seed):
-        warnings.simplefilter("ignore", FutureWarning)
-        point, ci = rly.get_interval_estimates(
-            {"x": values[:, None, :]}, per_step, reps=reps, random_state=np.random.RandomState(seed)
-        )
-    return point["x"], ci["x"][0], ci["x"][1]
-
-
-def pick_group(groups, algo, env, dataset):
-    """The runs of one Table 1 cell: the setting with the scripts' defaults (the paper's),
-    or the only setting there is; several other settings are ambiguous and give none."""
-    cands = [
-        (k, g)
-        for k, g in groups.items()
-        if k[:2] == (algo, env) and k[2] == (None if algo in IGNORES_DATASET else dataset)
-    ]
-    default = [c for c in cands if c[0][3] == "{}"] or (cands if len(cands) == 1 else [])
-    return max(default, key=lambda c: (sum(r["status"] == "finished" for r in c[1]), c[0][4]), default=(None, []))
-
-
-def cell(scores, expected):
-    if not scores:
-        return f"— (0/{expected})"
-    text = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
-    return text if len(scores) == expected else f"{text} †{len(scores)}/{expected}"
-
-
-def build_report(sweep_dir, reps=2000, curve_reps=500, workers=(1, 8, 24, 72)):
-    runs = collect_runs(sweep_dir)
-    groups = group_runs(runs)
-    algos = [a for a in PAPER_ALGOS if any(r["algo"] == a for r in runs)]
-    rows = sorted(
-        {(r["env"], r["dataset"]) for r in runs if r["dataset"] is not None}
-        or {(r["env"], d) for r in runs for d in DATASET_ORDER},
-        key=lambda ed: (_index(ENV_ORDER, ed[0]), _index(DATASET_ORDER, ed[1]), ed[1]),
-    )
-    table, used = [], {}
-    for env, dataset in rows:
-        row = {"env": env, "dataset": dataset, "cells": {}}
-        for algo in algos:
-            key, group = pick_group(groups, algo, env, dataset)
-            scores = [r["final"] for r in group if r["status"] == "finished"]
-            paper = PAPER_TABLE1.get((env, dataset))
-            row["cells"][algo] = {
-                "mean": float(np.mean(scores)) if scores else None,
-                "std": float(np.std(scores)) if scores else None,
-                "finished": len(scores), "runs": len(group),
-                "seeds": {r["seed"]: {"status": r["status"], "final": r["final"], "final_ours": r["final_ours"],
-                                      "last_step": r["last_step"], "key": r["key"]} for r in group},
-                "config": json.loads(key[3]) if key else None, "total_steps": key[4] if key else None,
-                "paper": dict(zip(("mean", "std"), paper[PAPER_ALGOS.index(algo)])) if paper else None,
-            }  # fmt: skip
-            if key:
-                used[key] = group
-        table.append(row)
-    # the aggregate over every task of an algorithm, once all of its runs have finished
-    aggregate = {}
-    for algo in algos:
-        cells = {}
-        for key, group in used.items():
-            if key[0] == algo:
-                cells[key] = [r for r in group if r["status"] == "finished"]
-        per_task = [sorted(g, key=lambda r: r["seed"]) for g in cells.values()]
-        total = sum(len(used[k]) for k in cells)
-        finished = sum(len(t) for t in per_task)
-        entry = {"tasks": len(per_task), "runs": total, "finished": finished}
-        if per_task and finished == total and len({len(t) for t in per_task}) == 1:
-            matrix = np.array([[r["final"] for r in t] for t in per_task]).T
-            point, low, high, method = aggregate_iqm(matrix, reps)
-            entry |= {"iqm": point, "ci95": [low, high], "method": method}
-        aggregate[algo] = entry
-    report = {
-        "metric": SCORE, "statistic": "per run: IQM of its final-evaluation episodes; per cell: mean and std "
-        "(numpy, ddof=0) over seeds; aggregate: IQM over runs x tasks, stratified bootstrap 95% CI",
-        "table1": table, "aggregate": aggregate, "fig2": fig2_data(groups), "fig3": fig3_data(used, curve_reps),
-        "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
-    }  # fmt: skip
-    report["cost"] = cost_data(runs, workers)
-    report["markdown"] = table_markdown(report, algos)
-    return report
-
-
-def cost_data(runs, workers):
-    """What the full-length Table 1 would take at the speeds this sweep's finished runs logged.
-    Per algorithm: the median over its finished runs of each run's median updates/s (one
-    thread each), the paper's steps (the script's default --total-steps) and its number of
-    Table 1 runs, so training hours = steps / updates/s. Wall times the sweep recorded (start-up,
-    data, pretraining and evaluations included) are scaled by paper steps / run steps too: a
-    budget shrinks the pretraining and the anneal with the steps, so that is the same shape."""
-    preset, algos = PRESETS["table1"], {}
-    for algo in PAPER_ALGOS:
-        done = [r for r in runs if r["algo"] == algo and r["status"] == "finished" and r["updates_per_second"]]
-        if not done:
-            continue
-        steps = script_parser(algo).get_default("total_steps")
-        count = len(preset["envs"]) * len(preset["seeds"]) * (1 if algo in IGNORES_DATASET else len(preset["datasets"]))
-        ups = float(np.median([r["updates_per_second"] for r in done]))
-        walls = [r["wall_seconds"] * steps / r["total_steps"] / 3600 for r in done if r["wall_seconds"]]
-        algos[algo] = {
-            "finished_runs": len(done), "envs": sorted({r["env"] for r in done}), "updates_per_second": ups,
-            "run_steps": sorted({r["total_steps"] for r in done}), "paper_steps": steps, "table1_runs": count,
-            "hours_per_run": steps / ups / 3600, "core_hours": count * steps / ups / 3600,
-            "wall_runs": len(walls), "wall_hours_per_run": float(np.median(walls)) if walls else None,
-        }  # fmt: skip
-    missing = [a for a in PAPER_ALGOS if a not in algos]
-
-    def makespan(hours, n):  # longest runs first, each to the worker free first
-        loads = [0.0] * n
-        for h in sorted(hours, reverse=True):
-            loads[loads.index(min(loads))] += h
-        return max(loads)
-
-    training = [a["hours_per_run"] for a in algos.values() for _ in range(a["table1_runs"])]
-    walled = [a["wall_hours_per_run"] for a in algos.values() for _ in range(a["table1_runs"])]
-    return {
-        "algos": algos, "not_measured": missing, "core_hours": sum(training),
-        "hours_on_workers": {n: makespan(training, n) for n in workers},
-        "wall_core_hours": sum(walled) if None not in walled else None,
-        "wall_hours_on_workers": {n: makespan(walled, n) for n in workers} if None not in walled else None,
-    }  # fmt: skip
-
-
-def cost_markdown(cost):
-    if not cost["algos"]:
-        return ["", "Cost: no finished run has logged its updates/s yet."]
-    lines = [
-        "", "Cost of the full-length Table 1 at the speeds these runs logged (one thread per run): "
-        "training hours = the paper's steps / the median over finished runs of each run's median updates/s; "
-        "wall hours = the sweep's recorded wall time per run (start-up, data, pretraining, evaluations), "
-        "scaled by paper steps / run steps.", "",
-        "| Algorithm | finished runs (envs) | updates/s | run steps → paper steps | training h per run "
-        "| Table 1 runs | training core-hours | wall h per run (runs timed) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
-    ]  # fmt: skip
-    for algo, a in cost["algos"].items():
-        wall = f"{a['wall_hours_per_run']:.1f} ({a['wall_runs']})" if a["wall_runs"] else "—"
-        lines.append(
-            f"| {ALGO_NAMES[algo]} | {a['finished_runs']} ({', '.join(a['envs'])}) | {a['updates_per_second']:.1f} "
-            f"| {'/'.join(map(str, a['run_steps']))} → {a['paper_steps']} | {a['hours_per_run']:.1f} "
-            f"| {a['table1_runs']} | {a['core_hours']:.0f} | {wall} |"
-        )
-    missing = ", ".join(ALGO_NAMES[a] for a in cost["not_measured"])
-    partial = f" (without {missing}: not measured)" if missing else ""
-    on = ", ".join(f"{n}: {h:.1f} h" for n, h in cost["hours_on_workers"].items())
-    lines += ["", f"Training alone{partial}: {cost['core_hours']:.0f} core-hours; on N workers "
-              f"(longest runs first, one run per worker at a time) N = {on}."]  # fmt: skip
-    if cost["wall_hours_on_workers"]:
-        on = ", ".join(f"{n}: {h:.1f} h" for n, h in cost["wall_hours_on_workers"].items())
-        lines.append(f"By the scaled wall times: {cost['wall_core_hours']:.0f} core-hours; N = {on}.")
-    return lines
-
-
-def _index(order, item):
-    return order.index(item) if item in order else len(order)
-
-
-def table_markdown(report, algos):
-    steps = sorted({c["total_steps"] for row in report["table1"] for c in row["cells"].values() if c["total_steps"]})
-    episodes = sorted({r["final_eval_episodes"] for r in report["runs"]})
-    lines = [
-        f"D4RL-normalised score: mean ± std over seeds of each run's IQM over its {'/'.join(map(str, episodes))} final "
-        f"evaluation episodes; the paper's Table 1 in parentheses. Training steps: {', '.join(map(str, steps))}.",
-        "",
-        "| Environment | Dataset | " + " | ".join(ALGO_NAMES[a] for a in algos) + " |",
-        "|---|---|" + "---:|" * len(algos),
-    ]
-    for row in report["table1"]:
-        cells = []
-        for algo in algos:
-            c = row["cells"][algo]
-            scores = [s["final"] for s in c["seeds"].values() if s["status"] == "finished"]
-            paper = f" ({c['paper']['mean']:.2f} ± {c['paper']['std']:.2f})" if c["paper"] else ""
-            cells.append(cell(scores, c["runs"]) + paper)
-        lines.append(f"| {row['env']} | {row['dataset']} | " + " | ".join(cells) + " |")
-    agg = []
-    for algo in algos:
-        a = report["aggregate"][algo]
-        agg.append(
-            f"{a['iqm']:.1f} [{a['ci95'][0]:.1f}, {a['ci95'][1]:.1f}]"
-            if "iqm" in a
-            else f"— ({a['finished']}/{a['runs']})"
-        )
-    lines.append("| **aggregate IQM** | 95% CI | " + " | ".join(agg) + " |")
-    methods = sorted({a["method"] for a in report["aggregate"].values() if "method" in a})
-    lines += ["", f"Aggregate: IQM over all runs x tasks of an algorithm, {', '.join(methods) or 'not computed yet'}; "
-              "BC and IBC count each env once (they use no suboptimal data)."]  # fmt: skip
-    pending = [r for r in report["runs"] if r["status"] != "finished"]
-    if pending:
-        lines += ["", f"† seeds finished / runs. Not averaged in ({len(pending)}):"]
-        for r in sorted(pending, key=lambda r: r["key"]):
-            lines.append(f"- `{r['key']}`: {r['status']}" + (f" (step {r['last_step']})" if r["last_step"] else ""))
-    configs = {
-        (ALGO_NAMES[a], json.dumps(c["config"]))
-        for row in report["table1"]
-        for a, c in row["cells"].items()
-        if c["config"]
-    }
-    if configs:
-        lines += ["", "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs))]
-    lines += cost_markdown(report["cost"])
-    return "\n".join(lines) + "\n"
-
-
-def fig2_data(groups):
-    """i-RMIRL's TD weight x expert ratio grids: per env and dataset, the runs that differ only
-    in those two flags (medium-expert first, as in the paper)."""
-    grids = defaultdict(dict)  # (env, dataset, other flags) -> {(td, ratio): cell}
-    for (algo, env, dataset, config, _steps), group in groups.items():
-        if algo != "irmirl":
-            continue
-        config = json.loads(config)
-        defaults = script_parser("irmirl").get_default
-        td, ratio = config.pop("td_weight", defaults("td_weight")), config.pop("expert_ratio", defaults("expert_ratio"))
-        scores = [r["final"] for r in group if r["status"] == "finished"]
-        grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
-            "iqm": common.iqm(scores) if scores else None, "finished": len(scores), "runs": len(group),
-        }  # fmt: skip
-    best = {}
-    for (env, dataset, base), grid in grids.items():
-        if len(grid) > 1 and len(grid) > len(best.get((env, dataset), (None, {}))[1]):
-            best[(env, dataset)] = (base, grid)
-    out = []
-    for (env, dataset), (base, grid) in sorted(best.items(), key=lambda kv: (kv[0][1] != "medium-expert", kv[0])):
-        tds, ratios = sorted({k[0] for k in grid}), sorted({k[1] for k in grid})
-        cells = [{"td_weight": t, "expert_ratio": e, **grid[(t, e)]} for t in tds for e in ratios if (t, e) in grid]
-        out.append({
-            "env": env, "dataset": dataset, "td_weight": tds, "expert_ratio": ratios, "cells": cells,
-            "other_flags": json.loads(base),
-        })  # fmt: skip
-    return out
-
-
-def fig3_data(used, reps):
-    """Learning curves of the Table 1 settings: IQM across seeds with a 95% CI per evaluation
-    step, over the steps all of a setting's runs have reached (an unfinished run shortens it)."""
-    out = []
-    for (algo, env, dataset, _config, _steps), group in used.items():
-        started = [r for r in group if r["curve"]]
-        if not started:
-            continue
-        steps = sorted(set.intersection(*[set(r["curve"]) for r in started]))
-        if not steps:
-            continue
-        values = np.array([[r["curve"][s] for s in steps] for r in started])
-        point, low, high = iqm_curve(values, reps)
-        out.append({
-            "algo": algo, "env": env, "dataset": dataset, "steps": steps, "iqm": point.tolist(),
-            "low": np.asarray(low).tolist(), "high": np.asarray(high).tolist(), "runs": len(group),
-            "plotted": len(started), "in_progress": sum(r["status"] != "finished" for r in started),
-        })  # fmt: skip
-    return out
-
-
-def plot_figures(report, out_dir):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written = []
-    if report["fig2"]:
-        grids = report["fig2"]
-        fig, axes = plt.subplots(
-            1, len(grids), figsize=(4.2 * len(grids), 3.6), dpi=120, squeeze=False, layout="constrained"
-        )
-        for ax, g in zip(axes[0], grids):
-            values = np.full((len(g["td_weight"]), len(g["expert_ratio"])), np.nan)
-            for c in g["cells"]:
-                i, j = g["td_weight"].index(c["td_weight"]), g["expert_ratio"].index(c["expert_ratio"])
-                values[i, j] = np.nan if c["iqm"] is None else c["iqm"]
-                mark = "" if c["finished"] == c["runs"] else f"\n{c['finished']}/{c['runs']} seeds"
-                text = "—" if c["iqm"] is None else f"{c['iqm']:.1f}"
-                dark = c["iqm"] is None or c["iqm"] < 60  # white on the dark end of viridis
-                ax.text(j, i, text + mark, ha="center", va="center", fontsize=8, color="white" if dark else "black")
-            image = ax.imshow(values, cmap="viridis", vmin=0, vmax=110, origin="lower")
-            ax.set_xticks(range(len(g["expert_ratio"])), [f"{v:g}" for v in g["expert_ratio"]])
-            ax.set_yticks(range(len(g["td_weight"])), [f"{v:g}" for v in g["td_weight"]])
-            ax.set_xlabel("expert rollout ratio")
-            ax.set_ylabel("TD weight")
-            ax.set_title(f"{g['env']} {g['dataset']}")
-        fig.colorbar(image, ax=axes[0].tolist(), label="D4RL-normalised IQM across seeds")
-        written.append(_save(fig, os.path.join(out_dir, "fig2.png"), plt))
-    if report["fig3"]:
-        panels = sorted({(c["env"], c["dataset"]) for c in report["fig3"] if c["dataset"]}) or sorted(
-            {(c["env"], None) for c in report["fig3"]}
-        )
-        envs = sorted({e for e, _ in panels}, key=lambda e: _index(ENV_ORDER, e))
-        datasets = sorted({d for _, d in panels}, key=lambda d: (_index(DATASET_ORDER, d), d))
-        size = (4.5 * len(datasets), 3.2 * len(envs))
-        fig, axes = plt.subplots(len(envs), len(datasets), figsize=size, dpi=120, squeeze=False, layout="constrained")
-        for i, env in enumerate(envs):
-            for j, dataset in enumerate(datasets):
-                ax = axes[i][j]
-                for c in report["fig3"]:
-                    if c["env"] != env or c["dataset"] not in (dataset, None):
-                        continue
-                    x = np.array(c["steps"]) / 1000
-                    label = f"{ALGO_NAMES[c['algo']]} (n={c['plotted']}"
-                    label += f", {c['in_progress']} unfinished)" if c["in_progress"] else ")"
-                    ax.plot(x, c["iqm"], marker="o", markersize=2.5, label=label)
-                    ax.fill_between(x, c["low"], c["high"], alpha=0.2)
-                ax.set_title(f"{env} {dataset or ''}")
-                ax.set_xlabel("policy updates (K)")
-                ax.set_ylabel("D4RL-normalised IQM")
-                ax.grid(alpha=0.3)
-                ax.legend(fontsize=7)
-        written.append(_save(fig, os.path.join(out_dir, "fig3.png"), plt))
-    return written
-
-
-def _save(fig, path, plt):
-    with common.atomic_write(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return path
-
-
-def report_main(args):
-    if not os.path.isdir(args.sweep_dir):
-        raise UserError(f"{args.sweep_dir}: no such folder; give the --sweep-dir of a sweep or a folder of runs")
-    if not args.no_figures:
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            raise UserError('the figures need matplotlib: pip install -e ".[report]" (or pass --no-figures)')
-    out = args.out or os.path.join(args.sweep_dir, "report")
-    if problem := common.folder_problem(out):
-        raise UserError(f"{out}: {problem}; give the report an --out folder you can write")
-    report = build_report(args.sweep_dir, args.reps, args.curve_reps, args.workers)
-    os.makedirs(out, exist_ok=True)
-    written = []
-    with common.atomic_write(os.path.join(out, "table1.md")) as tmp, open(tmp, "w") as f:
-        f.write(report["markdown"])
-    written.append(os.path.join(out, "table1.md"))
-    with common.atomic_write(os.path.join(out, "report.json")) as tmp, open(tmp, "w") as f:
-        json.dump(report, f, indent=1, default=str)
-    written.append(os.path.join(out, "report.json"))
-    if not args.no_figures:
-        written += plot_figures(report, out)
-    print(report["markdown"])
-    print("wrote " + ", ".join(written))
-    return report
-
-
 # ================================================================ command line
 def csv(kind):
     def parse(text):
@@ -1192,21 +686,9 @@ def csv(kind):
 
 def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["report"]:
-        p = common.ArgumentParser(prog="sweep.py report", description="Table 1, Fig. 2 and Fig. 3 from run folders.")
-        p.add_argument("sweep_dir", help="a sweep's --sweep-dir, or any folder of run folders")
-        p.add_argument("--out", default=None, help="where to write (default SWEEP_DIR/report)")
-        p.add_argument("--reps", type=common.POSITIVE_INT, default=2000, help="bootstrap resamples of the aggregate")
-        p.add_argument("--curve-reps", type=common.POSITIVE_INT, default=500, help="bootstrap resamples per curve")
-        p.add_argument("--no-figures", action="store_true", help="tables only (no matplotlib needed)")
-        p.add_argument("--workers", type=csv(common.POSITIVE_INT), default=[1, 8, 24, 72],
-                       help="worker counts of the cost table's time for the full Table 1")  # fmt: skip
-        args = p.parse_args(argv[1:])
-        args.command = "report"
-        return args
     # fmt: off
     p = common.ArgumentParser(
-        description=__doc__.splitlines()[0], epilog="`sweep.py report SWEEP_DIR` writes the tables and figures."
+        description=__doc__.splitlines()[0], epilog="`python report.py SWEEP_DIR` writes the tables and figures."
     )
     g = p.add_argument_group("grid (a preset fills what is not given)")
     g.add_argument("--preset", choices=sorted(PRESETS), default=None, help="table1 or fig2: the paper's grids")
@@ -1240,7 +722,7 @@ def parse_args(argv=None):
                    help="seconds between progress lines when the output is not a terminal")
     # fmt: on
     args = p.parse_args(argv)
-    args.command, args.argv = "run", argv
+    args.argv = argv
     preset = PRESETS.get(args.preset, {})
     if args.preset is None and args.algos is None:
         p.error("give --algos (and --envs, --datasets, --seeds) or a --preset")
@@ -1302,8 +784,6 @@ def _update_manifest(path, sweep_dir, runs, argv):
 
 
 def main(args):
-    if args.command == "report":
-        return report_main(args)
     if not args.dry_run and (problem := common.folder_problem(args.sweep_dir)):
         raise UserError(f"--sweep-dir {args.sweep_dir}: {problem}; give a folder you can write")
     runs = expand(args)
@@ -1338,9 +818,11 @@ def main(args):
     failed = sorted(k for k, r in results.items() if r["status"] not in ("finished", "skipped"))
     if failed:
         raise UserError(f"{len(failed)} of {len(runs)} runs failed ({', '.join(failed[:5])}); logs: <run>/log.txt")
-    print(f"sweep: all {len(runs)} runs finished; report: python sweep.py report {args.sweep_dir}")
+    print(f"sweep: all {len(runs)} runs finished; report: python report.py {args.sweep_dir}")
     return results
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["report"]:  # the report's command of old: report.py is that program now
+        os.execv(sys.executable, [sys.executable, os.path.join(ROOT, "report.py"), *sys.argv[2:]])
     common.run_cli(main, parse_args)

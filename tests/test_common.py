@@ -256,14 +256,6 @@ def test_normalized_score_d4rl_reference():
     )
 
 
-def test_bootstrap_ci_brackets_the_point():
-    rng = np.random.default_rng(0)
-    seeds = [rng.normal(50, 10, 30) for _ in range(3)]
-    point, lo, hi = common.bootstrap_iqm_ci(seeds, reps=500)
-    assert lo <= point <= hi and hi - lo < 20
-    assert point == pytest.approx(common.iqm(np.concatenate(seeds)))
-
-
 def test_evaluate_runs_episodes_in_parallel():
     calls = []
 

@@ -27,6 +27,7 @@ from test_scripts import PRESENT, argv, only_run_dir, script
 import bc
 import common
 import offline_data
+import report
 import sweep
 
 HOST = socket.gethostname()
@@ -435,12 +436,12 @@ def test_a_dynamics_cache_that_cannot_be_written_is_refused_before_pretraining(h
 
 def test_sweep_refuses_an_unwritable_sweep_dir_and_report_out(tmp_path, capsys):
     (tmp_path / "file").write_text("")
-    for args in (
-        ["--algos", "bc", "--sweep-dir", str(tmp_path / "file" / "sweep")],
-        ["report", str(tmp_path), "--out", str(tmp_path / "file"), "--no-figures"],
+    for program, args in (
+        (sweep, ["--algos", "bc", "--sweep-dir", str(tmp_path / "file" / "sweep")]),
+        (report, [str(tmp_path), "--out", str(tmp_path / "file"), "--no-figures"]),
     ):
         with pytest.raises(SystemExit) as exit_:
-            common.run_cli(sweep.main, sweep.parse_args, args)
+            common.run_cli(program.main, program.parse_args, args)
         err = capsys.readouterr().err.strip()
         assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "is a file, not a folder" in err, err
 
@@ -448,6 +449,6 @@ def test_sweep_refuses_an_unwritable_sweep_dir_and_report_out(tmp_path, capsys):
 def test_sweep_refuses_a_garbled_sweep_json(tmp_path, capsys):
     (tmp_path / "sweep.json").write_text('{"runs": {')
     with pytest.raises(SystemExit) as exit_:
-        common.run_cli(sweep.main, sweep.parse_args, ["report", str(tmp_path), "--no-figures"])
+        common.run_cli(report.main, report.parse_args, [str(tmp_path), "--no-figures"])
     err = capsys.readouterr().err.strip()
     assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "sweep.json is unreadable" in err, err
