@@ -4,7 +4,10 @@ sampling, evaluation, logging; and the import graph of the project's modules."""
 import ast
 import json
 import os
+import re
 import socket
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -339,8 +342,6 @@ def test_checkpoint_is_atomic(tmp_path, monkeypatch):
 def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
     """The deprecation notice of HalfCheetah's XML is neither printed nor logged to the
     working directory; a fresh process, since the handler is process-wide."""
-    import subprocess
-    import sys
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     code = "import offline_data as d; e = d.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
@@ -413,6 +414,40 @@ def test_project_imports_are_acyclic():
         if script in graph:
             assert graph[script] == {"common", "dynamics"}, (script, graph[script])
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
+    """After `pip install -e .` (README: "Copying a script, and module names"), the top-level
+    modules of pyproject.toml's py-modules import from any folder as this checkout's: `python -c
+    "import common"` in another folder gets this common.py. Skipped where the project is not
+    installed, or installed from another checkout."""
+    import importlib.metadata
+
+    try:
+        origin = json.loads(importlib.metadata.distribution("offline-irl").read_text("direct_url.json") or "{}")
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip("offline-irl is not installed (pip install -e .)")
+    where = origin.get("url", "").removeprefix("file://")
+    if not origin.get("dir_info", {}).get("editable") or not os.path.samefile(where, ROOT):
+        pytest.skip(f"offline-irl is installed from {where or 'a wheel'}, not from this checkout ({ROOT})")
+    with open(os.path.join(ROOT, "pyproject.toml")) as f:
+        modules = json.loads(re.search(r"^py-modules = (\[.*\])$", f.read(), re.M).group(1))
+    assert {"common", "dynamics", "offline_data", "report"} <= set(modules)
+    code = (
+        "import importlib.util, json, common\n"
+        f"specs = {{m: importlib.util.find_spec(m) for m in {modules!r}}}\n"
+        "print(json.dumps([common.__file__, {m: s and s.origin for m, s in specs.items()}]))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    common_file, found = json.loads(out.stdout)
+    assert os.path.samefile(common_file, os.path.join(ROOT, "common.py"))
+    for module, path in found.items():
+        assert path is None or os.path.samefile(path, os.path.join(ROOT, f"{module}.py")), (module, path)
+    stale = sorted(m for m, path in found.items() if path is None)
+    if stale:
+        pytest.skip(f"the install predates {', '.join(stale)}: pip install -e . again to import them from anywhere")
 
 
 def test_common_re_exports_the_data_layer():
