@@ -163,67 +163,42 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, da
     """The shared flag vocabulary: same names, meanings and range checks in all five scripts
     (tests/test_scripts.py holds the table of names and defaults)."""
     g = parser.add_argument_group("shared")
+    # fmt: off
     g.add_argument("--env", type=env_name, default="hopper", help=f"one of {', '.join(ENV_IDS)}")
-    g.add_argument(
-        "--dataset",
-        default=dataset,
-        help=f"suboptimal dataset: a built-in name ({', '.join(BUILTIN_DATASETS)}), a D4RL-layout .hdf5 path, "
-        "or minari:<id>",
-    )
-    g.add_argument(
-        "--expert-dataset", default="expert", help="where expert trajectories come from (same forms as --dataset)"
-    )
-    g.add_argument(
-        "--num-expert-trajs",
-        type=POSITIVE_INT,
-        default=num_expert_trajs,
-        help="complete expert trajectories used for training, drawn at random with --seed",
-    )
-    g.add_argument(
-        "--allow-terminated-demos",
-        action="store_true",
-        help="expert trajectories may end in a termination (default: full-length ones only, ended by a timeout)",
-    )
+    g.add_argument("--dataset", default=dataset,
+                   help=f"suboptimal dataset: a built-in name ({', '.join(BUILTIN_DATASETS)}), a D4RL-layout .hdf5 "
+                   "path, or minari:<id>")
+    g.add_argument("--expert-dataset", default="expert",
+                   help="where expert trajectories come from (same forms as --dataset)")
+    g.add_argument("--num-expert-trajs", type=POSITIVE_INT, default=num_expert_trajs,
+                   help="complete expert trajectories used for training, drawn at random with --seed")
+    g.add_argument("--allow-terminated-demos", action="store_true",
+                   help="expert trajectories may end in a termination (default: full-length ones only, ended by a "
+                   "timeout)")
     g.add_argument("--seed", type=SEED, default=1, help="seed of everything: data selection, networks, evaluation")
     g.add_argument("--total-steps", type=POSITIVE_INT, default=total_steps, help="gradient steps of the policy")
     g.add_argument("--eval-every", type=POSITIVE_INT, default=eval_every, help="evaluate in the real env every N steps")
     g.add_argument("--eval-episodes", type=POSITIVE_INT, default=10, help="episodes per periodic evaluation")
-    g.add_argument(
-        "--final-eval-episodes",
-        type=POSITIVE_INT,
-        default=30,
-        help="episodes of the final evaluation (IQM is reported over them)",
-    )
+    g.add_argument("--final-eval-episodes", type=POSITIVE_INT, default=30,
+                   help="episodes of the final evaluation (IQM is reported over them)")
     g.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto = cuda when available")
     g.add_argument("--threads", type=POSITIVE_INT, default=2, help="torch CPU threads")
-    g.add_argument(
-        "--data-dir", default=None, help=f"cache of built-in datasets (default ${DATA_DIR_ENV} or ~/.cache/offline-irl)"
-    )
+    g.add_argument("--data-dir", default=None,
+                   help=f"cache of built-in datasets (default ${DATA_DIR_ENV} or ~/.cache/offline-irl)")
     g.add_argument("--out", default="runs", help="runs are written to <out>/<script>-<env>-<dataset>-s<seed>-<time>")
-    g.add_argument(
-        "--save-model", action="store_true", help="save the final model (+ observation stats) to the run folder"
-    )
-    g.add_argument(
-        "--resume",
-        type=checkpoint_file,
-        default=None,
-        help="a checkpoint.pt (or its run folder) to continue from, with the flags of the run that wrote it",
-    )
-    g.add_argument(
-        "--checkpoint-every",
-        type=POSITIVE_INT,
-        default=None,
-        help="write checkpoint.pt every N steps (default: every evaluation)",
-    )
+    g.add_argument("--save-model", action="store_true",
+                   help="save the final model (+ observation stats) to the run folder")
+    g.add_argument("--resume", type=checkpoint_file, default=None,
+                   help="a checkpoint.pt (or its run folder) to continue from, with the flags of the run that wrote it")
+    g.add_argument("--checkpoint-every", type=POSITIVE_INT, default=None,
+                   help="write checkpoint.pt every N steps (default: every evaluation)")
     g.add_argument("--log-every", type=POSITIVE_INT, default=1000, help="log losses every N steps (the only host sync)")
-    g.add_argument(
-        "--benchmark",
-        type=NON_NEGATIVE_INT,
-        default=0,
-        help="time N training steps of the full loop (untrained models, no files written), print updates/s, exit",
-    )
+    g.add_argument("--benchmark", type=NON_NEGATIVE_INT, default=0,
+                   help="time N training steps of the full loop (untrained models, no files written), print "
+                   "updates/s, exit")
     g.add_argument("--track", action="store_true", help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
+    # fmt: on
     parser.run_checks.append(check_run_args)
     return parser
 
