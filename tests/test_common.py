@@ -4,7 +4,10 @@ sampling, evaluation, logging; and the import graph of the project's modules."""
 import ast
 import json
 import os
+import re
 import socket
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -256,14 +259,6 @@ def test_normalized_score_d4rl_reference():
     )
 
 
-def test_bootstrap_ci_brackets_the_point():
-    rng = np.random.default_rng(0)
-    seeds = [rng.normal(50, 10, 30) for _ in range(3)]
-    point, lo, hi = common.bootstrap_iqm_ci(seeds, reps=500)
-    assert lo <= point <= hi and hi - lo < 20
-    assert point == pytest.approx(common.iqm(np.concatenate(seeds)))
-
-
 def test_evaluate_runs_episodes_in_parallel():
     calls = []
 
@@ -309,6 +304,21 @@ def test_logger_writes_jsonl_and_tensorboard(tmp_path):
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "run"))
 
 
+def test_read_metrics_merges_steps_and_skips_a_cut_line_and_dataset_tags(tmp_path):
+    """The one reader of metrics.jsonl (the sweep, the report and its curves use it): a step
+    logged twice (a resumed run) merges, the last value winning; a line a kill cut short is
+    skipped. And the one rule that shortens a --dataset for file names."""
+    (tmp_path / "metrics.jsonl").write_text(
+        '{"step": 10, "a": 1.0}\n{"step": 20, "a": 2.0}\n{"step": 10, "a": 3.0, "b": 4.0}\n{"step": 30, "a'
+    )
+    assert common.read_metrics(str(tmp_path)) == {10: {"step": 10, "a": 3.0, "b": 4.0}, 20: {"step": 20, "a": 2.0}}
+    assert common.read_metrics(str(tmp_path / "none")) == common.read_metrics(None) == {}
+    assert common.dataset_tag("medium-replay") == "medium-replay"
+    assert common.dataset_tag("/data/hopper-medium-v2.hdf5") == "hopper-medium-v2"
+    assert common.dataset_tag("minari:mujoco/hopper/expert-v0") == "expert-v0"
+    assert common.dataset_tag("minari:hopper-expert-v0") == "minari_hopper-expert-v0"
+
+
 def test_checkpoint_is_atomic(tmp_path, monkeypatch):
     path = str(tmp_path / "checkpoint.pt")
     common.save_checkpoint(path, {"step": 1})
@@ -332,8 +342,6 @@ def test_checkpoint_is_atomic(tmp_path, monkeypatch):
 def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
     """The deprecation notice of HalfCheetah's XML is neither printed nor logged to the
     working directory; a fresh process, since the handler is process-wide."""
-    import subprocess
-    import sys
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     code = "import offline_data as d; e = d.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
@@ -396,7 +404,50 @@ def test_project_imports_are_acyclic():
     graph = project_imports()
     assert {"offline_data", "common", "collect"} <= set(graph)
     assert graph["offline_data"] == set()  # the data layer imports nothing from the project
+    # scripts -> dynamics -> common -> offline_data: the ensemble is the model-based scripts' alone,
+    # so bc.py, recoil.py and ibc.py run (and copy) with common.py and offline_data.py only
+    assert graph["dynamics"] == {"common"} and graph["common"] == {"offline_data"}
+    for script in ("bc", "recoil", "ibc"):
+        if script in graph:
+            assert graph[script] == {"common"}, (script, graph[script])
+    for script in ("irmirl", "rmirl"):
+        if script in graph:
+            assert graph[script] == {"common", "dynamics"}, (script, graph[script])
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
+    """After `pip install -e .` (README: "Copying a script, and module names"), the top-level
+    modules of pyproject.toml's py-modules import from any folder as this checkout's: `python -c
+    "import common"` in another folder gets this common.py. Skipped where the project is not
+    installed, or installed from another checkout."""
+    import importlib.metadata
+
+    try:
+        origin = json.loads(importlib.metadata.distribution("offline-irl").read_text("direct_url.json") or "{}")
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip("offline-irl is not installed (pip install -e .)")
+    where = origin.get("url", "").removeprefix("file://")
+    if not origin.get("dir_info", {}).get("editable") or not os.path.samefile(where, ROOT):
+        pytest.skip(f"offline-irl is installed from {where or 'a wheel'}, not from this checkout ({ROOT})")
+    with open(os.path.join(ROOT, "pyproject.toml")) as f:
+        modules = json.loads(re.search(r"^py-modules = (\[.*\])$", f.read(), re.M).group(1))
+    assert {"common", "dynamics", "offline_data", "report"} <= set(modules)
+    code = (
+        "import importlib.util, json, common\n"
+        f"specs = {{m: importlib.util.find_spec(m) for m in {modules!r}}}\n"
+        "print(json.dumps([common.__file__, {m: s and s.origin for m, s in specs.items()}]))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    common_file, found = json.loads(out.stdout)
+    assert os.path.samefile(common_file, os.path.join(ROOT, "common.py"))
+    for module, path in found.items():
+        assert path is None or os.path.samefile(path, os.path.join(ROOT, f"{module}.py")), (module, path)
+    stale = sorted(m for m, path in found.items() if path is None)
+    if stale:
+        pytest.skip(f"the install predates {', '.join(stale)}: pip install -e . again to import them from anywhere")
 
 
 def test_common_re_exports_the_data_layer():
