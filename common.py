@@ -45,6 +45,7 @@ from offline_data import make_env as make_env
 from offline_data import normalized_score as normalized_score
 from offline_data import progress_bar as progress  # noqa: F401
 from offline_data import read_d4rl_hdf5 as read_d4rl_hdf5
+from offline_data import reference_returns as reference_returns
 from offline_data import split_trajectories as split_trajectories
 from offline_data import write_d4rl_hdf5 as write_d4rl_hdf5
 

@@ -402,6 +402,7 @@ def table_markdown(report, algos):
     methods = sorted({a["method"] for a in report["aggregate"].values() if "method" in a})
     lines += ["", f"Aggregate: IQM over all runs x tasks of an algorithm, {', '.join(methods) or 'not computed yet'}; "
               "BC and IBC count each env once (they use no suboptimal data)."]  # fmt: skip
+    lines += ours_markdown(report, algos)
     pending = [r for r in report["runs"] if r["status"] != "finished"]
     if pending:
         lines += ["", f"† seeds finished / runs. Not averaged in ({len(pending)}):"]
@@ -417,6 +418,27 @@ def table_markdown(report, algos):
         lines += ["", "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs))]
     lines += cost_markdown(report["cost"])
     return "\n".join(lines) + "\n"
+
+
+def ours_markdown(report, algos):
+    """The same cells on our normalisation (0 = random actions, 100 = our expert acting
+    deterministically), and where our expert sits on D4RL's scale: our halfcheetah expert is
+    below D4RL's, so a D4RL-normalised halfcheetah cell reads against the paper only beside it."""
+    names = " | ".join(ALGO_NAMES[a] for a in algos)
+    lines = ["", "The same runs on our normalisation (100 = our expert's deterministic return, 0 = random "
+             "actions), and our expert on D4RL's scale:", "",
+             f"| Environment | Dataset | our expert, D4RL-normalised | {names} |",
+             "|---|---|---:|" + "---:|" * len(algos)]  # fmt: skip
+    for row in report["table1"]:
+        expert = common.normalized_score(
+            row["env"], common.reference_returns(row["env"])[1], common.D4RL_REF[row["env"]]
+        )
+        cells = []
+        for algo in algos:
+            c = row["cells"][algo]
+            cells.append(cell([s["final_ours"] for s in c["seeds"].values() if s["status"] == "finished"], c["runs"]))
+        lines.append(f"| {row['env']} | {row['dataset']} | {float(expert):.1f} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def fig2_data(groups):

@@ -423,10 +423,12 @@ def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
     installed, or installed from another checkout."""
     import importlib.metadata
 
-    try:
-        origin = json.loads(importlib.metadata.distribution("offline-irl").read_text("direct_url.json") or "{}")
-    except importlib.metadata.PackageNotFoundError:
+    # the checkout's own offline_irl.egg-info (setuptools leaves it in the source folder) is a
+    # distribution too, without direct_url.json: look past it for the installed one
+    found = [d for d in importlib.metadata.distributions(name="offline-irl") if d.read_text("direct_url.json")]
+    if not found:
         pytest.skip("offline-irl is not installed (pip install -e .)")
+    origin = json.loads(found[0].read_text("direct_url.json"))
     where = origin.get("url", "").removeprefix("file://")
     if not origin.get("dir_info", {}).get("editable") or not os.path.samefile(where, ROOT):
         pytest.skip(f"offline-irl is installed from {where or 'a wheel'}, not from this checkout ({ROOT})")
