@@ -6,7 +6,8 @@ Learning: A Credit Assignment Perspective", Appendix C and D: BC is trained for
 200k steps on 20 expert trajectories. Docs: docs/bc.md.
 
     python bc.py --env hopper
-    python bc.py --env hopper --expert-dataset path/to/hopper_expert.hdf5 --total-steps 2000 --eval-episodes 2
+    python bc.py --env hopper --expert-dataset path/to/hopper_expert.hdf5 \\
+        --total-steps 2000 --eval-episodes 2
     python bc.py --env hopper --benchmark 2000     # updates/s, nothing written
 """
 
@@ -23,12 +24,20 @@ import common
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
-    p = common.ArgumentParser(description=__doc__.splitlines()[0])
+    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    its flags and defaults)."""
+    p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
     common.add_common_args(p, total_steps=200_000, num_expert_trajs=20)
     g = p.add_argument_group("bc (paper Appendix C)")
-    g.add_argument("--batch-size", type=common.POSITIVE_INT, default=256, help="expert (s, a) pairs per step")
-    g.add_argument("--actor-lr", type=common.POSITIVE_FLOAT, default=3e-4, help="Adam learning rate of the policy")
+    g.add_argument(
+        "--batch-size", type=common.POSITIVE_INT, default=256, help="expert (s, a) pairs per step"
+    )
+    g.add_argument(
+        "--actor-lr",
+        type=common.POSITIVE_FLOAT,
+        default=3e-4,
+        help="Adam learning rate of the policy",
+    )
     g.add_argument(
         "--grad-clip",
         type=common.NON_NEGATIVE_FLOAT,
@@ -79,8 +88,13 @@ class Actor(nn.Module):
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):
-        gauss = (-0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        gauss = (
+            -0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2)
+            - log_std
+            - 0.5 * math.log(2 * math.pi)
+        ).sum(-1)
+        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)),
+        # stable for large |u|
         return gauss - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
 
     def sample(self, obs, generator=None):
@@ -133,17 +147,23 @@ def setup(args):
         obs_mean=obs_mean,
         obs_std=obs_std,
         expert=common.to_tensors(expert, device, obs_mean, obs_std),
-        heldout=common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None,
+        heldout=common.to_tensors(heldout, device, obs_mean, obs_std)
+        if len(heldout["observations"])
+        else None,
         actor=actor,
         actor_params=list(actor.parameters()),
-        actor_opt=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **common.adam_kwargs(device)),
+        actor_opt=torch.optim.Adam(
+            actor.parameters(), lr=args.actor_lr, **common.adam_kwargs(device)
+        ),
         generator=torch.Generator(device=device).manual_seed(args.seed),
     )
 
 
 def update(run, args):
     """One maximum-likelihood step on a batch of expert pairs."""
-    batch = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations", "actions"))
+    batch = common.sample_batch(
+        run.expert, args.batch_size, run.generator, keys=("observations", "actions")
+    )
     loss = bc_loss(run.actor, batch["observations"], batch["actions"])
     optimizer_step(run.actor_opt, loss, run.actor_params, args.grad_clip)
     return {"losses/bc_nll": loss.detach()}
@@ -154,7 +174,9 @@ def main(args):
         return benchmark(args)
     run = setup(args)
     modules = {"actor": run.actor, "actor_opt": run.actor_opt}
-    start_step = common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
+    start_step = (
+        common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
+    )
     run_dir = common.run_dir_for(args, "bc", dataset=args.expert_dataset)
     logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every
@@ -168,13 +190,21 @@ def main(args):
             logged = means.flush(step)
             if run.heldout is not None:
                 with torch.no_grad():
-                    heldout_nll = bc_loss(run.actor, run.heldout["observations"], run.heldout["actions"])
+                    heldout_nll = bc_loss(
+                        run.actor, run.heldout["observations"], run.heldout["actions"]
+                    )
                 logged["losses/heldout_bc_nll"] = heldout_nll.item()
             logger.log(logged, step)
         if step % args.eval_every == 0 and step != args.total_steps:
             with means.paused():  # evaluation stays out of updates/s
                 result = common.evaluate_policy(
-                    run.actor.act, args, args.eval_episodes, step, run.obs_mean, run.obs_std, run.device
+                    run.actor.act,
+                    args,
+                    args.eval_episodes,
+                    step,
+                    run.obs_mean,
+                    run.obs_std,
+                    run.device,
                 )
                 logger.log(result, step)
                 bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
@@ -194,18 +224,30 @@ def main(args):
 
     # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
     final = logged | common.evaluate_policy(
-        run.actor.act, args, args.final_eval_episodes, args.total_steps, run.obs_mean, run.obs_std, run.device
+        run.actor.act,
+        args,
+        args.final_eval_episodes,
+        args.total_steps,
+        run.obs_mean,
+        run.obs_std,
+        run.device,
     )
     logger.log(final, args.total_steps)
     logger.close()
     if args.save_model:
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
-            {"actor": run.actor.state_dict(), "obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)},
+            {
+                "actor": run.actor.state_dict(),
+                "obs_mean": run.obs_mean,
+                "obs_std": run.obs_std,
+                "args": vars(args),
+            },
         )
     print(
-        f"bc {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
-        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+        f"bc {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
+        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
+        f"{final['eval/return']:.1f}, run folder {run_dir}"
     )
     return final
 
@@ -220,7 +262,10 @@ def benchmark(args):
         metrics = update(run, args)
     metrics["losses/bc_nll"].item()  # wait for queued device work before stopping the clock
     ups = args.benchmark / (time.perf_counter() - start)
-    print(f"bc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} threads, {run.device}")
+    print(
+        f"bc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} "
+        f"threads, {run.device}"
+    )
     return {"charts/updates_per_second": ups}
 
 

@@ -38,37 +38,79 @@ from offline_data import ENV_IDS, Actor, UserError, make_env
 
 
 def parse_train_args(argv):
-    p = common.ArgumentParser(prog="collect.py train", description="Train a SAC expert and save actor snapshots.")
+    p = common.ArgumentParser(
+        prog="collect.py train", description="Train a SAC expert and save actor snapshots."
+    )
     p.add_argument("--env", choices=sorted(ENV_IDS), required=True, help="environment short name")
     p.add_argument("--seed", type=common.SEED, default=1, help="seed of the SAC run")
     p.add_argument(
-        "--total-steps", type=int, default=1_000_000, help="environment steps (one update every --update-every)"
+        "--total-steps",
+        type=int,
+        default=1_000_000,
+        help="environment steps (one update every --update-every)",
     )
-    p.add_argument("--learning-starts", type=int, default=5000, help="uniform-random steps before updates begin")
+    p.add_argument(
+        "--learning-starts",
+        type=int,
+        default=5000,
+        help="uniform-random steps before updates begin",
+    )
     p.add_argument("--buffer-size", type=int, default=1_000_000, help="replay buffer capacity")
     p.add_argument("--batch-size", type=int, default=256, help="SAC minibatch size")
     p.add_argument("--gamma", type=float, default=0.99, help="discount factor")
     p.add_argument("--tau", type=float, default=0.005, help="target network Polyak rate")
-    p.add_argument("--policy-lr", type=float, default=3e-4, help="actor and temperature learning rate")
+    p.add_argument(
+        "--policy-lr", type=float, default=3e-4, help="actor and temperature learning rate"
+    )
     p.add_argument("--q-lr", type=float, default=1e-3, help="critic learning rate")
-    p.add_argument("--policy-frequency", type=int, default=2, help="actor update period (delayed, TD3-style)")
+    p.add_argument(
+        "--policy-frequency", type=int, default=2, help="actor update period (delayed, TD3-style)"
+    )
     p.add_argument(
         "--update-every",
         type=int,
         default=1,
-        help="one SAC update per N env steps: N > 1 learns N times slower per env step, the run whose "
-        "replay buffer becomes a D4RL-sized medium-replay (docs/data.md)",
+        help="one SAC update per N env steps: N > 1 learns N times slower per env step, the run "
+        "whose replay buffer becomes a D4RL-sized medium-replay (docs/data.md)",
     )
-    p.add_argument("--snapshot-every", type=int, default=10_000, help="save + evaluate an actor snapshot every N steps")
     p.add_argument(
-        "--snapshot-eval-episodes", type=int, default=5, help="deterministic episodes per snapshot evaluation"
+        "--snapshot-every",
+        type=int,
+        default=10_000,
+        help="save + evaluate an actor snapshot every N steps",
     )
-    p.add_argument("--checkpoint-every", type=int, default=50_000, help="write the resumable checkpoint every N steps")
-    p.add_argument("--run-dir", default=None, help="where snapshots/checkpoint go (default runs/collect/<env>-s<seed>)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 = best for 2x256 nets)")
-    p.add_argument("--no-progress", action="store_true", help="disable the tqdm bar (for log files)")
+    p.add_argument(
+        "--snapshot-eval-episodes",
+        type=int,
+        default=5,
+        help="deterministic episodes per snapshot evaluation",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=50_000,
+        help="write the resumable checkpoint every N steps",
+    )
+    p.add_argument(
+        "--run-dir",
+        default=None,
+        help="where snapshots/checkpoint go (default runs/collect/<env>-s<seed>)",
+    )
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (1 = best for 2x256 nets)"
+    )
+    p.add_argument(
+        "--no-progress", action="store_true", help="disable the tqdm bar (for log files)"
+    )
     args = p.parse_args(argv)
-    for name in ("total_steps", "batch_size", "snapshot_every", "checkpoint_every", "buffer_size", "update_every"):
+    for name in (
+        "total_steps",
+        "batch_size",
+        "snapshot_every",
+        "checkpoint_every",
+        "buffer_size",
+        "update_every",
+    ):
         if getattr(args, name) <= 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
     if args.run_dir is None:
@@ -190,8 +232,12 @@ def train(args):
     if os.path.exists(ckpt_path):
         try:
             ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        except Exception as e:  # truncated zip: RuntimeError, foreign bytes: UnpicklingError, empty: EOFError
-            raise UserError(f"{ckpt_path}: cannot read checkpoint ({_reason(e)}); delete it to start the run over")
+        # truncated zip: RuntimeError, foreign bytes: UnpicklingError, empty: EOFError
+        except Exception as e:
+            raise UserError(
+                f"{ckpt_path}: cannot read checkpoint ({_reason(e)}); delete it "
+                "to start the run over"
+            )
         try:
             start_step, episode, manifest = _restore(
                 ck, actor, qf, qf_target, q_opt, actor_opt, alpha_opt, log_alpha, buf
@@ -203,8 +249,8 @@ def train(args):
             )
         if ck.get("update_every", 1) != args.update_every:
             raise UserError(
-                f"{ckpt_path} was trained with --update-every {ck.get('update_every', 1)}, not {args.update_every}; "
-                "resume with the flags of the run that wrote it"
+                f"{ckpt_path} was trained with --update-every {ck.get('update_every', 1)}, not "
+                f"{args.update_every}; resume with the flags of the run that wrote it"
             )
         print(f"resumed {ckpt_path} at step {start_step}", flush=True)
     # An env's internal state cannot be checkpointed; a resumed run starts a new
@@ -216,7 +262,11 @@ def train(args):
 
     writer = SummaryWriter(os.path.join(args.run_dir, "tb"))
     bar = tqdm(
-        total=args.total_steps, initial=start_step, disable=args.no_progress, desc=f"SAC {args.env}", smoothing=0.05
+        total=args.total_steps,
+        initial=start_step,
+        disable=args.no_progress,
+        desc=f"SAC {args.env}",
+        smoothing=0.05,
     )
     ep_return, ep_len = 0.0, 0
     t0, t0_step = time.time(), start_step
@@ -227,7 +277,9 @@ def train(args):
             action = env.action_space.sample()
         else:
             with torch.no_grad():
-                action = actor.act(torch.as_tensor(obs, dtype=torch.float32)[None], False)[0].numpy()
+                action = actor.act(torch.as_tensor(obs, dtype=torch.float32)[None], False)[
+                    0
+                ].numpy()
         next_obs, reward, term, trunc, _ = env.step(action)
         i = step % cap
         buf["obs"][i] = torch.as_tensor(obs)
@@ -258,7 +310,9 @@ def train(args):
                 next_a, next_logp = actor.sample(b_next)
                 next_q = qf_target(b_next, next_a).min(0).values - alpha * next_logp
                 target = b_rew + args.gamma * (1 - b_term) * next_q
-            q_loss = F.mse_loss(qf(b_obs, b_act), target.expand(2, -1), reduction="none").mean(1).sum()
+            q_loss = (
+                F.mse_loss(qf(b_obs, b_act), target.expand(2, -1), reduction="none").mean(1).sum()
+            )  # fmt: skip
             q_opt.zero_grad(set_to_none=True)
             q_loss.backward()
             q_opt.step()
@@ -295,10 +349,13 @@ def train(args):
 
         done_steps = step + 1
         if done_steps % args.snapshot_every == 0:
-            returns = evaluate_actor(actor, args.env, args.snapshot_eval_episodes, seed=10_000 + done_steps)
+            returns = evaluate_actor(
+                actor, args.env, args.snapshot_eval_episodes, seed=10_000 + done_steps
+            )
             name = f"step{done_steps:07d}.pt"
             common.save_checkpoint(
-                os.path.join(args.run_dir, "snapshots", name), snapshot_payload(actor, args.env, done_steps, returns)
+                os.path.join(args.run_dir, "snapshots", name),
+                snapshot_payload(actor, args.env, done_steps, returns),
             )
             manifest.append(
                 {
@@ -362,21 +419,40 @@ def parse_build_args(argv):
         prog="collect.py build", description="Build built-in datasets from the shipped snapshots."
     )
     p.add_argument("--env", default=None, help=f"one of {', '.join(ENV_IDS)}")
-    p.add_argument("--dataset", default="all", help=f"one of {', '.join(offline_data.BUILTIN_DATASETS)}, or all")
     p.add_argument(
-        "--all", action="store_true", help="every env and dataset (envs without shipped snapshots: random only)"
+        "--dataset",
+        default="all",
+        help=f"one of {', '.join(offline_data.BUILTIN_DATASETS)}, or all",
     )
     p.add_argument(
-        "--data-dir", default=None, help=f"cache folder (default ${offline_data.DATA_DIR_ENV} or ~/.cache/offline-irl)"
+        "--all",
+        action="store_true",
+        help="every env and dataset (envs without shipped snapshots: random only)",
     )
-    p.add_argument("--seed", type=common.SEED, default=offline_data.DEFAULT_SEED, help="seed of the rollouts")
     p.add_argument(
-        "--size", type=int, default=None, help="transitions per recipe instead of the recipe's own (quick looks)"
+        "--data-dir",
+        default=None,
+        help=f"cache folder (default ${offline_data.DATA_DIR_ENV} or ~/.cache/offline-irl)",
     )
-    p.add_argument("--num-envs", type=int, default=offline_data.NUM_ENVS, help="envs stepped together")
+    p.add_argument(
+        "--seed", type=common.SEED, default=offline_data.DEFAULT_SEED, help="seed of the rollouts"
+    )
+    p.add_argument(
+        "--size",
+        type=int,
+        default=None,
+        help="transitions per recipe instead of the recipe's own (quick looks)",
+    )
+    p.add_argument(
+        "--num-envs", type=int, default=offline_data.NUM_ENVS, help="envs stepped together"
+    )
     p.add_argument("--force", action="store_true", help="rebuild even when the cached file matches")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
-    p.add_argument("--table", action="store_true", help="end with the README's markdown table of what was built")
+    p.add_argument(
+        "--table",
+        action="store_true",
+        help="end with the README's markdown table of what was built",
+    )
     args = p.parse_args(argv)
     if args.all == (args.env is not None):
         raise UserError("give either --env NAME (with --dataset) or --all")
@@ -384,7 +460,8 @@ def parse_build_args(argv):
         raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
     if args.dataset != "all" and args.dataset not in offline_data.BUILTIN_DATASETS:
         raise UserError(
-            f"unknown dataset {args.dataset!r}; choose one of: {', '.join(offline_data.BUILTIN_DATASETS)}, all"
+            f"unknown dataset {args.dataset!r}; choose one of: "
+            f"{', '.join(offline_data.BUILTIN_DATASETS)}, all"
         )
     if args.num_envs <= 0 or (args.size is not None and args.size <= 0):
         raise UserError("--num-envs and --size must be > 0")
@@ -403,7 +480,8 @@ def build_command(args):
     datasets = offline_data.BUILTIN_DATASETS if args.dataset == "all" else (args.dataset,)
     if not args.all and not offline_data.has_snapshots(args.env) and datasets != ("random",):
         raise UserError(
-            f"no policy snapshots for {args.env} ship in {offline_data.DATA_ROOT}; only `--dataset random` can be built"
+            f"no policy snapshots for {args.env} ship in {offline_data.DATA_ROOT}; only "
+            "`--dataset random` can be built"
         )
     # medium-expert last: it reads the medium and expert files just built
     datasets = sorted(datasets, key=lambda d: d == "medium-expert")
@@ -416,7 +494,10 @@ def build_command(args):
             path = offline_data.builtin_path(env, dataset, args.data_dir)
             t0 = time.time()
             if not args.force and offline_data._cached_matches(
-                path, offline_data._metadata(env, dataset, offline_data.read_manifest(env), args.seed, args.size)
+                path,
+                offline_data._metadata(
+                    env, dataset, offline_data.read_manifest(env), args.seed, args.size
+                ),
             ):
                 how = "cached"
             else:
@@ -435,8 +516,8 @@ def build_command(args):
             print(
                 f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes "
                 f"({100 * s['full_length_share']:.0f}% full length), return mean "
-                f"{s['return_mean']:.1f} min {s['return_min']:.1f} max {s['return_max']:.1f}, normalized {score} "
-                f"(D4RL ref {s['d4rl_normalized']:.1f}), {path} [{how}]",
+                f"{s['return_mean']:.1f} min {s['return_min']:.1f} max {s['return_max']:.1f}, "
+                f"normalized {score} (D4RL ref {s['d4rl_normalized']:.1f}), {path} [{how}]",
                 flush=True,
             )
             rows.append((env, dataset, s, score))
@@ -450,9 +531,9 @@ def build_command(args):
             ref = offline_data.shipped_reference_returns(env)
             refs = "n/a" if ref is None else f"{ref[0]:.1f} / {ref[1]:.1f}"
             print(
-                f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | {100 * s['full_length_share']:.0f}% "
-                f"| {s['return_mean']:.1f} | {score} "
-                f"| {s['d4rl_normalized']:.1f} | {refs} |"
+                f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | "
+                f"{100 * s['full_length_share']:.0f}% | {s['return_mean']:.1f} | {score} | "
+                f"{s['d4rl_normalized']:.1f} | {refs} |"
             )
 
 
@@ -464,48 +545,79 @@ def parse_ship_args(argv):
         "reference returns and copy what the datasets need into data/<env>/.",
     )
     p.add_argument("--env", required=True, help=f"one of {', '.join(ENV_IDS)}")
-    p.add_argument("--run-dir", required=True, help="folder of a `collect.py train` run (snapshots.json, snapshots/)")
-    p.add_argument("--data-root", default=None, help="where <env>/manifest.json goes (default: the repository's data/)")
     p.add_argument(
-        "--expert-candidates", type=int, default=5, help="the expert is the best of the run's last N snapshots"
+        "--run-dir",
+        required=True,
+        help="folder of a `collect.py train` run (snapshots.json, snapshots/)",
+    )
+    p.add_argument(
+        "--data-root",
+        default=None,
+        help="where <env>/manifest.json goes (default: the repository's data/)",
+    )
+    p.add_argument(
+        "--expert-candidates",
+        type=int,
+        default=5,
+        help="the expert is the best of the run's last N snapshots",
     )
     p.add_argument(
         "--expert-step",
         type=int,
         default=None,
-        help="pin the expert to the snapshot of this training step (recorded in the manifest's command)",
+        help="pin the expert to the snapshot of this training step (recorded in "
+        "the manifest's command)",
     )
     p.add_argument(
         "--reference-actions",
         choices=["deterministic", "stochastic"],
         default="deterministic",
-        help="how the expert acts for the normalised score's 100 (SAC experts are rated deterministically)",
+        help="how the expert acts for the normalised score's 100 (SAC experts are "
+        "rated deterministically)",
     )
     p.add_argument(
-        "--select-episodes", type=int, default=10, help="episodes per snapshot when choosing expert and medium"
+        "--select-episodes",
+        type=int,
+        default=10,
+        help="episodes per snapshot when choosing expert and medium",
     )
     p.add_argument(
         "--expert-select-episodes",
         type=int,
         default=None,
-        help="episodes per expert candidate (default: --select-episodes); many, to pick a steady expert out of "
-        "an oscillating run by its sampled return without changing the medium scan",
+        help="episodes per expert candidate (default: --select-episodes); many, to pick a steady "
+        "expert out of an oscillating run by its sampled return without changing the medium scan",
     )
-    p.add_argument("--reference-episodes", type=int, default=100, help="episodes of the random and expert references")
+    p.add_argument(
+        "--reference-episodes",
+        type=int,
+        default=100,
+        help="episodes of the random and expert references",
+    )
     p.add_argument(
         "--medium-fraction",
         type=common.OPEN_UNIT_FLOAT,
         default=1 / 3,
         help="medium = first snapshot at this normalised return",
     )
-    p.add_argument("--max-replay-snapshots", type=int, default=20, help="at most this many snapshots for medium-replay")
+    p.add_argument(
+        "--max-replay-snapshots",
+        type=int,
+        default=20,
+        help="at most this many snapshots for medium-replay",
+    )
     p.add_argument(
         "--replay-run-dir",
         default=None,
-        help="take medium and medium-replay from this slower-learning run (`train --update-every N`), the expert "
-        "and the references from --run-dir (docs/data.md)",
+        help="take medium and medium-replay from this slower-learning run "
+        "(`train --update-every N`), the expert and the references from --run-dir (docs/data.md)",
     )
-    p.add_argument("--seed", type=common.SEED, default=offline_data.DEFAULT_SEED, help="seed of the evaluations")
+    p.add_argument(
+        "--seed",
+        type=common.SEED,
+        default=offline_data.DEFAULT_SEED,
+        help="seed of the evaluations",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.env not in ENV_IDS:
@@ -554,7 +666,9 @@ def ship(args):
     run, snaps = _read_run(args.run_dir, "--run-dir", args.env)
     replay_run, replay_snaps = run, snaps
     if args.replay_run_dir is not None:
-        replay_run, replay_snaps = _read_run(args.replay_run_dir, "--replay-run-dir", args.env, "replay-")
+        replay_run, replay_snaps = _read_run(
+            args.replay_run_dir, "--replay-run-dir", args.env, "replay-"
+        )
     snap_path = lambda s: s["path"]  # noqa: E731
     policies, measured = {}, {}
 
@@ -564,11 +678,17 @@ def ship(args):
             return measured[key]
         policy = None
         if snap is not None:
-            policy = policies.setdefault(snap["file"], offline_data.load_snapshot(snap_path(snap))[0])
+            policy = policies.setdefault(
+                snap["file"], offline_data.load_snapshot(snap_path(snap))[0]
+            )
         returns = offline_data.evaluate_returns(
             args.env, policy, episodes, offline_data._seed_stream(args.seed, purpose), deterministic
         )
-        measured[key] = {"return_mean": float(returns.mean()), "return_std": float(returns.std()), "episodes": episodes}
+        measured[key] = {
+            "return_mean": float(returns.mean()),
+            "return_std": float(returns.std()),
+            "episodes": episodes,
+        }
         return measured[key]
 
     def say(msg):
@@ -583,8 +703,9 @@ def ship(args):
         candidate_snaps = [s for s in snaps if s["step"] == args.expert_step]
         if not candidate_snaps:
             raise UserError(
-                f"--expert-step {args.expert_step}: {args.run_dir} has no snapshot of that step (it has "
-                f"steps {snaps[0]['step']}..{snaps[-1]['step']} every {run['snapshot_every']})"
+                f"--expert-step {args.expert_step}: {args.run_dir} has no snapshot of that step "
+                f"(it has steps {snaps[0]['step']}..{snaps[-1]['step']} every "
+                f"{run['snapshot_every']})"
             )
     candidates = []
     for s in candidate_snaps:
@@ -604,16 +725,20 @@ def ship(args):
     expert = max(candidates, key=lambda c: c["return_mean"])
     expert_snap = next(s for s in snaps if s["step"] == expert["step"])
     expert_ref = measure(expert_snap, args.reference_episodes, "ship/expert")
-    expert_det = measure(expert_snap, args.reference_episodes, "ship/expert-deterministic", deterministic=True)
+    expert_det = measure(
+        expert_snap, args.reference_episodes, "ship/expert-deterministic", deterministic=True
+    )
     say(
-        f"expert step {expert['step']}: stochastic {expert_ref['return_mean']:.1f} +- {expert_ref['return_std']:.1f}, "
-        f"deterministic {expert_det['return_mean']:.1f} +- {expert_det['return_std']:.1f}"
+        f"expert step {expert['step']}: stochastic {expert_ref['return_mean']:.1f} +- "
+        f"{expert_ref['return_std']:.1f}, deterministic {expert_det['return_mean']:.1f} +- "
+        f"{expert_det['return_std']:.1f}"
     )
     reference = expert_det if args.reference_actions == "deterministic" else expert_ref
     low, high = random_ref["return_mean"], reference["return_mean"]
     if high <= low:
         raise UserError(
-            f"{args.run_dir}: the best snapshot ({high:.1f}) is no better than random ({low:.1f}); train longer"
+            f"{args.run_dir}: the best snapshot ({high:.1f}) is no better than random "
+            f"({low:.1f}); train longer"
         )
     target = low + args.medium_fraction * (high - low)
     scan = []
@@ -621,7 +746,11 @@ def ship(args):
         if replay_snaps is snaps and s["step"] > expert["step"]:
             break
         scan.append(
-            {"step": s["step"], "file": s["file"], **measure(s, args.select_episodes, f"ship/select/{s['step']}")}
+            {
+                "step": s["step"],
+                "file": s["file"],
+                **measure(s, args.select_episodes, f"ship/select/{s['step']}"),
+            }
         )
         say(f"medium scan step {s['step']}: {scan[-1]['return_mean']:.1f} (target {target:.1f})")
         if scan[-1]["return_mean"] >= target:
@@ -629,12 +758,14 @@ def ship(args):
     medium = scan[-1]
     if replay_snaps is not snaps and medium["return_mean"] < target:
         raise UserError(
-            f"--replay-run-dir {args.replay_run_dir}: no snapshot reaches the medium target {target:.1f} "
-            f"(best {max(m['return_mean'] for m in scan):.1f}); train that run longer"
+            f"--replay-run-dir {args.replay_run_dir}: no snapshot reaches the medium target "
+            f"{target:.1f} (best {max(m['return_mean'] for m in scan):.1f}); train that run longer"
         )
     # "about 1/3": SAC's returns jump (hopper: 856 at 50k, 2173 at 60k against a target
     # of 1053), so the snapshot just before the first to reach the target wins when closer
-    if len(scan) > 1 and abs(scan[-2]["return_mean"] - target) < abs(medium["return_mean"] - target):
+    if len(scan) > 1 and abs(scan[-2]["return_mean"] - target) < abs(
+        medium["return_mean"] - target
+    ):
         medium = scan[-2]
 
     up_to_medium = [s for s in replay_snaps if s["step"] <= medium["step"]]
@@ -645,7 +776,9 @@ def ship(args):
     random_until = min(replay_run["learning_starts"], medium["step"])
     schedule = [{"until_step": random_until, "file": None, "step": 0}]
     schedule += [
-        {"until_step": s["step"], "file": s["file"], "step": s["step"]} for s in replay if s["step"] > random_until
+        {"until_step": s["step"], "file": s["file"], "step": s["step"]}
+        for s in replay
+        if s["step"] > random_until
     ]
 
     out_dir = os.path.join(args.data_root or offline_data.DATA_ROOT, args.env)
@@ -742,7 +875,10 @@ COMMANDS = {
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] not in COMMANDS:
-        print(f"usage: python collect.py {{{','.join(COMMANDS)}}} ...  (see --help of each)", file=sys.stderr)
+        print(
+            f"usage: python collect.py {{{','.join(COMMANDS)}}} ...  (see --help of each)",
+            file=sys.stderr,
+        )
         return 2
     parse, command = COMMANDS[argv[0]]
     try:
@@ -754,7 +890,8 @@ def main(argv=None):
         return 2
     except KeyboardInterrupt:
         print(
-            "interrupted; checkpoints and datasets are written atomically, nothing half-written is left",
+            "interrupted; checkpoints and datasets are written atomically, nothing "
+            "half-written is left",
             file=sys.stderr,
         )
         return 130

@@ -3,8 +3,8 @@
 The shared command-line flags and one-line error handling, seeding and device,
 expert-trajectory sampling, observation statistics, tensors and a device-resident
 batch sampler, evaluation of a policy in the real environment and its IQM,
-logging (and reading back metrics.jsonl) and checkpoints. Datasets come from offline_data.py (readers,
-checks, the built-in dataset builder); the names the scripts call as `common.X`
+logging (and reading back metrics.jsonl) and checkpoints. Datasets come from offline_data.py
+(readers, checks, the built-in dataset builder); the names the scripts call as `common.X`
 (load_dataset, UserError, ENV_IDS, make_env, normalized_score, ...) are
 re-exported here, so a script imports only this module. The batched linear layer
 (EnsembleLinear) is the critics' and the dynamics ensemble's; the ensemble itself,
@@ -71,7 +71,8 @@ class ArgumentParser(argparse.ArgumentParser):
     so that a run refuses before it does any work. `parse_flags` leaves the run checks out."""
 
     def __init__(self, *args, **kwargs):
-        self.actions = []  # every argparse.Action added, through argument groups too (argparse adds -h first)
+        # every argparse.Action added, through argument groups too (argparse adds -h first)
+        self.actions = []
         super().__init__(*args, **kwargs)
         self.checks, self.run_checks = [], []
 
@@ -111,7 +112,8 @@ class ArgumentParser(argparse.ArgumentParser):
         return parsed
 
     def error(self, message):
-        # "argument --x: must be in [0, 1], got 2.0" reads better as "--x must be in [0, 1], got 2.0"
+        # "argument --x: must be in [0, 1], got 2.0" reads better as
+        # "--x must be in [0, 1], got 2.0"
         message = re.sub(r"^argument (\S+): must ", r"\1 must ", message)
         print(f"error: {message} (see --help)", file=sys.stderr)
         sys.exit(2)
@@ -119,14 +121,17 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def ranged(kind=float, low=None, high=None, low_open=False):
     """An argparse `type=` that parses with `kind` and checks the range next to the flag,
-    so a bad value is reported by argparse as one line: `argument --x: must be in [0, 1], got 2.0`."""
+    so a bad value is reported by argparse as one line:
+    `argument --x: must be in [0, 1], got 2.0`."""
 
     def parse(text):
         value = kind(text)  # a ValueError becomes argparse's "invalid float value: 'x'"
         too_low = low is not None and (value <= low if low_open else value < low)
         if too_low or (high is not None and value > high):
             lo, hi = ("-inf" if low is None else low), ("inf" if high is None else high)
-            raise argparse.ArgumentTypeError(f"must be in {'(' if low_open else '['}{lo}, {hi}], got {value}")
+            raise argparse.ArgumentTypeError(
+                f"must be in {'(' if low_open else '['}{lo}, {hi}], got {value}"
+            )
         return value
 
     parse.__name__ = kind.__name__  # argparse names the type in its "invalid <type> value" message
@@ -144,7 +149,9 @@ SEED = ranged(int, 0, 2**32 - 1)  # what numpy's global seed accepts
 
 def env_name(text):
     if text not in ENV_IDS:
-        raise argparse.ArgumentTypeError(f"unknown env {text!r}; choose one of: {', '.join(ENV_IDS)}")
+        raise argparse.ArgumentTypeError(
+            f"unknown env {text!r}; choose one of: {', '.join(ENV_IDS)}"
+        )
     return text
 
 
@@ -154,50 +161,65 @@ def checkpoint_file(text):
     if os.path.isdir(text) and os.path.isfile(inside):
         return inside
     if os.path.isdir(text):
-        raise argparse.ArgumentTypeError(f"{text} is a folder without a checkpoint.pt; give a run's checkpoint.pt")
+        raise argparse.ArgumentTypeError(
+            f"{text} is a folder without a checkpoint.pt; give a run's checkpoint.pt"
+        )
     if not os.path.isfile(text):
         raise argparse.ArgumentTypeError(f"{text}: no such checkpoint file")
     return text
 
 
-def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, dataset="medium-replay"):
+def add_common_args(
+    parser, total_steps, num_expert_trajs, eval_every=10_000, dataset="medium-replay"
+):
     """The shared flag vocabulary: same names, meanings and range checks in all five scripts
     (tests/test_scripts.py holds the table of names and defaults)."""
     g = parser.add_argument_group("shared")
     # fmt: off
     g.add_argument("--env", type=env_name, default="hopper", help=f"one of {', '.join(ENV_IDS)}")
     g.add_argument("--dataset", default=dataset,
-                   help=f"suboptimal dataset: a built-in name ({', '.join(BUILTIN_DATASETS)}), a D4RL-layout .hdf5 "
-                   "path, or minari:<id>")
+                   help=f"suboptimal dataset: a built-in name ({', '.join(BUILTIN_DATASETS)}), a "
+                   "D4RL-layout .hdf5 path, or minari:<id>")
     g.add_argument("--expert-dataset", default="expert",
                    help="where expert trajectories come from (same forms as --dataset)")
     g.add_argument("--num-expert-trajs", type=POSITIVE_INT, default=num_expert_trajs,
-                   help="complete expert trajectories used for training, drawn at random with --seed")
+                   help="complete expert trajectories used for training, drawn "
+                   "at random with --seed")
     g.add_argument("--allow-terminated-demos", action="store_true",
-                   help="expert trajectories may end in a termination (default: full-length ones only, ended by a "
-                   "timeout)")
-    g.add_argument("--seed", type=SEED, default=1, help="seed of everything: data selection, networks, evaluation")
-    g.add_argument("--total-steps", type=POSITIVE_INT, default=total_steps, help="gradient steps of the policy")
-    g.add_argument("--eval-every", type=POSITIVE_INT, default=eval_every, help="evaluate in the real env every N steps")
-    g.add_argument("--eval-episodes", type=POSITIVE_INT, default=10, help="episodes per periodic evaluation")
+                   help="expert trajectories may end in a termination (default: full-length ones "
+                   "only, ended by a timeout)")
+    g.add_argument("--seed", type=SEED, default=1,
+                   help="seed of everything: data selection, networks, evaluation")
+    g.add_argument("--total-steps", type=POSITIVE_INT, default=total_steps,
+                   help="gradient steps of the policy")
+    g.add_argument("--eval-every", type=POSITIVE_INT, default=eval_every,
+                   help="evaluate in the real env every N steps")
+    g.add_argument("--eval-episodes", type=POSITIVE_INT, default=10,
+                   help="episodes per periodic evaluation")
     g.add_argument("--final-eval-episodes", type=POSITIVE_INT, default=30,
                    help="episodes of the final evaluation (IQM is reported over them)")
-    g.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto = cuda when available")
+    g.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
+                   help="auto = cuda when available")
     g.add_argument("--threads", type=POSITIVE_INT, default=2, help="torch CPU threads")
     g.add_argument("--data-dir", default=None,
-                   help=f"cache of built-in datasets (default ${DATA_DIR_ENV} or ~/.cache/offline-irl)")
-    g.add_argument("--out", default="runs", help="runs are written to <out>/<script>-<env>-<dataset>-s<seed>-<time>")
+                   help=f"cache of built-in datasets (default ${DATA_DIR_ENV} or "
+                   "~/.cache/offline-irl)")
+    g.add_argument("--out", default="runs",
+                   help="runs are written to <out>/<script>-<env>-<dataset>-s<seed>-<time>")
     g.add_argument("--save-model", action="store_true",
                    help="save the final model (+ observation stats) to the run folder")
     g.add_argument("--resume", type=checkpoint_file, default=None,
-                   help="a checkpoint.pt (or its run folder) to continue from, with the flags of the run that wrote it")
+                   help="a checkpoint.pt (or its run folder) to continue from, with the flags of "
+                   "the run that wrote it")
     g.add_argument("--checkpoint-every", type=POSITIVE_INT, default=None,
                    help="write checkpoint.pt every N steps (default: every evaluation)")
-    g.add_argument("--log-every", type=POSITIVE_INT, default=1000, help="log losses every N steps (the only host sync)")
+    g.add_argument("--log-every", type=POSITIVE_INT, default=1000,
+                   help="log losses every N steps (the only host sync)")
     g.add_argument("--benchmark", type=NON_NEGATIVE_INT, default=0,
-                   help="time N training steps of the full loop (untrained models, no files written), print "
-                   "updates/s, exit")
-    g.add_argument("--track", action="store_true", help="also log to Weights & Biases (needs `pip install wandb`)")
+                   help="time N training steps of the full loop (untrained models, no files "
+                   "written), print updates/s, exit")
+    g.add_argument("--track", action="store_true",
+                   help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
     # fmt: on
     parser.run_checks.append(check_run_args)
@@ -213,8 +235,9 @@ def add_common_args(parser, total_steps, num_expert_trajs, eval_every=10_000, da
 # neither. --device may change its spelling (auto, cuda), not the device the run was on.
 RESUME_MAY_CHANGE = frozenset(
     {
-        "total_steps", "eval_every", "eval_episodes", "final_eval_episodes", "log_every", "checkpoint_every",
-        "save_model", "track", "no_progress", "out", "resume", "threads", "device", "benchmark", "data_dir",
+        "total_steps", "eval_every", "eval_episodes", "final_eval_episodes", "log_every",
+        "checkpoint_every", "save_model", "track", "no_progress", "out", "resume", "threads",
+        "device", "benchmark", "data_dir",
         "dynamics_path",
     }
 )  # fmt: skip
@@ -222,7 +245,8 @@ RESUME_MAY_CHANGE = frozenset(
 
 def check_run_args(parser, args):
     """What a run checks before any work (parser.run_checks of every script): a run folder can be
-    written, and a --resume continues the run its checkpoint is from. A --benchmark writes nothing."""
+    written, and a --resume continues the run its checkpoint is from. A
+    --benchmark writes nothing."""
     if args.benchmark:
         return
     if args.track and importlib.util.find_spec("wandb") is None:
@@ -236,7 +260,9 @@ def check_run_args(parser, args):
 
 
 def _flag(parser, dest):
-    names = [o for a in parser.actions if a.dest == dest for o in a.option_strings if o.startswith("--")]
+    names = [
+        o for a in parser.actions if a.dest == dest for o in a.option_strings if o.startswith("--")
+    ]
     return names[0] if names else "--" + dest.replace("_", "-")
 
 
@@ -244,20 +270,30 @@ def _same_setting(saved, given):
     # a dataset file named by another path (relative here, absolute there) is the same setting
     if saved == given:
         return True
-    paths = isinstance(saved, str) and isinstance(given, str) and os.path.isfile(saved) and os.path.isfile(given)
+    paths = (
+        isinstance(saved, str)
+        and isinstance(given, str)
+        and os.path.isfile(saved)
+        and os.path.isfile(given)
+    )
     return paths and os.path.samefile(saved, given)
 
 
 def refuse_other_settings(path, saved, given, flag=lambda k: "--" + k.replace("_", "-")):
     """UserError when a flag outside RESUME_MAY_CHANGE has another value in `given` (this run's
     arguments) than in `saved` (the checkpoint's); `flag` names a flag from its dest."""
-    changed = [k for k in given if k not in RESUME_MAY_CHANGE and k in saved and not _same_setting(saved[k], given[k])]
+    changed = [
+        k
+        for k in given
+        if k not in RESUME_MAY_CHANGE and k in saved and not _same_setting(saved[k], given[k])
+    ]
     if changed:
         diff = "; ".join(f"{flag(k)} {saved[k]!r}, now {given[k]!r}" for k in changed[:4])
         may = ", ".join(sorted(flag(k) for k in RESUME_MAY_CHANGE if k in saved or k in given))
         raise UserError(
-            f"--resume {path}: the run was trained with other settings ({diff}); resume it with its own flags "
-            f"(args.json in its folder) or start a new run; a resume may change only {may}"
+            f"--resume {path}: the run was trained with other settings ({diff}); resume it "
+            "with its own flags (args.json in its folder) or start a new run; a resume "
+            f"may change only {may}"
         )
 
 
@@ -268,17 +304,20 @@ def check_resume(parser, args):
     path = args.resume
     ckpt = load_checkpoint(path, mmap=True)  # the arguments only: the tensors stay on disk
     if not isinstance(ckpt, dict) or not {"step", "args", "generator"} <= set(ckpt):
-        raise UserError(f"--resume {path} is not a training checkpoint (a model.pt?); give a run's checkpoint.pt")
+        raise UserError(
+            f"--resume {path} is not a training checkpoint (a model.pt?); give "
+            "a run's checkpoint.pt"
+        )
     saved, given = ckpt["args"], vars(args)
     foreign = ", ".join("--" + k.replace("_", "-") for k in sorted(set(saved) - set(given))[:4])
     if foreign:
         raise UserError(
-            f"--resume {path} was written by another script or version (its flags {foreign} are not this "
-            "script's); resume it with the script that wrote it"
+            f"--resume {path} was written by another script or version (its flags {foreign} are "
+            "not this script's); resume it with the script that wrote it"
         )
-    # a flag added since the checkpoint was written counts as its default, which was then the behaviour;
-    # one left at a default of None is the script's to fill in after parsing (recoil's --gp-weight
-    # is the env's), and load_training_state compares what it became
+    # a flag added since the checkpoint was written counts as its default, which was then the
+    # behaviour; one left at a default of None is the script's to fill in after parsing (recoil's
+    # --gp-weight is the env's), and load_training_state compares what it became
     defaults = {a.dest: a.default for a in parser.actions}
     known = {k: v for k, v in given.items() if not (v is None and defaults.get(k) is None)}
     refuse_other_settings(path, {**defaults, **saved}, known, lambda k: _flag(parser, k))
@@ -290,8 +329,8 @@ def check_resume(parser, args):
     device = get_device(args.device).type
     if ckpt.get("device", device) != device:
         raise UserError(
-            f"--resume {path} was trained on {ckpt['device']}, this run is on {device}: their random streams "
-            f"differ; resume it with --device {ckpt['device']}"
+            f"--resume {path} was trained on {ckpt['device']}, this run is on {device}: their "
+            f"random streams differ; resume it with --device {ckpt['device']}"
         )
     if problem := folder_problem(os.path.dirname(os.path.abspath(path))):
         raise UserError(
@@ -323,7 +362,7 @@ def adam_kwargs(device):
     return {"fused": True} if device.type in ("cpu", "cuda") else {"foreach": True}
 
 
-# ---------------------------------------------------------------- expert trajectories, statistics, tensors
+# --------------------------------------------------------- expert trajectories, statistics, tensors
 def select(data, index):
     return {k: v[index] for k, v in data.items()}
 
@@ -342,9 +381,14 @@ def sample_expert_trajectories(
     complete = [(s, e) for s, e, ok in episodes if ok and (allow_terminated or timeouts[e - 1])]
     if len(complete) < num_trajs:
         kind = "complete" if allow_terminated else "full-length (ended by a timeout)"
-        fix = "" if allow_terminated else "; --allow-terminated-demos also admits episodes that end in a termination"
+        fix = (
+            ""
+            if allow_terminated
+            else "; --allow-terminated-demos also admits episodes that end in a termination"
+        )
         raise UserError(
-            f"{source} has {len(complete)} {kind} trajectories, fewer than --num-expert-trajs {num_trajs}{fix}"
+            f"{source} has {len(complete)} {kind} trajectories, fewer than "
+            f"--num-expert-trajs {num_trajs}{fix}"
         )
     order = np.random.default_rng(seed).permutation(len(complete))
     chosen = [complete[i] for i in order[:num_trajs]]
@@ -377,7 +421,9 @@ def to_tensors(data, device, obs_mean=None, obs_std=None):
     return out
 
 
-def sample_batch(tensors, batch_size, generator=None, keys=("observations", "actions", "next_observations")):
+def sample_batch(
+    tensors, batch_size, generator=None, keys=("observations", "actions", "next_observations")
+):
     """Uniform minibatch by torch indexing: no host round trip, no numpy in the loop."""
     first = tensors[keys[0]]
     idx = torch.randint(0, first.shape[0], (batch_size,), device=first.device, generator=generator)
@@ -449,7 +495,8 @@ def read_metrics(run_dir):
 
 
 def dataset_tag(name):
-    """A --dataset's short name in run folder and file names: a path's file stem, `:` and `/` as `_`."""
+    """A --dataset's short name in run folder and file names: a path's file
+    stem, `:` and `/` as `_`."""
     return os.path.splitext(os.path.basename(name))[0].replace(":", "_").replace("/", "_")
 
 
@@ -520,18 +567,23 @@ def _lock_run_dir(run_dir):
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(fd)
-        raise UserError(f"{run_dir} is in use by another process running this run; wait for it to end")
+        raise UserError(
+            f"{run_dir} is in use by another process running this run; wait for it to end"
+        )
     return fd
 
 
 def run_dir_for(args, script, dataset=None):
     """<out>/<script>-<env>-<dataset>-s<seed>-<time>, created here; a resumed run keeps its folder.
     The name has a one-second clock, so two runs started together could pick the same one: the
-    folder is made with an atomic mkdir, and a run that finds its name taken takes <name>-2, -3..."""
+    folder is made with an atomic mkdir, and a run that finds its name
+    taken takes <name>-2, -3..."""
     if args.resume:
         return os.path.dirname(os.path.abspath(args.resume))
     tag = dataset_tag(dataset or args.dataset)
-    name = os.path.join(args.out, f"{script}-{args.env}-{tag}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    name = os.path.join(
+        args.out, f"{script}-{args.env}-{tag}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
     try:
         os.makedirs(args.out, exist_ok=True)
         for n in itertools.count(1):
@@ -542,7 +594,10 @@ def run_dir_for(args, script, dataset=None):
             except FileExistsError:
                 continue
     except OSError as e:  # --out was checked at the start; it changed since
-        raise UserError(f"--out {args.out}: cannot make the run folder ({e.strerror}); give a folder you can write")
+        raise UserError(
+            f"--out {args.out}: cannot make the run folder ({e.strerror}); give a "
+            "folder you can write"
+        )
 
 
 def save_checkpoint(path, state):
@@ -556,7 +611,10 @@ def load_checkpoint(path, mmap=False):
     try:
         return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     except PermissionError:
-        raise UserError(f"--resume {path}: permission denied; make it readable (chmod u+r) or copy the run folder")
+        raise UserError(
+            f"--resume {path}: permission denied; make it readable (chmod u+r) "
+            "or copy the run folder"
+        )
     except Exception as e:  # a truncated zip raises RuntimeError, a wrong file UnpicklingError
         raise UserError(f"--resume {path}: cannot read checkpoint ({str(e).splitlines()[0]})")
 
@@ -583,8 +641,8 @@ def check_finite(losses, step):
     for name, value in losses.items():
         if not math.isfinite(float(value)):
             raise UserError(
-                f"loss {name} became non-finite at step {step}; stopping, the last checkpoint is kept "
-                f"(try a lower learning rate or another seed)"
+                f"loss {name} became non-finite at step {step}; stopping, the last checkpoint is "
+                "kept (try a lower learning rate or another seed)"
             )
 
 
@@ -619,7 +677,9 @@ class RunningMeans:
     def flush(self, step):
         names = (self.names or []) + list(self.latest)
         parts = ([self.sums / max(self.count, 1)] if self.names else []) + [
-            torch.as_tensor(v, dtype=torch.float32).reshape(1).to(self.sums.device if self.names else "cpu")
+            torch.as_tensor(v, dtype=torch.float32)
+            .reshape(1)
+            .to(self.sums.device if self.names else "cpu")
             for v in self.latest.values()
         ]
         values = dict(zip(names, torch.cat(parts).tolist() if parts else []))
@@ -649,7 +709,13 @@ def save_training_state(path, step, modules, generator, **extra):
     optimiser's state_dict under its name, the sampling generator, the global RNGs, the step."""
     state = {name: m.state_dict() for name, m in modules.items()}
     # the device too: a generator's state (hence the resume) is the device kind's own
-    state.update(step=step, generator=generator.get_state(), rng=rng_state(), device=generator.device.type, **extra)
+    state.update(
+        step=step,
+        generator=generator.get_state(),
+        rng=rng_state(),
+        device=generator.device.type,
+        **extra,
+    )
     save_checkpoint(path, state)
 
 
@@ -675,19 +741,26 @@ def load_training_state(path, modules, generator, args=None):
 
 # ---------------------------------------------------------------- the batched linear layer
 class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
-    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+    """`members` independent linear layers evaluated as one batched matmul
+    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
+    Q head)."""
 
     def __init__(self, members, in_features, out_features):
         super().__init__()
         bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.weight = nn.Parameter(
+            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
+        )
         self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
 
     def forward(self, x, members=None):
         """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
         tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        weight, bias = (
+            (self.weight, self.bias)
+            if members is None
+            else (self.weight[members], self.bias[members])
+        )
         if x.dim() == 2:
             x = x.expand(weight.shape[0], -1, -1)
         return torch.baddbmm(bias, x, weight)

@@ -9,7 +9,8 @@ flags (add_dynamics_args) and the data of a model-based IRL run (load_irl_data).
 lives in the run's normalised observation space (obs_stats of expert + suboptimal data), so
 the rollout stop threshold of 30 is measured in dataset standard deviations.
 
-bc.py, recoil.py and ibc.py do not import it. Imports go one way: dynamics -> common -> offline_data.
+bc.py, recoil.py and ibc.py do not import it. Imports go one way:
+dynamics -> common -> offline_data.
 """
 
 import hashlib
@@ -53,8 +54,8 @@ DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
 # normalised-unit deltas, ours standardised ones (unit variance per dimension): the bounds start
 # looser than they need, and are learned either way
 LOGVAR_BOUNDS_INIT = (math.log(0.04**2), math.log(1.6**2))
-# the saved model's format, part of its cache key: v2 (2026-12-18) is the release's decay and bounds,
-# so a model pretrained under the old loss is not loaded as if it were one of these
+# the saved model's format, part of its cache key: v2 (2026-12-18) is the release's decay and
+# bounds, so a model pretrained under the old loss is not loaded as if it were one of these
 DYNAMICS_FORMAT = "offline-irl-dynamics-v2"
 
 
@@ -68,8 +69,13 @@ class DynamicsEnsemble(nn.Module):
             raise UserError(f"--num-elites must be in [1, --num-members={members}], got {elites}")
         dims = [obs_dim + act_dim] + [hidden] * layers + [2 * obs_dim]
         if len(dims) - 1 != len(DYNAMICS_WEIGHT_DECAYS):
-            raise ValueError(f"MBPO's weight decays are given for {len(DYNAMICS_WEIGHT_DECAYS) - 1} hidden layers")
-        self.layers = nn.ModuleList(EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:]))
+            raise ValueError(
+                "MBPO's weight decays are given for "
+                f"{len(DYNAMICS_WEIGHT_DECAYS) - 1} hidden layers"
+            )
+        self.layers = nn.ModuleList(
+            EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:])
+        )
         self.min_logvar = nn.Parameter(torch.full((obs_dim,), LOGVAR_BOUNDS_INIT[0]))
         self.max_logvar = nn.Parameter(torch.full((obs_dim,), LOGVAR_BOUNDS_INIT[1]))
         self.register_buffer("delta_mean", torch.zeros(obs_dim))
@@ -90,7 +96,10 @@ class DynamicsEnsemble(nn.Module):
     def decay_loss(self):
         """MBPO's per-layer L2 as a loss term, sum_l c_l ||W_l||^2 / 2 over every member's weights
         (not the biases): added to the model's loss, so the gradient clip sees it too."""
-        return sum(c * layer.weight.pow(2).sum() / 2 for layer, c in zip(self.layers, DYNAMICS_WEIGHT_DECAYS))
+        return sum(
+            c * layer.weight.pow(2).sum() / 2
+            for layer, c in zip(self.layers, DYNAMICS_WEIGHT_DECAYS)
+        )
 
     def target(self, obs, next_obs):
         return (next_obs - obs - self.delta_mean) / self.delta_std
@@ -105,8 +114,10 @@ class DynamicsEnsemble(nn.Module):
         n, k = obs.shape[0], self.elites.numel()
         per = -(-n // k)
         perm = torch.randperm(n, device=obs.device)
-        rows = torch.cat([perm, perm[: per * k - n]])  # pad by repeating rows; their results are dropped
-        members = self.elites[torch.randperm(k, device=obs.device)]  # the short last share lands on a random elite
+        # pad by repeating rows; their results are dropped
+        rows = torch.cat([perm, perm[: per * k - n]])
+        # the short last share lands on a random elite
+        members = self.elites[torch.randperm(k, device=obs.device)]
         mean, logvar = self(obs[rows].view(k, per, -1), act[rows].view(k, per, -1), members)
         z = (mean + torch.randn_like(mean) * (0.5 * logvar).exp()).reshape(k * per, -1)[:n]
         out = torch.empty_like(obs)
@@ -114,7 +125,9 @@ class DynamicsEnsemble(nn.Module):
         return self.next_obs(obs, out)
 
 
-def dynamics_nll(mean, logvar, target, max_logvar, min_logvar, reduce="sum", bound_weight=LOGVAR_BOUND_WEIGHT):
+def dynamics_nll(
+    mean, logvar, target, max_logvar, min_logvar, reduce="sum", bound_weight=LOGVAR_BOUND_WEIGHT
+):
     """MBPO's training loss: per member, the Gaussian NLL up to constants
     mean((mu - z)^2 / var + log var) over rows and dims; averaged over the members given
     (reduce="mean": the authors' release, in pretraining over all 7 and in the adversarial update
@@ -130,13 +143,16 @@ def elite_log_likelihood(mean, logvar, target, elites):
     the full Gaussian log-density, minus log K. (A float32 mean of exps underflows to log 0 once
     the member densities drop below e^-100, which an 11- to 17-dim Gaussian reaches easily.)"""
     mean, logvar = mean[elites], logvar[elites]
-    log_density = -0.5 * ((target - mean).pow(2) * torch.exp(-logvar) + logvar + math.log(2 * math.pi)).sum(-1)
+    log_density = -0.5 * (
+        (target - mean).pow(2) * torch.exp(-logvar) + logvar + math.log(2 * math.pi)
+    ).sum(-1)
     return torch.logsumexp(log_density, 0) - math.log(elites.numel())
 
 
 def batches_of_shuffles(rows, members, batch_size):
     """Endless minibatches of `rows` indices, [members, <= batch_size]: every member walks through
-    its own shuffle of the rows (independent orders), and a fresh shuffle starts when one is used up."""
+    its own shuffle of the rows (independent orders), and a fresh shuffle
+    starts when one is used up."""
     while True:
         order = rows[torch.argsort(torch.rand(members, rows.numel(), device=rows.device), 1)]
         for s in range(0, rows.numel(), batch_size):
@@ -183,7 +199,9 @@ def train_dynamics(
     n = obs.shape[0]
     n_hold = min(int(n * holdout_ratio), max_holdout)
     if n - n_hold < batch_size:
-        raise UserError(f"only {n} transitions for the dynamics model; need more than {batch_size + n_hold}")
+        raise UserError(
+            f"only {n} transitions for the dynamics model; need more than {batch_size + n_hold}"
+        )
     perm = torch.randperm(n, device=obs.device)
     hold, train = perm[:n_hold], perm[n_hold:]
     delta = next_obs - obs
@@ -203,13 +221,17 @@ def train_dynamics(
     while max_epochs is None or epoch < max_epochs:
         if final_lr is not None and max_epochs is not None:
             for group in opt.param_groups:
-                group["lr"] = final_lr + 0.5 * (lr - final_lr) * (1 + math.cos(math.pi * epoch / max_epochs))
+                group["lr"] = final_lr + 0.5 * (lr - final_lr) * (
+                    1 + math.cos(math.pi * epoch / max_epochs)
+                )
         for _ in range(steps):
             idx = next(passes)
             mean, logvar = model(obs[idx], act[idx])
             # the release's per-member mean: with Adam the NLL's scale cancels, but not its ratio
             # to the decay term (a sum over members would weaken the decay 7-fold)
-            loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar, "mean")
+            loss = dynamics_nll(
+                mean, logvar, target[idx], model.max_logvar, model.min_logvar, "mean"
+            )
             loss = loss + model.decay_loss()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -222,7 +244,10 @@ def train_dynamics(
                 best[improved] = p[improved]
         best_mse = torch.where(improved, mse, best_mse)
         stale = 0 if bool(improved.any()) else stale + 1
-        seconds, elite_mse = time.perf_counter() - start, best_mse.sort().values[:elites].mean().item()
+        seconds, elite_mse = (
+            time.perf_counter() - start,
+            best_mse.sort().values[:elites].mean().item(),
+        )
         history.append((epoch, round(seconds, 2), elite_mse))
         bar.set_postfix(elite_holdout_mse=f"{elite_mse:.4f}", stale=stale, refresh=False)
         bar.update(1)
@@ -271,7 +296,9 @@ def termination_fn(env, obs_mean, obs_std):
 
 
 @torch.no_grad()
-def model_rollout(model, policy, start_states, batch_size, horizon, obs_limit=30.0, terminal_fn=None):
+def model_rollout(
+    model, policy, start_states, batch_size, horizon, obs_limit=30.0, terminal_fn=None
+):
     """Batched branched rollouts of `policy` in the model (MBPO; paper Appendix C, RMIRL).
 
     A trajectory stops when any coordinate of its next (normalised) observation exceeds
@@ -320,11 +347,21 @@ class TransitionBuffer:
         self.size = min(self.size + n, self.capacity)
 
     def sample(self, batch_size, generator=None):
-        idx = torch.randint(0, self.size, (batch_size,), device=self.data["observations"].device, generator=generator)
+        idx = torch.randint(
+            0,
+            self.size,
+            (batch_size,),
+            device=self.data["observations"].device,
+            generator=generator,
+        )
         return {k: v[idx] for k, v in self.data.items()}
 
     def state_dict(self):
-        return {"size": self.size, "ptr": self.ptr, **{k: v[: self.size].clone() for k, v in self.data.items()}}
+        return {
+            "size": self.size,
+            "ptr": self.ptr,
+            **{k: v[: self.size].clone() for k, v in self.data.items()},
+        }
 
     def load_state_dict(self, state):
         self.size, self.ptr = state["size"], state["ptr"]
@@ -362,7 +399,8 @@ def _load_or_pretrain(path, model, obs, act, next_obs, config, train_kwargs, fin
             saved = torch.load(path, map_location=obs.device, weights_only=True)
         except Exception as e:
             raise UserError(
-                f"--dynamics-path {path}: cannot read dynamics model ({str(e).splitlines()[0]}); delete it to retrain"
+                f"--dynamics-path {path}: cannot read dynamics model ({str(e).splitlines()[0]}); "
+                "delete it to retrain"
             )
         if saved.get("fingerprint") != fingerprint:
             raise UserError(
@@ -390,30 +428,39 @@ def add_dynamics_args(parser):
     """Flags of the dynamics ensemble shared by irmirl.py and rmirl.py: one vocabulary, one set
     of defaults, and so one pretraining cache key, so that both scripts load the same model;
     and their checks (the cache folder before a run, --num-elites against --num-members)."""
-    g = parser.add_argument_group("dynamics ensemble: pretraining (Appendix C; shared with rmirl.py/irmirl.py)")
+    g = parser.add_argument_group(
+        "dynamics ensemble: pretraining (Appendix C; shared with rmirl.py/irmirl.py)"
+    )
     # fmt: off
     g.add_argument("--num-members", type=POSITIVE_INT, default=7, help="ensemble members")
-    g.add_argument("--num-elites", type=POSITIVE_INT, default=5, help="members kept by held-out error")
+    g.add_argument("--num-elites", type=POSITIVE_INT, default=5,
+                   help="members kept by held-out error")
     g.add_argument("--dynamics-path", default=None,
-                   help="load the pretrained ensemble from this file, or pretrain and save it there")
+                   help="load the pretrained ensemble from this file, "
+                   "or pretrain and save it there")
     g.add_argument("--dynamics-pretrain-lr", type=POSITIVE_FLOAT, default=6e-3,
-                   help="Adam learning rate of supervised pretraining (docs/irmirl.md: measured choice)")
+                   help="Adam learning rate of supervised pretraining "
+                   "(docs/irmirl.md: measured choice)")
     g.add_argument("--dynamics-final-lr", type=POSITIVE_FLOAT, default=None,
-                   help="cosine-anneal the pretraining learning rate to this over --dynamics-max-epochs (default: "
-                   "constant; measured worse at 60 epochs, docs/irmirl.md)")
-    g.add_argument("--dynamics-batch-size", type=POSITIVE_INT, default=256, help="pretraining minibatch per member")
+                   help="cosine-anneal the pretraining learning rate to this over "
+                   "--dynamics-max-epochs (default: constant; measured worse at 60 "
+                   "epochs, docs/irmirl.md)")
+    g.add_argument("--dynamics-batch-size", type=POSITIVE_INT, default=256,
+                   help="pretraining minibatch per member")
     g.add_argument("--dynamics-patience", type=POSITIVE_INT, default=5,
                    help="stop pretraining after N epochs without a >1%% held-out gain")
     # a budget of gradient steps, not of passes: the same cost for 100k rows or 2M (docs/irmirl.md)
     g.add_argument("--dynamics-epoch-steps", type=NON_NEGATIVE_INT, default=1000,
-                   help="gradient steps per pretraining epoch, between held-out checks (0 = one pass over the rows, "
-                   "MBPO's epoch)")
+                   help="gradient steps per pretraining epoch, between held-out checks (0 = one "
+                   "pass over the rows, MBPO's epoch)")
     g.add_argument("--dynamics-max-epochs", type=POSITIVE_INT, default=20,
-                   help="cap on pretraining epochs, the length of the annealing (release: 500 passes)")
+                   help="cap on pretraining epochs, the length of the annealing "
+                   "(release: 500 passes)")
     g.add_argument("--dynamics-time-budget", type=POSITIVE_FLOAT, default=None,
                    help="stop pretraining after this many seconds, keeping the best members so far")
     g.add_argument("--no-dynamics-expert-data", dest="dynamics_expert_data", action="store_false",
-                   help="train the model on suboptimal data only (Appendix C adds the expert trajectories)")
+                   help="train the model on suboptimal data only (Appendix C adds the "
+                   "expert trajectories)")
     g.add_argument("--max-suboptimal", type=POSITIVE_INT, default=1_000_000,
                    help="at most this many suboptimal transitions (random subset)")
     # fmt: on
@@ -439,15 +486,22 @@ def load_irl_data(args, device):
     subopt = load_dataset(args.env, args.dataset, args.data_dir)
     if len(subopt["observations"]) > args.max_suboptimal:
         rng = np.random.default_rng(args.seed)
-        subopt = select(subopt, np.sort(rng.choice(len(subopt["observations"]), args.max_suboptimal, False)))
+        subopt = select(
+            subopt, np.sort(rng.choice(len(subopt["observations"]), args.max_suboptimal, False))
+        )
     obs_mean, obs_std = obs_stats(expert, subopt)
     data = SimpleNamespace(obs_mean=obs_mean, obs_std=obs_std)
     data.expert = to_tensors(expert, device, obs_mean, obs_std)
     data.subopt = to_tensors(subopt, device, obs_mean, obs_std)
-    data.heldout = to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
+    data.heldout = (
+        to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
+    )
     # D^ES (Appendix C adds the expert trajectories to the model's data)
     sources = (data.expert, data.subopt) if args.dynamics_expert_data else (data.subopt,)
-    data.model_data = {k: torch.cat([s[k] for s in sources]) for k in ("observations", "actions", "next_observations")}
+    data.model_data = {
+        k: torch.cat([s[k] for s in sources])
+        for k in ("observations", "actions", "next_observations")
+    }
     return data
 
 
@@ -459,7 +513,10 @@ def check_dynamics_cache(parser, args):
     if args.benchmark or args.resume:
         return
     if args.dynamics_path and os.path.isdir(args.dynamics_path):
-        raise UserError(f"--dynamics-path {args.dynamics_path} is a folder; give a file name (say model.pt) in it")
+        raise UserError(
+            f"--dynamics-path {args.dynamics_path} is a folder; give a file name "
+            "(say model.pt) in it"
+        )
     if args.dynamics_path:
         problem = folder_problem(os.path.dirname(os.path.abspath(args.dynamics_path)))
         where = f"--dynamics-path {args.dynamics_path}"
@@ -472,7 +529,10 @@ def check_dynamics_cache(parser, args):
 
 def check_dynamics_args(parser, args):
     if args.num_elites > args.num_members:
-        parser.error(f"--num-elites must be at most --num-members ({args.num_members}), got {args.num_elites}")
+        parser.error(
+            f"--num-elites must be at most --num-members ({args.num_members}), "
+            f"got {args.num_elites}"
+        )
 
 
 def dynamics_config(args):
@@ -481,8 +541,10 @@ def dynamics_config(args):
     model two runs share (and wait for) without loading the data."""
     return {
         "format": DYNAMICS_FORMAT,
-        "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset, "seed": args.seed,
-        "num_expert_trajs": args.num_expert_trajs, "members": args.num_members, "elites": args.num_elites,
+        "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset,
+        "seed": args.seed,
+        "num_expert_trajs": args.num_expert_trajs,
+        "members": args.num_members, "elites": args.num_elites,
         "lr": args.dynamics_pretrain_lr, "batch_size": args.dynamics_batch_size,
         "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
         "final_lr": args.dynamics_final_lr, "time_budget": args.dynamics_time_budget,
@@ -508,14 +570,20 @@ def pretrain_dynamics(args, model, data, device):
     name = f"{args.env}-{dataset_tag(args.dataset)}-s{args.seed}-{fingerprint}.pt"
     path = args.dynamics_path or os.path.join(data_dir(args.data_dir), "dynamics", name)
     train_kwargs = {
-        "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr, "patience": args.dynamics_patience,
-        "max_epochs": args.dynamics_max_epochs, "disable_progress": args.no_progress,
+        "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr,
+        "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
+        "disable_progress": args.no_progress,
         "final_lr": args.dynamics_final_lr, "time_budget": args.dynamics_time_budget,
         "epoch_steps": args.dynamics_epoch_steps or None,
     }  # fmt: skip
-    # a forked RNG: training draws the same random numbers whether the model was pretrained now or loaded
+    # a forked RNG: training draws the same random numbers whether the model was
+    # pretrained now or loaded
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        info = pretrained_dynamics(path, model, obs, act, next_obs, config, train_kwargs, fingerprint)
-    how = f"loaded {info['loaded']}" if "loaded" in info else f"pretrained, saved to {info['saved']}"
+        info = pretrained_dynamics(
+            path, model, obs, act, next_obs, config, train_kwargs, fingerprint
+        )
+    how = (
+        f"loaded {info['loaded']}" if "loaded" in info else f"pretrained, saved to {info['saved']}"
+    )
     print(f"dynamics: {how} (elites {info['elites']}, {info['epochs']} epochs)")
     return info

@@ -25,9 +25,10 @@ import common
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
+    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    its flags and defaults)."""
     # fmt: off
-    p = common.ArgumentParser(description=__doc__.splitlines()[0])
+    p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
     common.add_common_args(p, total_steps=500_000, num_expert_trajs=20)
     # the shared vocabulary keeps --dataset in every script; IBC never reads it
     p.option("--dataset").help = (
@@ -40,28 +41,38 @@ def build_parser():
     g.add_argument("--num-policy-negatives", type=common.NON_NEGATIVE_INT, default=1,
                    help="info-NCE negatives drawn from the policy per expert pair")
     g.add_argument("--num-uniform-negatives", type=common.NON_NEGATIVE_INT, default=3,
-                   help="info-NCE negatives drawn uniformly within the action bounds per expert pair")
-    g = p.add_argument_group("authors' release, where the paper is silent or disagrees (see docs/ibc.md)")
+                   help="info-NCE negatives drawn uniformly within the action "
+                   "bounds per expert pair")
+    g = p.add_argument_group("authors' release, where the paper is silent or "
+                             "disagrees (see docs/ibc.md)")
     g.add_argument("--batch-size", type=common.POSITIVE_INT, default=256,
-                   help="expert states of the actor step, and expert pairs of the energy step (each)")
-    g.add_argument("--actor-lr", type=positive, default=3e-4, help="Adam learning rate of the policy")
-    g.add_argument("--energy-lr", type=positive, default=3e-4, help="Adam learning rate of the energy")
+                   help="expert states of the actor step, and expert pairs of "
+                   "the energy step (each)")
+    g.add_argument("--actor-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the policy")
+    g.add_argument("--energy-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the energy")
     g.add_argument("--temperature", type=positive, default=1.0, help="info-NCE temperature")
-    g.add_argument("--energy-clip", type=positive, default=100.0, help="energies are bounded to [-clip, clip]")
+    g.add_argument("--energy-clip", type=positive, default=100.0,
+                   help="energies are bounded to [-clip, clip]")
     g.add_argument("--hard-energy-clip", action="store_true",
-                   help="bound the energy with a clamp, as the release (default: clip*tanh(E/clip), no dead gradient)")
+                   help="bound the energy with a clamp, as the release (default: "
+                   "clip*tanh(E/clip), no dead gradient)")
     g.add_argument("--gp-weight", type=non_negative, default=10.0,
                    help="weight of the hinge gradient penalty (0 = off)")
-    g.add_argument("--gp-target", type=non_negative, default=1.0, help="hinge target of ||grad_(s,a) E||_inf")
+    g.add_argument("--gp-target", type=non_negative, default=1.0,
+                   help="hinge target of ||grad_(s,a) E||_inf")
     g.add_argument("--grad-clip", type=non_negative, default=1000.0,
                    help="gradient-norm clip of the actor and energy steps (release: 1000; 0 = off)")
     g.add_argument("--uniform-from-batch", action="store_true",
-                   help="draw uniform negatives between the batch's per-dimension expert action min and max "
-                        "(release) instead of the action bounds (paper)")
+                   help="draw uniform negatives between the batch's per-dimension expert action "
+                        "min and max (release) instead of the action bounds (paper)")
     g.add_argument("--auto-alpha", action="store_true",
                    help="tune alpha towards entropy -|A| (release) instead of fixing it (paper)")
-    g.add_argument("--alpha-init", type=positive, default=0.2, help="initial alpha of --auto-alpha (release)")
-    g.add_argument("--alpha-lr", type=positive, default=3e-4, help="Adam learning rate of log alpha (--auto-alpha)")
+    g.add_argument("--alpha-init", type=positive, default=0.2,
+                   help="initial alpha of --auto-alpha (release)")
+    g.add_argument("--alpha-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of log alpha (--auto-alpha)")
     # fmt: on
     p.checks.append(check_negatives)
     return p
@@ -73,7 +84,10 @@ def parse_args(argv=None):
 
 def check_negatives(parser, args):
     if args.num_policy_negatives + args.num_uniform_negatives == 0:
-        parser.error("info-NCE needs at least one negative: --num-policy-negatives + --num-uniform-negatives >= 1")
+        parser.error(
+            "info-NCE needs at least one negative: --num-policy-negatives + "
+            "--num-uniform-negatives >= 1"
+        )
 
 
 # ---------------------------------------------------------------- losses
@@ -100,7 +114,9 @@ def info_nce_accuracy(logits):
 
 def uniform_actions(low, high, num, batch, generator=None):
     """[num, batch, act_dim] actions uniform in the box [low, high] (per-dimension tensors)."""
-    u = torch.rand(num, batch, low.shape[-1], generator=generator, device=low.device, dtype=low.dtype)
+    u = torch.rand(
+        num, batch, low.shape[-1], generator=generator, device=low.device, dtype=low.dtype
+    )
     return low + (high - low) * u
 
 
@@ -166,8 +182,13 @@ class Actor(nn.Module):
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):
-        gauss = (-0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        gauss = (
+            -0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2)
+            - log_std
+            - 0.5 * math.log(2 * math.pi)
+        ).sum(-1)
+        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)),
+        # stable for large |u|
         return gauss - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
 
     def sample(self, obs, generator=None):
@@ -188,19 +209,26 @@ class Actor(nn.Module):
 
 
 class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
-    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+    """`members` independent linear layers evaluated as one batched matmul
+    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
+    Q head)."""
 
     def __init__(self, members, in_features, out_features):
         super().__init__()
         bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.weight = nn.Parameter(
+            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
+        )
         self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
 
     def forward(self, x, members=None):
         """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
         tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        weight, bias = (
+            (self.weight, self.bias)
+            if members is None
+            else (self.weight[members], self.bias[members])
+        )
         if x.dim() == 2:
             x = x.expand(weight.shape[0], -1, -1)
         return torch.baddbmm(bias, x, weight)
@@ -213,7 +241,9 @@ class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim, heads=2, hidden=256, layers=3, zero_init_last=False):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
-        self.layers = nn.ModuleList(EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.layers = nn.ModuleList(
+            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+        )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
             nn.init.zeros_(self.layers[-1].bias)
@@ -235,7 +265,9 @@ def energy_grad_inf_norm(net, obs, act, args):
     """||grad_(s,a) E(s,a)||_inf per row, over state and action inputs as the release takes it,
     differentiable (double backward) so the gradient penalty can be minimised."""
     obs, act = obs.detach().requires_grad_(True), act.detach().requires_grad_(True)
-    grad_obs, grad_act = torch.autograd.grad(energy(net, obs, act, args).sum(), (obs, act), create_graph=True)
+    grad_obs, grad_act = torch.autograd.grad(
+        energy(net, obs, act, args).sum(), (obs, act), create_graph=True
+    )
     return torch.maximum(grad_obs.abs().amax(-1), grad_act.abs().amax(-1))
 
 
@@ -246,7 +278,9 @@ def sample_negatives(actor, obs, low, high, args, generator=None):
     n_pol, batch = args.num_policy_negatives, obs.shape[0]
     with torch.no_grad():
         policy = actor.sample(obs.repeat(n_pol, 1), generator)[0].view(n_pol, batch, low.shape[-1])
-    return torch.cat([policy, uniform_actions(low, high, args.num_uniform_negatives, batch, generator)])
+    return torch.cat(
+        [policy, uniform_actions(low, high, args.num_uniform_negatives, batch, generator)]
+    )
 
 
 def energy_logits(net, obs, expert_actions, negatives, args):
@@ -272,7 +306,14 @@ def energy_loss_terms(net, actor, batch, bounds, args, generator=None):
     total = terms["info_nce"]
     diagnostics = {}
     if args.gp_weight > 0:
-        u = torch.rand(negatives.shape[0], obs.shape[0], 1, generator=generator, device=obs.device, dtype=obs.dtype)
+        u = torch.rand(
+            negatives.shape[0],
+            obs.shape[0],
+            1,
+            generator=generator,
+            device=obs.device,
+            dtype=obs.dtype,
+        )
         points = interpolate_actions(expert_actions, negatives, u)
         obs_rows = obs.expand(points.shape[0], -1, -1).reshape(-1, obs.shape[1])
         norm = energy_grad_inf_norm(net, obs_rows, points.reshape(-1, points.shape[-1]), args)
@@ -286,7 +327,9 @@ def energy_loss_terms(net, actor, batch, bounds, args, generator=None):
         diagnostics["charts/nce_accuracy"] = info_nce_accuracy(logits)
         if n_pol:
             diagnostics["values/energy_policy"] = logits[:, 1 : 1 + n_pol].mean()
-            diagnostics["values/energy_contrast"] = energy_contrast(logits[:, 0], logits[:, 1 : 1 + n_pol])
+            diagnostics["values/energy_contrast"] = energy_contrast(
+                logits[:, 0], logits[:, 1 : 1 + n_pol]
+            )
         if args.num_uniform_negatives:
             diagnostics["values/energy_uniform"] = logits[:, 1 + n_pol :].mean()
     return terms, diagnostics
@@ -327,22 +370,36 @@ def setup(args):
     obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]
     run = SimpleNamespace(device=device, obs_mean=obs_mean, obs_std=obs_std)
     run.expert = common.to_tensors(expert, device, obs_mean, obs_std)
-    run.heldout = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
-    run.bounds = (-torch.ones(act_dim, device=device), torch.ones(act_dim, device=device))  # the Actor's [-1, 1]^d
+    run.heldout = (
+        common.to_tensors(heldout, device, obs_mean, obs_std)
+        if len(heldout["observations"])
+        else None
+    )
+    # the Actor's [-1, 1]^d
+    run.bounds = (-torch.ones(act_dim, device=device), torch.ones(act_dim, device=device))
     run.actor = Actor(obs_dim, act_dim).to(device)
     run.energy = Critic(obs_dim, act_dim, heads=1).to(device)
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.energy_opt = torch.optim.Adam(run.energy.parameters(), lr=args.energy_lr, **adam)
-    run.actor_params, run.energy_params = list(run.actor.parameters()), list(run.energy.parameters())
-    run.modules = {"actor": run.actor, "energy": run.energy, "actor_opt": run.actor_opt, "energy_opt": run.energy_opt}
+    run.actor_params, run.energy_params = (
+        list(run.actor.parameters()),
+        list(run.energy.parameters()),
+    )
+    run.modules = {
+        "actor": run.actor,
+        "energy": run.energy,
+        "actor_opt": run.actor_opt,
+        "energy_opt": run.energy_opt,
+    }
     if args.auto_alpha:
         run.log_alpha = LogAlpha(args.alpha_init).to(device)
         run.alpha_opt = torch.optim.Adam(run.log_alpha.parameters(), lr=args.alpha_lr, **adam)
         run.modules |= {"log_alpha": run.log_alpha, "alpha_opt": run.alpha_opt}
         run.target_entropy = -float(act_dim)
     else:
-        run.alpha = torch.tensor(args.alpha, device=device)  # a device tensor, like the tuned alpha, for the metrics
+        # a device tensor, like the tuned alpha, for the metrics
+        run.alpha = torch.tensor(args.alpha, device=device)
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
     return run
 
@@ -364,7 +421,9 @@ def train_step(run, args, means):
     to `means` (common.RunningMeans) without a host sync; main and benchmark both run this."""
     # the actor (and alpha) step: SAC against E on expert states; alpha from before its own step
     alpha = run.log_alpha.value.exp().detach() if args.auto_alpha else run.alpha
-    obs = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations",))["observations"]
+    obs = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations",))[
+        "observations"
+    ]
     loss_actor, logp = policy_loss_terms(run.actor, run.energy, obs, alpha, args, run.generator)
     actor_norm = optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     metrics = {"losses/actor": loss_actor, "charts/entropy": -logp.mean(), "charts/alpha": alpha}
@@ -375,18 +434,28 @@ def train_step(run, args, means):
         run.alpha_opt.step()
         metrics["losses/alpha"] = loss_alpha
     # the energy step: info-NCE + gradient penalty on a fresh expert batch
-    batch = common.sample_batch(run.expert, args.batch_size, run.generator, keys=("observations", "actions"))
-    terms, diagnostics = energy_loss_terms(run.energy, run.actor, batch, run.bounds, args, run.generator)
-    energy_norm = optimizer_step(run.energy_opt, terms["energy_total"], run.energy_params, args.grad_clip)
+    batch = common.sample_batch(
+        run.expert, args.batch_size, run.generator, keys=("observations", "actions")
+    )
+    terms, diagnostics = energy_loss_terms(
+        run.energy, run.actor, batch, run.bounds, args, run.generator
+    )
+    energy_norm = optimizer_step(
+        run.energy_opt, terms["energy_total"], run.energy_params, args.grad_clip
+    )
     losses = {f"losses/{k}": v for k, v in terms.items()}
     means.add(
-        metrics | losses | diagnostics | {"charts/actor_grad_norm": actor_norm, "charts/energy_grad_norm": energy_norm}
+        metrics
+        | losses
+        | diagnostics
+        | {"charts/actor_grad_norm": actor_norm, "charts/energy_grad_norm": energy_norm}
     )
 
 
 @torch.no_grad()
 def heldout_diagnostics(run):
-    """The sampler's -log pi(a_E|s) on held-out expert trajectories: eq. 16's BC term on unseen data."""
+    """The sampler's -log pi(a_E|s) on held-out expert trajectories: eq. 16's
+    BC term on unseen data."""
     if run.heldout is None:
         return {}
     nll = -run.actor.log_prob(run.heldout["observations"], run.heldout["actions"]).mean()
@@ -397,11 +466,16 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    start_step = common.load_training_state(args.resume, run.modules, run.generator, args) if args.resume else 0
+    start_step = (
+        common.load_training_state(args.resume, run.modules, run.generator, args)
+        if args.resume
+        else 0
+    )
     run_dir = common.run_dir_for(args, "ibc", dataset=args.expert_dataset)
     logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
+    # travels with every checkpoint
+    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
     # ---- training loop: losses stay on the device; the host syncs once per log period
     bar = common.progress(args.total_steps, start_step, f"ibc {args.env}", args.no_progress)
@@ -414,21 +488,37 @@ def main(args):
         if step % args.eval_every == 0 and step != args.total_steps:
             with means.paused():  # evaluation stays out of updates/s
                 result = common.evaluate_policy(
-                    run.actor.act, args, args.eval_episodes, step, run.obs_mean, run.obs_std, run.device
+                    run.actor.act,
+                    args,
+                    args.eval_episodes,
+                    step,
+                    run.obs_mean,
+                    run.obs_std,
+                    run.device,
                 )
                 logger.log(result, step)
                 bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
         if step % checkpoint_every == 0 or step == args.total_steps:
             with means.paused():  # so does the checkpoint write
                 common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"), step, run.modules, run.generator, **saved
+                    os.path.join(run_dir, "checkpoint.pt"),
+                    step,
+                    run.modules,
+                    run.generator,
+                    **saved,
                 )
         bar.update(1)
     bar.close()
 
     # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
     final = logged | common.evaluate_policy(
-        run.actor.act, args, args.final_eval_episodes, args.total_steps, run.obs_mean, run.obs_std, run.device
+        run.actor.act,
+        args,
+        args.final_eval_episodes,
+        args.total_steps,
+        run.obs_mean,
+        run.obs_std,
+        run.device,
     )
     logger.log(final, args.total_steps)
     logger.close()
@@ -444,8 +534,9 @@ def main(args):
             },
         )
     print(
-        f"ibc {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
-        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+        f"ibc {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
+        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
+        f"{final['eval/return']:.1f}, run folder {run_dir}"
     )
     return final
 
@@ -464,7 +555,8 @@ def benchmark(args):
     means.flush(args.benchmark)  # waits for the queued device work before the clock stops
     ups = args.benchmark / (time.perf_counter() - start)
     print(
-        f"ibc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} threads, {run.device}"
+        f"ibc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} "
+        f"threads, {run.device}"
     )
     return {"charts/updates_per_second": ups}
 

@@ -10,7 +10,7 @@ Docs: docs/irmirl.md. Read `main` top to bottom: its loop is Algorithm 1, line b
 
     python irmirl.py --env hopper --td-weight 0.5 --expert-ratio 0.5
     python irmirl.py --env hopper --total-steps 5000 --eval-episodes 2
-    python irmirl.py --env hopper --benchmark 2000      # updates/s of the full loop, nothing written
+    python irmirl.py --env hopper --benchmark 2000  # updates/s of the full loop, nothing written
 """
 
 import copy
@@ -32,24 +32,32 @@ GP_TARGETS = {"hopper": 600.0, "halfcheetah": 600.0, "walker2d": 100.0}
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
+    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    its flags and defaults)."""
     # fmt: off
-    p = common.ArgumentParser(description=__doc__.splitlines()[0])
+    p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
     common.add_common_args(p, total_steps=1_000_000, num_expert_trajs=10)
-    positive_int, positive, non_negative = common.POSITIVE_INT, common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
+    positive_int, positive, non_negative = (
+        common.POSITIVE_INT, common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
+    )
     g = p.add_argument_group("i-RMIRL (defaults: paper Table 2)")
     g.add_argument("--expert-ratio", type=common.UNIT_FLOAT, default=0.5,
-                   help="kappa: share of model rollouts started from expert states (Fig. 2 ablation)")
+                   help="kappa: share of model rollouts started from expert "
+                   "states (Fig. 2 ablation)")
     g.add_argument("--td-weight", type=non_negative, default=0.5,
                    help="beta: weight of the TD regulariser (Fig. 2 ablation; 0 = implicit BC)")
     g.add_argument("--gamma", type=common.OPEN_UNIT_FLOAT, default=0.99, help="discount factor")
-    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3, help="Polyak rate of the target critic")
+    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3,
+                   help="Polyak rate of the target critic")
     g.add_argument("--alpha", type=non_negative, default=0.1, help="fixed SAC temperature")
     g.add_argument("--batch-size", type=common.ranged(int, 2), default=256,
-                   help="rows per critic step: half expert pairs, half rollout pairs (release: 128 + 128)")
-    g.add_argument("--actor-lr", type=positive, default=3e-4, help="Adam learning rate of the policy")
+                   help="rows per critic step: half expert pairs, half rollout pairs "
+                   "(release: 128 + 128)")
+    g.add_argument("--actor-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the policy")
     g.add_argument("--critic-lr", type=positive, default=3e-4, help="initial critic learning rate")
-    g.add_argument("--critic-lr-min", type=positive, default=1e-5, help="critic learning rate after the annealing")
+    g.add_argument("--critic-lr-min", type=positive, default=1e-5,
+                   help="critic learning rate after the annealing")
     g.add_argument("--critic-lr-anneal-epochs", type=positive_int, default=300,
                    help="epochs of cosine annealing (Table 2: critic warmup epochs)")
     g.add_argument("--steps-per-epoch", type=positive_int, default=1000,
@@ -57,26 +65,35 @@ def build_parser():
     g.add_argument("--num-q", type=int, default=2, choices=[1, 2],
                    help="Q heads: 2 = double Q (min for targets), 1 = single Q")
     g.add_argument("--q-clip", type=positive, default=1000.0,
-                   help="targets Q_targ(s',a') are clipped to [-q-clip, q-clip] (Appendix C); never the online Q")
+                   help="targets Q_targ(s',a') are clipped to [-q-clip, q-clip] "
+                   "(Appendix C); never the online Q")
     g.add_argument("--gp-weight", type=non_negative, default=10.0,
                    help="weight of the hinge gradient penalty on the critic (0 = off)")
     g.add_argument("--gp-target", type=non_negative, default=None,
-                   help="hinge target of ||grad_(s,a) Q||_inf (default: 600 hopper/halfcheetah, 100 walker2d)")
+                   help="hinge target of ||grad_(s,a) Q||_inf (default: 600 "
+                   "hopper/halfcheetah, 100 walker2d)")
     g = p.add_argument_group("model rollouts (Table 2)")
-    g.add_argument("--rollout-batch-size", type=positive_int, default=5000, help="start states per rollout refresh")
-    g.add_argument("--rollout-length", type=positive_int, default=20, help="model steps per rollout")
-    g.add_argument("--rollout-every", type=positive_int, default=250, help="refresh the rollout buffer every N steps")
-    g.add_argument("--model-retain-epochs", type=positive_int, default=5, help="epochs of rollouts the buffer keeps")
+    g.add_argument("--rollout-batch-size", type=positive_int, default=5000,
+                   help="start states per rollout refresh")
+    g.add_argument("--rollout-length", type=positive_int, default=20,
+                   help="model steps per rollout")
+    g.add_argument("--rollout-every", type=positive_int, default=250,
+                   help="refresh the rollout buffer every N steps")
+    g.add_argument("--model-retain-epochs", type=positive_int, default=5,
+                   help="epochs of rollouts the buffer keeps")
     g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
-                   help="cap on the rollout buffer (release: 1M, which binds before 5 epochs of rollouts)")
+                   help="cap on the rollout buffer (release: 1M, which binds before "
+                   "5 epochs of rollouts)")
     g.add_argument("--expert-ratio-mode", default="paper", choices=["paper", "release"],
-                   help="paper: each start is an expert state w.p. kappa; release: floor(n kappa) expert starts, "
-                   "the rest from expert + suboptimal states")
-    g.add_argument("--obs-limit", type=positive, default=30.0, help="stop a rollout once any normalised |obs| > this")
+                   help="paper: each start is an expert state w.p. kappa; release: floor(n kappa) "
+                   "expert starts, the rest from expert + suboptimal states")
+    g.add_argument("--obs-limit", type=positive, default=30.0,
+                   help="stop a rollout once any normalised |obs| > this")
     g.add_argument("--use-terminals", action="store_true",
                    help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
     g = p.add_argument_group("dynamics ensemble: adversarial training (Table 2, eq. 14-15)")
-    g.add_argument("--adv-every", type=positive_int, default=1000, help="adversarial model update every N steps")
+    g.add_argument("--adv-every", type=positive_int, default=1000,
+                   help="adversarial model update every N steps")
     g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=50,
                    help="gradient steps per adversarial update (release: 100)")
     g.add_argument("--adv-batch-size", type=positive_int, default=256,
@@ -86,28 +103,38 @@ def build_parser():
     g.add_argument("--adv-clip", type=positive, default=10.0,
                    help="normalised advantages are clipped to [-adv-clip, adv-clip]")
     g.add_argument("--no-adv-dim-scale", dest="adv_dim_scale", action="store_false",
-                   help="do not divide the REINFORCE term by obs_dim + 1 (the release divides; the paper is silent)")
+                   help="do not divide the REINFORCE term by obs_dim + 1 (the release divides; "
+                   "the paper is silent)")
     g.add_argument("--model-nll-members", default="elites", choices=["elites", "all"],
-                   help="members whose NLL the adversarial update averages (release: elites) or sums (all)")
+                   help="members whose NLL the adversarial update averages (release: "
+                   "elites) or sums (all)")
     g.add_argument("--adv-q-clip", action="store_true",
-                   help="clip Q(s,a) and Q(s',a') in the advantage to [-q-clip, q-clip] (release; eq. 15: none)")
+                   help="clip Q(s,a) and Q(s',a') in the advantage to [-q-clip, q-clip] "
+                   "(release; eq. 15: none)")
     g.add_argument("--adv-entropy", action="store_true",
-                   help="advantage gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), as the release (eq. 15: none)")
-    g.add_argument("--dynamics-lr", type=positive, default=1e-4, help="Adam learning rate of the adversarial update")
+                   help="advantage gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), as the "
+                   "release (eq. 15: none)")
+    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
+                   help="Adam learning rate of the adversarial update")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/irmirl.md)")
     g.add_argument("--bc-weight", type=non_negative, default=0.0,
                    help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)")
     g.add_argument("--separate-td-batch", action="store_true",
-                   help="TD term on its own batch of batch-size/2 expert + batch-size/2 rollout pairs (release)")
-    g.add_argument("--zero-init-critic", action="store_true", help="last critic layer initialised to zero (release)")
+                   help="TD term on its own batch of batch-size/2 expert + batch-size/2 "
+                   "rollout pairs (release)")
+    g.add_argument("--zero-init-critic", action="store_true",
+                   help="last critic layer initialised to zero (release)")
     g.add_argument("--grad-clip", type=non_negative, default=1000.0,
-                   help="gradient-norm clip of the critic and dynamics updates (release: 1000; 0 = off)")
+                   help="gradient-norm clip of the critic and dynamics updates "
+                   "(release: 1000; 0 = off)")
     g.add_argument("--actor-grad-clip", type=non_negative, default=0.0,
-                   help="gradient-norm clip of the actor update (release: none, unlike its RMIRL; 0 = off)")
+                   help="gradient-norm clip of the actor update (release: none, "
+                   "unlike its RMIRL; 0 = off)")
     g = p.add_argument_group("speed")
     g.add_argument("--compile", default="off", choices=COMPILE_MODES,
-                   help="torch.compile the critic and actor losses in this mode (docs/irmirl.md: +~20%% updates/s "
-                   "on one CPU core after a ~1 min compile; reduce-overhead adds CUDA graphs)")
+                   help="torch.compile the critic and actor losses in this mode "
+                   "(docs/irmirl.md: +~20%% updates/s on one CPU core after a ~1 min compile; "
+                   "reduce-overhead adds CUDA graphs)")
     # fmt: on
     dynamics.add_dynamics_args(p)
     p.checks.append(default_gp_target)
@@ -119,7 +146,8 @@ def parse_args(argv=None):
 
 
 def default_gp_target(parser, args):
-    """--gp-target left out is the env's (after the resume check, which leaves a None to the script)."""
+    """--gp-target left out is the env's (after the resume check, which leaves
+    a None to the script)."""
     if args.gp_target is None:
         args.gp_target = GP_TARGETS[args.env]
 
@@ -182,7 +210,9 @@ def critic_lr(step, args):
     """Cosine annealing from --critic-lr to --critic-lr-min over --critic-lr-anneal-epochs
     epochs, then held at the minimum (Appendix C)."""
     frac = min(step / (args.critic_lr_anneal_epochs * args.steps_per_epoch), 1.0)
-    return args.critic_lr_min + 0.5 * (args.critic_lr - args.critic_lr_min) * (1 + math.cos(math.pi * frac))
+    return args.critic_lr_min + 0.5 * (args.critic_lr - args.critic_lr_min) * (
+        1 + math.cos(math.pi * frac)
+    )
 
 
 # ---------------------------------------------------------------- networks
@@ -216,8 +246,13 @@ class Actor(nn.Module):
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):
-        gauss = (-0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        gauss = (
+            -0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2)
+            - log_std
+            - 0.5 * math.log(2 * math.pi)
+        ).sum(-1)
+        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)),
+        # stable for large |u|
         return gauss - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
 
     def sample(self, obs, generator=None):
@@ -238,19 +273,26 @@ class Actor(nn.Module):
 
 
 class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
-    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+    """`members` independent linear layers evaluated as one batched matmul
+    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
+    Q head)."""
 
     def __init__(self, members, in_features, out_features):
         super().__init__()
         bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.weight = nn.Parameter(
+            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
+        )
         self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
 
     def forward(self, x, members=None):
         """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
         tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        weight, bias = (
+            (self.weight, self.bias)
+            if members is None
+            else (self.weight[members], self.bias[members])
+        )
         if x.dim() == 2:
             x = x.expand(weight.shape[0], -1, -1)
         return torch.baddbmm(bias, x, weight)
@@ -263,7 +305,9 @@ class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim, heads=2, hidden=256, layers=3, zero_init_last=False):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
-        self.layers = nn.ModuleList(EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.layers = nn.ModuleList(
+            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+        )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
             nn.init.zeros_(self.layers[-1].bias)
@@ -302,14 +346,18 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
     [expert | rollout | the release's separate TD rows | expert states with policy actions]
     and ONE actor + target-critic forward for V(s'). Without `td_batch` the TD term runs on
     the contrastive batch itself, a D^mix = D^E U rollouts minibatch. Batches are dicts of
-    normalised tensors; `terminals` is read only with --use-terminals. Returns (terms, diagnostics)."""
+    normalised tensors; `terminals` is read only with --use-terminals.
+    Returns (terms, diagnostics)."""
     separate = td_batch is not None
     td_expert, td_rollout = td_batch if separate else (expert, rollout)
-    n_expert, n_rollout, n_td_expert = (b["observations"].shape[0] for b in (expert, rollout, td_expert))
+    n_expert, n_rollout, n_td_expert = (
+        b["observations"].shape[0] for b in (expert, rollout, td_expert)
+    )
     td_next = torch.cat([td_expert["next_observations"], td_rollout["next_observations"]])
     bc_obs = expert["observations"][: expert["observations"].shape[0] if args.bc_weight > 0 else 0]
     with torch.no_grad():
-        # one actor forward: a' ~ pi(.|s') for V(s'), and the policy actions of the release's BC term
+        # one actor forward: a' ~ pi(.|s') for V(s'), and the policy actions
+        # of the release's BC term
         actions, logp = actor.sample(torch.cat([td_next, bc_obs]))
         next_actions, bc_actions = actions.split([td_next.shape[0], bc_obs.shape[0]])
         # only the target is clipped (Al-Hafez et al. 2023): a clip of the online Q below would
@@ -319,8 +367,17 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
         if args.use_terminals:
             v_next = v_next * (1 - torch.cat([td_expert["terminals"], td_rollout["terminals"]]))
     td_rows = [td_expert, td_rollout] if separate else []
-    obs = torch.cat([expert["observations"], rollout["observations"], *(b["observations"] for b in td_rows), bc_obs])
-    act = torch.cat([expert["actions"], rollout["actions"], *(b["actions"] for b in td_rows), bc_actions])
+    obs = torch.cat(
+        [
+            expert["observations"],
+            rollout["observations"],
+            *(b["observations"] for b in td_rows),
+            bc_obs,
+        ]
+    )
+    act = torch.cat(
+        [expert["actions"], rollout["actions"], *(b["actions"] for b in td_rows), bc_actions]
+    )
     n = n_expert + n_rollout  # the penalised rows
     # under torch.compile (--compile) the penalty's input gradient is written forward (compile
     # refuses a double backward); eager, autograd takes it off the same forward
@@ -388,7 +445,9 @@ def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=No
         act = actor.sample(obs)[0]
     only_elites = args.model_nll_members == "elites"
     members = model.elites if only_elites else None
-    mean, logvar = model(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), members)
+    mean, logvar = model(
+        torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), members
+    )
     elites = torch.arange(model.elites.numel(), device=obs.device) if only_elites else model.elites
     with torch.no_grad():
         # s' ~ M: a uniformly chosen elite per row, then its Gaussian
@@ -397,9 +456,15 @@ def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=No
         z = mean[member, rows] + torch.randn_like(obs) * (0.5 * logvar[member, rows]).exp()
         next_obs = model.next_obs(obs, z)
         next_act, next_logp = actor.sample(next_obs)
-        q_now, q_next = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
-        if args.adv_q_clip:  # the advantage is standardised and clipped anyway; this only caps outliers first
-            q_now, q_next = q_now.clamp(-args.q_clip, args.q_clip), q_next.clamp(-args.q_clip, args.q_clip)
+        q_now, q_next = (
+            critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
+        )
+        # the advantage is standardised and clipped anyway; this only caps outliers first
+        if args.adv_q_clip:
+            q_now, q_next = (
+                q_now.clamp(-args.q_clip, args.q_clip),
+                q_next.clamp(-args.q_clip, args.q_clip),
+            )
         if args.adv_entropy:  # the release's soft value in place of eq. 15's Q(s',a')
             q_next = q_next - args.alpha * next_logp
         if terminal_fn is not None:
@@ -410,7 +475,12 @@ def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=No
     scale = args.adv_weight / (obs_dim + 1) if args.adv_dim_scale else args.adv_weight
     target = model.target(data["observations"], data["next_observations"])
     nll = dynamics.dynamics_nll(
-        mean[:, n:], logvar[:, n:], target, model.max_logvar, model.min_logvar, "mean" if only_elites else "sum"
+        mean[:, n:],
+        logvar[:, n:],
+        target,
+        model.max_logvar,
+        model.min_logvar,
+        "mean" if only_elites else "sum",
     )
     terms = {
         "adversarial": scale * reinforce_surrogate(log_m, advantage),
@@ -446,25 +516,40 @@ def setup(args):
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-    run = dynamics.load_irl_data(args, device)  # D^E (10 random full trajectories), D^S, D^ES, obs statistics
+    # D^E (10 random full trajectories), D^S, D^ES, obs statistics
+    run = dynamics.load_irl_data(args, device)
     run.device = device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+    run.terminal_fn = (
+        dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+    )
 
     run.actor = Actor(obs_dim, act_dim).to(device)
-    run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(device)
+    run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(
+        device
+    )
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
-    run.dynamics = dynamics.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
+    run.dynamics = dynamics.DynamicsEnsemble(
+        obs_dim, act_dim, args.num_members, args.num_elites
+    ).to(device)
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
     run.dynamics_opt = torch.optim.Adam(run.dynamics.parameters(), lr=args.dynamics_lr, **adam)
-    run.critic_params, run.target_params = list(run.critic.parameters()), list(run.critic_target.parameters())
+    run.critic_params, run.target_params = (
+        list(run.critic.parameters()),
+        list(run.critic_target.parameters()),
+    )
     run.actor_params = list(run.actor.parameters())
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
     # MBPO's model pool: rollouts of the last --model-retain-epochs epochs
     refreshes_per_epoch = math.ceil(args.steps_per_epoch / args.rollout_every)
-    retained = args.model_retain_epochs * refreshes_per_epoch * args.rollout_batch_size * args.rollout_length
+    retained = (
+        args.model_retain_epochs
+        * refreshes_per_epoch
+        * args.rollout_batch_size
+        * args.rollout_length
+    )
     capacity = min(retained, args.rollout_buffer_size)
     run.rollout_buffer = dynamics.TransitionBuffer(capacity, obs_dim, act_dim, device)
     return run
@@ -476,7 +561,8 @@ def start_states(run, args, n):
 
 
 def refresh_rollouts(run, args):
-    """Algorithm 1 line 2: --rollout-batch-size model rollouts of pi from D^ES_kappa, added to the buffer."""
+    """Algorithm 1 line 2: --rollout-batch-size model rollouts of pi from
+    D^ES_kappa, added to the buffer."""
     rollout = dynamics.model_rollout(
         run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
         args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
@@ -521,8 +607,11 @@ def adversarial_phase(run, args):
     params = [p for group in run.dynamics_opt.param_groups for p in group["params"]]
     for _ in range(args.adv_steps):
         data = common.sample_batch(run.model_data, args.adv_batch_size, run.generator)
-        terms, next_obs = adversarial_loss_terms(run.dynamics, run.actor, run.critic, obs, data, args, run.terminal_fn)
-        # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the release's weight decay)
+        terms, next_obs = adversarial_loss_terms(
+            run.dynamics, run.actor, run.critic, obs, data, args, run.terminal_fn
+        )
+        # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the
+        # release's weight decay)
         model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
         optimizer_step(run.dynamics_opt, model_loss, params, args.grad_clip)
         sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach()])
@@ -540,16 +629,27 @@ def reward_correlation(run, args):
     """Diagnostic only (rewards are never trained on): Pearson correlation of the implicit
     reward min_h Q - gamma V(s') with the dataset reward on held-out expert trajectories
     plus up to 10k suboptimal transitions."""
-    parts = ([run.heldout] if run.heldout is not None else []) + [{k: v[:10_000] for k, v in run.subopt.items()}]
-    data = {k: torch.cat([p[k] for p in parts]) for k in ("observations", "actions", "next_observations", "rewards")}
+    parts = ([run.heldout] if run.heldout is not None else []) + [
+        {k: v[:10_000] for k, v in run.subopt.items()}
+    ]
+    data = {
+        k: torch.cat([p[k] for p in parts])
+        for k in ("observations", "actions", "next_observations", "rewards")
+    }
     next_act, logp = run.actor.sample(data["next_observations"])
-    v_next = soft_value(run.critic_target(data["next_observations"], next_act).min(0).values, logp, args.alpha)
-    reward = implicit_reward(run.critic(data["observations"], data["actions"]).min(0).values, v_next, args.gamma)
+    v_next = soft_value(
+        run.critic_target(data["next_observations"], next_act).min(0).values, logp, args.alpha
+    )
+    reward = implicit_reward(
+        run.critic(data["observations"], data["actions"]).min(0).values, v_next, args.gamma
+    )
     return float(np.corrcoef(reward.cpu().numpy(), data["rewards"].cpu().numpy())[0, 1])
 
 
 def evaluate(run, args, episodes, step):
-    metrics = common.evaluate_policy(run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device)
+    metrics = common.evaluate_policy(
+        run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device
+    )
     return metrics | {"diagnostics/reward_correlation": reward_correlation(run, args)}
 
 
@@ -565,7 +665,9 @@ def compiled(fn, mode="off"):
     if mode == "off":
         return fn
     if (fn, mode) not in _COMPILED:
-        _COMPILED[fn, mode] = torch.compile(fn, mode=None if mode == "default" else mode, dynamic=False)
+        _COMPILED[fn, mode] = torch.compile(
+            fn, mode=None if mode == "default" else mode, dynamic=False
+        )
     return _COMPILED[fn, mode]
 
 
@@ -584,14 +686,19 @@ def train_step(run, args, step, means):
         run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch
     )
     optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
-    # line 5, actor: SAC's policy step against the updated critic, on the batch's expert and rollout states
+    # line 5, actor: SAC's policy step against the updated critic, on the batch's
+    # expert and rollout states
     policy_obs = torch.cat([expert["observations"], rollout["observations"]])
-    loss_actor, entropy = compiled(policy_loss_terms, args.compile)(run.actor, run.critic, policy_obs, args)
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)  # no gradient into the critic
+    loss_actor, entropy = compiled(policy_loss_terms, args.compile)(
+        run.actor, run.critic, policy_obs, args
+    )
+    # no gradient into the critic
+    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)
     # line 5, target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)
-    # lines 6-8: every --adv-every steps, a few adversarial model steps on eq. 14 (REINFORCE of eq. 15)
+    # lines 6-8: every --adv-every steps, a few adversarial model steps on
+    # eq. 14 (REINFORCE of eq. 15)
     if step % args.adv_every == 0 and args.adv_steps > 0:
         adversarial, model_nll = adversarial_phase(run, args)
         means.latest.update({"losses/adversarial": adversarial, "losses/model_nll": model_nll})
@@ -607,8 +714,9 @@ def main(args):
         return benchmark(args)
     run = setup(args)
     modules = {
-        "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target, "dynamics": run.dynamics,
-        "actor_opt": run.actor_opt, "critic_opt": run.critic_opt, "dynamics_opt": run.dynamics_opt,
+        "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
+        "dynamics": run.dynamics, "actor_opt": run.actor_opt, "critic_opt": run.critic_opt,
+        "dynamics_opt": run.dynamics_opt,
         "rollout_buffer": run.rollout_buffer,
     }  # fmt: skip
     start_step, dynamics_info = 0, None
@@ -620,9 +728,16 @@ def main(args):
     logger = common.Logger(run_dir, args, args.track, start_step)
     if dynamics_info:
         elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
-        logger.log({"dynamics/pretrain_epochs": dynamics_info["epochs"], "dynamics/holdout_mse_elites": elites_mse}, 0)
+        logger.log(
+            {
+                "dynamics/pretrain_epochs": dynamics_info["epochs"],
+                "dynamics/holdout_mse_elites": elites_mse,
+            },
+            0,
+        )
     checkpoint_every = args.checkpoint_every or args.eval_every
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
+    # travels with every checkpoint
+    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
     bar = common.progress(args.total_steps, start_step, f"irmirl {args.env}", args.no_progress)
     means, logged = common.RunningMeans(start_step), {}
@@ -667,8 +782,9 @@ def main(args):
             },
         )
     print(
-        f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
-        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+        f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
+        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
+        f"{final['eval/return']:.1f}, run folder {run_dir}"
     )
     return final
 
@@ -703,13 +819,15 @@ def benchmark(args):
     # where the time goes: each phase alone, amortised over its period
     per_rollout = timed(refresh_rollouts, run, args)[0]
     per_adversarial = timed(adversarial_phase, run, args)[0]
-    per_update = 1 / ups - per_rollout / args.rollout_every - per_adversarial / args.adv_every  # the rest of a step
+    # the rest of a step
+    per_update = 1 / ups - per_rollout / args.rollout_every - per_adversarial / args.adv_every
     print(
-        f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps ({args.threads} threads, "
-        f"{run.device}; rollouts every {args.rollout_every}, adversarial every {args.adv_every})\n"
-        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s "
-        f"= {1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase {per_adversarial:.2f} s "
-        f"= {1000 * per_adversarial / args.adv_every:.1f} ms/step"
+        f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
+        f"({args.threads} threads, {run.device}; rollouts every {args.rollout_every}, adversarial "
+        f"every {args.adv_every})\n"
+        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = "
+        f"{1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase "
+        f"{per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step"
     )
     return {
         "charts/updates_per_second": ups,

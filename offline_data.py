@@ -29,7 +29,11 @@ ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "
 BUILTIN_DATASETS = ("expert", "medium", "medium-replay", "medium-expert", "random")
 # D4RL's reference returns (REF_MIN_SCORE, REF_MAX_SCORE in d4rl/infos.py), reported
 # beside our own normalisation so numbers can be compared with papers.
-D4RL_REF = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
+D4RL_REF = {
+    "hopper": (-20.272305, 3234.3),
+    "halfcheetah": (-280.178953, 12135.0),
+    "walker2d": (1.629008, 4592.3),
+}
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 DATA_DIR_ENV = "OFFLINE_IRL_DATA"
 
@@ -44,7 +48,8 @@ class CorruptFile(UserError):
 
     def __init__(self, path, reason):
         super().__init__(
-            f"{path}: corrupt or truncated hdf5 file, or not HDF5 at all ({reason}); re-download or regenerate it"
+            f"{path}: corrupt or truncated hdf5 file, or not HDF5 at all ({reason}); "
+            "re-download or regenerate it"
         )
         self.reason = reason
 
@@ -89,7 +94,8 @@ def remove_stale_temporaries(path):
     except OSError:
         return
     for name in names:
-        pid, _, host = name[len(prefix) :].partition(".")  # no host: written before temporaries named it
+        # no host: written before temporaries named it
+        pid, _, host = name[len(prefix) :].partition(".")
         if pid.isdigit() and host in ("", _HOST) and not _alive(int(pid)):
             with contextlib.suppress(OSError):
                 os.remove(os.path.join(folder, name))
@@ -134,7 +140,9 @@ def progress_bar(total, initial, desc, disable=False):
     """The tqdm bar of every long loop (common.progress is this function)."""
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, desc=desc, disable=disable, smoothing=0.05, dynamic_ncols=True)
+    return tqdm(
+        total=total, initial=initial, desc=desc, disable=disable, smoothing=0.05, dynamic_ncols=True
+    )
 
 
 # ---------------------------------------------------------------- environment
@@ -215,13 +223,18 @@ def load_dataset(env, dataset, data_dir=None):
                 f"or a built-in name ({', '.join(BUILTIN_DATASETS)})"
             )
         if not os.path.isfile(dataset):
-            raise UserError(f"{dataset} is not a regular file (a device, a pipe?); give a D4RL-layout .hdf5 file")
+            raise UserError(
+                f"{dataset} is not a regular file (a device, a pipe?); give a "
+                "D4RL-layout .hdf5 file"
+            )
         data = read_d4rl_hdf5(dataset)
         # our builder's files say which env they were rolled out in: walker2d and halfcheetah
         # data have the same dimensions, and only this tells them apart
         built_for = _built_for(dataset)
         if built_for not in (None, ENV_IDS[env]):
-            raise UserError(f"{dataset} was built for {built_for}, not {ENV_IDS[env]}; is --env right?")
+            raise UserError(
+                f"{dataset} was built for {built_for}, not {ENV_IDS[env]}; is --env right?"
+            )
         source = dataset
     else:
         raise UserError(
@@ -241,13 +254,17 @@ def _load_builtin(env, dataset, path):
     if not os.path.isfile(path):
         _check_buildable(env, dataset)  # before the lock: a refusal writes nothing
     unwritable = folder_problem(os.path.dirname(os.path.abspath(path)))
-    lock = contextlib.nullcontext() if unwritable else file_lock(path, f"waiting for another run building {path}")
+    lock = (
+        contextlib.nullcontext()
+        if unwritable
+        else file_lock(path, f"waiting for another run building {path}")
+    )
     with lock:
         aside, note = None, None
         if os.path.isfile(path) and not built_is_current(env, dataset, path):
             note = (
-                f"{path} was built from snapshots that no longer ship or under another simulator than "
-                f"{_simulator()}; rebuilding it"
+                f"{path} was built from snapshots that no longer ship or under another simulator "
+                f"than {_simulator()}; rebuilding it"
             )
         elif os.path.isfile(path):
             try:
@@ -273,8 +290,9 @@ def _check_buildable(env, dataset):
     # `random` needs no policy, so it builds for every env
     if dataset != "random" and not has_snapshots(env):
         raise UserError(
-            f"built-in dataset {env}-{dataset} is not built yet and no policy snapshots for {env} ship in data/; "
-            f"pass a D4RL-layout file with --dataset/--expert-dataset PATH.hdf5 (see README, Data)"
+            f"built-in dataset {env}-{dataset} is not built yet and no policy snapshots for "
+            f"{env} ship in data/; pass a D4RL-layout file with --dataset/--expert-dataset "
+            "PATH.hdf5 (see README, Data)"
         )
 
 
@@ -287,7 +305,9 @@ def read_d4rl_hdf5(path):
         with h5py.File(path, "r") as f:
             missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in f]
             if missing:
-                raise UserError(f"{path}: not a D4RL-layout file, missing key(s) {', '.join(missing)}")
+                raise UserError(
+                    f"{path}: not a D4RL-layout file, missing key(s) {', '.join(missing)}"
+                )
             data = {k: _read_array(f, k, path) for k in D4RL_KEYS if k in f}
     except UserError:
         raise
@@ -304,8 +324,15 @@ def _read_array(f, key, path):
     import h5py
 
     node = f[key]
-    if not isinstance(node, h5py.Dataset) or node.ndim == 0 or not (node.dtype == bool or node.dtype.kind in "iuf"):
-        raise UserError(f"{path}: not a D4RL-layout file, {key} is not an array of numbers (one row per transition)")
+    if (
+        not isinstance(node, h5py.Dataset)
+        or node.ndim == 0
+        or not (node.dtype == bool or node.dtype.kind in "iuf")
+    ):
+        raise UserError(
+            f"{path}: not a D4RL-layout file, {key} is not an array of numbers "
+            "(one row per transition)"
+        )
     return node[()]
 
 
@@ -313,7 +340,9 @@ def _unreadable(path, error):
     """The UserError of a file h5py cannot open or read: permissions and folders are named as
     such (and never called corrupt); anything else means its bytes are bad."""
     if isinstance(error, PermissionError):
-        return UserError(f"{path}: permission denied; make it readable (chmod u+r) or copy it somewhere readable")
+        return UserError(
+            f"{path}: permission denied; make it readable (chmod u+r) or copy it somewhere readable"
+        )
     if isinstance(error, IsADirectoryError):
         return UserError(f"{path} is a folder, not a dataset file; give a D4RL-layout .hdf5 file")
     if isinstance(error, FileNotFoundError):
@@ -337,7 +366,9 @@ def _drop_unknown_successors(data):
     shortcut gets this wrong). Those rows are dropped; the row before each
     becomes the episode's end (a timeout, since its successor is a real state)."""
     obs = np.asarray(data["observations"])
-    flagged = np.asarray(data["terminals"], bool).reshape(-1) | np.asarray(data["timeouts"], bool).reshape(-1)
+    flagged = np.asarray(data["terminals"], bool).reshape(-1) | np.asarray(
+        data["timeouts"], bool
+    ).reshape(-1)
     keep = ~flagged
     keep[-1] = False  # the last row has no successor at all; an unflagged tail stays incomplete
     timeouts = np.asarray(data["timeouts"], bool).reshape(-1).copy()
@@ -347,8 +378,16 @@ def _drop_unknown_successors(data):
     nxt = np.empty_like(obs)
     nxt[:-1] = obs[1:]
     nxt[-1] = obs[-1]
-    out = {k: np.asarray(v)[keep] for k, v in data.items() if k in ("observations", "actions", "rewards")}
-    out.update(next_observations=nxt[keep], terminals=np.zeros(int(keep.sum()), bool), timeouts=timeouts[keep])
+    out = {
+        k: np.asarray(v)[keep]
+        for k, v in data.items()
+        if k in ("observations", "actions", "rewards")
+    }
+    out.update(
+        next_observations=nxt[keep],
+        terminals=np.zeros(int(keep.sum()), bool),
+        timeouts=timeouts[keep],
+    )
     return out
 
 
@@ -370,10 +409,13 @@ def check_rows(data, source):
         raise UserError(f"{source}: dataset is empty")
     for k, v in data.items():
         if len(v) != n:
-            raise UserError(f"{source}: key {k} has {len(v)} rows, observations has {n}; the arrays must align")
+            raise UserError(
+                f"{source}: key {k} has {len(v)} rows, observations has {n}; the arrays must align"
+            )
 
 
-# D4RL's and Minari's files hold actions clipped to the bounds, a float's round-off past them at most
+# D4RL's and Minari's files hold actions clipped to the bounds, a float's
+# round-off past them at most
 ACTION_BOUND_TOLERANCE = 1e-3  # of the half-width of each action dimension's range
 
 
@@ -383,8 +425,9 @@ def check_dataset(data, env, source):
     obs_dim, act_dim, low, high = _env_spaces(env)
     if data["observations"].shape[1:] != (obs_dim,) or data["actions"].shape[1:] != (act_dim,):
         raise UserError(
-            f"{source}: observation/action dims {data['observations'].shape[1:]}/{data['actions'].shape[1:]} "
-            f"do not match {ENV_IDS[env]} ({obs_dim},)/({act_dim},); is --env right?"
+            f"{source}: observation/action dims "
+            f"{data['observations'].shape[1:]}/{data['actions'].shape[1:]} do not match "
+            f"{ENV_IDS[env]} ({obs_dim},)/({act_dim},); is --env right?"
         )
     bad = ~(
         np.isfinite(data["observations"]).all(1)
@@ -403,9 +446,10 @@ def check_dataset(data, env, source):
     outside = ((data["actions"] < low - slack) | (data["actions"] > high + slack)).any(1)
     if outside.any():
         raise UserError(
-            f"{source}: {int(outside.sum())} of {n} rows have actions outside {ENV_IDS[env]}'s bounds "
-            f"[{low.min():g}, {high.max():g}] (max |action| {float(np.abs(data['actions']).max()):g}); "
-            "rescale the actions into the bounds, or is --env right?"
+            f"{source}: {int(outside.sum())} of {n} rows have actions outside "
+            f"{ENV_IDS[env]}'s bounds [{low.min():g}, {high.max():g}] (max |action| "
+            f"{float(np.abs(data['actions']).max()):g}); rescale the actions into the "
+            "bounds, or is --env right?"
         )
 
 
@@ -417,7 +461,12 @@ def _env_spaces(env):
     if env not in _SPACES:
         e = make_env(env)
         space = e.action_space
-        _SPACES[env] = (e.observation_space.shape[0], space.shape[0], space.low.copy(), space.high.copy())
+        _SPACES[env] = (
+            e.observation_space.shape[0],
+            space.shape[0],
+            space.low.copy(),
+            space.high.copy(),
+        )
         e.close()
     return _SPACES[env]
 
@@ -433,7 +482,9 @@ def write_d4rl_hdf5(path, data, attrs=None):
                 for kk, vv in v.items():
                     f.create_dataset(f"{k}/{kk}", data=vv)
             else:
-                f.create_dataset(k, data=v, compression="gzip" if np.asarray(v).size > 10_000 else None)
+                f.create_dataset(
+                    k, data=v, compression="gzip" if np.asarray(v).size > 10_000 else None
+                )
         for k, v in (attrs or {}).items():
             f.attrs[k] = v
 
@@ -444,19 +495,24 @@ def _load_minari(dataset_id):
     Minari's on-disk format is plain hdf5 (one `episode_<i>` group per episode,
     T+1 observations for T steps), so h5py reads it; the `minari` package itself
     (the optional extra) is only needed to download datasets elsewhere."""
-    root = os.environ.get("MINARI_DATASETS_PATH", os.path.join(os.path.expanduser("~"), ".minari", "datasets"))
+    root = os.environ.get(
+        "MINARI_DATASETS_PATH", os.path.join(os.path.expanduser("~"), ".minari", "datasets")
+    )
     path = os.path.join(root, *dataset_id.split("/"), "data", "main_data.hdf5")
     if not os.path.isfile(path):
         raise UserError(
-            f"minari dataset {dataset_id} is not on disk ({path}); download it where there is internet "
-            f"(pip install minari; minari download {dataset_id}) and copy it there, or set MINARI_DATASETS_PATH"
+            f"minari dataset {dataset_id} is not on disk ({path}); download it where there is "
+            f"internet (pip install minari; minari download {dataset_id}) and copy it there, or "
+            "set MINARI_DATASETS_PATH"
         )
     import h5py
 
     parts = {k: [] for k in D4RL_KEYS}
     try:
         with h5py.File(path, "r") as f:
-            names = sorted((k for k in f if k.startswith("episode_")), key=lambda s: int(s.split("_")[1]))
+            names = sorted(
+                (k for k in f if k.startswith("episode_")), key=lambda s: int(s.split("_")[1])
+            )
             for name in names:
                 ep = f[name]
                 obs = ep["observations"][()]  # T+1 observations for T steps
@@ -473,7 +529,9 @@ def _load_minari(dataset_id):
                 trunc[-1] = trunc[-1] or not term[-1]
                 parts["timeouts"].append(trunc)
     except KeyError as e:
-        raise UserError(f"{path}: not a Minari dataset (missing {e}); download it again with `minari download`")
+        raise UserError(
+            f"{path}: not a Minari dataset (missing {e}); download it again with `minari download`"
+        )
     except (OSError, ValueError) as e:
         raise _unreadable(path, e)
     if not parts["observations"]:
@@ -516,7 +574,9 @@ def normalized_score(env, returns, reference=None):
 # ---------------------------------------------------------------- shipped snapshots
 # The repository ships, per env, data/<env>/manifest.json and the actor snapshots it
 # names; an env var (or, in tests, this constant) points elsewhere.
-DATA_ROOT = os.environ.get("OFFLINE_IRL_SNAPSHOTS") or os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
+DATA_ROOT = os.environ.get("OFFLINE_IRL_SNAPSHOTS") or os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), "data"
+)
 MANIFEST_FORMAT = "irl-snapshots-v1"
 DATASET_FORMAT = "irl-d4rl-v1"
 DEFAULT_SEED = 0
@@ -524,9 +584,10 @@ DEFAULT_SIZE = 1_000_000
 NUM_ENVS = 16
 RECIPES = {
     "expert": "1M steps of the expert snapshot, actions sampled from its tanh-Gaussian",
-    "medium": "1M steps of the medium snapshot (first to reach 1/3 of the expert's normalised return), sampled",
-    "medium-replay": "uniform actions for the run's learning_starts steps, then each snapshot up to medium sampled "
-    "for the env steps of its training interval",
+    "medium": "1M steps of the medium snapshot (first to reach 1/3 of the expert's "
+    "normalised return), sampled",
+    "medium-replay": "uniform actions for the run's learning_starts steps, then each snapshot up "
+    "to medium sampled for the env steps of its training interval",
     "medium-expert": "the medium dataset followed by the expert dataset",
     "random": "1M steps of uniform random actions",
 }
@@ -545,9 +606,14 @@ def read_manifest(env):
         with open(path) as f:
             manifest = json.load(f)
     except (OSError, ValueError) as e:
-        raise UserError(f"{path} is unreadable ({e}); restore it from git or re-run `collect.py ship`")
+        raise UserError(
+            f"{path} is unreadable ({e}); restore it from git or re-run `collect.py ship`"
+        )
     if manifest.get("format") != MANIFEST_FORMAT:
-        raise UserError(f"{path}: format {manifest.get('format')!r} is not {MANIFEST_FORMAT}; re-run `collect.py ship`")
+        raise UserError(
+            f"{path}: format {manifest.get('format')!r} is not {MANIFEST_FORMAT}; "
+            "re-run `collect.py ship`"
+        )
     return manifest
 
 
@@ -584,10 +650,15 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim, act_dim, action_low, action_high, hidden=256):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()
+        )
         self.mean = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
-        low, high = torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
+        low, high = (
+            torch.as_tensor(action_low, dtype=torch.float32),
+            torch.as_tensor(action_high, dtype=torch.float32),
+        )
         self.register_buffer("action_scale", (high - low) / 2)
         self.register_buffer("action_bias", (high + low) / 2)
 
@@ -620,9 +691,13 @@ def load_snapshot(path):
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise UserError(f"snapshot {path} does not exist; re-run `collect.py ship` or restore data/ from git")
+        raise UserError(
+            f"snapshot {path} does not exist; re-run `collect.py ship` or restore data/ from git"
+        )
     except Exception as e:  # a truncated zip raises RuntimeError, a foreign pickle UnpicklingError
-        raise UserError(f"snapshot {path} is unreadable ({str(e).splitlines()[0]}); restore it from git")
+        raise UserError(
+            f"snapshot {path} is unreadable ({str(e).splitlines()[0]}); restore it from git"
+        )
     if not isinstance(payload, dict) or payload.get("format") != SNAPSHOT_FORMAT:
         raise UserError(f"{path} is not an actor snapshot written by collect.py train")
     # action_scale/bias are buffers in the state dict; the bounds given here only fix their shape
@@ -658,7 +733,15 @@ class _EpisodeBuffer:
 
 @torch.no_grad()
 def rollout(
-    env, schedule, seed, rows=None, episodes=None, num_envs=NUM_ENVS, deterministic=False, progress=False, desc=None
+    env,
+    schedule,
+    seed,
+    rows=None,
+    episodes=None,
+    num_envs=NUM_ENVS,
+    deterministic=False,
+    progress=False,
+    desc=None,
 ):
     """Step `num_envs` envs together (one batched actor call per step); return whole episodes.
 
@@ -676,7 +759,10 @@ def rollout(
     space, model = envs[0].action_space, envs[0].unwrapped.model
     low, high = space.low.astype(np.float32), space.high.astype(np.float32)
     obs_dim, act_dim = envs[0].observation_space.shape[0], space.shape[0]
-    buffers = [_EpisodeBuffer(envs[0].spec.max_episode_steps, obs_dim, act_dim, model.nq, model.nv) for _ in range(n)]
+    buffers = [
+        _EpisodeBuffer(envs[0].spec.max_episode_steps, obs_dim, act_dim, model.nq, model.nv)
+        for _ in range(n)
+    ]
     ends = np.array([until for until, _ in schedule])
     policies = [policy for _, policy in schedule]
     obs = np.zeros((n, obs_dim))
@@ -697,7 +783,9 @@ def rollout(
     try:
         while True:
             idx = np.array(active)
-            which = np.minimum(np.searchsorted(ends, taken + np.arange(len(idx)), side="right"), len(policies) - 1)
+            which = np.minimum(
+                np.searchsorted(ends, taken + np.arange(len(idx)), side="right"), len(policies) - 1
+            )
             actions = np.empty((len(idx), act_dim), np.float32)
             for k in np.unique(which):
                 sel = which == k
@@ -705,7 +793,11 @@ def rollout(
                     actions[sel] = rng.uniform(low, high, size=(int(sel.sum()), act_dim))
                 else:
                     o = torch.as_tensor(obs[idx[sel]], dtype=torch.float32)
-                    a = policies[k].act(o, True) if deterministic else policies[k].sample(o, generator=noise)[0]
+                    a = (
+                        policies[k].act(o, True)
+                        if deterministic
+                        else policies[k].sample(o, generator=noise)[0]
+                    )
                     actions[sel] = a.numpy()
             taken += len(idx)
             for j, i in enumerate(idx):
@@ -735,7 +827,9 @@ def rollout(
                 out.append(finished.pop(len(out)))
                 out_rows += len(out[-1]["rewards"])
                 bar.update(min(out_rows, rows) - bar.n if rows is not None else 1)
-            if (rows is not None and out_rows >= rows) or (episodes is not None and len(out) == episodes):
+            if (rows is not None and out_rows >= rows) or (
+                episodes is not None and len(out) == episodes
+            ):
                 return out
     finally:
         bar.close()
@@ -745,7 +839,9 @@ def rollout(
 
 def evaluate_returns(env, policy, episodes, seed, deterministic=False, num_envs=NUM_ENVS):
     """Returns of `episodes` episodes of `policy` (None = uniform random), vectorised."""
-    eps = rollout(env, [(0, policy)], seed, episodes=episodes, num_envs=num_envs, deterministic=deterministic)
+    eps = rollout(
+        env, [(0, policy)], seed, episodes=episodes, num_envs=num_envs, deterministic=deterministic
+    )
     return np.array([ep["rewards"].sum(dtype=np.float64) for ep in eps])
 
 
@@ -762,7 +858,9 @@ def _sha256(path):
         with open(path, "rb") as f:
             return hashlib.sha256(f.read()).hexdigest()
     except FileNotFoundError:
-        raise UserError(f"snapshot {path} does not exist; re-run `collect.py ship` or restore data/ from git")
+        raise UserError(
+            f"snapshot {path} does not exist; re-run `collect.py ship` or restore data/ from git"
+        )
 
 
 def _plan(env, dataset, manifest, size):
@@ -792,7 +890,9 @@ def _metadata(env, dataset, manifest, seed, size):
     """metadata/* of a built file; equal metadata means equal arrays, so a cached file
     whose metadata matches need not be rebuilt."""
     if dataset == "medium-expert":
-        medium, expert = (_metadata(env, part, manifest, seed, size) for part in ("medium", "expert"))
+        medium, expert = (
+            _metadata(env, part, manifest, seed, size) for part in ("medium", "expert")
+        )
         return dict(
             medium,
             dataset=dataset,
@@ -881,7 +981,9 @@ def _read_built(path):
     return data
 
 
-def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=True, num_envs=NUM_ENVS):
+def build_dataset(
+    env, dataset, path, seed=DEFAULT_SEED, size=None, progress=True, num_envs=NUM_ENVS
+):
     """Build a built-in dataset from the shipped snapshots and write it to `path`.
 
     Deterministic in `seed`; `size` (transitions per rollout recipe) overrides the
@@ -889,7 +991,9 @@ def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=Tru
     if env not in ENV_IDS:
         raise UserError(f"unknown env {env!r}; choose one of: {', '.join(ENV_IDS)}")
     if dataset not in BUILTIN_DATASETS:
-        raise UserError(f"unknown dataset {dataset!r}; built-in ones are: {', '.join(BUILTIN_DATASETS)}")
+        raise UserError(
+            f"unknown dataset {dataset!r}; built-in ones are: {', '.join(BUILTIN_DATASETS)}"
+        )
     if size is not None and size <= 0:
         raise UserError(f"--size must be > 0, got {size}")
     manifest = read_manifest(env)
@@ -916,7 +1020,9 @@ def build_dataset(env, dataset, path, seed=DEFAULT_SEED, size=None, progress=Tru
                         if seed == DEFAULT_SEED and size is None:
                             build_dataset(env, part, sibling, seed, None, progress, num_envs)
                         else:
-                            parts.append(_roll_recipe(env, part, manifest, seed, size, progress, num_envs))
+                            parts.append(
+                                _roll_recipe(env, part, manifest, seed, size, progress, num_envs)
+                            )
                             continue
                     parts.append(_read_built(sibling))
             # the medium half's budget-cut last episode must not run into the first
@@ -943,7 +1049,8 @@ def dataset_summary(env, path):
     data = read_d4rl_hdf5(path)
     returns = episode_returns(data)
     ref = shipped_reference_returns(env)
-    complete = int((data["terminals"] | data["timeouts"]).sum())  # the episodes episode_returns counts
+    # the episodes episode_returns counts
+    complete = int((data["terminals"] | data["timeouts"]).sum())
     summary = {
         "transitions": len(data["rewards"]),
         "episodes": len(returns),
@@ -955,6 +1062,8 @@ def dataset_summary(env, path):
         "return_min": float(returns.min()) if len(returns) else float("nan"),
         "return_max": float(returns.max()) if len(returns) else float("nan"),
     }
-    summary["normalized"] = float(normalized_score(env, summary["return_mean"], ref)) if ref else None
+    summary["normalized"] = (
+        float(normalized_score(env, summary["return_mean"], ref)) if ref else None
+    )
     summary["d4rl_normalized"] = float(normalized_score(env, summary["return_mean"], D4RL_REF[env]))
     return summary

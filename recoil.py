@@ -1,4 +1,5 @@
-"""RECOIL: model-free offline IRL with a chi^2 dual critic and an AWR policy (Sikchi et al. 2023, "Dual RL").
+"""RECOIL: model-free offline IRL with a chi^2 dual critic and an AWR policy
+(Sikchi et al. 2023, "Dual RL").
 
 The model-free baseline i-RMIRL sets out to beat. Paper: "Implicit vs. Explicit Offline
 Inverse Reinforcement Learning: A Credit Assignment Perspective", eq. 3 (line 119: the
@@ -12,7 +13,8 @@ Docs: docs/recoil.md. Read `train_step` top to bottom: it is one iteration of th
 
     python recoil.py --env hopper
     python recoil.py --env hopper --total-steps 5000 --eval-episodes 2
-    python recoil.py --env hopper --benchmark 2000     # updates/s of the training loop, nothing written
+    python recoil.py --env hopper --benchmark 2000  # updates/s of the training loop,
+                                                    # nothing written
 """
 
 import copy
@@ -34,9 +36,10 @@ GP_WEIGHTS = {"hopper": 0.0, "halfcheetah": 10.0, "walker2d": 0.0}
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
+    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    its flags and defaults)."""
     # fmt: off
-    p = common.ArgumentParser(description=__doc__.splitlines()[0])
+    p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
     common.add_common_args(p, total_steps=500_000, num_expert_trajs=20)
     positive, non_negative = common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
     g = p.add_argument_group("RECOIL (paper Appendix C, eq. 17)")
@@ -45,39 +48,53 @@ def build_parser():
     g.add_argument("--action-noise", type=non_negative, default=0.1,
                    help="std of the Gaussian noise on suboptimal actions in the AWR loss")
     g.add_argument("--expert-target", type=float, default=200.0,
-                   help="value the l2 term regresses expert Q onto (the paper: 'a target value'; release: 200)")
+                   help="value the l2 term regresses expert Q onto (the paper: 'a target "
+                   "value'; release: 200)")
     g.add_argument("--expert-target-weight", type=non_negative, default=1.0,
                    help="weight of the l2 term (release: 1; 0 = off)")
     g.add_argument("--num-q", type=int, default=2, choices=[1, 2],
                    help="Q heads: 2 = double Q (min for targets and AWR), 1 = single Q")
     g.add_argument("--gamma", type=common.OPEN_UNIT_FLOAT, default=0.99, help="discount factor")
-    g.add_argument("--actor-lr", type=positive, default=3e-4, help="Adam learning rate of the policy")
-    g.add_argument("--critic-lr", type=positive, default=3e-4, help="Adam learning rate of the critic")
+    g.add_argument("--actor-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the policy")
+    g.add_argument("--critic-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the critic")
     g.add_argument("--max-suboptimal", type=common.POSITIVE_INT, default=1_000_000,
-                   help="at most this many suboptimal transitions (random subset; Section 5: at most 1M)")
+                   help="at most this many suboptimal transitions (random subset; "
+                   "Section 5: at most 1M)")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/recoil.md)")
     g.add_argument("--batch-size", type=common.POSITIVE_INT, default=128,
-                   help="expert rows and suboptimal rows per step (each); critic and actor share them")
+                   help="expert rows and suboptimal rows per step (each); critic "
+                   "and actor share them")
     g.add_argument("--td-weight", type=common.UNIT_FLOAT, default=0.8,
                    help="beta: critic = (1 - beta) contrast + beta TD (release td_penalty)")
-    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3, help="Polyak rate of the target critic")
-    g.add_argument("--awr-weight-cap", type=positive, default=100.0, help="AWR weights are clipped at this value")
+    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3,
+                   help="Polyak rate of the target critic")
+    g.add_argument("--awr-weight-cap", type=positive, default=100.0,
+                   help="AWR weights are clipped at this value")
     g.add_argument("--noise-fraction", type=common.UNIT_FLOAT, default=0.5,
                    help="share of the suboptimal rows whose action gets the AWR noise")
     g.add_argument("--q-floor", type=non_negative, default=200.0,
-                   help="lower hinge: Q of policy actions at suboptimal states is pushed up below -q-floor")
-    g.add_argument("--q-floor-weight", type=non_negative, default=1.0, help="weight of the lower hinge (0 = off)")
+                   help="lower hinge: Q of policy actions at suboptimal states is "
+                   "pushed up below -q-floor")
+    g.add_argument("--q-floor-weight", type=non_negative, default=1.0,
+                   help="weight of the lower hinge (0 = off)")
     g.add_argument("--gp-weight", type=non_negative, default=None,
-                   help="weight of the hinge gradient penalty (default: 10 halfcheetah, 0 hopper/walker2d)")
-    g.add_argument("--gp-target", type=positive, default=100.0, help="hinge target of ||grad_(s,d,a) Q||_inf")
+                   help="weight of the hinge gradient penalty (default: 10 "
+                   "halfcheetah, 0 hopper/walker2d)")
+    g.add_argument("--gp-target", type=positive, default=100.0,
+                   help="hinge target of ||grad_(s,d,a) Q||_inf")
     g.add_argument("--no-absorbing", dest="absorbing", action="store_false",
-                   help="no absorbing state: critic input s, TD target gamma V(s') everywhere, terminals unused")
+                   help="no absorbing state: critic input s, TD target gamma V(s') "
+                   "everywhere, terminals unused")
     g.add_argument("--no-expert-in-offline", dest="expert_in_offline", action="store_false",
-                   help="the suboptimal batch comes from the offline data only (release: offline + expert)")
+                   help="the suboptimal batch comes from the offline data only "
+                   "(release: offline + expert)")
     g.add_argument("--grad-clip", type=non_negative, default=1000.0,
                    help="gradient-norm clip of every critic and actor update (0 = off)")
     g.add_argument("--q-clip", type=positive, default=None,
-                   help="clip the target values Q_targ(s',a') to [-q-clip, q-clip] (release: off); never the online Q")
+                   help="clip the target values Q_targ(s',a') to [-q-clip, q-clip] (release: "
+                   "off); never the online Q")
     # fmt: on
     p.checks.append(default_gp_weight)
     return p
@@ -88,7 +105,8 @@ def parse_args(argv=None):
 
 
 def default_gp_weight(parser, args):
-    """--gp-weight left out is the env's (after the resume check, which leaves a None to the script)."""
+    """--gp-weight left out is the env's (after the resume check, which leaves
+    a None to the script)."""
     if args.gp_weight is None:
         args.gp_weight = GP_WEIGHTS[args.env]
 
@@ -158,7 +176,11 @@ def noisy_actions(actions, std, fraction, generator=None):
     n = actions.shape[0]
     rows = torch.randperm(n, generator=generator, device=actions.device)[: int(fraction * n)]
     noise = torch.randn(
-        rows.shape[0], actions.shape[1], generator=generator, device=actions.device, dtype=actions.dtype
+        rows.shape[0],
+        actions.shape[1],
+        generator=generator,
+        device=actions.device,
+        dtype=actions.dtype,
     )
     noisy = (actions[rows] + std * noise).clamp(actions.min(), actions.max())
     mask = torch.zeros(n, dtype=actions.dtype, device=actions.device).index_fill_(0, rows, 1)
@@ -196,8 +218,13 @@ class Actor(nn.Module):
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):
-        gauss = (-0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        gauss = (
+            -0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2)
+            - log_std
+            - 0.5 * math.log(2 * math.pi)
+        ).sum(-1)
+        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)),
+        # stable for large |u|
         return gauss - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
 
     def sample(self, obs, generator=None):
@@ -218,19 +245,26 @@ class Actor(nn.Module):
 
 
 class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
-    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+    """`members` independent linear layers evaluated as one batched matmul
+    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
+    Q head)."""
 
     def __init__(self, members, in_features, out_features):
         super().__init__()
         bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.weight = nn.Parameter(
+            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
+        )
         self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
 
     def forward(self, x, members=None):
         """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
         tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        weight, bias = (
+            (self.weight, self.bias)
+            if members is None
+            else (self.weight[members], self.bias[members])
+        )
         if x.dim() == 2:
             x = x.expand(weight.shape[0], -1, -1)
         return torch.baddbmm(bias, x, weight)
@@ -243,7 +277,9 @@ class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim, heads=2, hidden=256, layers=3, zero_init_last=False):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
-        self.layers = nn.ModuleList(EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.layers = nn.ModuleList(
+            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+        )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
             nn.init.zeros_(self.layers[-1].bias)
@@ -287,7 +323,8 @@ def critic_loss_terms(critic, critic_target, actor, expert, offline, args):
     next_absorbing = torch.cat([expert["terminals"], offline["terminals"]])
     absorbing = torch.cat([expert["absorbing"], offline["absorbing"]])
     with torch.no_grad():
-        # V(s') from one a' ~ pi(.|s') and the target critic (an env termination leads to the absorbing state)
+        # V(s') from one a' ~ pi(.|s') and the target critic (an env termination leads
+        # to the absorbing state)
         next_act, next_logp = actor.sample(next_obs)
         q_next = critic_target(critic_obs(next_obs, next_absorbing, args), next_act)
         if args.q_clip is not None:
@@ -310,20 +347,27 @@ def critic_loss_terms(critic, critic_target, actor, expert, offline, args):
     }
     beta = args.td_weight
     total = (1 - beta) * terms["contrastive"] + beta * terms["td"]
-    total = total + args.expert_target_weight * terms["expert_target"] + args.q_floor_weight * terms["q_floor"]
+    total = (
+        total
+        + args.expert_target_weight * terms["expert_target"]
+        + args.q_floor_weight * terms["q_floor"]
+    )
     diagnostics = {}
     if args.gp_weight > 0:
         # at random interpolates of expert pairs and the contrast's learner pairs, one u per row
         u = torch.rand(n_expert, 1, device=q.device, dtype=q.dtype)
         norm = critic_grad_inf_norm(
-            critic, u * obs_expert + (1 - u) * obs_offline, u * expert["actions"] + (1 - u) * policy_act
+            critic,
+            u * obs_expert + (1 - u) * obs_offline,
+            u * expert["actions"] + (1 - u) * policy_act,
         )
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
         total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()
     terms["critic_total"] = total
     with torch.no_grad():
-        reward = torch.cat([q_expert, q_offline], 1).mean(0) - target  # the implicit reward Q - gamma (1-d) V(s')
+        # the implicit reward Q - gamma (1-d) V(s')
+        reward = torch.cat([q_expert, q_offline], 1).mean(0) - target
         diagnostics.update({
             "values/q_expert": q_expert.mean(),
             "values/q_offline": q_offline.mean(),
@@ -354,7 +398,8 @@ def policy_loss_terms(actor, critic, expert, offline, args, generator=None):
         kept = keep.sum().clamp_min(1)
         stats = {
             "awr/weight_mean": (weights * keep).sum() / kept,
-            "awr/clipped_fraction": ((weights >= args.awr_weight_cap).to(keep.dtype) * keep).sum() / kept,
+            "awr/clipped_fraction": ((weights >= args.awr_weight_cap).to(keep.dtype) * keep).sum()
+            / kept,
             "awr/advantage_mean": ((q_data - v) * keep).sum() / kept,
             "charts/entropy": -pi_logp.mean(),
         }
@@ -368,7 +413,9 @@ BATCH_KEYS = ("observations", "actions", "next_observations", "terminals", "abso
 def with_absorbing_flag(data):
     """The batch keys of a dataset's tensors, with the absorbing flag d = 0 on every real row:
     our loader reads s' from the file, so a row's own state is never terminal (d' = `terminals`)."""
-    out = {k: data[k] for k in ("observations", "actions", "next_observations", "terminals", "rewards")}
+    out = {
+        k: data[k] for k in ("observations", "actions", "next_observations", "terminals", "rewards")
+    }
     return out | {"absorbing": torch.zeros_like(out["terminals"])}
 
 
@@ -376,9 +423,12 @@ def add_absorbing_rows(data):
     """One absorbing transition per env termination (Kostrikov et al. 2018): state 0, action 0,
     d = d' = 1, reward 0 (never trained on). The release's loader made such rows by accident
     (BASELINES.md section 4, problem 3: flags shifted by one step turned the first state after
-    each terminal into the critic input [0, 1]); here they are made on purpose, in the same number."""
+    each terminal into the critic input [0, 1]); here they are made on
+    purpose, in the same number."""
     n = int(data["terminals"].sum().item())
-    rows = {k: torch.zeros((n, *v.shape[1:]), dtype=v.dtype, device=v.device) for k, v in data.items()}
+    rows = {
+        k: torch.zeros((n, *v.shape[1:]), dtype=v.dtype, device=v.device) for k, v in data.items()
+    }
     rows["terminals"].fill_(1)
     rows["absorbing"].fill_(1)
     return {k: torch.cat([v, rows[k]]) for k, v in data.items()}
@@ -401,12 +451,19 @@ def setup(args):
     subopt = common.load_dataset(args.env, args.dataset, args.data_dir)
     if len(subopt["observations"]) > args.max_suboptimal:
         rng = np.random.default_rng(args.seed)
-        subopt = common.select(subopt, np.sort(rng.choice(len(subopt["observations"]), args.max_suboptimal, False)))
-    obs_mean, obs_std = common.obs_stats(expert, subopt)  # the release: statistics of offline + expert rows
+        subopt = common.select(
+            subopt, np.sort(rng.choice(len(subopt["observations"]), args.max_suboptimal, False))
+        )
+    # the release: statistics of offline + expert rows
+    obs_mean, obs_std = common.obs_stats(expert, subopt)
     run = SimpleNamespace(device=device, obs_mean=obs_mean, obs_std=obs_std)
     run.expert = with_absorbing_flag(common.to_tensors(expert, device, obs_mean, obs_std))
     run.subopt = with_absorbing_flag(common.to_tensors(subopt, device, obs_mean, obs_std))
-    run.heldout = common.to_tensors(heldout, device, obs_mean, obs_std) if len(heldout["observations"]) else None
+    run.heldout = (
+        common.to_tensors(heldout, device, obs_mean, obs_std)
+        if len(heldout["observations"])
+        else None
+    )
     # D, the suboptimal batch's source: the offline data plus the expert trajectories (release)
     sources = (run.subopt, run.expert) if args.expert_in_offline else (run.subopt,)
     run.offline = {k: torch.cat([s[k] for s in sources]) for k in run.expert}
@@ -415,12 +472,16 @@ def setup(args):
     obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]
 
     run.actor = Actor(obs_dim, act_dim).to(device)
-    run.critic = Critic(obs_dim + int(args.absorbing), act_dim, args.num_q).to(device)  # + the absorbing flag
+    # its input: the state + the absorbing flag
+    run.critic = Critic(obs_dim + int(args.absorbing), act_dim, args.num_q).to(device)
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
-    run.critic_params, run.target_params = list(run.critic.parameters()), list(run.critic_target.parameters())
+    run.critic_params, run.target_params = (
+        list(run.critic.parameters()),
+        list(run.critic_target.parameters()),
+    )
     run.actor_params = list(run.actor.parameters())
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
     return run
@@ -444,11 +505,16 @@ def train_step(run, args, means):
     expert = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)
     offline = common.sample_batch(run.offline, args.batch_size, run.generator, BATCH_KEYS)
     # critic: (1 - beta) contrast + beta TD + l2 to the expert target + lower hinge (+ GP)
-    terms, diagnostics = critic_loss_terms(run.critic, run.critic_target, run.actor, expert, offline, args)
+    terms, diagnostics = critic_loss_terms(
+        run.critic, run.critic_target, run.actor, expert, offline, args
+    )
     optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # actor: AWR on the same rows, with the critic just updated (eq. 17)
-    loss_actor, awr_stats = policy_loss_terms(run.actor, run.critic, expert, offline, args, run.generator)
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)  # no gradient into the critic
+    loss_actor, awr_stats = policy_loss_terms(
+        run.actor, run.critic, expert, offline, args, run.generator
+    )
+    # no gradient into the critic
+    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     # target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)
@@ -463,12 +529,16 @@ def reward_diagnostics(run, args):
     reward min_h Q - gamma V(s') with the dataset reward, and the policy's NLL of the expert
     actions, on held-out expert trajectories plus up to 10k suboptimal transitions (no
     absorbing rows: those have no dataset reward)."""
-    parts = ([run.heldout] if run.heldout is not None else []) + [{k: v[:10_000] for k, v in run.subopt.items()}]
+    parts = ([run.heldout] if run.heldout is not None else []) + [
+        {k: v[:10_000] for k, v in run.subopt.items()}
+    ]
     keys = ("observations", "actions", "next_observations", "rewards", "terminals")
     data = {k: torch.cat([p[k] for p in parts]) for k in keys}
     zeros = torch.zeros_like(data["rewards"])
     next_act, logp = run.actor.sample(data["next_observations"])
-    q_next = run.critic_target(critic_obs(data["next_observations"], data["terminals"], args), next_act)
+    q_next = run.critic_target(
+        critic_obs(data["next_observations"], data["terminals"], args), next_act
+    )
     v_next = soft_value(q_next.min(0).values, logp, args.alpha)
     q = run.critic(critic_obs(data["observations"], zeros, args), data["actions"]).min(0).values
     reward = q - td_target(v_next, zeros, args.gamma)
@@ -481,7 +551,9 @@ def reward_diagnostics(run, args):
 
 
 def evaluate(run, args, episodes, step):
-    metrics = common.evaluate_policy(run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device)
+    metrics = common.evaluate_policy(
+        run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device
+    )
     return metrics | reward_diagnostics(run, args)
 
 
@@ -495,11 +567,14 @@ def main(args):
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "actor_opt": run.actor_opt, "critic_opt": run.critic_opt,
     }  # fmt: skip
-    start_step = common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
+    start_step = (
+        common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
+    )
     run_dir = common.run_dir_for(args, "recoil")
     logger = common.Logger(run_dir, args, args.track, start_step)
     checkpoint_every = args.checkpoint_every or args.eval_every
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
+    # travels with every checkpoint
+    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
     bar = common.progress(args.total_steps, start_step, f"recoil {args.env}", args.no_progress)
     means, logged = common.RunningMeans(start_step), {}
@@ -538,8 +613,9 @@ def main(args):
             },
         )
     print(
-        f"recoil {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
-        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+        f"recoil {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
+        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
+        f"{final['eval/return']:.1f}, run folder {run_dir}"
     )
     return final
 
@@ -559,7 +635,8 @@ def benchmark(args):
     ups = args.benchmark / (time.perf_counter() - start)
     print(
         f"recoil benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; gradient penalty {'on' if args.gp_weight > 0 else 'off'})"
+        f"({args.threads} threads, {run.device}; gradient penalty "
+        f"{'on' if args.gp_weight > 0 else 'off'})"
     )
     return {"charts/updates_per_second": ups}
 

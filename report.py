@@ -1,9 +1,11 @@
 """The report of a sweep, or of any folder of run folders: Table 1, Fig. 2, Fig. 3, the cost table.
 
-    python report.py runs/sweep-table1-b0.01             # table1.md, report.json, fig2.png, fig3.png in .../report
+    python report.py runs/sweep-table1-b0.01             # table1.md, report.json, fig2.png,
+                                                         # fig3.png in .../report
     python report.py results/hopper-b0.05 --no-figures   # the tables alone (no matplotlib needed)
-    python report.py curves runs/irmirl-hopper-* --out curves.png   # any metric of given run folders
-    python report.py curves runs/a runs/b --metric eval/d4rl_normalized_score --label i-RMIRL --label BC
+    python report.py curves runs/irmirl-hopper-* --out curves.png  # any metric of given run folders
+    python report.py curves runs/a runs/b --metric eval/d4rl_normalized_score \\
+        --label i-RMIRL --label BC
 
 It reads what the runs wrote: a sweep's sweep.json (its runs, started or not), each run
 folder's args.json (what it was started with) and metrics.jsonl (common.read_metrics), and the
@@ -44,12 +46,48 @@ from sweep import (
 PAPER_ALGOS = ("bc", "ibc", "recoil", "rmirl", "irmirl")
 ALGO_NAMES = {"bc": "BC", "ibc": "IBC", "recoil": "RECOIL", "rmirl": "RMIRL", "irmirl": "i-RMIRL"}
 PAPER_TABLE1 = {
-    ("halfcheetah", "medium-expert"): ((40.02, 16.98), (29.31, 9.26), (104.14, 0.93), (106.67, 1.05), (103.07, 0.80)),
-    ("halfcheetah", "medium-replay"): ((40.02, 16.98), (29.31, 9.26), (77.80, 9.22), (100.04, 1.49), (94.50, 3.05)),
-    ("hopper", "medium-expert"): ((89.76, 10.85), (56.78, 6.31), (98.92, 3.21), (96.82, 5.30), (96.74, 4.02)),
-    ("hopper", "medium-replay"): ((89.76, 10.85), (56.78, 6.31), (81.28, 15.77), (99.12, 0.30), (100.18, 0.28)),
-    ("walker2d", "medium-expert"): ((99.46, 0.22), (78.35, 18.42), (100.27, 0.20), (99.14, 0.33), (99.98, 0.32)),
-    ("walker2d", "medium-replay"): ((99.46, 0.22), (78.35, 18.42), (99.95, 0.34), (95.56, 8.15), (99.23, 0.58)),
+    ("halfcheetah", "medium-expert"): (
+        (40.02, 16.98),
+        (29.31, 9.26),
+        (104.14, 0.93),
+        (106.67, 1.05),
+        (103.07, 0.80),
+    ),
+    ("halfcheetah", "medium-replay"): (
+        (40.02, 16.98),
+        (29.31, 9.26),
+        (77.80, 9.22),
+        (100.04, 1.49),
+        (94.50, 3.05),
+    ),
+    ("hopper", "medium-expert"): (
+        (89.76, 10.85),
+        (56.78, 6.31),
+        (98.92, 3.21),
+        (96.82, 5.30),
+        (96.74, 4.02),
+    ),
+    ("hopper", "medium-replay"): (
+        (89.76, 10.85),
+        (56.78, 6.31),
+        (81.28, 15.77),
+        (99.12, 0.30),
+        (100.18, 0.28),
+    ),
+    ("walker2d", "medium-expert"): (
+        (99.46, 0.22),
+        (78.35, 18.42),
+        (100.27, 0.20),
+        (99.14, 0.33),
+        (99.98, 0.32),
+    ),
+    ("walker2d", "medium-replay"): (
+        (99.46, 0.22),
+        (78.35, 18.42),
+        (99.95, 0.34),
+        (95.56, 8.15),
+        (99.23, 0.58),
+    ),
 }
 ENV_ORDER = ("halfcheetah", "hopper", "walker2d")  # the paper's row order
 DATASET_ORDER = ("medium-expert", "medium-replay")
@@ -57,9 +95,9 @@ DATASET_ORDER = ("medium-expert", "medium-replay")
 
 # ================================================================ the runs
 RUN_CONTROL = {
-    "env", "dataset", "expert_dataset", "seed", "total_steps", "eval_every", "eval_episodes", "final_eval_episodes",
-    "log_every", "checkpoint_every", "threads", "device", "data_dir", "out", "resume", "save_model", "benchmark",
-    "track", "no_progress",
+    "env", "dataset", "expert_dataset", "seed", "total_steps", "eval_every", "eval_episodes",
+    "final_eval_episodes", "log_every", "checkpoint_every", "threads", "device", "data_dir", "out",
+    "resume", "save_model", "benchmark", "track", "no_progress",
 }  # fmt: skip
 
 
@@ -75,7 +113,10 @@ def run_config(algo, values, named=None):
     return {
         k: v
         for k, v in sorted(values.items())
-        if k not in RUN_CONTROL and k in defaults and v != defaults[k] and (named is None or k in named)
+        if k not in RUN_CONTROL
+        and k in defaults
+        and v != defaults[k]
+        and (named is None or k in named)
     }
 
 
@@ -103,7 +144,11 @@ def collect_runs(sweep_dir):
     def add(key, algo, folder, values, out=None, named=None):
         rows = read_metrics(folder)
         final = rows.get(values["total_steps"], {})
-        status = "finished" if "eval/normalized_score" in final else ("in progress" if folder else "not started")
+        status = (
+            "finished"
+            if "eval/normalized_score" in final
+            else ("in progress" if folder else "not started")
+        )
         status_file, recorded = os.path.join(out or "", "status.json"), None
         if out and os.path.isfile(status_file):
             with contextlib.suppress(OSError, ValueError), open(status_file) as f:
@@ -117,7 +162,8 @@ def collect_runs(sweep_dir):
             "key": key, "algo": algo, "env": values["env"], "seed": values["seed"],
             "dataset": None if algo in IGNORES_DATASET else dataset_tag(values["dataset"]),
             "config": run_config(algo, values, named), "total_steps": values["total_steps"],
-            "final_eval_episodes": values["final_eval_episodes"], "status": status, "folder": folder,
+            "final_eval_episodes": values["final_eval_episodes"],
+            "status": status, "folder": folder,
             "final": final.get(SCORE) if status == "finished" else None,
             "final_ours": final.get("eval/normalized_score") if status == "finished" else None,
             "curve": evals, "last_step": max(rows, default=0),
@@ -142,11 +188,14 @@ def collect_runs(sweep_dir):
             # a run in a folder of its own (<sweep>/<key>/<run folder>) is named by that folder
             holder = os.path.dirname(parent)
             key = os.path.relpath(
-                holder if os.path.abspath(holder) != os.path.abspath(sweep_dir) else parent, sweep_dir
+                holder if os.path.abspath(holder) != os.path.abspath(sweep_dir) else parent,
+                sweep_dir,
             )
             add(key, algo, parent, values, holder)
     if not runs:
-        raise UserError(f"{sweep_dir}: no runs found (no sweep.json, no run folders with args.json)")
+        raise UserError(
+            f"{sweep_dir}: no runs found (no sweep.json, no run folders with args.json)"
+        )
     return runs
 
 
@@ -154,7 +203,15 @@ def group_runs(runs):
     """{(algo, env, dataset, config, total steps): runs}, the seeds of one setting."""
     groups = defaultdict(list)
     for r in runs:
-        groups[(r["algo"], r["env"], r["dataset"], json.dumps(r["config"], default=str), r["total_steps"])].append(r)
+        groups[
+            (
+                r["algo"],
+                r["env"],
+                r["dataset"],
+                json.dumps(r["config"], default=str),
+                r["total_steps"],
+            )
+        ].append(r)
     return groups
 
 
@@ -165,7 +222,10 @@ def bootstrap_iqm_ci(scores_per_seed, reps=2000, alpha=0.05, seed=0):
     rng = np.random.default_rng(seed)
     runs = [np.asarray(s, np.float64) for s in scores_per_seed]
     point = common.iqm(np.concatenate(runs))
-    stats = [common.iqm(np.concatenate([r[rng.integers(0, len(r), len(r))] for r in runs])) for _ in range(reps)]
+    stats = [
+        common.iqm(np.concatenate([r[rng.integers(0, len(r), len(r))] for r in runs]))
+        for _ in range(reps)
+    ]
     return point, float(np.quantile(stats, alpha / 2)), float(np.quantile(stats, 1 - alpha / 2))
 
 
@@ -193,17 +253,24 @@ def aggregate_iqm(matrix, reps, seed=0):
     except ImportError:
         point, low, high = bootstrap_iqm_ci(list(matrix.T), reps=reps, seed=seed)
         return point, low, high, "bootstrap_iqm_ci (rliable not installed)"
-    with warnings.catch_warnings(), numpy_global_seed(seed):  # arch: it will stop taking a RandomState
+    # arch: it will stop taking a RandomState
+    with warnings.catch_warnings(), numpy_global_seed(seed):
         warnings.simplefilter("ignore", FutureWarning)
         point, ci = rly.get_interval_estimates(
             {"x": matrix}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
             random_state=np.random.RandomState(seed),
         )  # fmt: skip
-    return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0]), "rliable stratified bootstrap"
+    return (
+        float(point["x"][0]),
+        float(ci["x"][0, 0]),
+        float(ci["x"][1, 0]),
+        "rliable stratified bootstrap",
+    )
 
 
 def iqm_curve(values, reps, seed=0):
-    """Per column (evaluation step) of `values` [runs, steps]: IQM across runs and a bootstrap 95% CI."""
+    """Per column (evaluation step) of `values` [runs, steps]: IQM across runs
+    and a bootstrap 95% CI."""
     values = np.asarray(values, np.float64)
     try:
         from rliable import library as rly
@@ -223,7 +290,7 @@ def iqm_curve(values, reps, seed=0):
     return point["x"], ci["x"][0], ci["x"][1]
 
 
-# ================================================================ Table 1, the cost table, Fig. 2, Fig. 3
+# ========================================================== Table 1, the cost table, Fig. 2, Fig. 3
 def pick_group(groups, algo, env, dataset):
     """The runs of one Table 1 cell: the setting with the scripts' defaults (the paper's),
     or the only setting there is; several other settings are ambiguous and give none."""
@@ -233,7 +300,11 @@ def pick_group(groups, algo, env, dataset):
         if k[:2] == (algo, env) and k[2] == (None if algo in IGNORES_DATASET else dataset)
     ]
     default = [c for c in cands if c[0][3] == "{}"] or (cands if len(cands) == 1 else [])
-    return max(default, key=lambda c: (sum(r["status"] == "finished" for r in c[1]), c[0][4]), default=(None, []))
+    return max(
+        default,
+        key=lambda c: (sum(r["status"] == "finished" for r in c[1]), c[0][4]),
+        default=(None, []),
+    )
 
 
 def cell(scores, expected):
@@ -263,10 +334,13 @@ def build_report(sweep_dir, reps=2000, curve_reps=500, workers=(1, 8, 24, 72)):
                 "mean": float(np.mean(scores)) if scores else None,
                 "std": float(np.std(scores)) if scores else None,
                 "finished": len(scores), "runs": len(group),
-                "seeds": {r["seed"]: {"status": r["status"], "final": r["final"], "final_ours": r["final_ours"],
-                                      "last_step": r["last_step"], "key": r["key"]} for r in group},
-                "config": json.loads(key[3]) if key else None, "total_steps": key[4] if key else None,
-                "paper": dict(zip(("mean", "std"), paper[PAPER_ALGOS.index(algo)])) if paper else None,
+                "seeds": {r["seed"]: {"status": r["status"], "final": r["final"],
+                                      "final_ours": r["final_ours"], "last_step": r["last_step"],
+                                      "key": r["key"]} for r in group},
+                "config": json.loads(key[3]) if key else None,
+                "total_steps": key[4] if key else None,
+                "paper": (dict(zip(("mean", "std"), paper[PAPER_ALGOS.index(algo)]))
+                          if paper else None),
             }  # fmt: skip
             if key:
                 used[key] = group
@@ -288,9 +362,11 @@ def build_report(sweep_dir, reps=2000, curve_reps=500, workers=(1, 8, 24, 72)):
             entry |= {"iqm": point, "ci95": [low, high], "method": method}
         aggregate[algo] = entry
     report = {
-        "metric": SCORE, "statistic": "per run: IQM of its final-evaluation episodes; per cell: mean and std "
+        "metric": SCORE,
+        "statistic": "per run: IQM of its final-evaluation episodes; per cell: mean and std "
         "(numpy, ddof=0) over seeds; aggregate: IQM over runs x tasks, stratified bootstrap 95% CI",
-        "table1": table, "aggregate": aggregate, "fig2": fig2_data(groups), "fig3": fig3_data(used, curve_reps),
+        "table1": table, "aggregate": aggregate, "fig2": fig2_data(groups),
+        "fig3": fig3_data(used, curve_reps),
         "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
     }  # fmt: skip
     report["cost"] = cost_data(runs, workers)
@@ -307,18 +383,30 @@ def cost_data(runs, workers):
     budget shrinks the pretraining and the anneal with the steps, so that is the same shape."""
     preset, algos = PRESETS["table1"], {}
     for algo in PAPER_ALGOS:
-        done = [r for r in runs if r["algo"] == algo and r["status"] == "finished" and r["updates_per_second"]]
+        done = [
+            r
+            for r in runs
+            if r["algo"] == algo and r["status"] == "finished" and r["updates_per_second"]
+        ]
         if not done:
             continue
         steps = script_parser(algo).get_default("total_steps")
-        count = len(preset["envs"]) * len(preset["seeds"]) * (1 if algo in IGNORES_DATASET else len(preset["datasets"]))
+        count = (
+            len(preset["envs"])
+            * len(preset["seeds"])
+            * (1 if algo in IGNORES_DATASET else len(preset["datasets"]))
+        )
         ups = float(np.median([r["updates_per_second"] for r in done]))
-        walls = [r["wall_seconds"] * steps / r["total_steps"] / 3600 for r in done if r["wall_seconds"]]
+        walls = [
+            r["wall_seconds"] * steps / r["total_steps"] / 3600 for r in done if r["wall_seconds"]
+        ]
         algos[algo] = {
-            "finished_runs": len(done), "envs": sorted({r["env"] for r in done}), "updates_per_second": ups,
-            "run_steps": sorted({r["total_steps"] for r in done}), "paper_steps": steps, "table1_runs": count,
+            "finished_runs": len(done), "envs": sorted({r["env"] for r in done}),
+            "updates_per_second": ups, "run_steps": sorted({r["total_steps"] for r in done}),
+            "paper_steps": steps, "table1_runs": count,
             "hours_per_run": steps / ups / 3600, "core_hours": count * steps / ups / 3600,
-            "wall_runs": len(walls), "wall_hours_per_run": float(np.median(walls)) if walls else None,
+            "wall_runs": len(walls),
+            "wall_hours_per_run": float(np.median(walls)) if walls else None,
         }  # fmt: skip
     missing = [a for a in PAPER_ALGOS if a not in algos]
 
@@ -334,7 +422,8 @@ def cost_data(runs, workers):
         "algos": algos, "not_measured": missing, "core_hours": sum(training),
         "hours_on_workers": {n: makespan(training, n) for n in workers},
         "wall_core_hours": sum(walled) if None not in walled else None,
-        "wall_hours_on_workers": {n: makespan(walled, n) for n in workers} if None not in walled else None,
+        "wall_hours_on_workers": ({n: makespan(walled, n) for n in workers}
+                                  if None not in walled else None),
     }  # fmt: skip
 
 
@@ -342,20 +431,21 @@ def cost_markdown(cost):
     if not cost["algos"]:
         return ["", "Cost: no finished run has logged its updates/s yet."]
     lines = [
-        "", "Cost of the full-length Table 1 at the speeds these runs logged (one thread per run): "
-        "training hours = the paper's steps / the median over finished runs of each run's median updates/s; "
-        "wall hours = the sweep's recorded wall time per run (start-up, data, pretraining, evaluations), "
-        "scaled by paper steps / run steps.", "",
-        "| Algorithm | finished runs (envs) | updates/s | run steps → paper steps | training h per run "
-        "| Table 1 runs | training core-hours | wall h per run (runs timed) |",
+        "", "Cost of the full-length Table 1 at the speeds these runs logged (one thread per "
+        "run): training hours = the paper's steps / the median over finished runs of each run's "
+        "median updates/s; wall hours = the sweep's recorded wall time per run (start-up, data, "
+        "pretraining, evaluations), scaled by paper steps / run steps.", "",
+        "| Algorithm | finished runs (envs) | updates/s | run steps → paper steps | training h "
+        "per run | Table 1 runs | training core-hours | wall h per run (runs timed) |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]  # fmt: skip
     for algo, a in cost["algos"].items():
         wall = f"{a['wall_hours_per_run']:.1f} ({a['wall_runs']})" if a["wall_runs"] else "—"
         lines.append(
-            f"| {ALGO_NAMES[algo]} | {a['finished_runs']} ({', '.join(a['envs'])}) | {a['updates_per_second']:.1f} "
-            f"| {'/'.join(map(str, a['run_steps']))} → {a['paper_steps']} | {a['hours_per_run']:.1f} "
-            f"| {a['table1_runs']} | {a['core_hours']:.0f} | {wall} |"
+            f"| {ALGO_NAMES[algo]} | {a['finished_runs']} ({', '.join(a['envs'])}) | "
+            f"{a['updates_per_second']:.1f} | {'/'.join(map(str, a['run_steps']))} → "
+            f"{a['paper_steps']} | {a['hours_per_run']:.1f} | {a['table1_runs']} | "
+            f"{a['core_hours']:.0f} | {wall} |"
         )
     missing = ", ".join(ALGO_NAMES[a] for a in cost["not_measured"])
     partial = f" (without {missing}: not measured)" if missing else ""
@@ -364,7 +454,9 @@ def cost_markdown(cost):
               f"(longest runs first, one run per worker at a time) N = {on}."]  # fmt: skip
     if cost["wall_hours_on_workers"]:
         on = ", ".join(f"{n}: {h:.1f} h" for n, h in cost["wall_hours_on_workers"].items())
-        lines.append(f"By the scaled wall times: {cost['wall_core_hours']:.0f} core-hours; N = {on}.")
+        lines.append(
+            f"By the scaled wall times: {cost['wall_core_hours']:.0f} core-hours; N = {on}."
+        )
     return lines
 
 
@@ -373,11 +465,19 @@ def _index(order, item):
 
 
 def table_markdown(report, algos):
-    steps = sorted({c["total_steps"] for row in report["table1"] for c in row["cells"].values() if c["total_steps"]})
+    steps = sorted(
+        {
+            c["total_steps"]
+            for row in report["table1"]
+            for c in row["cells"].values()
+            if c["total_steps"]
+        }
+    )
     episodes = sorted({r["final_eval_episodes"] for r in report["runs"]})
     lines = [
-        f"D4RL-normalised score: mean ± std over seeds of each run's IQM over its {'/'.join(map(str, episodes))} final "
-        f"evaluation episodes; the paper's Table 1 in parentheses. Training steps: {', '.join(map(str, steps))}.",
+        "D4RL-normalised score: mean ± std over seeds of each run's IQM over its "
+        f"{'/'.join(map(str, episodes))} final evaluation episodes; the paper's Table 1 in "
+        f"parentheses. Training steps: {', '.join(map(str, steps))}.",
         "",
         "| Environment | Dataset | " + " | ".join(ALGO_NAMES[a] for a in algos) + " |",
         "|---|---|" + "---:|" * len(algos),
@@ -400,14 +500,19 @@ def table_markdown(report, algos):
         )
     lines.append("| **aggregate IQM** | 95% CI | " + " | ".join(agg) + " |")
     methods = sorted({a["method"] for a in report["aggregate"].values() if "method" in a})
-    lines += ["", f"Aggregate: IQM over all runs x tasks of an algorithm, {', '.join(methods) or 'not computed yet'}; "
-              "BC and IBC count each env once (they use no suboptimal data)."]  # fmt: skip
+    lines += ["",
+              "Aggregate: IQM over all runs x tasks of an algorithm, "
+              f"{', '.join(methods) or 'not computed yet'}; BC and IBC count each env once (they "
+              "use no suboptimal data)."]  # fmt: skip
     lines += ours_markdown(report, algos)
     pending = [r for r in report["runs"] if r["status"] != "finished"]
     if pending:
         lines += ["", f"† seeds finished / runs. Not averaged in ({len(pending)}):"]
         for r in sorted(pending, key=lambda r: r["key"]):
-            lines.append(f"- `{r['key']}`: {r['status']}" + (f" (step {r['last_step']})" if r["last_step"] else ""))
+            lines.append(
+                f"- `{r['key']}`: {r['status']}"
+                + (f" (step {r['last_step']})" if r["last_step"] else "")
+            )
     configs = {
         (ALGO_NAMES[a], json.dumps(c["config"]))
         for row in report["table1"]
@@ -415,7 +520,10 @@ def table_markdown(report, algos):
         if c["config"]
     }
     if configs:
-        lines += ["", "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs))]
+        lines += [
+            "",
+            "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs)),
+        ]
     lines += cost_markdown(report["cost"])
     return "\n".join(lines) + "\n"
 
@@ -425,8 +533,9 @@ def ours_markdown(report, algos):
     deterministically), and where our expert sits on D4RL's scale: our halfcheetah expert is
     below D4RL's, so a D4RL-normalised halfcheetah cell reads against the paper only beside it."""
     names = " | ".join(ALGO_NAMES[a] for a in algos)
-    lines = ["", "The same runs on our normalisation (100 = our expert's deterministic return, 0 = random "
-             "actions), and our expert on D4RL's scale:", "",
+    lines = ["",
+             "The same runs on our normalisation (100 = our expert's deterministic return, 0 = "
+             "random actions), and our expert on D4RL's scale:", "",
              f"| Environment | Dataset | our expert, D4RL-normalised | {names} |",
              "|---|---|---:|" + "---:|" * len(algos)]  # fmt: skip
     for row in report["table1"]:
@@ -436,8 +545,15 @@ def ours_markdown(report, algos):
         cells = []
         for algo in algos:
             c = row["cells"][algo]
-            cells.append(cell([s["final_ours"] for s in c["seeds"].values() if s["status"] == "finished"], c["runs"]))
-        lines.append(f"| {row['env']} | {row['dataset']} | {float(expert):.1f} | " + " | ".join(cells) + " |")
+            cells.append(
+                cell(
+                    [s["final_ours"] for s in c["seeds"].values() if s["status"] == "finished"],
+                    c["runs"],
+                )
+            )
+        lines.append(
+            f"| {row['env']} | {row['dataset']} | {float(expert):.1f} | " + " | ".join(cells) + " |"
+        )
     return lines
 
 
@@ -450,22 +566,33 @@ def fig2_data(groups):
             continue
         config = json.loads(config)
         defaults = script_parser("irmirl").get_default
-        td, ratio = config.pop("td_weight", defaults("td_weight")), config.pop("expert_ratio", defaults("expert_ratio"))
+        td, ratio = (
+            config.pop("td_weight", defaults("td_weight")),
+            config.pop("expert_ratio", defaults("expert_ratio")),
+        )
         scores = [r["final"] for r in group if r["status"] == "finished"]
         grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
-            "iqm": common.iqm(scores) if scores else None, "finished": len(scores), "runs": len(group),
+            "iqm": common.iqm(scores) if scores else None,
+            "finished": len(scores), "runs": len(group),
         }  # fmt: skip
     best = {}
     for (env, dataset, base), grid in grids.items():
         if len(grid) > 1 and len(grid) > len(best.get((env, dataset), (None, {}))[1]):
             best[(env, dataset)] = (base, grid)
     out = []
-    for (env, dataset), (base, grid) in sorted(best.items(), key=lambda kv: (kv[0][1] != "medium-expert", kv[0])):
+    for (env, dataset), (base, grid) in sorted(
+        best.items(), key=lambda kv: (kv[0][1] != "medium-expert", kv[0])
+    ):
         tds, ratios = sorted({k[0] for k in grid}), sorted({k[1] for k in grid})
-        cells = [{"td_weight": t, "expert_ratio": e, **grid[(t, e)]} for t in tds for e in ratios if (t, e) in grid]
+        cells = [
+            {"td_weight": t, "expert_ratio": e, **grid[(t, e)]}
+            for t in tds
+            for e in ratios
+            if (t, e) in grid
+        ]
         out.append({
-            "env": env, "dataset": dataset, "td_weight": tds, "expert_ratio": ratios, "cells": cells,
-            "other_flags": json.loads(base),
+            "env": env, "dataset": dataset, "td_weight": tds, "expert_ratio": ratios,
+            "cells": cells, "other_flags": json.loads(base),
         })  # fmt: skip
     return out
 
@@ -497,17 +624,33 @@ def plot_figures(report, out_dir):
     if report["fig2"]:
         grids = report["fig2"]
         fig, axes = plt.subplots(
-            1, len(grids), figsize=(4.2 * len(grids), 3.6), dpi=120, squeeze=False, layout="constrained"
+            1,
+            len(grids),
+            figsize=(4.2 * len(grids), 3.6),
+            dpi=120,
+            squeeze=False,
+            layout="constrained",
         )
         for ax, g in zip(axes[0], grids):
             values = np.full((len(g["td_weight"]), len(g["expert_ratio"])), np.nan)
             for c in g["cells"]:
-                i, j = g["td_weight"].index(c["td_weight"]), g["expert_ratio"].index(c["expert_ratio"])
+                i, j = (
+                    g["td_weight"].index(c["td_weight"]),
+                    g["expert_ratio"].index(c["expert_ratio"]),
+                )
                 values[i, j] = np.nan if c["iqm"] is None else c["iqm"]
                 mark = "" if c["finished"] == c["runs"] else f"\n{c['finished']}/{c['runs']} seeds"
                 text = "—" if c["iqm"] is None else f"{c['iqm']:.1f}"
                 dark = c["iqm"] is None or c["iqm"] < 60  # white on the dark end of viridis
-                ax.text(j, i, text + mark, ha="center", va="center", fontsize=8, color="white" if dark else "black")
+                ax.text(
+                    j,
+                    i,
+                    text + mark,
+                    ha="center",
+                    va="center",
+                    fontsize=8,
+                    color="white" if dark else "black",
+                )
             image = ax.imshow(values, cmap="viridis", vmin=0, vmax=110, origin="lower")
             ax.set_xticks(range(len(g["expert_ratio"])), [f"{v:g}" for v in g["expert_ratio"]])
             ax.set_yticks(range(len(g["td_weight"])), [f"{v:g}" for v in g["td_weight"]])
@@ -517,13 +660,15 @@ def plot_figures(report, out_dir):
         fig.colorbar(image, ax=axes[0].tolist(), label="D4RL-normalised IQM across seeds")
         written.append(_save(fig, os.path.join(out_dir, "fig2.png"), plt))
     if report["fig3"]:
-        panels = sorted({(c["env"], c["dataset"]) for c in report["fig3"] if c["dataset"]}) or sorted(
-            {(c["env"], None) for c in report["fig3"]}
-        )
+        panels = sorted(
+            {(c["env"], c["dataset"]) for c in report["fig3"] if c["dataset"]}
+        ) or sorted({(c["env"], None) for c in report["fig3"]})
         envs = sorted({e for e, _ in panels}, key=lambda e: _index(ENV_ORDER, e))
         datasets = sorted({d for _, d in panels}, key=lambda d: (_index(DATASET_ORDER, d), d))
         size = (4.5 * len(datasets), 3.2 * len(envs))
-        fig, axes = plt.subplots(len(envs), len(datasets), figsize=size, dpi=120, squeeze=False, layout="constrained")
+        fig, axes = plt.subplots(
+            len(envs), len(datasets), figsize=size, dpi=120, squeeze=False, layout="constrained"
+        )
         for i, env in enumerate(envs):
             for j, dataset in enumerate(datasets):
                 ax = axes[i][j]
@@ -552,14 +697,19 @@ def _save(fig, path, plt):
 
 
 def report_main(args):
-    """Table 1 (table1.md), everything behind it (report.json) and Fig. 2, Fig. 3 (PNG) of a folder of runs."""
+    """Table 1 (table1.md), everything behind it (report.json) and Fig. 2, Fig. 3
+    (PNG) of a folder of runs."""
     if not os.path.isdir(args.sweep_dir):
-        raise UserError(f"{args.sweep_dir}: no such folder; give the --sweep-dir of a sweep or a folder of runs")
+        raise UserError(
+            f"{args.sweep_dir}: no such folder; give the --sweep-dir of a sweep or a folder of runs"
+        )
     if not args.no_figures:
         try:
             import matplotlib  # noqa: F401
         except ImportError:
-            raise UserError('the figures need matplotlib: pip install -e ".[report]" (or pass --no-figures)')
+            raise UserError(
+                'the figures need matplotlib: pip install -e ".[report]" (or pass --no-figures)'
+            )
     out = args.out or os.path.join(args.sweep_dir, "report")
     if problem := common.folder_problem(out):
         raise UserError(f"{out}: {problem}; give the report an --out folder you can write")
@@ -584,14 +734,22 @@ def curves_main(args):
     """One metric of each run folder against the step, to a PNG: runs that share a label are
     averaged per step (the steps all of them logged), the band is their min-max."""
     if args.label is not None and len(args.label) != len(args.runs):
-        raise UserError(f"{len(args.label)} --label for {len(args.runs)} runs; give one per run or none")
+        raise UserError(
+            f"{len(args.label)} --label for {len(args.runs)} runs; give one per run or none"
+        )
     plt = pyplot()
     groups = defaultdict(list)
     for i, run in enumerate(args.runs):
         if not os.path.isfile(os.path.join(run, "metrics.jsonl")):
-            raise UserError(f"{run}/metrics.jsonl does not exist; give run folders written by the scripts")
-        points = {s: r[args.metric] for s, r in sorted(read_metrics(run).items()) if args.metric in r}
-        groups[args.label[i] if args.label else os.path.basename(os.path.normpath(run))].append(points)
+            raise UserError(
+                f"{run}/metrics.jsonl does not exist; give run folders written by the scripts"
+            )
+        points = {
+            s: r[args.metric] for s, r in sorted(read_metrics(run).items()) if args.metric in r
+        }
+        groups[args.label[i] if args.label else os.path.basename(os.path.normpath(run))].append(
+            points
+        )
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
     for label, runs in groups.items():
         steps = sorted(set.intersection(*[set(points) for points in runs]))
@@ -628,22 +786,36 @@ def pyplot():
 def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["curves"]:
-        p = common.ArgumentParser(prog="report.py curves", description="Curves of one metric of run folders, to a PNG.")
+        p = common.ArgumentParser(
+            prog="report.py curves", description="Curves of one metric of run folders, to a PNG."
+        )
         p.add_argument("runs", nargs="+", help="run folders (each with metrics.jsonl)")
-        p.add_argument("--metric", default="eval/normalized_score", help="metric to plot against step")
-        p.add_argument("--label", action="append", default=None, help="one per run; equal labels are averaged")
+        p.add_argument(
+            "--metric", default="eval/normalized_score", help="metric to plot against step"
+        )
+        p.add_argument(
+            "--label", action="append", default=None, help="one per run; equal labels are averaged"
+        )
         p.add_argument("--title", default=None)
         p.add_argument("--out", default="curves.png", help="PNG to write")
         args = p.parse_args(argv[1:])
         args.command = "curves"
         return args
     p = common.ArgumentParser(
-        description=__doc__.splitlines()[0], epilog="`report.py curves RUN...` plots a metric of given run folders."
+        description=__doc__.split("\n\n")[0],
+        epilog="`report.py curves RUN...` plots a metric of given run folders.",
     )
     p.add_argument("sweep_dir", help="a sweep's --sweep-dir, or any folder of run folders")
     p.add_argument("--out", default=None, help="where to write (default SWEEP_DIR/report)")
-    p.add_argument("--reps", type=common.POSITIVE_INT, default=2000, help="bootstrap resamples of the aggregate")
-    p.add_argument("--curve-reps", type=common.POSITIVE_INT, default=500, help="bootstrap resamples per curve")
+    p.add_argument(
+        "--reps",
+        type=common.POSITIVE_INT,
+        default=2000,
+        help="bootstrap resamples of the aggregate",
+    )
+    p.add_argument(
+        "--curve-reps", type=common.POSITIVE_INT, default=500, help="bootstrap resamples per curve"
+    )
     p.add_argument("--no-figures", action="store_true", help="tables only (no matplotlib needed)")
     p.add_argument("--workers", type=csv(common.POSITIVE_INT), default=[1, 8, 24, 72],
                    help="worker counts of the cost table's time for the full Table 1")  # fmt: skip

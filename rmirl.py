@@ -1,4 +1,5 @@
-"""RMIRL: robust model-based offline IRL with an explicit reward (Wei et al. 2023), the paper's baseline.
+"""RMIRL: robust model-based offline IRL with an explicit reward (Wei et al. 2023), the paper's
+baseline.
 
 Wei, Zeng, Hong, Xu, Liu & Hong (2023), "A Bayesian Approach to Robust Inverse Reinforcement
 Learning", as re-implemented by "Implicit vs. Explicit Offline Inverse Reinforcement Learning:
@@ -31,77 +32,105 @@ import dynamics
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
+    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    its flags and defaults)."""
     # fmt: off
-    p = common.ArgumentParser(description=__doc__.splitlines()[0])
+    p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
     common.add_common_args(p, total_steps=1_000_000, num_expert_trajs=10)
-    positive_int, positive, non_negative = common.POSITIVE_INT, common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
+    positive_int, positive, non_negative = (
+        common.POSITIVE_INT, common.POSITIVE_FLOAT, common.NON_NEGATIVE_FLOAT
+    )
     g = p.add_argument_group("RMIRL (Appendix C; where it is silent, the authors' release)")
     g.add_argument("--expert-ratio", type=common.UNIT_FLOAT, default=0.5,
-                   help="share of model-rollout start states drawn from expert states (Appendix C: half)")
+                   help="share of model-rollout start states drawn from expert "
+                   "states (Appendix C: half)")
     g.add_argument("--gamma", type=common.OPEN_UNIT_FLOAT, default=0.99, help="discount factor")
-    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3, help="Polyak rate of the target critic")
+    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=5e-3,
+                   help="Polyak rate of the target critic")
     g.add_argument("--alpha", type=positive, default=0.1,
-                   help="initial SAC temperature, then tuned automatically (Appendix C; release: 0.1)")
+                   help="initial SAC temperature, then tuned automatically "
+                   "(Appendix C; release: 0.1)")
     g.add_argument("--target-entropy", type=float, default=None,
                    help="entropy the temperature is tuned towards (default: -|A|, SAC's)")
     g.add_argument("--batch-size", type=common.ranged(int, 2), default=256,
                    help="rows per critic and actor step: offline data and model rollouts together")
     g.add_argument("--data-ratio", type=common.UNIT_FLOAT, default=0.5,
-                   help="share of each policy batch drawn from the suboptimal data, the rest from rollouts")
-    g.add_argument("--actor-lr", type=positive, default=3e-4, help="Adam learning rate of the policy")
-    g.add_argument("--critic-lr", type=positive, default=3e-4, help="Adam learning rate of the critic")
-    g.add_argument("--alpha-lr", type=positive, default=3e-4, help="Adam learning rate of log alpha")
+                   help="share of each policy batch drawn from the suboptimal data, "
+                   "the rest from rollouts")
+    g.add_argument("--actor-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the policy")
+    g.add_argument("--critic-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the critic")
+    g.add_argument("--alpha-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of log alpha")
     g.add_argument("--num-q", type=int, default=2, choices=[1, 2],
                    help="Q heads: 2 = double Q (min for targets and the actor), 1 = single Q")
     g.add_argument("--q-clip", type=positive, default=1000.0,
-                   help="target values Q_targ(s',a') are clipped to [-q-clip, q-clip] (never the online Q)")
+                   help="target values Q_targ(s',a') are clipped to [-q-clip, q-clip] "
+                   "(never the online Q)")
     g.add_argument("--use-terminals", action="store_true",
-                   help="cut V(s') at terminal flags (dataset flags, the env's rule in the model) and stop "
-                        "model rollouts there (Appendix C: off, terminal flags hurt RMIRL; the release: on)")
+                   help="cut V(s') at terminal flags (dataset flags, the env's rule in the model) "
+                        "and stop model rollouts there (Appendix C: off, terminal flags hurt "
+                        "RMIRL; the release: on)")
     g = p.add_argument_group("reward model (Appendix C; values of the authors' release)")
     g.add_argument("--reward-every", type=positive_int, default=10,
-                   help="one reward step every N policy steps, from the policy's rollout buffer (Appendix C)")
+                   help="one reward step every N policy steps, from the policy's "
+                   "rollout buffer (Appendix C)")
     g.add_argument("--reward-batch-size", type=positive_int, default=256,
                    help="expert pairs and rollout pairs per reward step (each)")
-    g.add_argument("--reward-lr", type=positive, default=3e-4, help="Adam learning rate of the reward")
-    g.add_argument("--reward-clip", type=positive, default=10.0, help="the reward is clipped to [-clip, clip]")
+    g.add_argument("--reward-lr", type=positive, default=3e-4,
+                   help="Adam learning rate of the reward")
+    g.add_argument("--reward-clip", type=positive, default=10.0,
+                   help="the reward is clipped to [-clip, clip]")
     g.add_argument("--gp-weight", type=non_negative, default=10.0,
                    help="weight of the hinge gradient penalty on the reward (0 = off)")
     g.add_argument("--gp-target", type=non_negative, default=1.0,
                    help="hinge target of ||grad_(s,a) r||_inf at expert-rollout interpolations")
-    g.add_argument("--reward-l2", type=non_negative, default=1e-5, help="weight of sum ||psi||^2 / 2")
+    g.add_argument("--reward-l2", type=non_negative, default=1e-5,
+                   help="weight of sum ||psi||^2 / 2")
     g = p.add_argument_group("model rollouts (Appendix C; the authors' release where it is silent)")
-    g.add_argument("--rollout-batch-size", type=positive_int, default=5000, help="start states per rollout refresh")
+    g.add_argument("--rollout-batch-size", type=positive_int, default=5000,
+                   help="start states per rollout refresh")
     g.add_argument("--rollout-length", type=positive_int, default=40,
                    help="model steps per rollout (the paper gives none for RMIRL; release: 40)")
-    g.add_argument("--rollout-every", type=positive_int, default=250, help="refresh the rollout buffer every N steps")
+    g.add_argument("--rollout-every", type=positive_int, default=250,
+                   help="refresh the rollout buffer every N steps")
     g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
-                   help="rollout transitions kept, first in first out (release: 1M, about the last 5 refreshes)")
+                   help="rollout transitions kept, first in first out (release: 1M, about "
+                   "the last 5 refreshes)")
     g.add_argument("--obs-limit", type=positive, default=30.0,
-                   help="stop a rollout once any normalised |obs| > this, restart the row (Appendix C)")
-    g = p.add_argument_group("dynamics ensemble: adversarial training (eq. 14-15; values of the authors' release)")
-    g.add_argument("--adv-every", type=positive_int, default=1000, help="adversarial model update every N steps")
+                   help="stop a rollout once any normalised |obs| > this, restart "
+                   "the row (Appendix C)")
+    g = p.add_argument_group("dynamics ensemble: adversarial training (eq. 14-15; values of "
+                             "the authors' release)")
+    g.add_argument("--adv-every", type=positive_int, default=1000,
+                   help="adversarial model update every N steps")
     g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=100,
                    help="gradient steps per adversarial update")
     g.add_argument("--adv-batch-size", type=positive_int, default=256,
-                   help="adversarial rollout rows (half from expert states) and model-NLL rows per step")
+                   help="adversarial rollout rows (half from expert states) and "
+                   "model-NLL rows per step")
     g.add_argument("--adv-rollout-length", type=positive_int, default=40,
-                   help="model steps of the branched adversarial rollout before a fresh batch of starts")
+                   help="model steps of the branched adversarial rollout before a "
+                   "fresh batch of starts")
     g.add_argument("--adv-weight", type=non_negative, default=0.05,
                    help="1/lambda: weight of the adversarial REINFORCE term")
     g.add_argument("--adv-clip", type=positive, default=10.0,
                    help="normalised advantages are clipped to [-adv-clip, adv-clip]")
-    g.add_argument("--dynamics-lr", type=positive, default=1e-4, help="Adam learning rate of the adversarial update")
+    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
+                   help="Adam learning rate of the adversarial update")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/rmirl.md)")
     g.add_argument("--default-init-critic", dest="zero_init_critic", action="store_false",
-                   help="PyTorch's default init for the last critic layer (release: zero weights and bias)")
+                   help="PyTorch's default init for the last critic layer (release: "
+                   "zero weights and bias)")
     g.add_argument("--grad-clip", type=non_negative, default=1000.0,
-                   help="gradient-norm clip of every update (critic, actor, alpha, reward, model; 0 = off)")
+                   help="gradient-norm clip of every update (critic, actor, alpha, "
+                   "reward, model; 0 = off)")
     g.add_argument("--no-adv-dim-scale", dest="adv_dim_scale", action="store_false",
                    help="do not divide the REINFORCE term by obs_dim + 1 (the release divides)")
     g.add_argument("--policy-data-with-expert", action="store_true",
-                   help="draw the data half of each policy batch from D^ES, suboptimal + expert rows (release)")
+                   help="draw the data half of each policy batch from D^ES, suboptimal + "
+                   "expert rows (release)")
     # fmt: on
     dynamics.add_dynamics_args(p)
     return p
@@ -113,7 +142,8 @@ def parse_args(argv=None):
 
 # ---------------------------------------------------------------- losses (eq. 2/9, 14-15, SAC)
 def reward_contrast(r_expert, r_rollout):
-    """Preference learning of eq. 9, negated for minimisation: -(E_{D^E}[r(s,a)] - E_{d_M^pi}[r(s,a)])."""
+    """Preference learning of eq. 9, negated for minimisation:
+    -(E_{D^E}[r(s,a)] - E_{d_M^pi}[r(s,a)])."""
     return r_rollout.mean() - r_expert.mean()
 
 
@@ -141,9 +171,10 @@ def soft_value(q_next, logp_next, alpha):
 
 
 def soft_td_target(reward, q_next, logp_next, alpha, gamma, q_clip, not_done=None):
-    """SAC's target with the learned reward: y = r(s,a) + gamma (clip(min_k Qbar_k(s',a')) - alpha log pi(a'|s')).
-    Only the target value is clipped (Al-Hafez et al. 2023, as the release); `not_done` (1 - d')
-    is given only with --use-terminals. The caller computes every input without gradient."""
+    """SAC's target with the learned reward: y = r(s,a) + gamma (clip(min_k Qbar_k(s',a')) -
+    alpha log pi(a'|s')). Only the target value is clipped (Al-Hafez et al. 2023, as the
+    release); `not_done` (1 - d') is given only with --use-terminals. The caller computes every
+    input without gradient."""
     v_next = soft_value(q_next.clamp(-q_clip, q_clip), logp_next, alpha)
     if not_done is not None:
         v_next = v_next * not_done
@@ -218,8 +249,13 @@ class Actor(nn.Module):
 
     @staticmethod
     def _log_prob_pre_tanh(mean, log_std, pre_tanh):
-        gauss = (-0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        gauss = (
+            -0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2)
+            - log_std
+            - 0.5 * math.log(2 * math.pi)
+        ).sum(-1)
+        # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)),
+        # stable for large |u|
         return gauss - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
 
     def sample(self, obs, generator=None):
@@ -240,19 +276,26 @@ class Actor(nn.Module):
 
 
 class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul (weights [members, in, out]).
-    Used by the dynamics ensemble and by the critics (one member per Q head)."""
+    """`members` independent linear layers evaluated as one batched matmul
+    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
+    Q head)."""
 
     def __init__(self, members, in_features, out_features):
         super().__init__()
         bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.weight = nn.Parameter(
+            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
+        )
         self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
 
     def forward(self, x, members=None):
         """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
         tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        weight, bias = (
+            (self.weight, self.bias)
+            if members is None
+            else (self.weight[members], self.bias[members])
+        )
         if x.dim() == 2:
             x = x.expand(weight.shape[0], -1, -1)
         return torch.baddbmm(bias, x, weight)
@@ -265,7 +308,9 @@ class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim, heads=2, hidden=256, layers=3, zero_init_last=False):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
-        self.layers = nn.ModuleList(EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.layers = nn.ModuleList(
+            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+        )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
             nn.init.zeros_(self.layers[-1].bias)
@@ -288,7 +333,8 @@ class LogAlpha(nn.Module):
 
 
 def learned_reward(reward_net, obs, act, clip):
-    """r_psi(s,a) of a one-head Critic, hard-clipped to [-clip, clip] (the release: +-10), [batch]."""
+    """r_psi(s,a) of a one-head Critic, hard-clipped to [-clip, clip] (the
+    release: +-10), [batch]."""
     return reward_net(obs, act)[0].clamp(-clip, clip)
 
 
@@ -301,15 +347,20 @@ def reward_loss_terms(reward_net, expert, rollout, args, u=None):
     fresh uniforms. Returns (terms, diagnostics)."""
     n = expert["observations"].shape[0]
     if u is None:
-        u = torch.rand(n, 1, device=expert["observations"].device, dtype=expert["observations"].dtype)
-    obs_hat = interpolate(expert["observations"], rollout["observations"][:n], u).requires_grad_(True)
+        u = torch.rand(
+            n, 1, device=expert["observations"].device, dtype=expert["observations"].dtype
+        )
+    obs_hat = interpolate(expert["observations"], rollout["observations"][:n], u).requires_grad_(
+        True
+    )
     act_hat = interpolate(expert["actions"], rollout["actions"][:n], u).requires_grad_(True)
     obs = torch.cat([expert["observations"], rollout["observations"], obs_hat])
     act = torch.cat([expert["actions"], rollout["actions"], act_hat])
     r = learned_reward(reward_net, obs, act, args.reward_clip)
     r_expert, r_rollout, r_hat = r.split([n, rollout["observations"].shape[0], n])
     grad_obs, grad_act = torch.autograd.grad(r_hat.sum(), (obs_hat, act_hat), create_graph=True)
-    norm = torch.maximum(grad_obs.abs().amax(-1), grad_act.abs().amax(-1))  # L-inf over all (s, a) dims
+    # L-inf over all (s, a) dims
+    norm = torch.maximum(grad_obs.abs().amax(-1), grad_act.abs().amax(-1))
     terms = {
         "reward_contrast": reward_contrast(r_expert, r_rollout),
         "reward_gradient_penalty": hinge_gradient_penalty(norm, args.gp_target),
@@ -326,7 +377,9 @@ def reward_loss_terms(reward_net, expert, rollout, args, u=None):
             "values/reward_rollout": r_rollout.mean(),
             "values/reward_grad_inf_norm": norm.mean(),
             # share of rows at the +-clip, where the hard clip passes no gradient
-            "values/reward_at_clip": (torch.cat([r_expert, r_rollout]).abs() >= args.reward_clip).float().mean(),
+            "values/reward_at_clip": (torch.cat([r_expert, r_rollout]).abs() >= args.reward_clip)
+            .float()
+            .mean(),
         }
     return terms, diagnostics
 
@@ -337,7 +390,9 @@ def critic_loss_terms(critic, critic_target, actor, reward_net, batch, args, alp
     r(s,a) + gamma V(s') is computed without gradient: neither the reward nor the target net nor
     the actor moves here. Returns (terms, diagnostics)."""
     with torch.no_grad():
-        reward = learned_reward(reward_net, batch["observations"], batch["actions"], args.reward_clip)
+        reward = learned_reward(
+            reward_net, batch["observations"], batch["actions"], args.reward_clip
+        )
         next_act, next_logp = actor.sample(batch["next_observations"])
         q_next = critic_target(batch["next_observations"], next_act).min(0).values
         not_done = 1 - batch["terminals"] if args.use_terminals else None
@@ -367,7 +422,9 @@ def policy_loss_terms(actor, critic, obs, alpha):
     return actor_loss(q, logp, alpha), logp.detach()
 
 
-def adversarial_loss_terms(model, actor, critic, reward_net, obs, data, args, alpha, terminal_fn=None):
+def adversarial_loss_terms(
+    model, actor, critic, reward_net, obs, data, args, alpha, terminal_fn=None
+):
     """Eq. 14 for RMIRL: (1/lambda) E_{d_M^pi}[...] by eq. 15's REINFORCE, with the advantage
     r(s,a) + gamma V(s') - Q(s,a) (online critic, min over heads, V(s') soft), + the supervised
     NLL averaged over the elites on a D^ES batch `data`. Only the elites run (the release keeps
@@ -377,7 +434,9 @@ def adversarial_loss_terms(model, actor, critic, reward_net, obs, data, args, al
     with torch.no_grad():
         act = actor.sample(obs)[0]
         reward = learned_reward(reward_net, obs, act, args.reward_clip)
-    mean, logvar = model(torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), elites)
+    mean, logvar = model(
+        torch.cat([obs, data["observations"]]), torch.cat([act, data["actions"]]), elites
+    )
     with torch.no_grad():
         # s' ~ M: a uniformly chosen elite per row, then its Gaussian
         member = torch.randint(0, elites.numel(), (n,), device=obs.device)
@@ -385,14 +444,22 @@ def adversarial_loss_terms(model, actor, critic, reward_net, obs, data, args, al
         z = mean[member, rows] + torch.randn_like(obs) * (0.5 * logvar[member, rows]).exp()
         next_obs = model.next_obs(obs, z)
         next_act, next_logp = actor.sample(next_obs)
-        q_now, q_next = critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
+        q_now, q_next = (
+            critic(torch.cat([obs, next_obs]), torch.cat([act, next_act])).min(0).values.split(n)
+        )
         v_next = soft_value(q_next.clamp(-args.q_clip, args.q_clip), next_logp, alpha)
         if terminal_fn is not None:
             v_next = v_next * (~terminal_fn(next_obs)).float()
-        advantage = normalise_advantage(model_advantage(reward, v_next, q_now, args.gamma), args.adv_clip)
-    log_m = dynamics.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel()))
+        advantage = normalise_advantage(
+            model_advantage(reward, v_next, q_now, args.gamma), args.adv_clip
+        )
+    log_m = dynamics.elite_log_likelihood(
+        mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel())
+    )
     target = model.target(data["observations"], data["next_observations"])
-    nll = dynamics.dynamics_nll(mean[:, n:], logvar[:, n:], target, model.max_logvar, model.min_logvar, "mean")
+    nll = dynamics.dynamics_nll(
+        mean[:, n:], logvar[:, n:], target, model.max_logvar, model.min_logvar, "mean"
+    )
     # the release divides by its model's output size, obs_dim + 1 (it also predicted the reward):
     # log M sums obs_dim log-densities, the NLL averages them
     weight = args.adv_weight / (obs.shape[1] + 1 if args.adv_dim_scale else 1)
@@ -423,38 +490,57 @@ def setup(args):
     torch.set_num_threads(args.threads)
     device = common.get_device(args.device)
     common.set_seed(args.seed)
-    run = dynamics.load_irl_data(args, device)  # D^E (10 random full trajectories), D^S, D^ES, obs statistics
+    # D^E (10 random full trajectories), D^S, D^ES, obs statistics
+    run = dynamics.load_irl_data(args, device)
     run.device = device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+    run.terminal_fn = (
+        dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+    )
     run.target_entropy = -float(act_dim) if args.target_entropy is None else args.target_entropy
-    # the data half of each policy batch: D^S (default) or D^ES with its terminal flags (the release's T)
+    # the data half of each policy batch: D^S (default) or D^ES with its terminal
+    # flags (the release's T)
     data_sources = (run.expert, run.subopt) if args.policy_data_with_expert else (run.subopt,)
     run.policy_data = {k: torch.cat([s[k] for s in data_sources]) for k in BATCH_KEYS}
 
     run.actor = Actor(obs_dim, act_dim).to(device)
-    run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(device)
+    run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(
+        device
+    )
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
     run.reward = Critic(obs_dim, act_dim, heads=1).to(device)
     run.log_alpha = LogAlpha(args.alpha).to(device)
-    run.dynamics = dynamics.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(device)
+    run.dynamics = dynamics.DynamicsEnsemble(
+        obs_dim, act_dim, args.num_members, args.num_elites
+    ).to(device)
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
     run.alpha_opt = torch.optim.Adam(run.log_alpha.parameters(), lr=args.alpha_lr, **adam)
     run.reward_opt = torch.optim.Adam(run.reward.parameters(), lr=args.reward_lr, **adam)
     run.dynamics_opt = torch.optim.Adam(run.dynamics.parameters(), lr=args.dynamics_lr, **adam)
-    run.critic_params, run.target_params = list(run.critic.parameters()), list(run.critic_target.parameters())
-    run.actor_params, run.reward_params = list(run.actor.parameters()), list(run.reward.parameters())
+    run.critic_params, run.target_params = (
+        list(run.critic.parameters()),
+        list(run.critic_target.parameters()),
+    )
+    run.actor_params, run.reward_params = (
+        list(run.actor.parameters()),
+        list(run.reward.parameters()),
+    )
     run.dynamics_params = [p for group in run.dynamics_opt.param_groups for p in group["params"]]
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
-    run.rollout_buffer = dynamics.TransitionBuffer(args.rollout_buffer_size, obs_dim, act_dim, device)
-    run.reward_means = common.RunningMeans(0)  # the reward step's metrics, averaged over its own steps
+    run.rollout_buffer = dynamics.TransitionBuffer(
+        args.rollout_buffer_size, obs_dim, act_dim, device
+    )
+    # the reward step's metrics, averaged over its own steps
+    run.reward_means = common.RunningMeans(0)
     return run
 
 
 def start_states(run, args, n):
-    return mixed_start_states(run.expert["observations"], run.subopt["observations"], n, args.expert_ratio)
+    return mixed_start_states(
+        run.expert["observations"], run.subopt["observations"], n, args.expert_ratio
+    )
 
 
 def refresh_rollouts(run, args):
@@ -513,13 +599,16 @@ def adversarial_phase(run, args, alpha):
         terms, next_obs = adversarial_loss_terms(
             run.dynamics, run.actor, run.critic, run.reward, obs, data, args, alpha, run.terminal_fn
         )
-        # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the release's weight decay)
+        # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the
+        # release's weight decay)
         model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
         optimizer_step(run.dynamics_opt, model_loss, run.dynamics_params, args.grad_clip)
         restart = (next_obs.abs() > args.obs_limit).any(-1)
         if run.terminal_fn is not None:
             restart |= run.terminal_fn(next_obs)
-        sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach(), restart.float().mean()])
+        sums += torch.stack(
+            [terms["adversarial"].detach(), terms["model_nll"].detach(), restart.float().mean()]
+        )
         if (i + 1) % args.adv_rollout_length == 0:
             obs = start_states(run, args, n)
         else:
@@ -532,14 +621,18 @@ def reward_correlation(run, args):
     """Diagnostic only (rewards are never trained on): Pearson correlation of the learned
     reward r_psi(s,a) with the dataset reward on held-out expert trajectories plus up to 10k
     suboptimal transitions."""
-    parts = ([run.heldout] if run.heldout is not None else []) + [{k: v[:10_000] for k, v in run.subopt.items()}]
+    parts = ([run.heldout] if run.heldout is not None else []) + [
+        {k: v[:10_000] for k, v in run.subopt.items()}
+    ]
     data = {k: torch.cat([p[k] for p in parts]) for k in ("observations", "actions", "rewards")}
     reward = learned_reward(run.reward, data["observations"], data["actions"], args.reward_clip)
     return float(np.corrcoef(reward.cpu().numpy(), data["rewards"].cpu().numpy())[0, 1])
 
 
 def evaluate(run, args, episodes, step):
-    metrics = common.evaluate_policy(run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device)
+    metrics = common.evaluate_policy(
+        run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device
+    )
     return metrics | {"diagnostics/reward_correlation": reward_correlation(run, args)}
 
 
@@ -554,11 +647,14 @@ def train_step(run, args, step, means):
     # 2. policy batch: offline rows and rollout rows
     batch = sample_batches(run, args)
     # 3. critic: soft TD on the learned reward, r = sg(r_psi(s,a))
-    terms, diagnostics = critic_loss_terms(run.critic, run.critic_target, run.actor, run.reward, batch, args, alpha)
+    terms, diagnostics = critic_loss_terms(
+        run.critic, run.critic_target, run.actor, run.reward, batch, args, alpha
+    )
     optimizer_step(run.critic_opt, terms["critic"], run.critic_params, args.grad_clip)
     # 4. actor: SAC's policy step against the updated critic, on the same states
     loss_actor, logp = policy_loss_terms(run.actor, run.critic, batch["observations"], alpha)
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)  # no gradient into the critic
+    # no gradient into the critic
+    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     # 5. temperature: towards the target entropy (-|A|), with the actor step's log pi
     loss_alpha = alpha_loss(run.log_alpha.value, logp, run.target_entropy)
     optimizer_step(run.alpha_opt, loss_alpha, [run.log_alpha.value], args.grad_clip)
@@ -569,12 +665,19 @@ def train_step(run, args, step, means):
     if step % args.adv_every == 0 and args.adv_steps > 0:
         adversarial, model_nll, restarted = adversarial_phase(run, args, alpha)
         means.latest.update(
-            {"losses/adversarial": adversarial, "losses/model_nll": model_nll, "rollout/adv_restart_rate": restarted}
+            {
+                "losses/adversarial": adversarial,
+                "losses/model_nll": model_nll,
+                "rollout/adv_restart_rate": restarted,
+            }
         )
     # 8. every --reward-every steps: one reward step, expert pairs against the rollout buffer
     if step % args.reward_every == 0:
         reward_phase(run, args)
-    losses = {f"losses/{k}": v for k, v in terms.items()} | {"losses/actor": loss_actor, "losses/alpha": loss_alpha}
+    losses = {f"losses/{k}": v for k, v in terms.items()} | {
+        "losses/actor": loss_actor,
+        "losses/alpha": loss_alpha,
+    }
     means.add(losses | {"charts/entropy": -logp.mean(), "charts/alpha": alpha} | diagnostics)
 
 
@@ -597,8 +700,9 @@ def main(args):
         return benchmark(args)
     run = setup(args)
     modules = {
-        "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target, "reward": run.reward,
-        "log_alpha": run.log_alpha, "dynamics": run.dynamics, "actor_opt": run.actor_opt,
+        "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
+        "reward": run.reward, "log_alpha": run.log_alpha, "dynamics": run.dynamics,
+        "actor_opt": run.actor_opt,
         "critic_opt": run.critic_opt, "alpha_opt": run.alpha_opt, "reward_opt": run.reward_opt,
         "dynamics_opt": run.dynamics_opt, "rollout_buffer": run.rollout_buffer,
     }  # fmt: skip
@@ -611,9 +715,16 @@ def main(args):
     logger = common.Logger(run_dir, args, args.track, start_step)
     if dynamics_info:
         elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
-        logger.log({"dynamics/pretrain_epochs": dynamics_info["epochs"], "dynamics/holdout_mse_elites": elites_mse}, 0)
+        logger.log(
+            {
+                "dynamics/pretrain_epochs": dynamics_info["epochs"],
+                "dynamics/holdout_mse_elites": elites_mse,
+            },
+            0,
+        )
     checkpoint_every = args.checkpoint_every or args.eval_every
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}  # travels with every checkpoint
+    # travels with every checkpoint
+    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
     bar = common.progress(args.total_steps, start_step, f"rmirl {args.env}", args.no_progress)
     means, logged = common.RunningMeans(start_step), {}
@@ -621,7 +732,9 @@ def main(args):
         train_step(run, args, step, means)
         # one host sync per log period, then evaluation and checkpoint
         if step % args.log_every == 0 or step == args.total_steps:
-            logged = flush_metrics(run, means, step) | {"rollout/buffer_size": run.rollout_buffer.size}
+            logged = flush_metrics(run, means, step) | {
+                "rollout/buffer_size": run.rollout_buffer.size
+            }
             logger.log(logged, step)
         if step % args.eval_every == 0 and step != args.total_steps:
             with means.paused():  # evaluation stays out of updates/s
@@ -647,7 +760,8 @@ def main(args):
                 "script": "rmirl",  # transfer.py reads the reward from here
                 "actor": run.actor.state_dict(),
                 "critic": run.critic.state_dict(),
-                "critic_target": run.critic_target.state_dict(),  # as irmirl.py and recoil.py save it
+                # as irmirl.py and recoil.py save it
+                "critic_target": run.critic_target.state_dict(),
                 "reward": run.reward.state_dict(),  # the explicit reward r_psi(s,a)
                 "dynamics": run.dynamics.state_dict(),
                 "obs_mean": run.obs_mean,
@@ -656,8 +770,9 @@ def main(args):
             },
         )
     print(
-        f"rmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} episodes) "
-        f"{final['eval/normalized_score']:.1f}, mean return {final['eval/return']:.1f}, run folder {run_dir}"
+        f"rmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
+        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
+        f"{final['eval/return']:.1f}, run folder {run_dir}"
     )
     return final  # fmt: skip
 
@@ -694,16 +809,20 @@ def benchmark(args):
     per_rollout = timed(refresh_rollouts, run, args)[0]
     per_adversarial = timed(adversarial_phase, run, args, alpha)[0]
     per_reward = timed(reward_phase, run, args)[0]
-    periodic = per_rollout / args.rollout_every + per_adversarial / args.adv_every + per_reward / args.reward_every
+    periodic = (
+        per_rollout / args.rollout_every
+        + per_adversarial / args.adv_every
+        + per_reward / args.reward_every
+    )
     per_update = 1 / ups - periodic  # the rest of a step: critic, actor, alpha, target
     print(
-        f"rmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps ({args.threads} threads, "
-        f"{run.device}; rollouts every {args.rollout_every}, adversarial every {args.adv_every}, "
-        f"reward every {args.reward_every})\n"
-        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s "
-        f"= {1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase {per_adversarial:.2f} s "
-        f"= {1000 * per_adversarial / args.adv_every:.1f} ms/step; reward step {1000 * per_reward:.1f} ms "
-        f"= {1000 * per_reward / args.reward_every:.1f} ms/step"
+        f"rmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
+        f"({args.threads} threads, {run.device}; rollouts every {args.rollout_every}, adversarial "
+        f"every {args.adv_every}, reward every {args.reward_every})\n"
+        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = "
+        f"{1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase "
+        f"{per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step; reward "
+        f"step {1000 * per_reward:.1f} ms = {1000 * per_reward / args.reward_every:.1f} ms/step"
     )
     return {
         "charts/updates_per_second": ups,

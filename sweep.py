@@ -1,10 +1,12 @@
 """Sweeps: a grid of runs of the unchanged scripts, on this machine, Ray or Slurm.
 
-    python sweep.py --preset table1 --budget 0.01 --jobs 2        # Table 1 at 1% of the paper's steps
-    python sweep.py --preset fig2 --launcher ray --address auto    # Fig. 2 on an existing Ray cluster
+    python sweep.py --preset table1 --budget 0.01 --jobs 2  # Table 1 at 1% of the paper's steps
+    python sweep.py --preset fig2 --launcher ray --address auto  # Fig. 2 on an existing Ray cluster
     python sweep.py --algos irmirl --envs hopper --datasets medium-expert --seeds 1,2,3 \\
-        --set td-weight=0.5,1,2 --set expert-ratio=0,0.5,1 --launcher slurm --partition cpu --time 600
-    python report.py runs/sweep-table1-b0.01     # Table 1 (markdown, JSON), Fig. 2, Fig. 3 (also: sweep.py report)
+        --set td-weight=0.5,1,2 --set expert-ratio=0,0.5,1 \\
+        --launcher slurm --partition cpu --time 600
+    python report.py runs/sweep-table1-b0.01  # Table 1 (markdown, JSON), Fig. 2, Fig. 3
+                                              # (also: sweep.py report)
 
 Every run is `python <algo>.py ...` in its own process with one thread and its own folder
 `<sweep-dir>/<run key>/`; the script writes its usual run folder inside it. Started again
@@ -49,13 +51,28 @@ ENVS = tuple(common.ENV_IDS)
 # one run per env and seed stands in every dataset row of Table 1, as in the paper.
 IGNORES_DATASET = {"bc", "ibc"}
 # flags the sweep sets itself for every run
-RESERVED = {"env", "dataset", "seed", "out", "resume", "threads", "no-progress", "benchmark", "data-dir"}
+RESERVED = {
+    "env",
+    "dataset",
+    "seed",
+    "out",
+    "resume",
+    "threads",
+    "no-progress",
+    "benchmark",
+    "data-dir",
+}
 
 PRESETS = {
     # Table 1: every algorithm, 3 envs x 2 datasets x 3 seeds, the scripts' defaults (the paper's
     # settings: 10 expert trajectories for i-RMIRL and RMIRL, 20 for the others; 1M steps for the
     # model-based methods, 500k for RECOIL and IBC, 200k for BC)
-    "table1": {"algos": ALGOS, "envs": ENVS, "datasets": ("medium-expert", "medium-replay"), "seeds": (1, 2, 3)},
+    "table1": {
+        "algos": ALGOS,
+        "envs": ENVS,
+        "datasets": ("medium-expert", "medium-replay"),
+        "seeds": (1, 2, 3),
+    },
     # Fig. 2: i-RMIRL on medium-expert, TD weight x expert rollout ratio
     "fig2": {
         "algos": ("irmirl",),
@@ -70,7 +87,8 @@ PRESETS = {
 # --threads 1` on the project's 2-core CPU under a load of ~10; docs/sweep.md): the ETA's guess
 # until the sweep's own runs have logged their speed.
 UPDATES_PER_SECOND = {"bc": 106.8, "ibc": 5.8, "recoil": 11.4, "rmirl": 10.6, "irmirl": 8.6}
-MAX_EVALS = 20  # a reduced budget evaluates at most this many times per run (the final 30 episodes aside)
+# a reduced budget evaluates at most this many times per run (the final 30 episodes aside)
+MAX_EVALS = 20
 SCORE = "eval/d4rl_normalized_score"  # the paper's scale
 
 
@@ -81,7 +99,9 @@ _modules, _parsers = {}, {}
 def script(algo):
     if algo not in _modules:
         if not os.path.isfile(os.path.join(ROOT, f"{algo}.py")):
-            raise UserError(f"{algo}.py is not in this checkout; --algos takes {', '.join(present_algos())}")
+            raise UserError(
+                f"{algo}.py is not in this checkout; --algos takes {', '.join(present_algos())}"
+            )
         _modules[algo] = importlib.import_module(algo)
     return _modules[algo]
 
@@ -106,12 +126,19 @@ def parse_script_args(algo, argv):
         with contextlib.redirect_stderr(err):
             return script_parser(algo).parse_flags(argv)
     except SystemExit:
-        message = err.getvalue().strip().splitlines()[-1].removeprefix("error: ").removesuffix(" (see --help)")
+        message = (
+            err.getvalue()
+            .strip()
+            .splitlines()[-1]
+            .removeprefix("error: ")
+            .removesuffix(" (see --help)")
+        )
         raise UserError(f"{algo}.py rejects a flag of the sweep: {message}")
 
 
 def key_part(value):
-    """A flag value as a piece of a run key: a path's file stem, no characters a shell would mind."""
+    """A flag value as a piece of a run key: a path's file stem, no
+    characters a shell would mind."""
     value = dataset_tag(value) if os.sep in value else value
     return re.sub(r"[^A-Za-z0-9._+-]", "_", value)
 
@@ -123,11 +150,18 @@ def parse_set(text):
     scope, _, flag = head.rpartition(":")
     flag = flag.strip().removeprefix("--")
     if not eq or not flag or not values:
-        raise UserError(f"--set {text}: write --set [algo:]flag=v1,v2 (e.g. --set td-weight=0.5,1,2)")
+        raise UserError(
+            f"--set {text}: write --set [algo:]flag=v1,v2 (e.g. --set td-weight=0.5,1,2)"
+        )
     if scope and scope not in ALGOS:
-        raise UserError(f"--set {text}: unknown algorithm {scope!r}; choose one of: {', '.join(ALGOS)}")
+        raise UserError(
+            f"--set {text}: unknown algorithm {scope!r}; choose one of: {', '.join(ALGOS)}"
+        )
     if flag in RESERVED:
-        raise UserError(f"--set {flag}: the sweep sets --{flag} itself (use --envs, --datasets, --seeds, --data-dir)")
+        raise UserError(
+            f"--set {flag}: the sweep sets --{flag} itself (use --envs, --datasets, "
+            "--seeds, --data-dir)"
+        )
     return scope or None, flag, [v.strip() for v in values.split(",")]
 
 
@@ -139,9 +173,13 @@ def flag_values(algo, flag, values):
     for v in values:
         if action.nargs == 0:  # a switch such as --use-terminals: true adds it, false leaves it out
             if v.lower() not in ("true", "false"):
-                raise UserError(f"--set {flag}: --{flag} is a switch; give true or false, got {v!r}")
+                raise UserError(
+                    f"--set {flag}: --{flag} is a switch; give true or false, got {v!r}"
+                )
             on = v.lower() == "true"
-            out.append(([f"--{flag}"] if on else [], action.const if on else action.default, v.lower()))
+            out.append(
+                ([f"--{flag}"] if on else [], action.const if on else action.default, v.lower())
+            )
         else:
             try:
                 parsed = action.type(v) if action.type else v
@@ -169,7 +207,11 @@ def step_flags(algo, budget, given):
         return []
     parser = script_parser(algo)
     default = parser.get_default
-    total = given["total-steps"] if "total-steps" in given else max(1, round(default("total_steps") * budget))
+    total = (
+        given["total-steps"]
+        if "total-steps" in given
+        else max(1, round(default("total_steps") * budget))
+    )
     flags = [] if "total-steps" in given else ["--total-steps", str(total)]
     if "eval-every" not in given:
         every = max(round(default("eval_every") * budget), math.ceil(total / MAX_EVALS), 1)
@@ -203,7 +245,9 @@ def expand(args):
         script(algo)
     for scope, flag, _ in sets:
         if scope is not None and scope not in args.algos:
-            raise UserError(f"--set {scope}:{flag}: {scope} is not among --algos ({','.join(args.algos)})")
+            raise UserError(
+                f"--set {scope}:{flag}: {scope} is not among --algos ({','.join(args.algos)})"
+            )
         if not any(scope in (None, a) and script_parser(a).option(f"--{flag}") for a in args.algos):
             where = f"{scope}.py" if scope else ", ".join(f"{a}.py" for a in args.algos)
             raise UserError(f"--set {flag}: no flag --{flag} in {where}")
@@ -224,20 +268,26 @@ def expand(args):
                         for (flag, axis), (fragment, parsed, differs, label) in zip(mine, combo):
                             argv += fragment
                             given[flag] = parsed
-                            # the key names the grid's axes; a default value leaves it alone, so that
-                            # Fig. 2's cell at the defaults is Table 1's run
+                            # the key names the grid's axes; a default value leaves it alone, so
+                            # that Fig. 2's cell at the defaults is Table 1's run
                             if differs and len(axis) > 1:
                                 labels.append(f"{flag}={key_part(label)}")
                         argv += ["--threads", str(args.cpus_per_run), "--no-progress"]
                         argv += step_flags(algo, args.budget, given)
                         ns = parse_script_args(algo, argv)
-                        tag = dataset_tag(ns.expert_dataset if algo in IGNORES_DATASET else ns.dataset)
+                        tag = dataset_tag(
+                            ns.expert_dataset if algo in IGNORES_DATASET else ns.dataset
+                        )
                         key = "-".join([algo, env, tag, f"s{seed}", *sorted(labels)])
                         if len(key) > 120:  # file names stop at 255 bytes
                             key = f"{key[:100]}-{hashlib.sha1(key.encode()).hexdigest()[:12]}"
-                        names = ([] if algo in IGNORES_DATASET else [ns.dataset]) + [ns.expert_dataset]
+                        names = ([] if algo in IGNORES_DATASET else [ns.dataset]) + [
+                            ns.expert_dataset
+                        ]
                         resources = [
-                            common.builtin_path(env, n, data_dir) for n in names if n in common.BUILTIN_DATASETS
+                            common.builtin_path(env, n, data_dir)
+                            for n in names
+                            if n in common.BUILTIN_DATASETS
                         ]
                         resources += [dynamics_key(ns)] if dynamics_key(ns) else []
                         runs.setdefault(key, {
@@ -252,7 +302,12 @@ def expand(args):
     order = {a: i for i, a in enumerate(ALGOS)}
     return sorted(
         runs.values(),
-        key=lambda r: (-r["total_steps"] / UPDATES_PER_SECOND[r["algo"]], r["seed"], order[r["algo"]], r["key"]),
+        key=lambda r: (
+            -r["total_steps"] / UPDATES_PER_SECOND[r["algo"]],
+            r["seed"],
+            order[r["algo"]],
+            r["key"],
+        ),
     )
 
 
@@ -263,7 +318,7 @@ def _product(axes):
     return combos
 
 
-# ================================================================ one run (on any machine of the sweep)
+# ============================================================ one run (on any machine of the sweep)
 def run_folder(out):
     """The script's run folder inside a run's own `out` (its only subfolder with an args.json or a
     checkpoint.pt; one with a checkpoint wins over a start that died before its first), or None."""
@@ -272,7 +327,8 @@ def run_folder(out):
     folders = sorted(
         os.path.join(out, d)
         for d in os.listdir(out)
-        if os.path.isfile(os.path.join(out, d, "checkpoint.pt")) or os.path.isfile(os.path.join(out, d, "args.json"))
+        if os.path.isfile(os.path.join(out, d, "checkpoint.pt"))
+        or os.path.isfile(os.path.join(out, d, "args.json"))
     )
     with_checkpoint = [f for f in folders if os.path.isfile(os.path.join(f, "checkpoint.pt"))]
     return (with_checkpoint or folders or [None])[-1]
@@ -323,19 +379,32 @@ def execute_run(spec):
         state, folder, step = run_state(out, spec["total_steps"])
         result = {"key": spec["key"], "resumed_from": None, "rc": None, "error": None}
         if state == "finished":
-            return result | {"status": "skipped", "final": read_metrics(folder)[spec["total_steps"]], "seconds": 0.0}
+            return result | {
+                "status": "skipped",
+                "final": read_metrics(folder)[spec["total_steps"]],
+                "seconds": 0.0,
+            }
         status_path = os.path.join(out, "status.json")
         # a resumed run's wall time adds its earlier attempts'; a restart throws their work away
         earlier = earlier_attempts_seconds(out) if state == "resumable" else 0.0
         # written before the script starts, so an attempt killed without cleanup (SIGKILL, a
         # lost node, a session's end) still leaves when it began for the next attempt to count
         with common.atomic_write(status_path) as tmp, open(tmp, "w") as f:
-            json.dump({"key": spec["key"], "status": "running", "started": start, "seconds_before": earlier}, f)
+            json.dump(
+                {
+                    "key": spec["key"],
+                    "status": "running",
+                    "started": start,
+                    "seconds_before": earlier,
+                },
+                f,
+            )
         cmd = [sys.executable, "-c", CHILD, spec["script"], *spec["argv"], "--out", out]
         if state == "resumable":
             cmd += ["--resume", os.path.join(folder, "checkpoint.pt")]
             result["resumed_from"] = step
-        elif folder is not None:  # killed before its first checkpoint: start over, keep the old logs aside
+        # killed before its first checkpoint: start over, keep the old logs aside
+        elif folder is not None:
             os.makedirs(os.path.join(out, ".abandoned"), exist_ok=True)
             shutil.move(folder, os.path.join(out, ".abandoned", os.path.basename(folder)))
         threads = str(spec.get("threads", 1))
@@ -345,14 +414,17 @@ def execute_run(spec):
             "SWEEP_PARENT_PID": str(os.getpid()),
         }
         with open(os.path.join(out, "log.txt"), "a") as log:
-            log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} on {os.uname().nodename}: {shlex.join(cmd[3:])}\n")
+            log.write(
+                f"# {time.strftime('%Y-%m-%d %H:%M:%S')} on {os.uname().nodename}: "
+                f"{shlex.join(cmd[3:])}\n"
+            )
             log.flush()
             with _children_lock:
                 if _stopping.is_set():
                     return result | {"status": "interrupted", "final": None, "seconds": 0.0}
                 proc = subprocess.Popen(
-                    cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=ROOT,
-                    pass_fds=(lock.fileno(),),
+                    cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                    cwd=ROOT, pass_fds=(lock.fileno(),),
                 )  # fmt: skip
                 _children.add(proc)
             rc = proc.wait()
@@ -366,9 +438,14 @@ def execute_run(spec):
         result |= {"status": "finished", "final": read_metrics(folder)[spec["total_steps"]]}
     else:
         status = "interrupted" if rc in INTERRUPTED else "failed"
-        result |= {"status": status, "final": None, "error": last_error(os.path.join(out, "log.txt"))}
+        result |= {
+            "status": status,
+            "final": None,
+            "error": last_error(os.path.join(out, "log.txt")),
+        }
     with common.atomic_write(status_path) as tmp, open(tmp, "w") as f:
-        kept = {k: v for k, v in result.items() if k != "final"}  # the final row is in metrics.jsonl
+        # the final row is in metrics.jsonl
+        kept = {k: v for k, v in result.items() if k != "final"}
         json.dump(kept | {"time": time.strftime("%Y-%m-%d %H:%M:%S")}, f, indent=1)
     return result
 
@@ -444,7 +521,11 @@ class RayLauncher:
             raise UserError('--launcher ray needs Ray: pip install -e ".[ray]"')
         self.ray = ray
         # the workers import this module (execute_run) from this checkout
-        runtime_env = {"env_vars": {"PYTHONPATH": os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))}}
+        runtime_env = {
+            "env_vars": {
+                "PYTHONPATH": os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))
+            }
+        }
         quiet = {"log_to_driver": False, "logging_level": "warning", "runtime_env": runtime_env}
         if address:
             ray.init(address=address, **quiet)
@@ -453,7 +534,8 @@ class RayLauncher:
         resources = ray.cluster_resources()
         per_run = resources.get("GPU", 0) // gpus if gpus else resources.get("CPU", 1) // cpus
         self.capacity = jobs or max(1, int(per_run))
-        import sweep  # by reference: the workers import sweep, instead of unpickling a copy of __main__
+        # by reference: the workers import sweep, instead of unpickling a copy of __main__
+        import sweep
 
         self.task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(sweep.execute_run)
 
@@ -468,7 +550,9 @@ class RayLauncher:
 
     def lost(self, error):
         """A dead worker or node (not an exception of execute_run): the run resumes elsewhere."""
-        return isinstance(error, (self.ray.exceptions.WorkerCrashedError, self.ray.exceptions.NodeDiedError))
+        return isinstance(
+            error, (self.ray.exceptions.WorkerCrashedError, self.ray.exceptions.NodeDiedError)
+        )
 
     def stop(self, handles, sig=None):
         for handle in handles:
@@ -489,11 +573,17 @@ class SlurmLauncher:
             raise UserError('--launcher slurm needs submitit: pip install -e ".[slurm]"')
         if cluster == "slurm" and shutil.which("sbatch") is None:
             raise UserError(
-                "--launcher slurm: no Slurm here (sbatch not found); --slurm-cluster local tries it locally"
+                "--launcher slurm: no Slurm here (sbatch not found); --slurm-cluster "
+                "local tries it locally"
             )
-        # the jobs import this module (execute_run) from this checkout; sbatch passes the environment on
-        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))
-        self.executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, ".submitit", "%j"), cluster=cluster)
+        # the jobs import this module (execute_run) from this checkout; sbatch
+        # passes the environment on
+        os.environ["PYTHONPATH"] = os.pathsep.join(
+            filter(None, [ROOT, os.environ.get("PYTHONPATH")])
+        )
+        self.executor = submitit.AutoExecutor(
+            folder=os.path.join(sweep_dir, ".submitit", "%j"), cluster=cluster
+        )
         params = {"timeout_min": time_min, "cpus_per_task": cpus, "name": "offline-irl-sweep"}
         if gpus:
             params["gpus_per_node"] = gpus
@@ -515,7 +605,8 @@ class SlurmLauncher:
         return handle.result()
 
     def lost(self, error):
-        """A job that ended without returning (past its --time, preempted, its node lost): it resumes."""
+        """A job that ended without returning (past its --time, preempted, its
+        node lost): it resumes."""
         from submitit.core.utils import UncompletedJobError
 
         return isinstance(error, UncompletedJobError)
@@ -536,7 +627,8 @@ def resource_ready(resource, runs):
     if not resource.startswith("dynamics:"):
         return os.path.exists(resource)
     return any(
-        resource in r["resources"] and os.path.isfile(os.path.join(run_folder(r["out"]) or "", "metrics.jsonl"))
+        resource in r["resources"]
+        and os.path.isfile(os.path.join(run_folder(r["out"]) or "", "metrics.jsonl"))
         for r in runs
     )
 
@@ -558,14 +650,17 @@ class Progress:
     def __init__(self, runs, capacity, every):
         self.runs, self.capacity, self.every = runs, capacity, every
         self.tty, self.last_print, self.start = sys.stdout.isatty(), 0.0, time.time()
-        self.speed, self.overhead = defaultdict(list), defaultdict(list)  # per algo, from finished runs
+        # per algo, from finished runs
+        self.speed, self.overhead = defaultdict(list), defaultdict(list)
 
     def finished(self, spec, seconds):
         rows = read_metrics(run_folder(spec["out"])).values()
         speed = logged_speeds(rows)
         if speed and seconds:
             self.speed[spec["algo"]] += speed
-            self.overhead[spec["algo"]].append(max(0.0, seconds - spec["total_steps"] / np.mean(speed)))
+            self.overhead[spec["algo"]].append(
+                max(0.0, seconds - spec["total_steps"] / np.mean(speed))
+            )
 
     def eta(self, done, running):
         speed, steps = defaultdict(list, {a: v[-20:] for a, v in self.speed.items()}), {}
@@ -583,8 +678,16 @@ class Progress:
         left = []
         for r in self.runs:
             if r["key"] not in done:
-                rate = np.mean(speed[r["algo"]]) if speed[r["algo"]] else UPDATES_PER_SECOND[r["algo"]] * machine
-                extra = 0.0 if r["key"] in running else float(np.mean(self.overhead[r["algo"]] or [0.0]))
+                rate = (
+                    np.mean(speed[r["algo"]])
+                    if speed[r["algo"]]
+                    else UPDATES_PER_SECOND[r["algo"]] * machine
+                )
+                extra = (
+                    0.0
+                    if r["key"] in running
+                    else float(np.mean(self.overhead[r["algo"]] or [0.0]))
+                )
                 left.append((r["total_steps"] - steps.get(r["key"], 0)) / rate + extra)
         return max(sum(left) / self.capacity, max(left, default=0))
 
@@ -595,10 +698,12 @@ class Progress:
         self.last_print = now
         eta = hms(self.eta(done | failed, running)) if (running or queued) else "0m00s"
         line = (
-            f"sweep: {len(done)}/{len(self.runs)} done, {len(running)} running, {len(failed)} failed, "
-            f"{len(queued)} queued | {hms(now - self.start)} elapsed, ETA {eta}"
+            f"sweep: {len(done)}/{len(self.runs)} done, {len(running)} running, {len(failed)} "
+            f"failed, {len(queued)} queued | {hms(now - self.start)} elapsed, ETA {eta}"
         )
-        print(("\r" + line.ljust(100)) if self.tty else line, end="" if self.tty else "\n", flush=True)
+        print(
+            ("\r" + line.ljust(100)) if self.tty else line, end="" if self.tty else "\n", flush=True
+        )
 
     def say(self, text):
         print(("\r" + " " * 100 + "\r") if self.tty else "", end="")
@@ -607,7 +712,11 @@ class Progress:
 
 def hms(seconds):
     seconds = int(seconds)
-    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+    return (
+        f"{seconds // 3600}h{seconds // 60 % 60:02d}m"
+        if seconds >= 3600
+        else f"{seconds // 60}m{seconds % 60:02d}s"
+    )
 
 
 def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60):
@@ -633,7 +742,10 @@ def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60):
                     result = launcher.result(handle)
                 except Exception as e:
                     status = "interrupted" if launcher.lost(e) else "failed"
-                    error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+                    error = (
+                        f"{type(e).__name__}: "
+                        f"{str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+                    )
                     result = {"key": key, "status": status, "rc": None, "error": error[:300]}
                 attempts[key] += 1
                 if result["status"] == "interrupted" and attempts[key] <= retries:
@@ -649,7 +761,10 @@ def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60):
                     progress.say(f"finished {key}: {how} ({hms(result.get('seconds', 0))})")
                 else:
                     failed.add(key)
-                    progress.say(f"FAILED {key} (exit {result.get('rc')}): {result.get('error')}; log: {spec['out']}")
+                    progress.say(
+                        f"FAILED {key} (exit {result.get('rc')}): "
+                        f"{result.get('error')}; log: {spec['out']}"
+                    )
             preparing = {res for spec, _ in running.values() for res in needs(spec)}
             for spec in list(queue):
                 if len(running) >= launcher.capacity:
@@ -663,7 +778,9 @@ def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60):
             if queue or running:
                 time.sleep(poll)
     except KeyboardInterrupt:
-        progress.say(f"\ninterrupted: stopping {len(running)} running runs; the same command resumes them")
+        progress.say(
+            f"\ninterrupted: stopping {len(running)} running runs; the same command resumes them"
+        )
         launcher.stop([handle for _, handle in running.values()])
         raise
     progress.show(done, running, failed, queue, force=True)
@@ -678,7 +795,9 @@ def csv(kind):
         try:
             return [kind(v.strip()) for v in text.split(",") if v.strip()]
         except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a comma-separated list of {kind.__name__}, got {text!r}")
+            raise argparse.ArgumentTypeError(
+                f"must be a comma-separated list of {kind.__name__}, got {text!r}"
+            )
 
     parse.__name__ = kind.__name__
     return parse
@@ -688,35 +807,47 @@ def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     # fmt: off
     p = common.ArgumentParser(
-        description=__doc__.splitlines()[0], epilog="`python report.py SWEEP_DIR` writes the tables and figures."
+        description=__doc__.split("\n\n")[0],
+        epilog="`python report.py SWEEP_DIR` writes the tables and figures."
     )
     g = p.add_argument_group("grid (a preset fills what is not given)")
-    g.add_argument("--preset", choices=sorted(PRESETS), default=None, help="table1 or fig2: the paper's grids")
+    g.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="table1 or fig2: the paper's grids")
     g.add_argument("--algos", type=csv(str), default=None, help=f"comma list of {', '.join(ALGOS)}")
-    g.add_argument("--envs", type=csv(common.env_name), default=None, help=f"comma list of {', '.join(ENVS)}")
-    g.add_argument("--datasets", type=csv(str), default=None, help="comma list of built-in names or .hdf5 paths")
+    g.add_argument("--envs", type=csv(common.env_name), default=None,
+                   help=f"comma list of {', '.join(ENVS)}")
+    g.add_argument("--datasets", type=csv(str), default=None,
+                   help="comma list of built-in names or .hdf5 paths")
     g.add_argument("--seeds", type=csv(common.SEED), default=None, help="comma list, e.g. 1,2,3")
     g.add_argument("--set", action="append", default=[], metavar="[ALGO:]FLAG=V1,V2",
                    help="a script flag and its values, one axis of the grid (repeatable)")
     g.add_argument("--budget", type=common.POSITIVE_FLOAT, default=1.0,
                    help="fraction of each script's default --total-steps (and evaluation period)")
-    g.add_argument("--data-dir", default=None, help="built-in dataset and dynamics cache of every run")
+    g.add_argument("--data-dir", default=None,
+                   help="built-in dataset and dynamics cache of every run")
     g.add_argument("--sweep-dir", default=None,
                    help="one folder per run in here (default runs/sweep-<preset>-b<budget>)")
-    g.add_argument("--dry-run", action="store_true", help="list the runs, their state and command; run nothing")
+    g.add_argument("--dry-run", action="store_true",
+                   help="list the runs, their state and command; run nothing")
     g = p.add_argument_group("launcher")
     g.add_argument("--launcher", choices=["local", "ray", "slurm"], default="local")
     g.add_argument("--jobs", type=common.POSITIVE_INT, default=None,
-                   help="runs at a time (default: local CPUs; Ray: the cluster's CPUs; Slurm: no limit)")
-    g.add_argument("--cpus-per-run", type=common.POSITIVE_INT, default=1, help="torch threads and CPUs per run")
-    g.add_argument("--gpus-per-run", type=int, choices=[0, 1], default=0, help="Ray / Slurm: one GPU per run")
-    g.add_argument("--address", default=None, help="Ray: join this cluster (e.g. auto); default a local instance")
+                   help="runs at a time (default: local CPUs; Ray: the cluster's "
+                   "CPUs; Slurm: no limit)")
+    g.add_argument("--cpus-per-run", type=common.POSITIVE_INT, default=1,
+                   help="torch threads and CPUs per run")
+    g.add_argument("--gpus-per-run", type=int, choices=[0, 1], default=0,
+                   help="Ray / Slurm: one GPU per run")
+    g.add_argument("--address", default=None,
+                   help="Ray: join this cluster (e.g. auto); default a local instance")
     g.add_argument("--partition", default=None, help="Slurm partition")
-    g.add_argument("--time", type=common.POSITIVE_INT, default=24 * 60, help="Slurm time limit per run, minutes")
+    g.add_argument("--time", type=common.POSITIVE_INT, default=24 * 60,
+                   help="Slurm time limit per run, minutes")
     g.add_argument("--slurm-cluster", choices=["slurm", "local", "debug"], default="slurm",
                    help="submitit executor: slurm, or local to try the same jobs on this machine")
     g.add_argument("--retries", type=common.NON_NEGATIVE_INT, default=2,
-                   help="resume an interrupted run (lost worker, job past its time) this many times")
+                   help="resume an interrupted run (lost worker, job past its time) "
+                   "this many times")
     g.add_argument("--poll", type=common.POSITIVE_FLOAT, default=2.0, help=argparse.SUPPRESS)
     g.add_argument("--progress-every", type=common.POSITIVE_FLOAT, default=60.0,
                    help="seconds between progress lines when the output is not a terminal")
@@ -732,7 +863,10 @@ def parse_args(argv=None):
     args.seeds = args.seeds or list(preset.get("seeds", [1]))
     args.set = list(preset.get("set", ())) + args.set
     if args.gpus_per_run and args.launcher == "local":
-        p.error("--gpus-per-run is for --launcher ray or slurm (local runs pick their device with --set device=...)")
+        p.error(
+            "--gpus-per-run is for --launcher ray or slurm (local runs pick their device "
+            "with --set device=...)"
+        )
     if args.address and args.launcher != "ray":
         p.error("--address is for --launcher ray")
     if args.sweep_dir is None:
@@ -762,7 +896,9 @@ def read_manifest(sweep_dir):
         with open(path) as f:
             return json.load(f)
     except (OSError, ValueError) as e:
-        raise UserError(f"{path} is unreadable ({e}); restore it, or give this sweep another --sweep-dir")
+        raise UserError(
+            f"{path} is unreadable ({e}); restore it, or give this sweep another --sweep-dir"
+        )
 
 
 def _update_manifest(path, sweep_dir, runs, argv):
@@ -770,12 +906,15 @@ def _update_manifest(path, sweep_dir, runs, argv):
     for r in runs:
         old = manifest["runs"].get(r["key"])
         same = old is None or old["argv"] == r["argv"]
-        if not same:  # the same values written otherwise (Fig. 2's cell at the defaults is Table 1's run)
-            same = vars(parse_script_args(r["algo"], old["argv"])) == vars(parse_script_args(r["algo"], r["argv"]))
+        # the same values written otherwise (Fig. 2's cell at the defaults is Table 1's run)
+        if not same:
+            same = vars(parse_script_args(r["algo"], old["argv"])) == vars(
+                parse_script_args(r["algo"], r["argv"])
+            )
         if not same:
             raise UserError(
-                f"{sweep_dir} already holds run {r['key']} with other flags ({shlex.join(old['argv'])}); "
-                "give this sweep another --sweep-dir"
+                f"{sweep_dir} already holds run {r['key']} with other flags "
+                f"({shlex.join(old['argv'])}); give this sweep another --sweep-dir"
             )
         manifest["runs"][r["key"]] = {"algo": r["algo"], "argv": r["argv"]}
     manifest["commands"].append({"time": time.strftime("%Y-%m-%d %H:%M:%S"), "argv": argv})
@@ -800,24 +939,32 @@ def main(args):
         launcher = RayLauncher(args.address, args.jobs, args.cpus_per_run, args.gpus_per_run)
     else:
         launcher = SlurmLauncher(
-            os.path.abspath(args.sweep_dir), args.slurm_cluster, args.partition, args.time, args.jobs,
-            args.cpus_per_run, args.gpus_per_run,
+            os.path.abspath(args.sweep_dir), args.slurm_cluster, args.partition, args.time,
+            args.jobs, args.cpus_per_run, args.gpus_per_run,
         )  # fmt: skip
     write_manifest(args.sweep_dir, runs, args.argv)
-    print(f"sweep: {len(runs)} runs in {args.sweep_dir}, {args.launcher} launcher, {launcher.capacity} at a time")
+    print(
+        f"sweep: {len(runs)} runs in {args.sweep_dir}, {args.launcher} launcher, "
+        f"{launcher.capacity} at a time"
+    )
     # SIGTERM (kill, a scheduler stopping the sweep) ends it like Ctrl-C: the runs stop at their
     # last checkpoint and the same command resumes them
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
     try:
-        results = run_sweep(runs, launcher, poll=args.poll, retries=args.retries, progress_every=args.progress_every)
+        results = run_sweep(
+            runs, launcher, poll=args.poll, retries=args.retries, progress_every=args.progress_every
+        )
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
         launcher.close()
     failed = sorted(k for k, r in results.items() if r["status"] not in ("finished", "skipped"))
     if failed:
-        raise UserError(f"{len(failed)} of {len(runs)} runs failed ({', '.join(failed[:5])}); logs: <run>/log.txt")
+        raise UserError(
+            f"{len(failed)} of {len(runs)} runs failed "
+            f"({', '.join(failed[:5])}); logs: <run>/log.txt"
+        )
     print(f"sweep: all {len(runs)} runs finished; report: python report.py {args.sweep_dir}")
     return results
 

@@ -15,12 +15,13 @@ floor an uninformative reward reaches on hopper); `none` trains nothing. Every r
 evaluates, zero-shot in the shifted env, the shipped expert, the IRL run's own policy and
 (with --bc-run) BC's policy. Docs: docs/transfer.md.
 
-    python irmirl.py --env hopper --total-steps 5000 --eval-episodes 2 --save-model   # a run to transfer
+    python irmirl.py --env hopper --total-steps 5000 --eval-episodes 2 \\
+        --save-model  # a run to transfer
     python transfer.py --run runs/irmirl-hopper-medium-replay-s1-DATE --shift torso-mass=1.5
-    python transfer.py --reward true --env hopper --shift torso-mass=1.5      # the ceiling
-    python transfer.py --reward alive --env hopper --shift torso-mass=1.5     # the floor
-    python transfer.py --reward none --env hopper --shift gravity=0.8         # zero-shot evaluations only
-    python transfer.py --reward true --env hopper --benchmark 2000            # SAC updates/s, nothing written
+    python transfer.py --reward true --env hopper --shift torso-mass=1.5  # the ceiling
+    python transfer.py --reward alive --env hopper --shift torso-mass=1.5  # the floor
+    python transfer.py --reward none --env hopper --shift gravity=0.8  # zero-shot evaluations only
+    python transfer.py --reward true --env hopper --benchmark 2000  # SAC updates/s, nothing written
 """
 
 import argparse
@@ -56,55 +57,71 @@ REWARD_NETS = {
 
 # ---------------------------------------------------------------- flags
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads its flags and defaults)."""
+    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    its flags and defaults)."""
     # fmt: off
-    p = common.ArgumentParser(description=__doc__.splitlines()[0])
+    p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
     g = p.add_argument_group("transfer")
     g.add_argument("--run", default=None,
-                   help="run folder of irmirl.py, rmirl.py or recoil.py trained with --save-model (its model.pt)")
+                   help="run folder of irmirl.py, rmirl.py or recoil.py trained with "
+                   "--save-model (its model.pt)")
     g.add_argument("--reward", default=None, choices=["learned", "true", "alive", "none"],
-                   help="what SAC maximises: the run's reward (default with --run), the env's (the ceiling), a "
-                   "constant --alive-bonus per step (the floor), or nothing (zero-shot evaluations only)")
+                   help="what SAC maximises: the run's reward (default with --run), the env's "
+                   "(the ceiling), a constant --alive-bonus per step (the floor), or nothing "
+                   "(zero-shot evaluations only)")
     g.add_argument("--shift", type=parse_shift, action="append", default=[], metavar="NAME=FACTOR",
-                   help="scale a MuJoCo model field: <body>-mass, friction, gravity, damping, gear (repeatable)")
-    g.add_argument("--bc-run", default=None, help="run folder of bc.py with --save-model: its policy, zero-shot")
+                   help="scale a MuJoCo model field: <body>-mass, friction, gravity, "
+                   "damping, gear (repeatable)")
+    g.add_argument("--bc-run", default=None,
+                   help="run folder of bc.py with --save-model: its policy, zero-shot")
     g.add_argument("--alive-bonus", type=common.POSITIVE_FLOAT, default=1.0,
                    help="the constant reward of --reward alive (hopper's healthy reward is 1)")
     # the shared flags that apply (common.add_common_args also has the data flags, which do not)
     g = p.add_argument_group("shared (same names and defaults as the other scripts)")
     g.add_argument("--env", type=common.env_name, default=None,
                    help=f"one of {', '.join(common.ENV_IDS)} (default: the run's env, else hopper)")
-    g.add_argument("--seed", type=common.SEED, default=1, help="seed of SAC, its env and the evaluations")
+    g.add_argument("--seed", type=common.SEED, default=1,
+                   help="seed of SAC, its env and the evaluations")
     g.add_argument("--total-steps", type=common.POSITIVE_INT, default=300_000,
                    help="env steps of SAC (one update per step after --learning-starts)")
-    g.add_argument("--eval-every", type=common.POSITIVE_INT, default=10_000, help="evaluate every N env steps")
-    g.add_argument("--eval-episodes", type=common.POSITIVE_INT, default=10, help="episodes per periodic evaluation")
+    g.add_argument("--eval-every", type=common.POSITIVE_INT, default=10_000,
+                   help="evaluate every N env steps")
+    g.add_argument("--eval-episodes", type=common.POSITIVE_INT, default=10,
+                   help="episodes per periodic evaluation")
     g.add_argument("--final-eval-episodes", type=common.POSITIVE_INT, default=30,
-                   help="episodes of the final and the zero-shot evaluations (IQM is reported over them)")
-    g.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto = cuda when available")
+                   help="episodes of the final and the zero-shot evaluations (IQM "
+                   "is reported over them)")
+    g.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
+                   help="auto = cuda when available")
     g.add_argument("--threads", type=common.POSITIVE_INT, default=2, help="torch CPU threads")
     g.add_argument("--out", default="runs",
                    help="runs are written to <out>/transfer-<env>-<reward>-<shift>-s<seed>-<time>")
     g.add_argument("--save-model", action="store_true",
                    help="save the final SAC actor (snapshot format) to the run folder")
     g.add_argument("--resume", type=common.checkpoint_file, default=None,
-                   help="continue from a checkpoint.pt (or its run folder) of this script, with the same flags "
-                   "(a new episode starts there)")
+                   help="continue from a checkpoint.pt (or its run folder) of this script, with "
+                   "the same flags (a new episode starts there)")
     g.add_argument("--checkpoint-every", type=common.POSITIVE_INT, default=None,
                    help="write checkpoint.pt every N env steps (default: every evaluation)")
-    g.add_argument("--log-every", type=common.POSITIVE_INT, default=1000, help="log losses every N steps")
+    g.add_argument("--log-every", type=common.POSITIVE_INT, default=1000,
+                   help="log losses every N steps")
     g.add_argument("--benchmark", type=common.NON_NEGATIVE_INT, default=0,
-                   help="time N SAC iterations (env step, reward, update), print updates/s, write nothing")
-    g.add_argument("--track", action="store_true", help="also log to Weights & Biases (needs `pip install wandb`)")
+                   help="time N SAC iterations (env step, reward, update), print "
+                   "updates/s, write nothing")
+    g.add_argument("--track", action="store_true",
+                   help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
     g = p.add_argument_group("SAC (collect.py train's, CleanRL's defaults)")
     g.add_argument("--learning-starts", type=common.NON_NEGATIVE_INT, default=5000,
                    help="uniform-random env steps before updates begin")
-    g.add_argument("--buffer-size", type=common.POSITIVE_INT, default=1_000_000, help="replay buffer capacity")
+    g.add_argument("--buffer-size", type=common.POSITIVE_INT, default=1_000_000,
+                   help="replay buffer capacity")
     g.add_argument("--batch-size", type=common.POSITIVE_INT, default=256, help="SAC minibatch size")
     g.add_argument("--gamma", type=common.OPEN_UNIT_FLOAT, default=0.99, help="discount factor")
-    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=0.005, help="target network Polyak rate")
-    g.add_argument("--policy-lr", type=common.POSITIVE_FLOAT, default=3e-4, help="actor and temperature learning rate")
+    g.add_argument("--tau", type=common.OPEN_UNIT_FLOAT, default=0.005,
+                   help="target network Polyak rate")
+    g.add_argument("--policy-lr", type=common.POSITIVE_FLOAT, default=3e-4,
+                   help="actor and temperature learning rate")
     g.add_argument("--q-lr", type=common.POSITIVE_FLOAT, default=1e-3, help="critic learning rate")
     g.add_argument("--policy-frequency", type=common.POSITIVE_INT, default=2,
                    help="actor update period (delayed, TD3-style; that many actor steps each time)")
@@ -122,13 +139,16 @@ def check_args(parser, args):
     if args.reward is None:
         args.reward = "learned" if args.run else "true"
     if args.reward == "learned" and not args.run:
-        parser.error("--reward learned needs --run RUN (a run folder of irmirl.py, rmirl.py or recoil.py)")
+        parser.error(
+            "--reward learned needs --run RUN (a run folder of irmirl.py, rmirl.py or recoil.py)"
+        )
     if args.resume and not args.benchmark:
         check_resume(args)
     where = os.path.dirname(os.path.abspath(args.resume)) if args.resume else args.out
     if not args.benchmark and (problem := common.folder_problem(where)):
         raise common.UserError(
-            f"{'--resume' if args.resume else '--out'} {where}: {problem}; give a folder you can write"
+            f"{'--resume' if args.resume else '--out'} {where}: {problem}; give a "
+            "folder you can write"
         )
 
 
@@ -161,7 +181,9 @@ def parse_shift(text):
     except ValueError:
         factor = math.nan
     if not sep or not name or not (math.isfinite(factor) and factor > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=FACTOR with a positive factor, e.g. torso-mass=1.5")
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not NAME=FACTOR with a positive factor, e.g. torso-mass=1.5"
+        )
     return name.lower(), factor
 
 
@@ -172,7 +194,9 @@ def apply_shifts(model, data, shifts):
     seen = set()
     for name, factor in shifts:
         if name not in names:
-            raise common.UserError(f"--shift {name}: unknown for this env; choose from: {', '.join(names)}")
+            raise common.UserError(
+                f"--shift {name}: unknown for this env; choose from: {', '.join(names)}"
+            )
         if name in seen:
             raise common.UserError(f"--shift {name} is given twice")
         seen.add(name)
@@ -215,7 +239,9 @@ def irmirl_reward(critic, critic_target, actor, obs, act, next_obs, terminals, r
     heads)), as in the TD term of irmirl.critic_loss_terms; cut at terminations only if the run
     used --use-terminals."""
     next_act, logp = actor.sample(next_obs)
-    q_next = critic_target(next_obs, next_act).clamp(-run_args.q_clip, run_args.q_clip).min(0).values
+    q_next = (
+        critic_target(next_obs, next_act).clamp(-run_args.q_clip, run_args.q_clip).min(0).values
+    )
     v_next = irmirl.soft_value(q_next, logp, run_args.alpha)
     if run_args.use_terminals:
         v_next = v_next * (1 - terminals)
@@ -224,7 +250,8 @@ def irmirl_reward(critic, critic_target, actor, obs, act, next_obs, terminals, r
 
 @torch.no_grad()
 def rmirl_reward(reward_net, obs, act, run_args):
-    """RMIRL's explicit reward r_psi(s,a), clipped to +-reward_clip, as its critic's TD target reads it."""
+    """RMIRL's explicit reward r_psi(s,a), clipped to +-reward_clip, as its
+    critic's TD target reads it."""
     return rmirl.learned_reward(reward_net, obs, act, run_args.reward_clip)
 
 
@@ -266,20 +293,24 @@ def load_irl_run(run, device):
     script = model.get("script") if isinstance(model, dict) else None
     if script not in IRL_SCRIPTS:
         raise common.UserError(
-            f"--run {run}: model.pt is not from irmirl.py, rmirl.py or recoil.py --save-model "
-            "(or from one older than its 'script' and 'critic_target' keys); re-run it with --save-model"
+            f"--run {run}: model.pt is not from irmirl.py, rmirl.py or recoil.py "
+            "--save-model (or from one older than its 'script' and 'critic_target' keys); "
+            "re-run it with --save-model"
         )
     module = {"irmirl": irmirl, "rmirl": rmirl, "recoil": recoil}[script]
     run_args = SimpleNamespace(**model["args"])
     obs_dim, act_dim = env_dims(run_args.env)
-    out = SimpleNamespace(script=script, args=run_args, obs_mean=model["obs_mean"], obs_std=model["obs_std"])
+    out = SimpleNamespace(
+        script=script, args=run_args, obs_mean=model["obs_mean"], obs_std=model["obs_std"]
+    )
     out.actor = module.Actor(obs_dim, act_dim).to(device)
     out.actor.load_state_dict(model["actor"])
     if script == "rmirl":
         out.reward = rmirl.Critic(obs_dim, act_dim, heads=1).to(device)
         out.reward.load_state_dict(model["reward"])
     else:
-        critic_in = obs_dim + int(script == "recoil" and run_args.absorbing)  # RECOIL's absorbing flag
+        # RECOIL's absorbing flag
+        critic_in = obs_dim + int(script == "recoil" and run_args.absorbing)
         out.critic = module.Critic(critic_in, act_dim, run_args.num_q).to(device)
         out.critic_target = module.Critic(critic_in, act_dim, run_args.num_q).to(device)
         out.critic.load_state_dict(model["critic"])
@@ -291,7 +322,9 @@ def load_irl_run(run, device):
 
 
 def normaliser(obs_mean, obs_std, device):
-    mean, std = (torch.as_tensor(x, dtype=torch.float32, device=device) for x in (obs_mean, obs_std))
+    mean, std = (
+        torch.as_tensor(x, dtype=torch.float32, device=device) for x in (obs_mean, obs_std)
+    )
     return lambda obs: (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
 
 
@@ -322,7 +355,9 @@ def policy_fn(actor, obs_mean, obs_std, device):
 
 def snapshot_policy(actor, device):
     """A collect.py actor (offline_data.Actor, raw observations) -> its deterministic policy."""
-    return lambda obs: actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device), True).cpu().numpy()
+    return lambda obs: (
+        actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device), True).cpu().numpy()
+    )
 
 
 def zero_shot_policies(args, irl_run, device):
@@ -336,16 +371,20 @@ def zero_shot_policies(args, irl_run, device):
         )[0]
         policies["expert"] = snapshot_policy(expert.to(device), device)
     if irl_run is not None:
-        policies[irl_run.script] = policy_fn(irl_run.actor, irl_run.obs_mean, irl_run.obs_std, device)
+        policies[irl_run.script] = policy_fn(
+            irl_run.actor, irl_run.obs_mean, irl_run.obs_std, device
+        )
     if args.bc_run:
         model = load_model(args.bc_run, "--bc-run", device)
         if not isinstance(model, dict) or "actor" not in model or "obs_mean" not in model:
             raise common.UserError(
-                f"--bc-run {args.bc_run}: model.pt holds no BC actor; train it with bc.py --save-model"
+                f"--bc-run {args.bc_run}: model.pt holds no BC actor; train it "
+                "with bc.py --save-model"
             )
         if model.get("args", {}).get("env") != args.env:
             raise common.UserError(
-                f"--bc-run {args.bc_run}: BC learned {model.get('args', {}).get('env')}, not {args.env}"
+                f"--bc-run {args.bc_run}: BC learned "
+                f"{model.get('args', {}).get('env')}, not {args.env}"
             )
         actor = bc.Actor(*env_dims(args.env)).to(device)
         actor.load_state_dict(model["actor"])
@@ -369,7 +408,9 @@ def evaluate(policy, env, shifts, episodes, seed, reward_fn=None):
         steps = [envs[i].step(actions[j]) for j, i in enumerate(idx)]
         next_obs = np.stack([s[0] for s in steps])
         if reward_fn is not None:
-            learned[idx] += reward_fn(obs[idx], actions, next_obs, np.array([s[2] for s in steps], np.float32))
+            learned[idx] += reward_fn(
+                obs[idx], actions, next_obs, np.array([s[2] for s in steps], np.float32)
+            )
         for j, i in enumerate(idx):
             _, r, term, trunc, _ = steps[j]
             obs[i], returns[i] = next_obs[j], returns[i] + r
@@ -385,7 +426,9 @@ def scores(env, returns, prefix):
     return {
         f"{prefix}/return": float(np.mean(returns)),
         f"{prefix}/normalized_score": common.iqm(common.normalized_score(env, returns)),
-        f"{prefix}/d4rl_normalized_score": common.iqm(common.normalized_score(env, returns, common.D4RL_REF[env])),
+        f"{prefix}/d4rl_normalized_score": common.iqm(
+            common.normalized_score(env, returns, common.D4RL_REF[env])
+        ),
     }
 
 
@@ -394,11 +437,16 @@ def make_sac(obs_dim, act_dim, low, high, args, device):
     """collect.py's networks (offline_data.Actor, collect.DoubleQ: 2x256 ReLU), optimisers,
     temperature and replay buffer, in collect.py train's names."""
     actor = offline_data.Actor(obs_dim, act_dim, low, high).to(device)
-    qf, qf_target = collect.DoubleQ(obs_dim, act_dim).to(device), collect.DoubleQ(obs_dim, act_dim).to(device)
+    qf, qf_target = (
+        collect.DoubleQ(obs_dim, act_dim).to(device),
+        collect.DoubleQ(obs_dim, act_dim).to(device),
+    )
     qf_target.load_state_dict(qf.state_dict())
     adam = common.adam_kwargs(device)
     log_alpha = torch.zeros(1, requires_grad=True, device=device)
-    sac = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, target_entropy=-float(act_dim))
+    sac = SimpleNamespace(
+        actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, target_entropy=-float(act_dim)
+    )
     sac.q_opt = torch.optim.Adam(qf.parameters(), lr=args.q_lr, **adam)
     sac.actor_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, **adam)
     sac.alpha_opt = torch.optim.Adam([log_alpha], lr=args.policy_lr)
@@ -411,15 +459,30 @@ def make_sac(obs_dim, act_dim, low, high, args, device):
         "rewards": torch.zeros(sac.cap, device=device),
         "terminals": torch.zeros(sac.cap, device=device),
     }
-    sac.last = {"losses/actor": torch.zeros((), device=device), "losses/alpha": torch.zeros((), device=device)}
+    sac.last = {
+        "losses/actor": torch.zeros((), device=device),
+        "losses/alpha": torch.zeros((), device=device),
+    }
     return sac
 
 
 def sac_update(sac, step, update, args):
     """One SAC update from the replay buffer: collect.py train's lines, copied verbatim
     (tests/test_copies.py keeps them identical). Returns the losses as 0-dim tensors."""
-    actor, qf, qf_target, log_alpha, buf, cap = sac.actor, sac.qf, sac.qf_target, sac.log_alpha, sac.buf, sac.cap
-    q_opt, actor_opt, alpha_opt, target_entropy = sac.q_opt, sac.actor_opt, sac.alpha_opt, sac.target_entropy
+    actor, qf, qf_target, log_alpha, buf, cap = (
+        sac.actor,
+        sac.qf,
+        sac.qf_target,
+        sac.log_alpha,
+        sac.buf,
+        sac.cap,
+    )
+    q_opt, actor_opt, alpha_opt, target_entropy = (
+        sac.q_opt,
+        sac.actor_opt,
+        sac.alpha_opt,
+        sac.target_entropy,
+    )
     q_params, q_target_params = sac.q_params, sac.q_target_params
     # ---- copied from collect.py train
     idx = torch.randint(0, min(step + 1, cap), (args.batch_size,))
@@ -430,7 +493,9 @@ def sac_update(sac, step, update, args):
         next_a, next_logp = actor.sample(b_next)
         next_q = qf_target(b_next, next_a).min(0).values - alpha * next_logp
         target = b_rew + args.gamma * (1 - b_term) * next_q
-    q_loss = F.mse_loss(qf(b_obs, b_act), target.expand(2, -1), reduction="none").mean(1).sum()
+    q_loss = (
+        F.mse_loss(qf(b_obs, b_act), target.expand(2, -1), reduction="none").mean(1).sum()
+    )  # fmt: skip
     q_opt.zero_grad(set_to_none=True)
     q_loss.backward()
     q_opt.step()
@@ -483,7 +548,9 @@ def setup(args):
     if args.run:
         run.irl = load_irl_run(args.run, device)
         if args.env is not None and args.env != run.irl.args.env:
-            raise common.UserError(f"--env {args.env}: the run {args.run} learned on {run.irl.args.env}")
+            raise common.UserError(
+                f"--env {args.env}: the run {args.run} learned on {run.irl.args.env}"
+            )
         args.env = run.irl.args.env
     args.env = args.env or "hopper"
     run.env = make_shifted_env(args.env, args.shift, seed=args.seed)  # checks the shift names
@@ -502,7 +569,8 @@ def setup(args):
     run.obs, _ = run.env.reset(seed=args.seed)
     run.episodes = 0  # finished so far
     run.episode = {"return": 0.0, "reward_return": 0.0, "length": 0}
-    run.finished = []  # (true return, return under SAC's reward, length) of the episodes of this log period
+    # (true return, return under SAC's reward, length) of the episodes of this log period
+    run.finished = []
     return run
 
 
@@ -519,7 +587,11 @@ def train_step(run, args, step):
     next_obs, true_reward, term, trunc, _ = env.step(action)
     reward = true_reward
     if run.reward_fn is not None:
-        reward = float(run.reward_fn(run.obs[None], action[None], next_obs[None], np.array([term], np.float32))[0])
+        reward = float(
+            run.reward_fn(
+                run.obs[None], action[None], next_obs[None], np.array([term], np.float32)
+            )[0]
+        )
     store(sac, step, run.obs, action, next_obs, reward, term)
     run.episode["return"] += true_reward
     run.episode["reward_return"] += reward
@@ -552,7 +624,10 @@ def run_folder(args, run):
     """<out>/transfer-<env>-<reward>-<shift>-s<seed>-<time>, created here (a learned reward is named
     by its script); as common.run_dir_for, an atomic mkdir, and -2, -3... when the name is taken."""
     label = run.irl.script if args.reward == "learned" else args.reward
-    name = f"transfer-{args.env}-{label}-{shift_tag(args.shift)}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    name = (
+        f"transfer-{args.env}-{label}-{shift_tag(args.shift)}-s{args.seed}-"
+        f"{time.strftime('%Y%m%d-%H%M%S')}"
+    )
     os.makedirs(args.out, exist_ok=True)
     for n in itertools.count(1):
         path = os.path.join(args.out, name if n == 1 else f"{name}-{n}")
@@ -567,7 +642,9 @@ def zero_shot(run, args):
     """Each zero-shot policy's true-reward scores in the shifted env, over --final-eval-episodes."""
     metrics = {}
     for name, policy in run.policies.items():
-        returns, _ = evaluate(policy, args.env, args.shift, args.final_eval_episodes, args.seed * 1000)
+        returns, _ = evaluate(
+            policy, args.env, args.shift, args.final_eval_episodes, args.seed * 1000
+        )
         metrics |= scores(args.env, returns, f"zero_shot/{name}")
     return metrics
 
@@ -576,7 +653,9 @@ def evaluate_sac(run, args, episodes, step):
     """SAC's deterministic policy in the shifted env: true-reward scores and, for a learned or
     alive reward, the return under that reward (`eval/reward_return`)."""
     policy = snapshot_policy(run.sac.actor, run.device)
-    returns, learned = evaluate(policy, args.env, args.shift, episodes, args.seed * 1000 + step, run.reward_fn)
+    returns, learned = evaluate(
+        policy, args.env, args.shift, episodes, args.seed * 1000 + step, run.reward_fn
+    )
     metrics = scores(args.env, returns, "eval")
     if run.reward_fn is not None:
         metrics["eval/reward_return"] = float(learned.mean())
@@ -584,28 +663,45 @@ def evaluate_sac(run, args, episodes, step):
 
 
 # what a resumed run must share with the run that wrote the checkpoint
-RESUME_FLAGS = ("env", "run", "reward", "shift", "seed", "alive_bonus", "buffer_size", "batch_size", "gamma", "tau")
+RESUME_FLAGS = (
+    "env",
+    "run",
+    "reward",
+    "shift",
+    "seed",
+    "alive_bonus",
+    "buffer_size",
+    "batch_size",
+    "gamma",
+    "tau",
+)
 SAC_MODULES = ("actor", "qf", "qf_target", "q_opt", "actor_opt", "alpha_opt")
 
 
 def check_resume(args):
     """Refuse, before any work, a --resume that would not continue the run of its checkpoint: a
     file that is not a transfer.py checkpoint, other settings, a --total-steps it has passed."""
-    ck = common.load_checkpoint(args.resume, mmap=True)  # the arguments only: the tensors stay on disk
+    # the arguments only: the tensors stay on disk
+    ck = common.load_checkpoint(args.resume, mmap=True)
     if not isinstance(ck, dict) or not {"qf", "buffer", "args"} <= set(ck):
-        raise common.UserError(f"--resume {args.resume} is not a transfer.py checkpoint; give one of its run folders")
-    given = vars(args) | ({"env": ck["args"]["env"]} if args.env is None and args.run else {})  # the run's env
+        raise common.UserError(
+            f"--resume {args.resume} is not a transfer.py checkpoint; give one of its run folders"
+        )
+    # the run's env
+    given = vars(args) | ({"env": ck["args"]["env"]} if args.env is None and args.run else {})
     differ = [f for f in RESUME_FLAGS if ck["args"].get(f) != given[f]]
     if differ:
-        diff = "; ".join(f"--{f.replace('_', '-')} {ck['args'].get(f)!r}, now {given[f]!r}" for f in differ[:4])
+        diff = "; ".join(
+            f"--{f.replace('_', '-')} {ck['args'].get(f)!r}, now {given[f]!r}" for f in differ[:4]
+        )
         raise common.UserError(
-            f"--resume {args.resume}: the run was trained with other settings ({diff}); resume it with its own flags "
-            "(args.json in its folder)"
+            f"--resume {args.resume}: the run was trained with other settings ({diff}); resume it "
+            "with its own flags (args.json in its folder)"
         )
     if ck["step"] > args.total_steps:
         raise common.UserError(
-            f"--resume {args.resume} is at step {ck['step']}, past --total-steps {args.total_steps}; "
-            f"give --total-steps {ck['step']} or more"
+            f"--resume {args.resume} is at step {ck['step']}, past --total-steps "
+            f"{args.total_steps}; give --total-steps {ck['step']} or more"
         )
 
 
@@ -616,7 +712,8 @@ def save_state(path, run, args, step, zero_shot_metrics):
     sac = run.sac
     state = {name: getattr(sac, name).state_dict() for name in SAC_MODULES}
     state |= {
-        "step": step, "episodes": run.episodes, "log_alpha": sac.log_alpha.detach().clone(), "last": sac.last,
+        "step": step, "episodes": run.episodes, "log_alpha": sac.log_alpha.detach().clone(),
+        "last": sac.last,
         "buffer": {k: v[: min(step, sac.cap)].clone() for k, v in sac.buf.items()},
         "rng": common.rng_state(), "action_rng": run.env.action_space.np_random.bit_generator.state,
         "zero_shot": zero_shot_metrics, "args": vars(args),
@@ -650,16 +747,29 @@ def main(args):
         return benchmark(args)
     run = setup(args)
     start, zero = load_state(args.resume, run, args) if args.resume else (0, None)
-    run_dir = os.path.dirname(os.path.abspath(args.resume)) if args.resume else run_folder(args, run)
+    run_dir = (
+        os.path.dirname(os.path.abspath(args.resume)) if args.resume else run_folder(args, run)
+    )
     logger = common.Logger(run_dir, args, args.track, start)
     if zero is None:
         with open(os.path.join(run_dir, "shift.json"), "w") as f:
-            json.dump({"env": args.env, "shift": dict(args.shift), "reward": args.reward, "run": args.run}, f, indent=1)
+            json.dump(
+                {
+                    "env": args.env,
+                    "shift": dict(args.shift),
+                    "reward": args.reward,
+                    "run": args.run,
+                },
+                f,
+                indent=1,
+            )
         zero = zero_shot(run, args)
         logger.log(zero, 0)
     final, checkpoint_every = zero, args.checkpoint_every or args.eval_every
     if args.reward != "none":
-        bar = common.progress(args.total_steps, start, f"transfer {args.env} {args.reward}", args.no_progress)
+        bar = common.progress(
+            args.total_steps, start, f"transfer {args.env} {args.reward}", args.no_progress
+        )
         means, logged = None, {}
         for step in range(start, args.total_steps):
             losses = train_step(run, args, step)
@@ -687,7 +797,8 @@ def main(args):
     if args.save_model and args.reward != "none":
         payload = collect.snapshot_payload(run.sac.actor.cpu(), args.env, args.total_steps, [])
         common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"), payload | {"shift": dict(args.shift), "args": vars(args)}
+            os.path.join(run_dir, "model.pt"),
+            payload | {"shift": dict(args.shift), "args": vars(args)},
         )
     # e.g. "true returns: SAC 2841.3, zero-shot expert 885.2, zero-shot recoil 3102.8"
     shown = {k.removesuffix("/return").replace("eval", "SAC").replace("zero_shot/", "zero-shot "): v
@@ -714,7 +825,8 @@ def benchmark(args):
     ups = args.benchmark / (time.perf_counter() - start)
     print(
         f"transfer benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; reward {args.reward}{' ' + run.irl.script if run.irl else ''})"
+        f"({args.threads} threads, {run.device}; reward "
+        f"{args.reward}{' ' + run.irl.script if run.irl else ''})"
     )
     return {"charts/updates_per_second": ups}
 

@@ -31,7 +31,12 @@ SCRIPTS = ("irmirl", "rmirl", "recoil", "ibc", "bc")
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
-    p.add_argument("--steps", type=int, default=500, help="benchmark steps per run (after the scripts' warm-up)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=500,
+        help="benchmark steps per run (after the scripts' warm-up)",
+    )
     p.add_argument("--scripts", default=",".join(SCRIPTS))
     p.add_argument(
         "--compile-modes",
@@ -50,14 +55,17 @@ def small_hopper_data(folder):
     paths = {}
     for name, steps, seed in (("expert", 1500, 0), ("suboptimal", 5000, 100)):
         paths[name] = os.path.join(folder, f"hopper-{name}.hdf5")
-        common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12))
+        common.write_d4rl_hdf5(
+            paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12)
+        )
     return paths
 
 
 def run(script, files, folder, args, *extra):
     module = importlib.import_module(script)
-    argv = ["--env", "hopper", "--dataset", files["suboptimal"], "--expert-dataset", files["expert"],
-            "--num-expert-trajs", "10", "--device", args.device, "--threads", "1", "--no-progress",
+    argv = ["--env", "hopper", "--dataset", files["suboptimal"],
+            "--expert-dataset", files["expert"], "--num-expert-trajs", "10",
+            "--device", args.device, "--threads", "1", "--no-progress",
             "--data-dir", folder, "--benchmark", str(args.steps), *extra]  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -66,15 +74,16 @@ def run(script, files, folder, args, *extra):
         seconds = time.perf_counter() - start
     syncs = sum("synchroniz" in str(w.message) for w in caught)
     ups = round(result["charts/updates_per_second"], 1)
-    return {"script": script, "flags": " ".join(extra), "updates_per_second": ups, "host_syncs_warned": syncs,
-            "wall_s": round(seconds, 1)}  # fmt: skip
+    return {"script": script, "flags": " ".join(extra), "updates_per_second": ups,
+            "host_syncs_warned": syncs, "wall_s": round(seconds, 1)}  # fmt: skip
 
 
 def main(argv=None):
     args = parse_args(argv)
     if args.device == "cuda":
         print(f"torch {torch.__version__}, {torch.cuda.get_device_name()}", flush=True)
-        torch.cuda.set_sync_debug_mode("warn")  # every host sync inside the loop warns once per call site
+        # every host sync inside the loop warns once per call site
+        torch.cuda.set_sync_debug_mode("warn")
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         files = small_hopper_data(folder)
@@ -86,7 +95,13 @@ def main(argv=None):
             print(rows[-1], flush=True)
     print("\n| script | flags | updates/s | host syncs warned | wall s |\n|---|---|---:|---:|---:|")
     for r in rows:
-        cells = (r["script"], r["flags"] or "defaults", r["updates_per_second"], r["host_syncs_warned"], r["wall_s"])
+        cells = (
+            r["script"],
+            r["flags"] or "defaults",
+            r["updates_per_second"],
+            r["host_syncs_warned"],
+            r["wall_s"],
+        )
         print("| " + " | ".join(map(str, cells)) + " |")
     if args.out:
         with open(args.out, "w") as f:

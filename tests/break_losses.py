@@ -1,9 +1,11 @@
-"""Break each loss term of a script on purpose and list the tests that catch it, golden file excluded.
+"""Break each loss term of a script on purpose and list the tests that catch it, golden file
+excluded.
 
 A golden snapshot detects change, not correctness: every break below must be caught by a test
 that names the math. Run from the repository root (minutes; it works on a copy of the tree):
 
-    python tests/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of docs/<script>.md
+    python tests/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of
+                                                   # docs/<script>.md
     python tests/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
 
 tests/test_copies.py checks that every break's source text is still in its script, so the
@@ -18,8 +20,8 @@ import tempfile
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # (what is broken, the exact source text, its broken replacement)
-# the helpers both scripts copy verbatim (tests/test_copies.py) and the lines of their loops that are the
-# same word for word (actor step, adversarial phase, rollouts): the same break in each
+# the helpers both scripts copy verbatim (tests/test_copies.py) and the lines of their loops that
+# are the same word for word (actor step, adversarial phase, rollouts): the same break in each
 SHARED_BREAKS = [
     (
         "adversarial step: the policy's mean fed to the model",
@@ -32,7 +34,11 @@ SHARED_BREAKS = [
         "torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)",
         "torch._foreach_lerp_(run.target_params, run.critic_params, 1 - args.tau)",
     ),
-    ("actor loss: sign of Q flipped", "return (alpha * logp - q_pi).mean()", "return (alpha * logp + q_pi).mean()"),
+    (
+        "actor loss: sign of Q flipped",
+        "return (alpha * logp - q_pi).mean()",
+        "return (alpha * logp + q_pi).mean()",
+    ),
     (
         "REINFORCE: detach removed",
         "return (advantage.detach() * log_prob).mean()",
@@ -74,8 +80,8 @@ SHARED_BREAKS = [
 IRMIRL_BREAKS = [
     (
         "actor step: reads the target critic",
-        "policy_loss_terms, args.compile)(run.actor, run.critic,",
-        "policy_loss_terms, args.compile)(run.actor, run.critic_target,",
+        "policy_loss_terms, args.compile)(\n        run.actor, run.critic,",
+        "policy_loss_terms, args.compile)(\n        run.actor, run.critic_target,",
     ),
     (
         "penalty, written-out gradient (--compile): a layer's SiLU slope dropped",
@@ -127,7 +133,8 @@ IRMIRL_BREAKS = [
     (
         "penalty: rollout rows only",
         "norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))",
-        "norm = torch.maximum(grad_obs[:, n_expert:n].abs().amax(-1), grad_act[:, n_expert:n].abs().amax(-1))",
+        "norm = torch.maximum(grad_obs[:, n_expert:n].abs().amax(-1), grad_act[:, "
+        "n_expert:n].abs().amax(-1))",
     ),
     (
         "penalty: out of the graph (no double backward)",
@@ -157,8 +164,8 @@ IRMIRL_BREAKS = [
     ("model NLL summed over elites", '"mean" if only_elites else "sum"', '"sum"'),
     (
         "advantage: --adv-q-clip ignored",
-        "        if args.adv_q_clip:  # the advantage",
-        "        if False:  # the advantage",
+        "        if args.adv_q_clip:\n",
+        "        if False:\n",
     ),
 ]
 
@@ -173,7 +180,11 @@ RMIRL_BREAKS = [
         "return r_rollout.mean() - r_expert.mean()",
         "return r_expert.mean() - r_rollout.mean()",
     ),
-    ("reward: clip not applied", "return reward_net(obs, act)[0].clamp(-clip, clip)", "return reward_net(obs, act)[0]"),
+    (
+        "reward: clip not applied",
+        "return reward_net(obs, act)[0].clamp(-clip, clip)",
+        "return reward_net(obs, act)[0]",
+    ),
     (
         "penalty: at rollout rows, not interpolates",
         "return u * x_expert + (1 - u) * x_rollout",
@@ -231,9 +242,21 @@ RMIRL_BREAKS = [
         "return -(log_alpha.exp() * (logp.detach() + target_entropy)).mean()",
         "return -(log_alpha.exp() * (logp + target_entropy)).mean()",
     ),
-    ("advantage: reward dropped", "return reward + gamma * v_next - q", "return gamma * v_next - q"),
-    ("advantage: baseline dropped", "return reward + gamma * v_next - q", "return reward + gamma * v_next"),
-    ("advantage: gamma dropped", "return reward + gamma * v_next - q", "return reward + v_next - q"),
+    (
+        "advantage: reward dropped",
+        "return reward + gamma * v_next - q",
+        "return gamma * v_next - q",
+    ),
+    (
+        "advantage: baseline dropped",
+        "return reward + gamma * v_next - q",
+        "return reward + gamma * v_next",
+    ),
+    (
+        "advantage: gamma dropped",
+        "return reward + gamma * v_next - q",
+        "return reward + v_next - q",
+    ),
     (
         "advantage: not standardised",
         "return ((advantage - advantage.mean()) / (advantage.std() + 1e-6)).clamp(-clip, clip)",
@@ -246,8 +269,8 @@ RMIRL_BREAKS = [
     ),
     (
         "model NLL summed over elites",
-        'model.max_logvar, model.min_logvar, "mean")',
-        'model.max_logvar, model.min_logvar, "sum")',
+        'model.max_logvar, model.min_logvar, "mean"',
+        'model.max_logvar, model.min_logvar, "sum"',
     ),
     (
         "kappa: inverted",
@@ -260,7 +283,8 @@ RECOIL_BREAKS = [
     (
         "batches: expert and offline sources swapped",
         "expert = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)\n"
-        "    offline = common.sample_batch(run.offline, args.batch_size, run.generator, BATCH_KEYS)",
+        "    offline = common.sample_batch(run.offline, args.batch_size, run.generator, "
+        "BATCH_KEYS)",
         "expert = common.sample_batch(run.offline, args.batch_size, run.generator, BATCH_KEYS)\n"
         "    offline = common.sample_batch(run.expert, args.batch_size, run.generator, BATCH_KEYS)",
     ),
@@ -279,9 +303,9 @@ IBC_BREAKS = [
     ),
     (
         "uniform negatives: train_step ignores run.bounds (batch range)",
-        "energy_loss_terms(run.energy, run.actor, batch, run.bounds, args, run.generator)",
-        'energy_loss_terms(run.energy, run.actor, batch, (batch["actions"].amin(0), batch["actions"].amax(0)), '
-        "args, run.generator)",
+        "run.energy, run.actor, batch, run.bounds, args, run.generator",
+        'run.energy, run.actor, batch, (batch["actions"].amin(0), batch["actions"].amax(0)), args, '
+        "run.generator",
     ),
     (
         "actor loss: sampled action detached from the energy",
@@ -302,11 +326,15 @@ IBC_BREAKS = [
 
 # the dynamics ensemble of irmirl.py and rmirl.py, in dynamics.py
 DYNAMICS_BREAKS = [
-    ("decay: dropped from pretraining", "            loss = loss + model.decay_loss()\n", "            loss = loss\n"),
+    (
+        "decay: dropped from pretraining",
+        "            loss = loss + model.decay_loss()\n",
+        "            loss = loss\n",
+    ),
     (
         "pretraining NLL summed over members",
-        'loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar, "mean")',
-        'loss = dynamics_nll(mean, logvar, target[idx], model.max_logvar, model.min_logvar, "sum")',
+        'mean, logvar, target[idx], model.max_logvar, model.min_logvar, "mean"',
+        'mean, logvar, target[idx], model.max_logvar, model.min_logvar, "sum"',
     ),
     (
         "decay: MBPO's 1e-4 on the output layer",
@@ -315,8 +343,8 @@ DYNAMICS_BREAKS = [
     ),
     (
         "decay: factor 1/2 dropped",
-        "return sum(c * layer.weight.pow(2).sum() / 2 for",
-        "return sum(c * layer.weight.pow(2).sum() for",
+        "c * layer.weight.pow(2).sum() / 2\n",
+        "c * layer.weight.pow(2).sum()\n",
     ),
     (
         "log-variance bounds: the old -10 / 0.5",
@@ -351,12 +379,18 @@ def source_file(name):
     return SOURCE.get(name, f"{name}.py")
 
 
-SELECT = "not golden and not smoke and not dynamics_path and not non_finite and not benchmark and not bad_flags"
+SELECT = (
+    "not golden and not smoke and not dynamics_path and not non_finite and not benchmark "
+    "and not bad_flags"
+)
 
 
 def main():
     if len(sys.argv) not in (2, 3) or sys.argv[1] not in BREAKS:
-        sys.exit(f"usage: python tests/break_losses.py {{{','.join(BREAKS)}}} [WORD: only the breaks naming it]")
+        sys.exit(
+            f"usage: python tests/break_losses.py {{{','.join(BREAKS)}}} [WORD: only "
+            "the breaks naming it]"
+        )
     script, word = sys.argv[1], (sys.argv[2:] or [""])[0]
     with tempfile.TemporaryDirectory() as tmp:
         copy = pathlib.Path(tmp)
@@ -369,7 +403,10 @@ def main():
         print("| break | tests that fail |\n|---|---|")
         for name, old, new in [b for b in BREAKS[script] if word in b[0]]:
             if old not in source:
-                sys.exit(f"error: the source of '{name}' is no longer in {target.name}; update tests/break_losses.py")
+                sys.exit(
+                    f"error: the source of '{name}' is no longer in {target.name}; update "
+                    "tests/break_losses.py"
+                )
             target.write_text(source.replace(old, new, 1))
             cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=no", "-rf",
                    *TESTS.get(script, [f"tests/test_{script}.py"]), "-k", SELECT]  # fmt: skip
@@ -381,7 +418,10 @@ def main():
                     if line.startswith("FAILED")
                 }
             )
-            print(f"| {name} | {', '.join(f'`{f}`' for f in failed) or '**not caught**'} |", flush=True)
+            print(
+                f"| {name} | {', '.join(f'`{f}`' for f in failed) or '**not caught**'} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -94,7 +94,9 @@ def hopper_files(tmp_path_factory):
         paths[name] = str(root / f"hopper-{name}.hdf5")
         # 12-step episodes: random actions rarely fall that early, so most episodes end in a
         # timeout and count as full-length demonstrations
-        common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12))
+        common.write_d4rl_hdf5(
+            paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12)
+        )
     return paths
 
 
@@ -113,7 +115,9 @@ def spy_adversarial_phase(script, run, args, monkeypatch, *phase_args):
         if optimizer is run.dynamics_opt:
             terms = steps[-1]["terms"]
             names = ("adversarial", "model_nll", "model_decay")
-            grads = torch.autograd.grad(loss, [terms[n] for n in names], retain_graph=True, allow_unused=True)
+            grads = torch.autograd.grad(
+                loss, [terms[n] for n in names], retain_graph=True, allow_unused=True
+            )
             steps[-1] |= {"params": params, "d_loss": dict(zip(names, grads))}
         return step(optimizer, loss, params, *a, **k)
 

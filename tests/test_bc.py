@@ -34,7 +34,9 @@ def test_log_prob_matches_torch_distributions(seed, batch):
         .sum(-1)
     )
     torch.testing.assert_close(actor.log_prob(obs, action), reference, rtol=1e-9, atol=1e-9)
-    torch.testing.assert_close(bc.bc_loss(actor, obs, action), -reference.mean(), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(
+        bc.bc_loss(actor, obs, action), -reference.mean(), rtol=1e-9, atol=1e-9
+    )
 
 
 def test_sample_log_prob_is_the_density_of_the_sample():
@@ -70,8 +72,9 @@ def test_nll_minimum_is_at_the_expert_action():
 
 
 def test_actor_std_range_and_mean_clip_are_the_releases():
-    """The authors' release bounds the std to [1e-3, 3] (a fresh policy starts at sqrt(3e-3) ~ 0.055)
-    and clips the pre-tanh mean at atanh(1 - 1e-6); the log-std bound stays soft (a gradient at the edge)."""
+    """The authors' release bounds the std to [1e-3, 3] (a fresh policy starts at
+    sqrt(3e-3) ~ 0.055) and clips the pre-tanh mean at atanh(1 - 1e-6); the log-std bound stays
+    soft (a gradient at the edge)."""
     actor = bc.Actor(3, 2, hidden=8)
     obs = torch.zeros(4, 3)
     with torch.no_grad():
@@ -84,8 +87,11 @@ def test_actor_std_range_and_mean_clip_are_the_releases():
             actor.head.bias.fill_(sign * 20.0)  # far beyond both bounds
         mean, log_std = actor(obs)
         assert torch.allclose(mean, torch.full_like(mean, sign * bc.MEAN_BOUND))
-        assert (actor.act(obs).abs() < 1).all()  # float32 tanh of the clipped mean is still inside (-1, 1)
-        torch.testing.assert_close(log_std.exp(), torch.full((4, 2), 3.0 if sign > 0 else 1e-3), rtol=1e-5, atol=0)
+        # float32 tanh of the clipped mean is still inside (-1, 1)
+        assert (actor.act(obs).abs() < 1).all()
+        torch.testing.assert_close(
+            log_std.exp(), torch.full((4, 2), 3.0 if sign > 0 else 1e-3), rtol=1e-5, atol=0
+        )
     assert bc.MEAN_BOUND == pytest.approx(7.2543, abs=1e-4)
     actor.head.bias.data[2:].fill_(3.0)  # log-std head saturated, but not dead
     log_std = actor(obs)[1]

@@ -46,14 +46,23 @@ def run_main(argv):
 def sac_run(tmp_path_factory):
     """400 SAC steps, then a resumed run to 600 in the same folder."""
     run_dir = str(tmp_path_factory.mktemp("sac") / "hopper-s1")
-    rc, first_out, _ = run_main(["train", *TRAIN_FLAGS, "--total-steps", "400", "--run-dir", run_dir])
+    rc, first_out, _ = run_main(
+        ["train", *TRAIN_FLAGS, "--total-steps", "400", "--run-dir", run_dir]
+    )
     assert rc == 0
     first_ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     with open(os.path.join(run_dir, "snapshots", "step0000400.pt"), "rb") as f:
         snapshot_400 = f.read()
-    rc, resumed_out, _ = run_main(["train", *TRAIN_FLAGS, "--total-steps", "600", "--run-dir", run_dir])
+    rc, resumed_out, _ = run_main(
+        ["train", *TRAIN_FLAGS, "--total-steps", "600", "--run-dir", run_dir]
+    )
     assert rc == 0
-    return {"dir": run_dir, "first_ckpt": first_ckpt, "snapshot_400": snapshot_400, "resumed_out": resumed_out}
+    return {
+        "dir": run_dir,
+        "first_ckpt": first_ckpt,
+        "snapshot_400": snapshot_400,
+        "resumed_out": resumed_out,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +136,9 @@ def test_train_writes_snapshots_and_resumes_from_checkpoint(sac_run):
 
 
 def test_snapshot_loads_the_actor_that_was_trained(sac_run):
-    actor, meta = offline_data.load_snapshot(os.path.join(sac_run["dir"], "snapshots", "step0000600.pt"))
+    actor, meta = offline_data.load_snapshot(
+        os.path.join(sac_run["dir"], "snapshots", "step0000600.pt")
+    )
     assert meta["step"] == 600 and meta["env_id"] == "Hopper-v5" and len(meta["eval_returns"]) == 1
     ckpt = torch.load(os.path.join(sac_run["dir"], "checkpoint.pt"), weights_only=False)
     reference = offline_data.Actor(11, 3, -np.ones(3), np.ones(3))
@@ -163,7 +174,9 @@ def test_train_with_an_unreadable_checkpoint_is_a_one_line_error(kind, sac_run, 
         ckpt.write_bytes(real[: len(real) // 2])
     else:  # a readable torch file that is not a training checkpoint
         torch.save({"weights": torch.zeros(3)}, ckpt)
-    rc, out, err = run_main(["train", *TRAIN_FLAGS, "--total-steps", "400", "--run-dir", str(run_dir)])
+    rc, out, err = run_main(
+        ["train", *TRAIN_FLAGS, "--total-steps", "400", "--run-dir", str(run_dir)]
+    )
     assert rc == 2 and err.startswith(f"error: {ckpt}: ") and err.count("\n") == 1, err
     assert "delete it" in err and "resumed" not in out
     assert not (run_dir / "snapshots.json").exists()
@@ -176,13 +189,24 @@ def test_train_cli_with_a_corrupt_checkpoint_prints_no_traceback(tmp_path):
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     (tmp_path / "checkpoint.pt").write_bytes(b"garbage")
     out = subprocess.run(
-        [sys.executable, os.path.join(repo, "collect.py"), "train", *TRAIN_FLAGS, "--run-dir", str(tmp_path)],
+        [
+            sys.executable,
+            os.path.join(repo, "collect.py"),
+            "train",
+            *TRAIN_FLAGS,
+            "--run-dir",
+            str(tmp_path),
+        ],
         capture_output=True,
         text=True,
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     assert out.returncode == 2, out.stderr
-    assert out.stderr.startswith("error: ") and out.stderr.count("\n") == 1 and "cannot read checkpoint" in out.stderr
+    assert (
+        out.stderr.startswith("error: ")
+        and out.stderr.count("\n") == 1
+        and "cannot read checkpoint" in out.stderr
+    )
 
 
 # ---------------------------------------------------------------- ship
@@ -194,7 +218,10 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     assert m["expert"]["step"] == best["step"]
     assert [c["step"] for c in sel["expert_candidates"]] == [400, 600]  # the last two snapshots
     ref = m["reference"]
-    assert ref["random_episodes"] == ref["expert_episodes"] == 5 and ref["expert_actions"] == "deterministic"
+    assert (
+        ref["random_episodes"] == ref["expert_episodes"] == 5
+        and ref["expert_actions"] == "deterministic"
+    )
     # the default 100 is the expert acting deterministically; the sampled return is kept beside it
     assert ref["expert_return_mean"] == ref["expert_deterministic_return_mean"]
     assert "expert_stochastic_return_mean" in ref
@@ -208,7 +235,8 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     assert scan[-1]["return_mean"] >= target or scan[-1]["step"] == m["expert"]["step"]
     closest = min(scan[-2:], key=lambda s: abs(s["return_mean"] - target))
     assert m["medium"]["step"] == closest["step"]
-    # replay: uniform actions for learning_starts steps, then snapshots in training order up to medium
+    # replay: uniform actions for learning_starts steps, then snapshots in
+    # training order up to medium
     sched = m["replay_schedule"]
     assert sched[0] == {"until_step": 200, "file": None, "step": 0}
     assert [e["until_step"] for e in sched] == sorted({e["until_step"] for e in sched})
@@ -216,11 +244,19 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     for s in m["snapshots"]:
         path = os.path.join(shipped, "hopper", s["file"])
         assert offline_data._sha256(path) == s["sha256"]
-    shipped_files = sorted(f for f in os.listdir(os.path.join(shipped, "hopper")) if f.endswith(".pt"))
+    shipped_files = sorted(
+        f for f in os.listdir(os.path.join(shipped, "hopper")) if f.endswith(".pt")
+    )
     needed = {m["expert"]["file"], m["medium"]["file"], *(e["file"] for e in sched if e["file"])}
     assert shipped_files == sorted(needed)
-    assert offline_data.shipped_reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
-    assert offline_data.reference_returns("hopper") == (ref["random_return_mean"], ref["expert_return_mean"])
+    assert offline_data.shipped_reference_returns("hopper") == (
+        ref["random_return_mean"],
+        ref["expert_return_mean"],
+    )
+    assert offline_data.reference_returns("hopper") == (
+        ref["random_return_mean"],
+        ref["expert_return_mean"],
+    )
 
 
 def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(sac_run, tmp_path):
@@ -247,10 +283,16 @@ def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(s
     assert rc == 0, err
     with open(tmp_path / "hopper" / "manifest.json") as f:
         m = json.load(f)
-    assert m["expert"]["step"] == 400 and [c["step"] for c in m["selection"]["expert_candidates"]] == [400]
-    assert [c["episodes"] for c in m["selection"]["expert_candidates"]] == [1]  # --select-episodes by default
+    assert m["expert"]["step"] == 400 and [
+        c["step"] for c in m["selection"]["expert_candidates"]
+    ] == [400]
+    # --select-episodes by default
+    assert [c["episodes"] for c in m["selection"]["expert_candidates"]] == [1]
     ref = m["reference"]
-    assert ref["expert_actions"] == "stochastic" and ref["expert_return_mean"] == ref["expert_stochastic_return_mean"]
+    assert (
+        ref["expert_actions"] == "stochastic"
+        and ref["expert_return_mean"] == ref["expert_stochastic_return_mean"]
+    )
     assert "--expert-step 400" in m["command"]
 
 
@@ -279,7 +321,9 @@ def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, mo
     assert offline_data.built_is_current("hopper", "expert", path)
     # another seed under the cache name is that seed's dataset, not a stale one
     offline_data.build_dataset("hopper", "expert", path, seed=5, progress=False)
-    monkeypatch.setattr(offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt a current file"))
+    monkeypatch.setattr(
+        offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt a current file")
+    )
     offline_data.load_dataset("hopper", "expert", data_dir=cache)
     assert read_meta(path, "seed") == 5
 
@@ -336,7 +380,9 @@ def test_update_every_makes_one_sac_update_per_n_env_steps(sac_run, tmp_path):
     buffer becomes a D4RL-sized medium-replay), recorded for ship and refused on a resume with
     another N."""
     run_dir = str(tmp_path / "slow")
-    rc, _, err = run_main(["train", *TRAIN_FLAGS, "--total-steps", "600", "--run-dir", run_dir, "--update-every", "2"])
+    rc, _, err = run_main(
+        ["train", *TRAIN_FLAGS, "--total-steps", "600", "--run-dir", run_dir, "--update-every", "2"]
+    )
     assert rc == 0, err
     slow = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     fast = torch.load(os.path.join(sac_run["dir"], "checkpoint.pt"), weights_only=False)
@@ -352,12 +398,31 @@ def test_update_every_makes_one_sac_update_per_n_env_steps(sac_run, tmp_path):
     assert rc == 2 and "was trained with --update-every 2, not 1" in err and err.count("\n") == 1
 
 
-def test_ship_replay_run_dir_takes_medium_and_its_replay_from_that_run(sac_run, shipped_root, tmp_path):
+def test_ship_replay_run_dir_takes_medium_and_its_replay_from_that_run(
+    sac_run, shipped_root, tmp_path
+):
     """With --replay-run-dir the medium policy and the medium-replay schedule come from the
     other run, under `replay-` names; given the expert's own run it must choose exactly what a
     plain ship chose, so its medium-replay is bit-identical to the plain one."""
-    ship_flags = ["--expert-candidates", "2", "--select-episodes", "2", "--reference-episodes", "5", "--no-progress"]
-    argv = ["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path), *ship_flags]
+    ship_flags = [
+        "--expert-candidates",
+        "2",
+        "--select-episodes",
+        "2",
+        "--reference-episodes",
+        "5",
+        "--no-progress",
+    ]
+    argv = [
+        "ship",
+        "--env",
+        "hopper",
+        "--run-dir",
+        sac_run["dir"],
+        "--data-root",
+        str(tmp_path),
+        *ship_flags,
+    ]
     rc, _, err = run_main([*argv, "--replay-run-dir", sac_run["dir"]])
     assert rc == 0, err
     with open(tmp_path / "hopper" / "manifest.json") as f:
@@ -366,9 +431,9 @@ def test_ship_replay_run_dir_takes_medium_and_its_replay_from_that_run(sac_run, 
         plain = json.load(f)
     assert with_replay["medium"] == {**plain["medium"], "file": "replay-" + plain["medium"]["file"]}
     assert with_replay["expert"] == plain["expert"]  # the expert keeps its own run's name
-    assert [(e["until_step"], e["file"] and "replay-" + e["file"]) for e in plain["replay_schedule"]] == [
-        (e["until_step"], e["file"]) for e in with_replay["replay_schedule"]
-    ]
+    assert [
+        (e["until_step"], e["file"] and "replay-" + e["file"]) for e in plain["replay_schedule"]
+    ] == [(e["until_step"], e["file"]) for e in with_replay["replay_schedule"]]
     assert with_replay["source"]["replay_update_every"] == 1
     for entry in with_replay["snapshots"]:  # every named file shipped, with its hash
         assert offline_data._sha256(str(tmp_path / "hopper" / entry["file"])) == entry["sha256"]
@@ -377,7 +442,9 @@ def test_ship_replay_run_dir_takes_medium_and_its_replay_from_that_run(sac_run, 
         old = offline_data.DATA_ROOT
         offline_data.DATA_ROOT = root
         try:
-            built[root] = read_all(build(tmp_path, "medium-replay", name=f"mr-{len(built)}.hdf5", size=600))
+            built[root] = read_all(
+                build(tmp_path, "medium-replay", name=f"mr-{len(built)}.hdf5", size=600)
+            )
         finally:
             offline_data.DATA_ROOT = old
     a, b = built.values()
@@ -403,9 +470,11 @@ def test_built_dataset_has_d4rl_layout_and_episode_boundaries(shipped, tmp_path)
     assert not episodes[-1][2] and not (data["terminals"][-1] or data["timeouts"][-1])
     obs, nxt = data["observations"], data["next_observations"]
     for s, e in episode_bounds(data):
-        assert np.array_equal(nxt[s : e - 1], obs[s + 1 : e])  # inside an episode: the successor is the next row
+        # inside an episode: the successor is the next row
+        assert np.array_equal(nxt[s : e - 1], obs[s + 1 : e])
         if e < len(obs):
-            assert not np.array_equal(nxt[e - 1], obs[e])  # across an episode end: a fresh reset state
+            # across an episode end: a fresh reset state
+            assert not np.array_equal(nxt[e - 1], obs[e])
     assert read_meta(path, "env_id") == "Hopper-v5" and read_meta(path, "seed") == 0
     assert read_meta(path, "dataset") == "medium" and read_meta(path, "size") == 2000
 
@@ -420,7 +489,9 @@ def test_built_transitions_replay_in_the_real_env(shipped, tmp_path):
     rows = np.concatenate([np.flatnonzero(data["terminals"]), np.arange(0, 1500, 97)])
     assert data["terminals"].any()
     for i in rows:
-        sim.set_state(data["infos/qpos"][i].astype(np.float64), data["infos/qvel"][i].astype(np.float64))
+        sim.set_state(
+            data["infos/qpos"][i].astype(np.float64), data["infos/qvel"][i].astype(np.float64)
+        )
         assert np.allclose(sim._get_obs(), data["observations"][i], atol=1e-5)
         nxt, reward, term, _, _ = sim.step(data["actions"][i])
         assert np.allclose(nxt, data["next_observations"][i], atol=1e-3)
@@ -432,7 +503,11 @@ def test_built_transitions_replay_in_the_real_env(shipped, tmp_path):
 def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatch):
     import gymnasium as gym
 
-    monkeypatch.setattr(offline_data, "make_env", lambda env: gym.make(offline_data.ENV_IDS[env], max_episode_steps=40))
+    monkeypatch.setattr(
+        offline_data,
+        "make_env",
+        lambda env: gym.make(offline_data.ENV_IDS[env], max_episode_steps=40),
+    )
     path = build(tmp_path, "expert", size=1000)
     data = offline_data.read_d4rl_hdf5(path)
     assert data["timeouts"].any()
@@ -445,7 +520,9 @@ def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatc
     # the table's "full length" share: complete episodes that reached the time limit
     full = sum(n == 40 and not fell for n, fell in lengths)
     assert full > 0
-    assert offline_data.dataset_summary("hopper", path)["full_length_share"] == pytest.approx(full / len(lengths))
+    assert offline_data.dataset_summary("hopper", path)["full_length_share"] == pytest.approx(
+        full / len(lengths)
+    )
 
 
 def test_builder_is_deterministic_in_the_seed(shipped, tmp_path):
@@ -488,8 +565,12 @@ def test_rollout_switches_policy_at_the_schedules_env_step():
 
 
 def test_rollout_episode_mode_runs_exactly_that_many_episodes():
-    returns = offline_data.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
-    again = offline_data.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3)
+    returns = offline_data.evaluate_returns(
+        "hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3
+    )
+    again = offline_data.evaluate_returns(
+        "hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3
+    )
     assert returns.shape == (5,) and np.array_equal(returns, again)
 
 
@@ -500,31 +581,43 @@ def test_medium_replay_follows_the_shipped_schedule(shipped, tmp_path):
     data = offline_data.read_d4rl_hdf5(path)
     # without --size it is as long as the training run up to the medium snapshot
     assert len(data["observations"]) == m["medium"]["step"]
-    assert list(read_meta(path, "policy_steps")) == [e["step"] for e in m["replay_schedule"] if e["file"]]
+    assert list(read_meta(path, "policy_steps")) == [
+        e["step"] for e in m["replay_schedule"] if e["file"]
+    ]
 
 
 def test_medium_expert_is_medium_then_expert(shipped, tmp_path, monkeypatch):
     (tmp_path / "alone").mkdir()
-    both = read_all(build(tmp_path / "alone", "medium-expert", size=800))  # nothing cached: rolls out both halves
+    # nothing cached: rolls out both halves
+    both = read_all(build(tmp_path / "alone", "medium-expert", size=800))
     medium = read_all(build(tmp_path, "medium", name="hopper-medium-v1.hdf5", size=800))
     expert = read_all(build(tmp_path, "expert", name="hopper-expert-v1.hdf5", size=800))
-    # the medium half's cut last episode is closed by a timeout so it cannot merge with the first expert one
+    # the medium half's cut last episode is closed by a timeout so it cannot merge
+    # with the first expert one
     medium["timeouts"][-1] |= not medium["terminals"][-1]
     for k in both:
         assert np.array_equal(both[k], np.concatenate([medium[k], expert[k]])), k
     # with the two halves cached next to it, medium-expert reads them instead of rolling out
-    monkeypatch.setattr(offline_data, "rollout", lambda *a, **kw: pytest.fail("rolled out although cached"))
-    again = read_all(build(tmp_path, "medium-expert", name="hopper-medium-expert-v1.hdf5", size=800))
+    monkeypatch.setattr(
+        offline_data, "rollout", lambda *a, **kw: pytest.fail("rolled out although cached")
+    )
+    again = read_all(
+        build(tmp_path, "medium-expert", name="hopper-medium-expert-v1.hdf5", size=800)
+    )
     for k in both:
         assert np.array_equal(both[k], again[k]), k
 
 
-def test_medium_expert_at_the_default_size_caches_its_two_halves_first(shipped, tmp_path, monkeypatch):
+def test_medium_expert_at_the_default_size_caches_its_two_halves_first(
+    shipped, tmp_path, monkeypatch
+):
     """A fresh cache asked for medium-expert builds medium and expert into it first (they are
     the same arrays) so a later medium or expert run costs nothing; a test-sized build, as
     above, never writes under their default names."""
     monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)  # "the default size", at test scale
-    both = read_all(build(tmp_path, "medium-expert", size=None, name="hopper-medium-expert-v1.hdf5"))
+    both = read_all(
+        build(tmp_path, "medium-expert", size=None, name="hopper-medium-expert-v1.hdf5")
+    )
     # (and the locks two runs building them at once would take turns on)
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".lock") == [
         "hopper-expert-v1.hdf5",
@@ -535,7 +628,9 @@ def test_medium_expert_at_the_default_size_caches_its_two_halves_first(shipped, 
     medium["timeouts"][-1] |= not medium["terminals"][-1]
     for k in both:
         assert np.array_equal(both[k], np.concatenate([medium[k], expert[k]])), k
-    assert offline_data.built_is_current("hopper", "medium", str(tmp_path / "hopper-medium-v1.hdf5"))
+    assert offline_data.built_is_current(
+        "hopper", "medium", str(tmp_path / "hopper-medium-v1.hdf5")
+    )
 
 
 def test_random_dataset_needs_no_snapshots(tmp_path, monkeypatch):
@@ -597,7 +692,9 @@ def test_load_dataset_builds_on_first_use_then_reads_the_cache(shipped, tmp_path
         read_meta(path, "ref_max_score"),
     ) == offline_data.shipped_reference_returns("hopper")
     assert len(first["observations"]) == 1200
-    monkeypatch.setattr(offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached"))
+    monkeypatch.setattr(
+        offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached")
+    )
     second = offline_data.load_dataset("hopper", "expert", data_dir=str(tmp_path))
     for k in first:
         assert np.array_equal(first[k], second[k])
@@ -631,7 +728,10 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     rc, out, _ = run_main(argv + ["--table"])
     assert rc == 0 and "[cached]" in out
     low, high = offline_data.shipped_reference_returns("hopper")
-    assert f"| hopper | random | 600 | {s['episodes']} | 0% | {s['return_mean']:.1f} | {s['normalized']:.1f} " in out
+    assert (
+        f"| hopper | random | 600 | {s['episodes']} | 0% | {s['return_mean']:.1f} | "
+        f"{s['normalized']:.1f} " in out
+    )
     assert out.rstrip().endswith(f"| {low:.1f} / {high:.1f} |")
     # another seed is another dataset: rebuilt, not read from the cache
     rc, out, _ = run_main(argv + ["--seed", "5"])
@@ -641,17 +741,26 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["build", "--env", "nope"], "unknown env 'nope'; choose one of: hopper, halfcheetah, walker2d"),
+        (
+            ["build", "--env", "nope"],
+            "unknown env 'nope'; choose one of: hopper, halfcheetah, walker2d",
+        ),
         (["build", "--env", "hopper", "--dataset", "huge"], "unknown dataset 'huge'"),
         (["build", "--env", "walker2d", "--dataset", "medium"], "no policy snapshots for walker2d"),
         (["build", "--env", "hopper", "--size", "10"], "need an explicit --data-dir"),
         (["build"], "give either --env NAME"),
-        (["ship", "--env", "hopper", "--run-dir", "/no/such/run"], "does not exist; --run-dir must be"),
+        (
+            ["ship", "--env", "hopper", "--run-dir", "/no/such/run"],
+            "does not exist; --run-dir must be",
+        ),
         (
             ["ship", "--env", "hopper", "--run-dir", ".", "--medium-fraction", "0"],
             "--medium-fraction must be in (0, 1]",
         ),
-        (["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-step", "450"], "--expert-step 450: "),
+        (
+            ["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-step", "450"],
+            "--expert-step 450: ",
+        ),
         (
             ["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--expert-select-episodes", "0"],
             "--expert-select-episodes must be > 0, got 0",
@@ -690,7 +799,8 @@ def test_missing_shipped_snapshot_is_a_clear_error(shipped, tmp_path, monkeypatc
     os.remove(root / "hopper" / manifest["expert"]["file"])
     monkeypatch.setattr(offline_data, "DATA_ROOT", str(root))
     with pytest.raises(
-        offline_data.UserError, match="does not exist; re-run `collect.py ship` or restore data/ from git"
+        offline_data.UserError,
+        match="does not exist; re-run `collect.py ship` or restore data/ from git",
     ):
         build(tmp_path, "expert", size=100)
     assert not (tmp_path / "hopper-expert-s0.hdf5").exists()
@@ -721,9 +831,26 @@ def test_shipped_expert_still_reaches_its_recorded_return(env):
 
 
 def test_ship_expert_select_episodes_measures_only_the_candidates_longer(sac_run, tmp_path):
-    flags = ["--expert-candidates", "2", "--select-episodes", "2", "--reference-episodes", "2", "--no-progress"]
+    flags = [
+        "--expert-candidates",
+        "2",
+        "--select-episodes",
+        "2",
+        "--reference-episodes",
+        "2",
+        "--no-progress",
+    ]
     rc, _, err = run_main(
-        ["ship", "--env", "hopper", "--run-dir", sac_run["dir"], "--data-root", str(tmp_path), *flags]
+        [
+            "ship",
+            "--env",
+            "hopper",
+            "--run-dir",
+            sac_run["dir"],
+            "--data-root",
+            str(tmp_path),
+            *flags,
+        ]
         + ["--expert-select-episodes", "3"]
     )
     assert rc == 0, err

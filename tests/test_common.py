@@ -25,7 +25,8 @@ import offline_data
 
 @pytest.fixture(scope="module")
 def hopper_data():
-    return rollout_d4rl("hopper", 400, seed=3, max_episode_steps=15)  # episodes of both ends: timeouts and falls
+    # episodes of both ends: timeouts and falls
+    return rollout_d4rl("hopper", 400, seed=3, max_episode_steps=15)
 
 
 def write_raw(path, data, drop=()):
@@ -50,7 +51,9 @@ def test_d4rl_roundtrip_uses_stored_next_observations(tmp_path, hopper_data):
     # at an episode end the successor is the stored one, not the next episode's first state
     e = ends[0]
     assert not np.allclose(loaded["next_observations"][e], loaded["observations"][e + 1])
-    np.testing.assert_array_equal(loaded["next_observations"][:e], loaded["observations"][1 : e + 1])
+    np.testing.assert_array_equal(
+        loaded["next_observations"][:e], loaded["observations"][1 : e + 1]
+    )
 
 
 def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_path, hopper_data):
@@ -60,7 +63,8 @@ def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_pa
     n_ends = int((hopper_data["terminals"] | hopper_data["timeouts"]).sum())
     tail_open = not (hopper_data["terminals"][-1] or hopper_data["timeouts"][-1])
     assert len(loaded["observations"]) == len(hopper_data["observations"]) - n_ends - tail_open
-    # every remaining transition is a real one: its next state is in the original file right after it
+    # every remaining transition is a real one: its next state is in the
+    # original file right after it
     orig = hopper_data["observations"]
     for i in np.random.default_rng(0).choice(len(loaded["observations"]), 50, replace=False):
         j = int(np.flatnonzero((orig == loaded["observations"][i]).all(1))[0])
@@ -93,7 +97,9 @@ def test_write_is_atomic(tmp_path, hopper_data, monkeypatch):
     assert os.listdir(tmp_path) == []  # neither the target nor a temp file is left behind
     monkeypatch.undo()
     offline_data.write_d4rl_hdf5(path, hopper_data, attrs={"seed": 3})
-    assert offline_data.load_dataset("hopper", path)["rewards"].shape == hopper_data["rewards"].shape
+    assert (
+        offline_data.load_dataset("hopper", path)["rewards"].shape == hopper_data["rewards"].shape
+    )
 
 
 # ---------------------------------------------------------------- Minari layout
@@ -193,22 +199,29 @@ def test_split_trajectories_and_sampling(hopper_data):
     # random, not the first N: over seeds the first trajectory is not always chosen
     first = hopper_data["observations"][eps[0][0]]
     picks = [
-        (common.sample_expert_trajectories(hopper_data, 3, s)[0]["observations"] == first).all(1).any()
+        (common.sample_expert_trajectories(hopper_data, 3, s)[0]["observations"] == first)
+        .all(1)
+        .any()
         for s in range(10)
     ]
     assert not all(picks)
     with pytest.raises(
-        common.UserError, match=f"has {n_complete} complete trajectories, fewer than --num-expert-trajs 999"
+        common.UserError,
+        match=f"has {n_complete} complete trajectories, fewer than --num-expert-trajs 999",
     ):
         common.sample_expert_trajectories(hopper_data, 999, seed=0, allow_terminated=True)
 
 
 def test_expert_demonstrations_are_full_length_unless_terminated_ones_are_allowed(hopper_data):
     ends_by_timeout = [
-        e for s, e, ok in offline_data.split_trajectories(hopper_data) if ok and hopper_data["timeouts"][e - 1]
+        e
+        for s, e, ok in offline_data.split_trajectories(hopper_data)
+        if ok and hopper_data["timeouts"][e - 1]
     ]
     ends_by_fall = [
-        e for s, e, ok in offline_data.split_trajectories(hopper_data) if ok and hopper_data["terminals"][e - 1]
+        e
+        for s, e, ok in offline_data.split_trajectories(hopper_data)
+        if ok and hopper_data["terminals"][e - 1]
     ]
     assert len(ends_by_timeout) >= 3 and ends_by_fall  # the fixture has both kinds
     train, held = common.sample_expert_trajectories(hopper_data, 3, seed=0)
@@ -217,7 +230,8 @@ def test_expert_demonstrations_are_full_length_unless_terminated_ones_are_allowe
             assert ok and part["timeouts"][e - 1] and not part["terminals"][s:e].any()
     n = len(ends_by_timeout)
     with pytest.raises(
-        common.UserError, match=f"has {n} full-length \\(ended by a timeout\\) trajectories, fewer than"
+        common.UserError,
+        match=f"has {n} full-length \\(ended by a timeout\\) trajectories, fewer than",
     ):
         common.sample_expert_trajectories(hopper_data, n + 1, seed=0)
     train, _ = common.sample_expert_trajectories(hopper_data, n + 1, seed=0, allow_terminated=True)
@@ -255,7 +269,8 @@ def test_iqm_equals_scipy_trim_mean(x):
 def test_normalized_score_d4rl_reference():
     low, high = offline_data.D4RL_REF["hopper"]
     np.testing.assert_allclose(
-        offline_data.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)), [0, 100, 50]
+        offline_data.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)),
+        [0, 100, 50],
     )
 
 
@@ -278,7 +293,8 @@ def test_evaluate_runs_episodes_in_parallel():
     assert out["returns"].shape == (3,) and np.isfinite(out["returns"]).all()
     assert calls[0] == 3  # one batched call for all live episodes
     np.testing.assert_allclose(
-        out["d4rl_normalized"], offline_data.normalized_score("hopper", out["returns"], offline_data.D4RL_REF["hopper"])
+        out["d4rl_normalized"],
+        offline_data.normalized_score("hopper", out["returns"], offline_data.D4RL_REF["hopper"]),
     )
     again = common.evaluate(
         zero_policy,
@@ -309,9 +325,13 @@ def test_read_metrics_merges_steps_and_skips_a_cut_line_and_dataset_tags(tmp_pat
     logged twice (a resumed run) merges, the last value winning; a line a kill cut short is
     skipped. And the one rule that shortens a --dataset for file names."""
     (tmp_path / "metrics.jsonl").write_text(
-        '{"step": 10, "a": 1.0}\n{"step": 20, "a": 2.0}\n{"step": 10, "a": 3.0, "b": 4.0}\n{"step": 30, "a'
+        '{"step": 10, "a": 1.0}\n'
+        '{"step": 20, "a": 2.0}\n{"step": 10, "a": 3.0, "b": 4.0}\n{"step": 30, "a'
     )
-    assert common.read_metrics(str(tmp_path)) == {10: {"step": 10, "a": 3.0, "b": 4.0}, 20: {"step": 20, "a": 2.0}}
+    assert common.read_metrics(str(tmp_path)) == {
+        10: {"step": 10, "a": 3.0, "b": 4.0},
+        20: {"step": 20, "a": 2.0},
+    }
     assert common.read_metrics(str(tmp_path / "none")) == common.read_metrics(None) == {}
     assert common.dataset_tag("medium-replay") == "medium-replay"
     assert common.dataset_tag("/data/hopper-medium-v2.hdf5") == "hopper-medium-v2"
@@ -344,7 +364,10 @@ def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
     working directory; a fresh process, since the handler is process-wide."""
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    code = "import offline_data as d; e = d.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
+    code = (
+        "import offline_data as d; e = d.make_env('halfcheetah', seed=0); "
+        "e.step(e.action_space.sample())"
+    )
     out = subprocess.run(
         [sys.executable, "-c", code],
         cwd=tmp_path,
@@ -362,7 +385,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def project_imports():
-    """{top-level module: the project modules it imports anywhere in its file, lazy imports included}."""
+    """{top-level module: the project modules it imports anywhere in its file,
+    lazy imports included}."""
     modules = {f[:-3] for f in os.listdir(ROOT) if f.endswith(".py")}
     graph = {}
     for name in sorted(modules):
@@ -425,13 +449,19 @@ def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
 
     # the checkout's own offline_irl.egg-info (setuptools leaves it in the source folder) is a
     # distribution too, without direct_url.json: look past it for the installed one
-    found = [d for d in importlib.metadata.distributions(name="offline-irl") if d.read_text("direct_url.json")]
+    found = [
+        d
+        for d in importlib.metadata.distributions(name="offline-irl")
+        if d.read_text("direct_url.json")
+    ]
     if not found:
         pytest.skip("offline-irl is not installed (pip install -e .)")
     origin = json.loads(found[0].read_text("direct_url.json"))
     where = origin.get("url", "").removeprefix("file://")
     if not origin.get("dir_info", {}).get("editable") or not os.path.samefile(where, ROOT):
-        pytest.skip(f"offline-irl is installed from {where or 'a wheel'}, not from this checkout ({ROOT})")
+        pytest.skip(
+            f"offline-irl is installed from {where or 'a wheel'}, not from this checkout ({ROOT})"
+        )
     with open(os.path.join(ROOT, "pyproject.toml")) as f:
         modules = json.loads(re.search(r"^py-modules = (\[.*\])$", f.read(), re.M).group(1))
     assert {"common", "dynamics", "offline_data", "report"} <= set(modules)
@@ -441,20 +471,43 @@ def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
         "print(json.dumps([common.__file__, {m: s and s.origin for m, s in specs.items()}]))"
     )
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
     assert out.returncode == 0, out.stderr
     common_file, found = json.loads(out.stdout)
     assert os.path.samefile(common_file, os.path.join(ROOT, "common.py"))
     for module, path in found.items():
-        assert path is None or os.path.samefile(path, os.path.join(ROOT, f"{module}.py")), (module, path)
+        assert path is None or os.path.samefile(path, os.path.join(ROOT, f"{module}.py")), (
+            module,
+            path,
+        )
     stale = sorted(m for m, path in found.items() if path is None)
     if stale:
-        pytest.skip(f"the install predates {', '.join(stale)}: pip install -e . again to import them from anywhere")
+        pytest.skip(
+            f"the install predates {', '.join(stale)}: pip install -e . again to "
+            "import them from anywhere"
+        )
 
 
 def test_common_re_exports_the_data_layer():
-    names = ["load_dataset", "UserError", "ENV_IDS", "BUILTIN_DATASETS", "D4RL_REF", "D4RL_KEYS", "DATA_DIR_ENV"]
-    names += ["make_env", "normalized_score", "write_d4rl_hdf5", "read_d4rl_hdf5", "atomic_write", "data_dir"]
+    names = [
+        "load_dataset",
+        "UserError",
+        "ENV_IDS",
+        "BUILTIN_DATASETS",
+        "D4RL_REF",
+        "D4RL_KEYS",
+        "DATA_DIR_ENV",
+    ]
+    names += [
+        "make_env",
+        "normalized_score",
+        "write_d4rl_hdf5",
+        "read_d4rl_hdf5",
+        "atomic_write",
+        "data_dir",
+    ]
     names += ["builtin_path", "split_trajectories"]
     for name in names:
         assert getattr(common, name) is getattr(offline_data, name), name

@@ -10,9 +10,24 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
 # blocks shared verbatim: the classes and the module constants they read
-SHARED = ["Actor", "Critic", "EnsembleLinear", "LOG_STD_MIN", "LOG_STD_MAX", "ACTION_EPS", "MEAN_BOUND"]
+SHARED = [
+    "Actor",
+    "Critic",
+    "EnsembleLinear",
+    "LOG_STD_MIN",
+    "LOG_STD_MAX",
+    "ACTION_EPS",
+    "MEAN_BOUND",
+]
 # and the small pure helpers more than one script defines: their math is the same everywhere
-SHARED += ["optimizer_step", "soft_value", "actor_loss", "alpha_loss", "LogAlpha", "hinge_gradient_penalty"]
+SHARED += [
+    "optimizer_step",
+    "soft_value",
+    "actor_loss",
+    "alpha_loss",
+    "LogAlpha",
+    "hinge_gradient_penalty",
+]
 SHARED += ["reinforce_surrogate", "normalise_advantage"]
 
 
@@ -27,7 +42,13 @@ def blocks(script):
             names = [node.name]
         elif isinstance(node, ast.Assign):
             names = [t.id for t in node.targets if isinstance(t, ast.Name)]
-            names += [e.id for t in node.targets if isinstance(t, ast.Tuple) for e in t.elts if isinstance(e, ast.Name)]
+            names += [
+                e.id
+                for t in node.targets
+                if isinstance(t, ast.Tuple)
+                for e in t.elts
+                if isinstance(e, ast.Name)
+            ]
         for name in names:
             if name in SHARED:
                 found[name] = ast.get_source_segment(source, node)
@@ -44,7 +65,9 @@ def test_shared_blocks_are_identical(block):
         pytest.skip(f"{block} exists in fewer than two scripts yet")
     reference_script, reference = next(iter(copies.items()))
     for script, source in copies.items():
-        assert source == reference, f"{block} in {script}.py differs from {reference_script}.py; copy it verbatim"
+        assert source == reference, (
+            f"{block} in {script}.py differs from {reference_script}.py; copy it verbatim"
+        )
 
 
 def test_every_script_has_an_actor():
@@ -54,11 +77,14 @@ def test_every_script_has_an_actor():
 
 
 def test_the_critics_batched_layer_is_the_dynamics_ensembles_layer():
-    """A script's EnsembleLinear (its critic's layer) is common.py's, copied so the script is whole."""
+    """A script's EnsembleLinear (its critic's layer) is common.py's, copied
+    so the script is whole."""
     reference = blocks("common")["EnsembleLinear"]
     for s in PRESENT:
         if "EnsembleLinear" in blocks(s):
-            assert blocks(s)["EnsembleLinear"] == reference, f"EnsembleLinear in {s}.py differs from common.py's"
+            assert blocks(s)["EnsembleLinear"] == reference, (
+                f"EnsembleLinear in {s}.py differs from common.py's"
+            )
 
 
 def test_every_break_of_the_mutation_tool_still_finds_its_source():
@@ -66,13 +92,17 @@ def test_every_break_of_the_mutation_tool_still_finds_its_source():
     was rewritten would silently stop being broken, and its row in the docs would lie."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("break_losses", os.path.join(ROOT, "tests", "break_losses.py"))
+    spec = importlib.util.spec_from_file_location(
+        "break_losses", os.path.join(ROOT, "tests", "break_losses.py")
+    )
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     for script, breaks in tool.BREAKS.items():
         source = open(os.path.join(ROOT, tool.source_file(script))).read()
         for name, old, new in breaks:
-            assert old in source, f"break '{name}': its source is no longer in {tool.source_file(script)}"
+            assert old in source, (
+                f"break '{name}': its source is no longer in {tool.source_file(script)}"
+            )
             assert old != new, f"break '{name}' changes nothing"
 
 
@@ -82,11 +112,16 @@ def test_transfer_sac_update_is_collect_trains_line_for_line():
     import textwrap
 
     lines = open(os.path.join(ROOT, "transfer.py")).read().splitlines()
-    start, end = lines.index("    # ---- copied from collect.py train"), lines.index("    # ---- end of the copy")
+    start, end = (
+        lines.index("    # ---- copied from collect.py train"),
+        lines.index("    # ---- end of the copy"),
+    )
     copy = textwrap.dedent("\n".join(lines[start + 1 : end])).splitlines()
     assert len(copy) > 20
     original = open(os.path.join(ROOT, "collect.py")).read().splitlines()
     first = [i for i, line in enumerate(original) if line.strip() == copy[0].strip()]
     assert len(first) == 1, f"the copy's first line {copy[0]!r} is not once in collect.py"
     block = textwrap.dedent("\n".join(original[first[0] : first[0] + len(copy)])).splitlines()
-    assert copy == block, "transfer.py's SAC update differs from collect.py train's; copy it verbatim"
+    assert copy == block, (
+        "transfer.py's SAC update differs from collect.py train's; copy it verbatim"
+    )

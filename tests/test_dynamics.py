@@ -37,7 +37,9 @@ def test_ensemble_layer_equals_loop_of_independent_linear_layers(members, batch,
     chosen = torch.tensor([members - 1, 0])[:members]
     sub = layer(x[: len(chosen)], chosen)
     for j, m in enumerate(chosen.tolist()):
-        torch.testing.assert_close(sub[j], F.linear(x[j], layer.weight[m].T, layer.bias[m, 0]), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(
+            sub[j], F.linear(x[j], layer.weight[m].T, layer.bias[m, 0]), rtol=1e-12, atol=1e-12
+        )
 
 
 def test_members_are_independent():
@@ -61,16 +63,22 @@ def test_log_variance_stays_inside_the_learned_soft_bounds():
         model.layers[-1].bias[1, 0, 3:] = -1e4  # and far below min_logvar
     _, logvar = model(torch.zeros(4, 3), torch.zeros(4, 1))
     assert torch.isfinite(logvar).all()
-    # the two softplus clamps are soft: the lower one lifts the upper limit by softplus(-(max - min))
+    # the two softplus clamps are soft: the lower one lifts the upper limit
+    # by softplus(-(max - min))
     slack = F.softplus(-(model.max_logvar - model.min_logvar)).max().item()
-    assert (logvar <= model.max_logvar + slack + 1e-6).all() and (logvar >= model.min_logvar - 1e-6).all()
-    torch.testing.assert_close(logvar[0], model.max_logvar.detach().expand(4, 3), atol=slack + 1e-6, rtol=0)
+    assert (logvar <= model.max_logvar + slack + 1e-6).all() and (
+        logvar >= model.min_logvar - 1e-6
+    ).all()
+    torch.testing.assert_close(
+        logvar[0], model.max_logvar.detach().expand(4, 3), atol=slack + 1e-6, rtol=0
+    )
     torch.testing.assert_close(logvar[1], model.min_logvar.detach().expand(4, 3), atol=1e-4, rtol=0)
 
 
 def test_decay_loss_is_the_releases_per_layer_l2_on_the_weights_only():
     model = dynamics.DynamicsEnsemble(3, 1, members=2, elites=1).double()
-    assert dynamics.DYNAMICS_WEIGHT_DECAYS == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)  # the release's, output layer 7.5e-5
+    # the release's, output layer 7.5e-5
+    assert dynamics.DYNAMICS_WEIGHT_DECAYS == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
     expected = sum(
         c * float((layer.weight.detach() ** 2).sum()) / 2
         for layer, c in zip(model.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))
@@ -79,7 +87,8 @@ def test_decay_loss_is_the_releases_per_layer_l2_on_the_weights_only():
     assert loss.item() == pytest.approx(expected, rel=1e-12)
     loss.backward()
     for layer, c in zip(model.layers, dynamics.DYNAMICS_WEIGHT_DECAYS):
-        torch.testing.assert_close(layer.weight.grad, c * layer.weight.detach())  # d/dW c ||W||^2 / 2 = c W
+        # d/dW c ||W||^2 / 2 = c W
+        torch.testing.assert_close(layer.weight.grad, c * layer.weight.detach())
         assert layer.bias.grad is None
     assert model.max_logvar.grad is None and model.min_logvar.grad is None
 
@@ -87,7 +96,8 @@ def test_decay_loss_is_the_releases_per_layer_l2_on_the_weights_only():
 def test_pretraining_minimises_the_member_mean_nll_plus_the_decay(monkeypatch):
     """The release's pretraining loss: the per-member NLL averaged over the members (not summed,
     which under Adam would weaken the decay 7-fold relative to it) + the weight decay. With the NLL
-    zeroed, the gradient Adam sees is the decay's alone: c_l W_l on every weight, 0 on every bias."""
+    zeroed, the gradient Adam sees is the decay's alone: c_l W_l on every
+    weight, 0 on every bias."""
     obs, act, nxt = linear_system(600, 0)
     reduces, grads = [], []
     real_nll, real_step = dynamics.dynamics_nll, torch.optim.Adam.step
@@ -97,7 +107,14 @@ def test_pretraining_minimises_the_member_mean_nll_plus_the_decay(monkeypatch):
         return 0 * real_nll(mean, logvar, target, max_logvar, min_logvar, reduce, **kw)
 
     def record(self, *a, **k):
-        grads.append({id(p): p.grad.clone() for g in self.param_groups for p in g["params"] if p.grad is not None})
+        grads.append(
+            {
+                id(p): p.grad.clone()
+                for g in self.param_groups
+                for p in g["params"]
+                if p.grad is not None
+            }
+        )
         return real_step(self, *a, **k)
 
     monkeypatch.setattr(dynamics, "dynamics_nll", zero_nll)
@@ -105,7 +122,9 @@ def test_pretraining_minimises_the_member_mean_nll_plus_the_decay(monkeypatch):
     torch.manual_seed(0)
     model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2)
     weights = [layer.weight.detach().clone() for layer in model.layers]
-    dynamics.train_dynamics(model, obs, act, nxt, batch_size=128, max_epochs=1, disable_progress=True)
+    dynamics.train_dynamics(
+        model, obs, act, nxt, batch_size=128, max_epochs=1, disable_progress=True
+    )
     assert reduces and set(reduces) == {"mean"}
     first = grads[0]
     for layer, w, c in zip(model.layers, weights, dynamics.DYNAMICS_WEIGHT_DECAYS):
@@ -115,18 +134,21 @@ def test_pretraining_minimises_the_member_mean_nll_plus_the_decay(monkeypatch):
 
 # ---------------------------------------------------------------- losses
 def test_dynamics_nll_hand_computed():
-    # member 0: (1 - 0)^2 * e^0 + 0 = 1; member 1: 0 + log 2; bound penalty 0.001 * (0.5 - (-10)) (the release's)
+    # member 0: (1 - 0)^2 * e^0 + 0 = 1; member 1: 0 + log 2; bound penalty 0.001 *
+    # (0.5 - (-10)) (the release's)
     mean = torch.tensor([[[1.0]], [[0.0]]], dtype=torch.float64)
     logvar = torch.tensor([[[0.0]], [[math.log(2)]]], dtype=torch.float64)
     target = torch.zeros(2, 1, 1, dtype=torch.float64)
     bounds = torch.tensor([0.5], dtype=torch.float64), torch.tensor([-10.0], dtype=torch.float64)
-    assert dynamics.dynamics_nll(mean, logvar, target, *bounds).item() == pytest.approx(1 + math.log(2) + 0.0105)
+    assert dynamics.dynamics_nll(mean, logvar, target, *bounds).item() == pytest.approx(
+        1 + math.log(2) + 0.0105
+    )
     # the adversarial update averages its members (the elites) instead of summing them
     averaged = dynamics.dynamics_nll(mean, logvar, target, *bounds, reduce="mean").item()
     assert averaged == pytest.approx((1 + math.log(2)) / 2 + 0.0105, rel=1e-12)
-    assert dynamics.dynamics_nll(mean, logvar, target, *bounds, bound_weight=0.01).item() == pytest.approx(
-        1 + math.log(2) + 0.105, rel=1e-12
-    )
+    assert dynamics.dynamics_nll(
+        mean, logvar, target, *bounds, bound_weight=0.01
+    ).item() == pytest.approx(1 + math.log(2) + 0.105, rel=1e-12)
 
 
 @given(seed=st.integers(0, 10_000), spread=st.floats(0.1, 30.0))
@@ -139,7 +161,9 @@ def test_elite_mixture_log_likelihood_equals_float64_reference(seed, spread):
     target = rng.normal(0, spread, (batch, dim))
     elites = np.sort(rng.choice(members, 4, replace=False))
     # reference: float64 log of the mean of the elites' densities, via scipy
-    log_density = scipy.stats.norm.logpdf(target[None], mean[elites], np.exp(0.5 * logvar[elites])).sum(-1)
+    log_density = scipy.stats.norm.logpdf(
+        target[None], mean[elites], np.exp(0.5 * logvar[elites])
+    ).sum(-1)
     shift = log_density.max(0)
     reference = np.log(np.exp(log_density - shift).mean(0)) + shift
     got = dynamics.elite_log_likelihood(
@@ -155,19 +179,23 @@ def test_mixture_log_likelihood_survives_where_float32_mean_of_exps_underflows()
     torch.manual_seed(0)
     mean = torch.zeros(3, 4, 11)
     logvar = torch.full((3, 4, 11), -4.0)
-    target = torch.full((4, 11), 3.0)  # ~ -1800 nats per member: exp underflows in float32 and float64
+    # ~ -1800 nats per member: exp underflows in float32 and float64
+    target = torch.full((4, 11), 3.0)
     elites = torch.tensor([0, 2])
     naive = torch.log(
         torch.exp(
             -0.5
-            * ((target - mean[elites]) ** 2 * torch.exp(-logvar[elites]) + logvar[elites] + math.log(2 * math.pi)).sum(
-                -1
-            )
+            * (
+                (target - mean[elites]) ** 2 * torch.exp(-logvar[elites])
+                + logvar[elites]
+                + math.log(2 * math.pi)
+            ).sum(-1)
         ).mean(0)
     )
     assert torch.isinf(naive).all()  # what this function must not do
     got = dynamics.elite_log_likelihood(mean, logvar, target, elites)
-    expected = -0.5 * 11 * (9 * math.exp(4.0) - 4.0 + math.log(2 * math.pi))  # identical members: log K cancels
+    # identical members: log K cancels
+    expected = -0.5 * 11 * (9 * math.exp(4.0) - 4.0 + math.log(2 * math.pi))
     torch.testing.assert_close(got, torch.full((4,), expected), rtol=1e-6, atol=0)
 
 
@@ -211,7 +239,8 @@ def test_sample_next_sends_each_row_through_one_elite_in_equal_shares():
         which.append(int(np.argmin(dist)))
         assert min(dist) < 1e-5
     counts = np.bincount(which, minlength=4)
-    assert counts[1] == 0 and sorted(counts[[0, 2, 3]].tolist()) == [2, 4, 4]  # 10 rows in shares of ceil(10/3)
+    # 10 rows in shares of ceil(10/3)
+    assert counts[1] == 0 and sorted(counts[[0, 2, 3]].tolist()) == [2, 4, 4]
 
 
 def test_rollouts_stop_at_the_obs_limit_and_refill():
@@ -223,11 +252,19 @@ def test_rollouts_stop_at_the_obs_limit_and_refill():
         return torch.zeros(n, 2)
 
     out = dynamics.model_rollout(
-        model, lambda o: torch.zeros(o.shape[0], 1), start_states, batch_size=6, horizon=10, obs_limit=30.0
+        model,
+        lambda o: torch.zeros(o.shape[0], 1),
+        start_states,
+        batch_size=6,
+        horizon=10,
+        obs_limit=30.0,
     )
-    # 0 -> 7 -> 14 -> 21 -> 28 are kept; the step to 35 crosses the limit: dropped, row restarts at 0
+    # 0 -> 7 -> 14 -> 21 -> 28 are kept; the step to 35 crosses the limit:
+    # dropped, row restarts at 0
     assert out["next_observations"].abs().max().item() <= 30.0
-    torch.testing.assert_close(torch.unique(out["next_observations"][:, 0]), torch.tensor([7.0, 14.0, 21.0, 28.0]))
+    torch.testing.assert_close(
+        torch.unique(out["next_observations"][:, 0]), torch.tensor([7.0, 14.0, 21.0, 28.0])
+    )
     assert out["observations"].shape[0] == 6 * 8  # two trajectories of 4 stored steps per row
     assert out["mean_length"].item() == pytest.approx(4.0)  # 48 transitions / (6 + 6 restarts)
     assert not out["terminals"].any()
@@ -238,7 +275,9 @@ def test_rollout_terminal_flags_only_when_asked():
     policy = lambda o: torch.zeros(o.shape[0], 1)  # noqa: E731
     free = dynamics.model_rollout(model, policy, lambda n: torch.zeros(n, 2), 4, 5)
     assert free["observations"].shape[0] == 20 and free["mean_length"].item() == 5
-    done = dynamics.model_rollout(model, policy, lambda n: torch.zeros(n, 2), 4, 5, terminal_fn=lambda o: o[:, 1] >= 2)
+    done = dynamics.model_rollout(
+        model, policy, lambda n: torch.zeros(n, 2), 4, 5, terminal_fn=lambda o: o[:, 1] >= 2
+    )
     # steps to 1 and 2 are stored, the second flagged terminal; then the row restarts
     assert done["observations"].shape[0] == 4 * 2 + 4 * 2 + 4 * 1
     assert done["terminals"].sum().item() == 8
@@ -270,7 +309,9 @@ def test_transition_buffer_keeps_the_latest_rows():
     assert sorted(buf.data["observations"][:, 0].tolist()) == [15, 16, 17, 18, 19]
     other = dynamics.TransitionBuffer(5, 1, 1, torch.device("cpu"))
     other.load_state_dict(buf.state_dict())
-    assert torch.equal(other.data["observations"], buf.data["observations"]) and other.ptr == buf.ptr
+    assert (
+        torch.equal(other.data["observations"], buf.data["observations"]) and other.ptr == buf.ptr
+    )
     assert set(buf.sample(50)["observations"][:, 0].tolist()) <= set(range(15, 20))
 
 
@@ -278,7 +319,11 @@ def test_transition_buffer_keeps_the_latest_rows():
 def linear_system(n, seed):
     g = torch.Generator().manual_seed(seed)
     obs, act = torch.randn(n, 3, generator=g), torch.rand(n, 2, generator=g) * 2 - 1
-    nxt = obs + 0.3 * act @ torch.tensor([[1.0, 0.0, -1.0], [0.5, 0.5, 0.0]]) + 0.01 * torch.randn(n, 3, generator=g)
+    nxt = (
+        obs
+        + 0.3 * act @ torch.tensor([[1.0, 0.0, -1.0], [0.5, 0.5, 0.0]])
+        + 0.01 * torch.randn(n, 3, generator=g)
+    )
     return obs, act, nxt
 
 
@@ -287,13 +332,22 @@ def test_pretraining_learns_stops_early_and_picks_the_best_members():
     obs, act, nxt = linear_system(1500, 0)
     model = dynamics.DynamicsEnsemble(3, 2, members=4, elites=2)
     info = dynamics.train_dynamics(
-        model, obs, act, nxt, batch_size=128, patience=2, min_improvement=0.5, max_epochs=50, disable_progress=True
+        model,
+        obs,
+        act,
+        nxt,
+        batch_size=128,
+        patience=2,
+        min_improvement=0.5,
+        max_epochs=50,
+        disable_progress=True,
     )
     # a 50% relative-gain requirement cannot be met for long: stops well before the cap
     assert 2 < info["epochs"] < 50
     mse = np.array(info["holdout_mse"])
     assert set(info["elites"]) == set(np.argsort(mse)[:2].tolist())
-    assert mse.max() < 0.5  # the standardised delta has unit variance: the model explains most of it
+    # the standardised delta has unit variance: the model explains most of it
+    assert mse.max() < 0.5
     torch.testing.assert_close(model.delta_mean, (nxt - obs)[:].mean(0), atol=0.05, rtol=0)
 
 
@@ -301,8 +355,8 @@ def test_pretraining_history_time_budget_and_cosine_annealing(monkeypatch):
     obs, act, nxt = linear_system(1500, 0)
     torch.manual_seed(0)
     info = dynamics.train_dynamics(
-        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128, max_epochs=6,
-        patience=100, disable_progress=True,
+        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128,
+        max_epochs=6, patience=100, disable_progress=True,
     )  # fmt: skip
     assert [h[0] for h in info["history"]] == list(range(1, 7))
     errors = [h[2] for h in info["history"]]
@@ -311,8 +365,8 @@ def test_pretraining_history_time_budget_and_cosine_annealing(monkeypatch):
     # a time budget of ~0 s stops after the first epoch
     torch.manual_seed(0)
     info = dynamics.train_dynamics(
-        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128, max_epochs=6,
-        patience=100, disable_progress=True, time_budget=1e-9,
+        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128,
+        max_epochs=6, patience=100, disable_progress=True, time_budget=1e-9,
     )  # fmt: skip
     assert info["epochs"] == 1
     # the learning rate of each epoch follows the cosine from lr to final_lr over max_epochs
@@ -325,8 +379,8 @@ def test_pretraining_history_time_budget_and_cosine_annealing(monkeypatch):
 
     monkeypatch.setattr(torch.optim.Adam, "step", record)
     dynamics.train_dynamics(
-        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=600, max_epochs=4,
-        patience=100, disable_progress=True, lr=1e-2, final_lr=1e-3,
+        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=600,
+        max_epochs=4, patience=100, disable_progress=True, lr=1e-2, final_lr=1e-3,
     )  # fmt: skip
     per_epoch = seen[::2]  # 1200 training rows / 600: two steps per epoch
     expected = [1e-3 + 0.5 * 9e-3 * (1 + math.cos(math.pi * e / 4)) for e in range(4)]
@@ -348,7 +402,9 @@ def test_pretrained_dynamics_cache_roundtrip_and_mismatch(tmp_path, monkeypatch)
 
     monkeypatch.setattr(dynamics, "train_dynamics", no_training)
     loaded = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2)
-    assert dynamics.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)["loaded"] == path
+    assert (
+        dynamics.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)["loaded"] == path
+    )
     for (k, v), w in zip(trained.state_dict().items(), loaded.state_dict().values()):
         assert torch.equal(v, w), k
     with pytest.raises(common.UserError, match="trained on other data or settings"):
@@ -369,7 +425,10 @@ def test_runs_sharing_a_model_path_pretrain_it_once(tmp_path, monkeypatch):
 
     torch.manual_seed(0)
     obs, act, nxt = linear_system(600, 1)
-    config, kwargs = {"env": "toy", "members": 3}, {"batch_size": 128, "max_epochs": 1, "disable_progress": True}
+    config, kwargs = (
+        {"env": "toy", "members": 3},
+        {"batch_size": 128, "max_epochs": 1, "disable_progress": True},
+    )
     path, calls, real_train = str(tmp_path / "dyn.pt"), [], dynamics.train_dynamics
 
     def slow_train(*a, **k):
@@ -391,23 +450,29 @@ def test_runs_sharing_a_model_path_pretrain_it_once(tmp_path, monkeypatch):
     for t in threads:
         t.join()
     assert len(calls) == 1
-    assert sorted(k for info in infos for k in ("saved", "loaded") if k in info) == ["loaded", "saved"]
+    assert sorted(k for info in infos for k in ("saved", "loaded") if k in info) == [
+        "loaded",
+        "saved",
+    ]
     for v, w in zip(models[0].state_dict().values(), models[1].state_dict().values()):
         assert torch.equal(v, w)
 
 
 def test_an_epoch_is_a_fixed_number_of_steps_whatever_the_rows(monkeypatch):
-    """--dynamics-epoch-steps: pretraining costs epochs x steps, not epochs x rows / batch; the members'
-    shuffles carry on across epochs (every training row is seen once per pass, in each member's order)."""
+    """--dynamics-epoch-steps: pretraining costs epochs x steps, not epochs x rows / batch; the
+    members' shuffles carry on across epochs (every training row is seen once per pass,
+    in each member's order)."""
     steps = []
     real_step = torch.optim.Adam.step
-    monkeypatch.setattr(torch.optim.Adam, "step", lambda self, *a, **k: steps.append(1) or real_step(self, *a, **k))
+    monkeypatch.setattr(
+        torch.optim.Adam, "step", lambda self, *a, **k: steps.append(1) or real_step(self, *a, **k)
+    )
     for rows, epoch_steps, expected in ((600, 7, 3 * 7), (3000, 7, 3 * 7), (600, None, 3 * 4)):
         steps.clear()
         obs, act, nxt = linear_system(rows, 0)  # 600 rows: 480 train / 128 -> 4 steps per pass
         dynamics.train_dynamics(
-            dynamics.DynamicsEnsemble(3, 2, members=2, elites=1), obs, act, nxt, batch_size=128, max_epochs=3,
-            patience=100, disable_progress=True, epoch_steps=epoch_steps,
+            dynamics.DynamicsEnsemble(3, 2, members=2, elites=1), obs, act, nxt, batch_size=128,
+            max_epochs=3, patience=100, disable_progress=True, epoch_steps=epoch_steps,
         )  # fmt: skip
         assert len(steps) == expected, (rows, epoch_steps)
     batches = dynamics.batches_of_shuffles(torch.arange(10), members=3, batch_size=4)

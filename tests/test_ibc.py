@@ -57,14 +57,21 @@ def independent_energy(net, obs, act, args):
 
 # ---------------------------------------------------------------- info-NCE
 @settings(max_examples=40)
-@given(seed=st.integers(0, 10_000), batch=st.integers(1, 9), k=st.integers(1, 6), temperature=st.floats(0.05, 5.0))
+@given(
+    seed=st.integers(0, 10_000),
+    batch=st.integers(1, 9),
+    k=st.integers(1, 6),
+    temperature=st.floats(0.05, 5.0),
+)
 def test_info_nce_equals_cross_entropy_over_stacked_logits(seed, batch, k, temperature):
     g = torch.Generator().manual_seed(seed)
     expert = torch.randn(batch, generator=g, dtype=f64) * 3
     negatives = [torch.randn(batch, generator=g, dtype=f64) * 3 for _ in range(k)]
     logits = torch.stack([expert, *negatives], 1)  # the positive is class 0 of the partition
     reference = F.cross_entropy(logits / temperature, torch.zeros(batch, dtype=torch.long))
-    torch.testing.assert_close(ibc.info_nce_loss(logits, temperature), reference, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        ibc.info_nce_loss(logits, temperature), reference, rtol=1e-12, atol=1e-12
+    )
 
 
 def test_energy_step_info_nce_is_cross_entropy_of_independent_energies():
@@ -72,8 +79,12 @@ def test_energy_step_info_nce_is_cross_entropy_of_independent_energies():
     one row at a time, stacked by hand, at a temperature other than 1."""
     actor, net, batch, bounds = tiny_setup()
     args = tiny_args("--gp-weight", "0", "--temperature", "0.7")
-    terms, diag = ibc.energy_loss_terms(net, actor, batch, bounds, args, torch.Generator().manual_seed(5))
-    negatives = ibc.sample_negatives(actor, batch["observations"], *bounds, args, torch.Generator().manual_seed(5))
+    terms, diag = ibc.energy_loss_terms(
+        net, actor, batch, bounds, args, torch.Generator().manual_seed(5)
+    )
+    negatives = ibc.sample_negatives(
+        actor, batch["observations"], *bounds, args, torch.Generator().manual_seed(5)
+    )
     assert negatives.shape == (4, 6, 2)
     obs = batch["observations"]
     columns = [independent_energy(net, obs, batch["actions"], args)]
@@ -82,7 +93,9 @@ def test_energy_step_info_nce_is_cross_entropy_of_independent_energies():
     reference = F.cross_entropy(logits / 0.7, torch.zeros(6, dtype=torch.long))
     torch.testing.assert_close(terms["info_nce"], reference, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(terms["energy_total"], reference, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(ibc.energy_logits(net, obs, batch["actions"], negatives, args), logits)
+    torch.testing.assert_close(
+        ibc.energy_logits(net, obs, batch["actions"], negatives, args), logits
+    )
     torch.testing.assert_close(diag["values/energy_expert"], logits[:, 0].mean())
     torch.testing.assert_close(diag["values/energy_policy"], logits[:, 1].mean())
     torch.testing.assert_close(diag["values/energy_uniform"], logits[:, 2:].mean())
@@ -110,15 +123,23 @@ def test_info_nce_is_minimised_by_the_expert_energy_above_every_negative(seed, k
     below = logits.clone()
     below[:, 0] = below[:, 1:].amax(1) - delta
     assert ibc.info_nce_loss(below) >= math.log(2)
-    margins = [ibc.info_nce_loss(torch.cat([m + logits[:, 1:].amax(1, keepdim=True), logits[:, 1:]], 1))
+    margins = [ibc.info_nce_loss(
+                   torch.cat([m + logits[:, 1:].amax(1, keepdim=True), logits[:, 1:]], 1))
                for m in (0.0, 1.0, 5.0, 20.0)]  # fmt: skip
     assert all(a > b for a, b in zip(margins, margins[1:])) and 0 < margins[-1] < 1e-7
-    assert ibc.info_nce_accuracy(raised + torch.tensor([100.0] + [0.0] * k, dtype=f64)).item() == 1.0
+    assert (
+        ibc.info_nce_accuracy(raised + torch.tensor([100.0] + [0.0] * k, dtype=f64)).item() == 1.0
+    )
 
 
 def test_temperature_one_leaves_the_logits_alone():
     logits = torch.tensor([[2.0, 1.0, -1.0], [0.0, 3.0, 0.5]], dtype=f64)
-    expected = -(2 - math.log(math.exp(2) + math.exp(1) + math.exp(-1)) + 0 - math.log(1 + math.exp(3) + math.exp(0.5)))
+    expected = -(
+        2
+        - math.log(math.exp(2) + math.exp(1) + math.exp(-1))
+        + 0
+        - math.log(1 + math.exp(3) + math.exp(0.5))
+    )
     assert ibc.info_nce_loss(logits).item() == pytest.approx(expected / 2, rel=1e-14)
     assert ibc.info_nce_accuracy(logits).item() == 0.5
 
@@ -135,8 +156,12 @@ def test_uniform_negatives_lie_in_the_action_bounds_and_ignore_the_policy():
     args = tiny_args("--num-policy-negatives", "1", "--num-uniform-negatives", "3")
     obs = torch.randn(4000, 3, dtype=f64)
     low, high = -torch.ones(2, dtype=f64), torch.ones(2, dtype=f64)
-    a = ibc.sample_negatives(saturated_actor(2, 8.0), obs, low, high, args, torch.Generator().manual_seed(0))
-    b = ibc.sample_negatives(saturated_actor(2, -8.0), obs, low, high, args, torch.Generator().manual_seed(0))
+    a = ibc.sample_negatives(
+        saturated_actor(2, 8.0), obs, low, high, args, torch.Generator().manual_seed(0)
+    )
+    b = ibc.sample_negatives(
+        saturated_actor(2, -8.0), obs, low, high, args, torch.Generator().manual_seed(0)
+    )
     assert a.shape == (4, 4000, 2)
     assert (a[0] > 0.9).all() and (b[0] < -0.9).all()  # the policy rows follow the policy ...
     assert torch.equal(a[1:], b[1:])  # ... the uniform rows do not
@@ -151,25 +176,43 @@ def test_release_uniform_negatives_span_the_batch_expert_action_range():
     """--uniform-from-batch: the energy step draws its uniform negatives between the batch's
     per-dimension expert action min and max (same generator draws as sample_negatives)."""
     actor, net, batch, bounds = tiny_setup(n=64)
-    batch["actions"] = batch["actions"] * torch.tensor([0.2, 0.5], dtype=f64) + torch.tensor([0.3, -0.1], dtype=f64)
+    batch["actions"] = batch["actions"] * torch.tensor([0.2, 0.5], dtype=f64) + torch.tensor(
+        [0.3, -0.1], dtype=f64
+    )
     args = tiny_args("--uniform-from-batch", "--num-uniform-negatives", "200", "--gp-weight", "0")
-    terms, _ = ibc.energy_loss_terms(net, actor, batch, bounds, args, torch.Generator().manual_seed(3))
+    terms, _ = ibc.energy_loss_terms(
+        net, actor, batch, bounds, args, torch.Generator().manual_seed(3)
+    )
     low, high = batch["actions"].min(0).values, batch["actions"].max(0).values
-    negatives = ibc.sample_negatives(actor, batch["observations"], low, high, args, torch.Generator().manual_seed(3))
+    negatives = ibc.sample_negatives(
+        actor, batch["observations"], low, high, args, torch.Generator().manual_seed(3)
+    )
     logits = ibc.energy_logits(net, batch["observations"], batch["actions"], negatives, args)
     torch.testing.assert_close(terms["info_nce"], ibc.info_nce_loss(logits), rtol=1e-12, atol=1e-12)
     uniform = negatives[1:].reshape(-1, 2)
     assert (uniform >= low).all() and (uniform <= high).all()
     span = high - low
-    assert ((uniform.amin(0) - low) < 0.01 * span).all() and ((high - uniform.amax(0)) < 0.01 * span).all()
+    assert ((uniform.amin(0) - low) < 0.01 * span).all() and (
+        (high - uniform.amax(0)) < 0.01 * span
+    ).all()
 
 
-def test_train_step_uniform_negatives_span_the_action_box_setup_builds(hopper_files, tmp_path, monkeypatch):
+def test_train_step_uniform_negatives_span_the_action_box_setup_builds(
+    hopper_files, tmp_path, monkeypatch
+):
     """Paper (Appendix C): the uniform negatives of a run cover the whole action box of the task,
     [-1, 1]^d for hopper, the policy's own range: the box setup builds (run.bounds) must be the
     env's, and train_step must draw from it (a narrower box, or the batch's expert range, leaves
     the energy untrained on actions the policy can take)."""
-    args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--num-uniform-negatives", "32", "--gp-weight", "0")
+    args = smoke_args(
+        hopper_files,
+        tmp_path,
+        tmp_path / "cache",
+        "--num-uniform-negatives",
+        "32",
+        "--gp-weight",
+        "0",
+    )
     run = ibc.setup(args)
     space = common.make_env(args.env).action_space
     for bound, edge in zip(run.bounds, (space.low, space.high)):
@@ -195,7 +238,9 @@ def test_train_step_uniform_negatives_span_the_action_box_setup_builds(hopper_fi
 def test_hinge_penalty_is_zero_below_the_target_and_quadratic_above():
     norms = torch.tensor([0.0, 0.5, 1.0, 1.5, 3.0], dtype=f64)
     assert ibc.hinge_gradient_penalty(norms[:3], 1.0).item() == 0.0
-    assert ibc.hinge_gradient_penalty(norms, 1.0).item() == pytest.approx((0.25 + 4.0) / 5, rel=1e-14)
+    assert ibc.hinge_gradient_penalty(norms, 1.0).item() == pytest.approx(
+        (0.25 + 4.0) / 5, rel=1e-14
+    )
     for excess in (0.1, 0.7, 2.0):  # quadratic: doubling the excess quadruples the penalty
         p1 = ibc.hinge_gradient_penalty(torch.tensor([1.0 + excess], dtype=f64), 1.0)
         p2 = ibc.hinge_gradient_penalty(torch.tensor([1.0 + 2 * excess], dtype=f64), 1.0)
@@ -204,7 +249,8 @@ def test_hinge_penalty_is_zero_below_the_target_and_quadratic_above():
 
 def test_interpolations_join_each_positive_to_each_of_its_negatives():
     expert = torch.tensor([[0.5, -0.5], [0.0, 1.0]], dtype=f64)
-    negatives = torch.tensor([[[-1.0, 1.0], [1.0, 1.0]], [[0.0, 0.0], [-1.0, -1.0]]], dtype=f64)  # [K=2, B=2, A=2]
+    # [K=2, B=2, A=2]
+    negatives = torch.tensor([[[-1.0, 1.0], [1.0, 1.0]], [[0.0, 0.0], [-1.0, -1.0]]], dtype=f64)
     u = torch.tensor([[[1.0], [0.0]], [[0.25], [0.5]]], dtype=f64)
     points = ibc.interpolate_actions(expert, negatives, u)
     assert torch.equal(points[0, 0], expert[0]) and torch.equal(points[0, 1], negatives[0, 1])
@@ -218,7 +264,9 @@ def test_energy_step_gradient_penalty_equals_an_independent_computation():
     state and the action; only the action is interpolated."""
     actor, net, batch, bounds = tiny_setup()
     args = tiny_args("--gp-target", "0.01")
-    terms, diag = ibc.energy_loss_terms(net, actor, batch, bounds, args, torch.Generator().manual_seed(9))
+    terms, diag = ibc.energy_loss_terms(
+        net, actor, batch, bounds, args, torch.Generator().manual_seed(9)
+    )
     g = torch.Generator().manual_seed(9)
     negatives = ibc.sample_negatives(actor, batch["observations"], *bounds, args, g)
     u = torch.rand(4, 6, 1, generator=g, dtype=f64)
@@ -226,14 +274,18 @@ def test_energy_step_gradient_penalty_equals_an_independent_computation():
     for k in range(4):
         for b in range(6):
             s = batch["observations"][b].clone().requires_grad_(True)
-            a = (u[k, b] * batch["actions"][b] + (1 - u[k, b]) * negatives[k, b]).requires_grad_(True)
+            a = (u[k, b] * batch["actions"][b] + (1 - u[k, b]) * negatives[k, b]).requires_grad_(
+                True
+            )
             gs, ga = torch.autograd.grad(ibc.energy(net, s[None], a[None], args).sum(), (s, a))
             norms.append(torch.cat([gs, ga]).abs().max())
     norms = torch.stack(norms)
     penalty = (norms - 0.01).clamp_min(0).pow(2).mean()
     torch.testing.assert_close(terms["gradient_penalty"], penalty, rtol=1e-10, atol=1e-14)
     torch.testing.assert_close(diag["values/grad_inf_norm"], norms.mean(), rtol=1e-10, atol=1e-14)
-    torch.testing.assert_close(terms["energy_total"], terms["info_nce"] + 10.0 * penalty, rtol=1e-10, atol=1e-14)
+    torch.testing.assert_close(
+        terms["energy_total"], terms["info_nce"] + 10.0 * penalty, rtol=1e-10, atol=1e-14
+    )
 
 
 def test_gradient_penalty_gradient_flows_and_matches_finite_differences():
@@ -253,16 +305,24 @@ def test_gradient_penalty_gradient_flows_and_matches_finite_differences():
         for sign in (1, -1):
             with torch.no_grad():
                 weight[idx] += sign * eps
-            values.append(ibc.hinge_gradient_penalty(ibc.energy_grad_inf_norm(net, obs, act, args), 0.01).item())
+            values.append(
+                ibc.hinge_gradient_penalty(
+                    ibc.energy_grad_inf_norm(net, obs, act, args), 0.01
+                ).item()
+            )
             with torch.no_grad():
                 weight[idx] -= sign * eps
-        assert grad[idx].item() == pytest.approx((values[0] - values[1]) / (2 * eps), rel=1e-5, abs=1e-9)
+        assert grad[idx].item() == pytest.approx(
+            (values[0] - values[1]) / (2 * eps), rel=1e-5, abs=1e-9
+        )
 
 
 # ---------------------------------------------------------------- which parameters each step moves
 def test_energy_step_moves_the_energy_only():
     actor, net, batch, bounds = tiny_setup()
-    terms, _ = ibc.energy_loss_terms(net, actor, batch, bounds, tiny_args(), torch.Generator().manual_seed(0))
+    terms, _ = ibc.energy_loss_terms(
+        net, actor, batch, bounds, tiny_args(), torch.Generator().manual_seed(0)
+    )
     terms["energy_total"].backward()  # everything the graph reaches
     assert all(p.grad is None for p in actor.parameters())  # policy negatives are constants
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
@@ -271,12 +331,16 @@ def test_energy_step_moves_the_energy_only():
 def test_actor_step_raises_the_energy_of_its_samples():
     actor, net, batch, _ = tiny_setup()
     args = tiny_args()
-    loss, logp = ibc.policy_loss_terms(actor, net, batch["observations"], 0.1, args, torch.Generator().manual_seed(0))
+    loss, logp = ibc.policy_loss_terms(
+        actor, net, batch["observations"], 0.1, args, torch.Generator().manual_seed(0)
+    )
     actions, logp2 = actor.sample(batch["observations"], torch.Generator().manual_seed(0))
     expected = (0.1 * logp2 - independent_energy(net, batch["observations"], actions, args)).mean()
     torch.testing.assert_close(loss, expected, rtol=1e-12, atol=1e-12)
     assert torch.equal(logp, logp2)
-    assert ibc.actor_loss(torch.tensor([1.0, 3.0]), torch.tensor([-2.0, 0.0]), 0.5).item() == pytest.approx(-2.5)
+    assert ibc.actor_loss(
+        torch.tensor([1.0, 3.0]), torch.tensor([-2.0, 0.0]), 0.5
+    ).item() == pytest.approx(-2.5)
 
 
 def test_actor_gradient_flows_through_the_energy_into_the_sampled_action():
@@ -287,14 +351,18 @@ def test_actor_gradient_flows_through_the_energy_into_the_sampled_action():
     args = tiny_args()
 
     def loss_at_fixed_noise():  # -mean E(s, a), a ~ pi(.|s) with the same noise each call
-        return ibc.policy_loss_terms(actor, net, batch["observations"], 0.0, args, torch.Generator().manual_seed(0))[0]
+        return ibc.policy_loss_terms(
+            actor, net, batch["observations"], 0.0, args, torch.Generator().manual_seed(0)
+        )[0]
 
     reaches, lowered = descends(loss_at_fixed_noise, list(actor.parameters()))
     assert reaches, "no gradient reaches the actor through the energy"
     assert lowered  # the step raised the energy of the same-noise samples
 
 
-def test_auto_alpha_tunes_toward_the_target_entropy_minus_the_action_dimension(hopper_files, tmp_path, monkeypatch):
+def test_auto_alpha_tunes_toward_the_target_entropy_minus_the_action_dimension(
+    hopper_files, tmp_path, monkeypatch
+):
     """--auto-alpha (release): SAC's target entropy -|A| (-3 for hopper), the value the
     temperature step of train_step reads; a larger target keeps the sampler wider than SAC's."""
     args = smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--auto-alpha")
@@ -317,8 +385,10 @@ def test_alpha_grows_when_the_entropy_is_below_the_target():
     loss = ibc.alpha_loss(log_alpha, logp, target_entropy=-1.0)
     assert loss.item() == pytest.approx(-0.2 * 0.5)
     grad_alpha, grad_logp = torch.autograd.grad(loss, (log_alpha, logp), allow_unused=True)
-    assert grad_alpha < 0 and grad_logp is None  # gradient descent raises alpha; the policy is untouched
-    loss = ibc.alpha_loss(log_alpha, torch.tensor([-3.0, -2.0]), target_entropy=-1.0)  # entropy 2.5 > -1
+    # gradient descent raises alpha; the policy is untouched
+    assert grad_alpha < 0 and grad_logp is None
+    # entropy 2.5 > -1
+    loss = ibc.alpha_loss(log_alpha, torch.tensor([-3.0, -2.0]), target_entropy=-1.0)
     assert torch.autograd.grad(loss, log_alpha)[0] > 0
 
 
@@ -339,17 +409,23 @@ def test_energy_contrast_is_alpha_times_bc_log_likelihood_plus_entropy(seed, alp
     pi = torch.softmax(table / alpha, -1)
     e_policy = (pi * table).sum(-1)[s]  # E_{a~pi}[E(s,a)], exact over the finite set
     contrast = ibc.energy_contrast(table[s, a], e_policy)
-    torch.testing.assert_close(contrast, table[s, a].mean() - e_policy.mean(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        contrast, table[s, a].mean() - e_policy.mean(), rtol=1e-12, atol=1e-12
+    )
     # info-NCE with the expert action first and every other action as a negative
     others = torch.stack([torch.cat([row[:j], row[j + 1 :]]) for row, j in zip(table[s], a)])
-    bc_log_likelihood = -ibc.info_nce_loss(torch.cat([table[s, a][:, None], others], 1), temperature=alpha)
+    bc_log_likelihood = -ibc.info_nce_loss(
+        torch.cat([table[s, a][:, None], others], 1), temperature=alpha
+    )
     log_pi = torch.log_softmax(table / alpha, -1)
     torch.testing.assert_close(bc_log_likelihood, log_pi[s, a].mean(), rtol=1e-12, atol=1e-12)
     sac = ibc.actor_loss(e_policy, (pi * log_pi).sum(-1)[s], alpha)  # exact expectation per state
     alpha_entropy = -sac - e_policy.mean()
     entropy = -(pi * log_pi).sum(-1)[s].mean()
     torch.testing.assert_close(alpha_entropy, alpha * entropy, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(contrast, alpha * (bc_log_likelihood + entropy), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(
+        contrast, alpha * (bc_log_likelihood + entropy), rtol=1e-10, atol=1e-12
+    )
 
 
 @settings(max_examples=20)
@@ -369,7 +445,9 @@ def test_sac_objective_is_minimised_by_the_energy_models_distribution(seed, alph
     torch.testing.assert_close(objective(optimum), expected, rtol=1e-12, atol=1e-12)
     for _ in range(5):
         # a policy 30% away from the optimum: the objective rises by alpha KL(other || optimum) > 0
-        mixture = 0.7 * optimum.exp() + 0.3 * torch.softmax(torch.randn(4, 5, generator=g, dtype=f64), -1)
+        mixture = 0.7 * optimum.exp() + 0.3 * torch.softmax(
+            torch.randn(4, 5, generator=g, dtype=f64), -1
+        )
         assert objective(mixture.log()) > objective(optimum) + 1e-6 * alpha
 
 
@@ -394,10 +472,22 @@ def golden_values():
     actor, net, batch, bounds = tiny_setup(seed=0)
     for name, extra in (
         ("paper", ["--gp-target", "0.001"]),
-        ("release", ["--gp-target", "0.001", "--uniform-from-batch", "--hard-energy-clip", "--energy-clip", "0.055"]),
+        (
+            "release",
+            [
+                "--gp-target",
+                "0.001",
+                "--uniform-from-batch",
+                "--hard-energy-clip",
+                "--energy-clip",
+                "0.055",
+            ],
+        ),
     ):
         args = tiny_args(*extra)
-        terms, diag = ibc.energy_loss_terms(net, actor, batch, bounds, args, torch.Generator().manual_seed(1))
+        terms, diag = ibc.energy_loss_terms(
+            net, actor, batch, bounds, args, torch.Generator().manual_seed(1)
+        )
         values.update({f"energy_{name}/{k}": v.item() for k, v in {**terms, **diag}.items()})
     loss, logp = ibc.policy_loss_terms(
         actor, net, batch["observations"], 0.1, tiny_args(), torch.Generator().manual_seed(2)
@@ -427,14 +517,18 @@ def test_golden_values():
     assert set(values) == set(golden)
     for k, v in golden.items():
         assert values[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
-    assert golden["energy_paper/gradient_penalty"] > 0 and golden["energy_release/gradient_penalty"] > 0
+    assert (
+        golden["energy_paper/gradient_penalty"] > 0
+        and golden["energy_release/gradient_penalty"] > 0
+    )
 
 
 # ---------------------------------------------------------------- script-specific runs
 METRICS = (
-    "losses/info_nce", "losses/gradient_penalty", "losses/energy_total", "losses/actor", "values/energy_expert",
-    "values/energy_policy", "values/energy_uniform", "values/energy_contrast", "values/grad_inf_norm",
-    "charts/nce_accuracy", "charts/entropy", "charts/alpha", "charts/actor_grad_norm", "charts/energy_grad_norm",
+    "losses/info_nce", "losses/gradient_penalty", "losses/energy_total", "losses/actor",
+    "values/energy_expert", "values/energy_policy", "values/energy_uniform",
+    "values/energy_contrast", "values/grad_inf_norm", "charts/nce_accuracy", "charts/entropy",
+    "charts/alpha", "charts/actor_grad_norm", "charts/energy_grad_norm",
     "diagnostics/heldout_policy_nll",
 )  # fmt: skip
 
@@ -444,7 +538,9 @@ def smoke_args(files, out, cache, *extra):
 
 
 def test_smoke_default_flags_logs_every_term(hopper_files, tmp_path):
-    metrics = ibc.main(smoke_args(hopper_files, tmp_path / "runs", tmp_path / "cache", "--total-steps", "20"))
+    metrics = ibc.main(
+        smoke_args(hopper_files, tmp_path / "runs", tmp_path / "cache", "--total-steps", "20")
+    )
     for key in METRICS:
         assert np.isfinite(metrics[key]), key
     assert metrics["charts/alpha"] == pytest.approx(0.1)
@@ -452,7 +548,10 @@ def test_smoke_default_flags_logs_every_term(hopper_files, tmp_path):
 
 
 SMOKE_BRANCHES = [
-    ("release options", ["--auto-alpha", "--uniform-from-batch", "--hard-energy-clip", "--grad-clip", "0"]),
+    (
+        "release options",
+        ["--auto-alpha", "--uniform-from-batch", "--hard-energy-clip", "--grad-clip", "0"],
+    ),
     ("no gradient penalty", ["--gp-weight", "0"]),
     ("uniform negatives only", ["--num-policy-negatives", "0"]),
     ("policy negatives only", ["--num-policy-negatives", "2", "--num-uniform-negatives", "0"]),
@@ -461,20 +560,29 @@ SMOKE_BRANCHES = [
 
 @pytest.mark.parametrize("name,extra", SMOKE_BRANCHES, ids=[name for name, _ in SMOKE_BRANCHES])
 def test_smoke_non_default_branches(hopper_files, tmp_path, name, extra):
-    metrics = ibc.main(smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--total-steps", "20", *extra))
+    metrics = ibc.main(
+        smoke_args(hopper_files, tmp_path, tmp_path / "cache", "--total-steps", "20", *extra)
+    )
     losses = {k: v for k, v in metrics.items() if k.startswith("losses/")}
     assert losses and all(np.isfinite(v) for v in losses.values()), losses
     if "--auto-alpha" in extra:
-        assert np.isfinite(metrics["losses/alpha"]) and metrics["charts/alpha"] != pytest.approx(0.2, abs=1e-9)
+        assert np.isfinite(metrics["losses/alpha"]) and metrics["charts/alpha"] != pytest.approx(
+            0.2, abs=1e-9
+        )
     if "--gp-weight" in extra:
         assert "losses/gradient_penalty" not in metrics
-    if "--num-policy-negatives" in extra and "0" == extra[extra.index("--num-policy-negatives") + 1]:
+    if (
+        "--num-policy-negatives" in extra
+        and "0" == extra[extra.index("--num-policy-negatives") + 1]
+    ):
         assert "values/energy_policy" not in metrics
     if "--num-uniform-negatives" in extra:
         assert "values/energy_uniform" not in metrics
 
 
-def test_train_step_is_the_actor_step_then_the_energy_step_on_a_fresh_batch(hopper_files, tmp_path, monkeypatch):
+def test_train_step_is_the_actor_step_then_the_energy_step_on_a_fresh_batch(
+    hopper_files, tmp_path, monkeypatch
+):
     """The release's order: the actor (SAC on the energy) first; then the energy step, on a new
     expert batch, with its policy negatives drawn from the actor just updated."""
     args = smoke_args(hopper_files, tmp_path, tmp_path / "cache")
@@ -488,7 +596,13 @@ def test_train_step_is_the_actor_step_then_the_energy_step_on_a_fresh_batch(hopp
         return policy_loss_terms(actor, net, obs, *a, **k)
 
     def energy_step(net, actor, batch, *a, **k):
-        calls.append(("energy", batch["observations"].clone(), [p.detach().clone() for p in actor.parameters()]))
+        calls.append(
+            (
+                "energy",
+                batch["observations"].clone(),
+                [p.detach().clone() for p in actor.parameters()],
+            )
+        )
         return energy_loss_terms(net, actor, batch, *a, **k)
 
     monkeypatch.setattr(ibc, "policy_loss_terms", actor_step)
@@ -498,14 +612,19 @@ def test_train_step_is_the_actor_step_then_the_energy_step_on_a_fresh_batch(hopp
     (_, actor_obs, before), (_, energy_obs, after) = calls
     assert not torch.equal(actor_obs, energy_obs)  # a fresh batch
     assert all(torch.equal(a, b) for a, b in zip(initial, before))
-    assert not all(torch.equal(a, b) for a, b in zip(initial, after))  # negatives from the updated policy
+    # negatives from the updated policy
+    assert not all(torch.equal(a, b) for a, b in zip(initial, after))
 
 
 def test_dataset_flag_is_ignored_and_says_so(hopper_files, tmp_path, capsys):
     with pytest.raises(SystemExit):
         ibc.parse_args(["--help"])
-    assert "ignored: IBC learns from the expert trajectories only" in " ".join(capsys.readouterr().out.split())
-    a = ibc.main(smoke_args(hopper_files, tmp_path / "a", tmp_path / "cache", "--total-steps", "10"))
+    assert "ignored: IBC learns from the expert trajectories only" in " ".join(
+        capsys.readouterr().out.split()
+    )
+    a = ibc.main(
+        smoke_args(hopper_files, tmp_path / "a", tmp_path / "cache", "--total-steps", "10")
+    )
     b = ibc.main(smoke_args(hopper_files, tmp_path / "b", tmp_path / "cache", "--total-steps", "10",
                             "--dataset", "/nonexistent/never-read.hdf5"))  # fmt: skip
     a.pop("charts/updates_per_second"), b.pop("charts/updates_per_second")

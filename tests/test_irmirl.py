@@ -39,7 +39,9 @@ f64 = torch.float64
 @settings(max_examples=50)
 def test_td_regulariser_is_zero_iff_q_equals_gamma_v(v, data, gamma, beta):
     v = torch.tensor(v, dtype=f64)
-    offsets = data.draw(st.lists(st.sampled_from([0.0, 0.0, 0.001, -0.5, 3.0]), min_size=len(v), max_size=len(v)))
+    offsets = data.draw(
+        st.lists(st.sampled_from([0.0, 0.0, 0.001, -0.5, 3.0]), min_size=len(v), max_size=len(v))
+    )
     q = (gamma * v + torch.tensor(offsets, dtype=f64))[None]
     loss = irmirl.td_regulariser(q, v, gamma, beta).item()
     if all(o == 0 for o in offsets):
@@ -130,8 +132,9 @@ def rows_of(*batches):
 
 
 def test_td_term_is_beta_times_the_squared_implicit_reward_on_dmix_with_the_target_critic():
-    """Eq. 11/13: beta E_{D^mix}[(Q(s,a) - gamma V(s'))^2], V(s') = min_h Q_targ(s',a') - alpha log pi(a'|s'),
-    on the expert AND rollout rows of the batch, V from the target critic (not the online one)."""
+    """Eq. 11/13: beta E_{D^mix}[(Q(s,a) - gamma V(s'))^2], V(s') = min_h Q_targ(s',a') -
+    alpha log pi(a'|s'), on the expert AND rollout rows of the batch, V from the target
+    critic (not the online one)."""
     _, critic, target, expert, rollout, _ = tiny_setup()
     actor = FixedActor()
     args = tiny_args("--gp-weight", "0", "--td-weight", "0.7", "--gamma", "0.9", "--alpha", "0.3")
@@ -151,7 +154,9 @@ def test_a_saturated_critic_still_gets_gradients():
     actor, critic, target, expert, rollout, _ = tiny_setup()
     with torch.no_grad():
         critic.layers[-1].bias.fill_(-1500.0)
-    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, tiny_args("--gp-weight", "0"))
+    terms, _ = irmirl.critic_loss_terms(
+        critic, target, actor, expert, rollout, tiny_args("--gp-weight", "0")
+    )
     for name in ("td", "critic_total"):
         grads = torch.autograd.grad(terms[name], list(critic.parameters()), retain_graph=True)
         assert sum(g.abs().sum() for g in grads) > 1.0, name
@@ -168,16 +173,22 @@ def test_actor_loss_is_alpha_log_pi_minus_the_min_q_of_a_reparameterised_sample(
     torch.manual_seed(5)
     action, logp = actor.sample(expert["observations"])
     q = critic(expert["observations"], action)
-    torch.testing.assert_close(loss, (0.3 * logp - torch.minimum(q[0], q[1])).mean(), rtol=1e-12, atol=0)
+    torch.testing.assert_close(
+        loss, (0.3 * logp - torch.minimum(q[0], q[1])).mean(), rtol=1e-12, atol=0
+    )
     torch.testing.assert_close(entropy, -logp.mean().detach(), rtol=1e-12, atol=0)
     # descending the loss moves the actions uphill in Q (alpha 0: pure maximisation of min Q)
     torch.manual_seed(5)
-    before = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args("--alpha", "0"))[0]
+    before = irmirl.policy_loss_terms(
+        actor, critic, expert["observations"], tiny_args("--alpha", "0")
+    )[0]
     opt = torch.optim.SGD(actor.parameters(), lr=1e-3)
     before.backward()
     opt.step()
     torch.manual_seed(5)
-    after = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args("--alpha", "0"))[0]
+    after = irmirl.policy_loss_terms(
+        actor, critic, expert["observations"], tiny_args("--alpha", "0")
+    )[0]
     assert after < before
 
 
@@ -187,12 +198,17 @@ def test_gradient_penalty_hinges_at_its_target_at_every_expert_and_rollout_row(t
     rows = rows_of(expert, rollout)
     norms = []
     for h in range(2):  # ||grad_(s,a) Q_h||_inf per row, head by head with plain autograd
-        o, a = rows["observations"].clone().requires_grad_(), rows["actions"].clone().requires_grad_()
+        o, a = (
+            rows["observations"].clone().requires_grad_(),
+            rows["actions"].clone().requires_grad_(),
+        )
         go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a))
         norms.append(torch.cat([go, ga], 1).abs().amax(1))
     norms = torch.stack(norms)
     level = norms.median().item() if target_norm == "median" else target_norm
-    terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, tiny_args("--gp-target", str(level)))
+    terms, _ = irmirl.critic_loss_terms(
+        critic, target, actor, expert, rollout, tiny_args("--gp-target", str(level))
+    )
     expected = (norms - level).clamp_min(0).pow(2).mean()
     torch.testing.assert_close(terms["gradient_penalty"], expected, rtol=1e-9, atol=1e-12)
     total = terms["contrastive"] + terms["td"] + 10.0 * terms["gradient_penalty"]
@@ -204,7 +220,9 @@ def test_gradient_penalty_hinges_at_its_target_at_every_expert_and_rollout_row(t
 def test_reinforce_surrogate_passes_no_gradient_into_the_advantage():
     x = torch.randn(5, dtype=f64, requires_grad=True)
     log_m = torch.randn(5, dtype=f64, requires_grad=True)
-    gx, gl = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, 3 * x), (x, log_m), allow_unused=True)
+    gx, gl = torch.autograd.grad(
+        irmirl.reinforce_surrogate(log_m, 3 * x), (x, log_m), allow_unused=True
+    )
     assert gx is None
     torch.testing.assert_close(gl, 3 * x.detach() / 5)
 
@@ -217,15 +235,23 @@ def tiny_dynamics(seed=3):
 
 
 @pytest.mark.parametrize("entropy,q_clip", [(False, None), (True, None), (False, 0.01)])
-def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(entropy, q_clip, monkeypatch):
-    """Eq. 15: A = gamma Q(s',a') - Q(s,a) (release: gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a),
-    and with --adv-q-clip both values clipped at +-q-clip), from the online critic, normalised over
-    the batch; the term is weighted 1/lambda / (obs_dim + 1)."""
+def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(
+    entropy, q_clip, monkeypatch
+):
+    """Eq. 15: A = gamma Q(s',a') - Q(s,a) (release: gamma (Q(s',a') - alpha log pi(a'|s')) -
+    Q(s,a), and with --adv-q-clip both values clipped at +-q-clip), from the online critic,
+    normalised over the batch; the term is weighted 1/lambda / (obs_dim + 1)."""
     _, critic, _, expert, rollout, _ = tiny_setup()
     actor, model, seen = FixedActor(), tiny_dynamics(), {}
     original = irmirl.reinforce_surrogate
-    monkeypatch.setattr(irmirl, "reinforce_surrogate", lambda log_m, adv: seen.update(adv=adv) or original(log_m, adv))
-    extra = (["--adv-entropy"] if entropy else []) + (["--adv-q-clip", "--q-clip", str(q_clip)] if q_clip else [])
+    monkeypatch.setattr(
+        irmirl,
+        "reinforce_surrogate",
+        lambda log_m, adv: seen.update(adv=adv) or original(log_m, adv),
+    )
+    extra = (["--adv-entropy"] if entropy else []) + (
+        ["--adv-q-clip", "--q-clip", str(q_clip)] if q_clip else []
+    )
     args = tiny_args("--gamma", "0.8", "--alpha", "0.3", "--adv-clip", "100", *extra)
     obs = rollout["observations"]
     terms, next_obs = irmirl.adversarial_loss_terms(model, actor, critic, obs, expert, args)
@@ -238,34 +264,50 @@ def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(entropy,
         raw = 0.8 * (q_next - (0.3 * next_logp if entropy else 0)) - q_now
         expected = (raw - raw.mean()) / (raw.std() + 1e-6)
         mean, logvar = model(obs, act, model.elites)
-        log_m = dynamics.elite_log_likelihood(mean, logvar, model.target(obs, next_obs), torch.arange(2))
+        log_m = dynamics.elite_log_likelihood(
+            mean, logvar, model.target(obs, next_obs), torch.arange(2)
+        )
     torch.testing.assert_close(seen["adv"], expected, rtol=1e-9, atol=1e-12)
-    torch.testing.assert_close(terms["adversarial"], 0.05 / 4 * (expected * log_m).mean(), rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(
+        terms["adversarial"], 0.05 / 4 * (expected * log_m).mean(), rtol=1e-9, atol=1e-12
+    )
 
 
 def test_adversarial_model_nll_averages_the_elites_only():
     _, critic, _, expert, rollout, _ = tiny_setup()
     model = tiny_dynamics()
-    terms, _ = irmirl.adversarial_loss_terms(model, FixedActor(), critic, rollout["observations"], expert, tiny_args())
+    terms, _ = irmirl.adversarial_loss_terms(
+        model, FixedActor(), critic, rollout["observations"], expert, tiny_args()
+    )
     target = model.target(expert["observations"], expert["next_observations"])
     per_member = []
     for m in (2, 0):  # the elites, one at a time
         mean, logvar = model(expert["observations"], expert["actions"], torch.tensor([m]))
         per_member.append(((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean())
     bounds = 1e-3 * (model.max_logvar.sum() - model.min_logvar.sum())
-    torch.testing.assert_close(terms["model_nll"], torch.stack(per_member).mean() + bounds, rtol=1e-12, atol=0)
-    decays = zip(model.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))  # the release's, on every layer's weights
-    torch.testing.assert_close(terms["model_decay"], sum(c * (layer.weight**2).sum() / 2 for layer, c in decays))
+    torch.testing.assert_close(
+        terms["model_nll"], torch.stack(per_member).mean() + bounds, rtol=1e-12, atol=0
+    )
+    # the release's, on every layer's weights
+    decays = zip(model.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))
+    torch.testing.assert_close(
+        terms["model_decay"], sum(c * (layer.weight**2).sum() / 2 for layer, c in decays)
+    )
     # --model-nll-members all: MBPO's sum over every member
     terms, _ = irmirl.adversarial_loss_terms(
-        model, FixedActor(), critic, rollout["observations"], expert, tiny_args("--model-nll-members", "all")
+        model,
+        FixedActor(),
+        critic,
+        rollout["observations"],
+        expert,
+        tiny_args("--model-nll-members", "all"),
     )
     mean, logvar = model(expert["observations"], expert["actions"])
     everyone = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean((1, 2)).sum()
     torch.testing.assert_close(terms["model_nll"], everyone + bounds, rtol=1e-12, atol=0)
 
 
-# ---------------------------------------------------------------- eq. 16: contrast with a mixture learner
+# ---------------------------------------------------------- eq. 16: contrast with a mixture learner
 @given(k=st.integers(1, 7), seed=st.integers(0, 100))
 @settings(max_examples=20)
 def test_contrast_with_delta_mixture_learner_decomposes(k, seed):
@@ -277,23 +319,31 @@ def test_contrast_with_delta_mixture_learner_decomposes(k, seed):
         a_pi_e, a_pi_s = actor.sample(s_e)[0], actor.sample(s_s)[0]
         q_e = critic(s_e, expert["actions"])
         # learner d_M^pi = delta d^E(s) + (1 - delta) d^S(s), actions from the policy
-        q_learner = critic(torch.cat([s_e[:k], s_s[: n - k]]), torch.cat([a_pi_e[:k], a_pi_s[: n - k]]))
+        q_learner = critic(
+            torch.cat([s_e[:k], s_s[: n - k]]), torch.cat([a_pi_e[:k], a_pi_s[: n - k]])
+        )
         expert_state_term = irmirl.contrastive_loss(q_e, critic(s_e[:k], a_pi_e[:k]))
         subopt_term = irmirl.contrastive_loss(q_e, critic(s_s[: n - k], a_pi_s[: n - k]))
         lhs = irmirl.contrastive_loss(q_e, q_learner)
-    torch.testing.assert_close(lhs, delta * expert_state_term + (1 - delta) * subopt_term, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        lhs, delta * expert_state_term + (1 - delta) * subopt_term, rtol=1e-12, atol=1e-12
+    )
 
 
 @given(k=st.integers(0, 8), seed=st.integers(0, 100))
 @settings(max_examples=20)
-def test_eq16_critic_objective_with_a_delta_mixture_learner_is_bc_plus_expert_vs_suboptimal(k, seed):
+def test_eq16_critic_objective_with_a_delta_mixture_learner_is_bc_plus_expert_vs_suboptimal(
+    k, seed
+):
     """Eq. 16 through the script's own critic objective: a learner batch of k expert states and
     n - k suboptimal states, all with policy actions, gives -(delta * (E_E[Q] - E_{s~E}[Q(s, pi)])
     + (1 - delta) * (E_E[Q] - E_{s~S}[Q(s, pi)])), computed here by hand in float64."""
     n = 8
     _, critic, target, expert, subopt, _ = tiny_setup(seed, n=n)
     actor = FixedActor()
-    learner = rows_of({k_: v[:k] for k_, v in expert.items()}, {k_: v[: n - k] for k_, v in subopt.items()})
+    learner = rows_of(
+        {k_: v[:k] for k_, v in expert.items()}, {k_: v[: n - k] for k_, v in subopt.items()}
+    )
     learner["actions"] = actor.sample(learner["observations"])[0]
     terms, _ = irmirl.critic_loss_terms(
         critic, target, actor, expert, learner, tiny_args("--td-weight", "0", "--gp-weight", "0")
@@ -318,11 +368,16 @@ def test_expert_state_term_is_behaviour_cloning_for_a_softmax_policy(seed, alpha
     log_pi = torch.log_softmax(q_table / alpha, -1)  # pi ∝ exp(Q / alpha)
     # V(s) = E_{a~pi}[Q(s,a) - alpha log pi(a|s)], the exact expectation over the discrete actions
     v = (log_pi.exp() * irmirl.soft_value(q_table, log_pi, alpha)).sum(-1)
-    torch.testing.assert_close(v, alpha * torch.logsumexp(q_table / alpha, -1), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        v, alpha * torch.logsumexp(q_table / alpha, -1), rtol=1e-12, atol=1e-12
+    )
     s = torch.randint(0, n_states, (n,), generator=g)
     a = torch.randint(0, n_actions, (n,), generator=g)
-    expert_state_term = -irmirl.contrastive_loss(q_table[s, a][None], v[s][None])  # E_E[Q(s,a)] - E_{s~E}[V(s)]
-    torch.testing.assert_close(expert_state_term, alpha * log_pi[s, a].mean(), rtol=1e-12, atol=1e-12)
+    # E_E[Q(s,a)] - E_{s~E}[V(s)]
+    expert_state_term = -irmirl.contrastive_loss(q_table[s, a][None], v[s][None])
+    torch.testing.assert_close(
+        expert_state_term, alpha * log_pi[s, a].mean(), rtol=1e-12, atol=1e-12
+    )
 
 
 # ---------------------------------------------------------------- eq. 15: REINFORCE with baseline
@@ -351,7 +406,9 @@ def reinforce_gradient(baseline, n=400_000, seed=0):
     grad = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, advantage), (mu, sigma))
     score_mu = (s_next - mu) / sigma**2
     score_sigma = (s_next - mu) ** 2 / sigma**3 - 1 / sigma
-    per_sample = torch.cat([advantage[:, None] * score_mu, advantage[:, None] * score_sigma], 1).detach()
+    per_sample = torch.cat(
+        [advantage[:, None] * score_mu, advantage[:, None] * score_sigma], 1
+    ).detach()
     return torch.cat(grad), per_sample.std(0) / math.sqrt(n)
 
 
@@ -368,7 +425,8 @@ def test_reinforce_with_baseline_matches_the_analytic_gradient(baseline):
         baseline = torch.linspace(-3, 9, 400_000, dtype=f64)
     estimate, standard_error = reinforce_gradient(baseline)
     error = (estimate - analytic_gradient()).abs()
-    # stated tolerance: 0.06 absolute on gradient entries of size 0.3-3, and within 5 standard errors
+    # stated tolerance: 0.06 absolute on gradient entries of size 0.3-3, and
+    # within 5 standard errors
     assert (error < 0.06).all(), (estimate, analytic_gradient())
     assert (error < 5 * standard_error).all(), (error, standard_error)
 
@@ -416,12 +474,16 @@ def test_gradient_penalty_is_differentiated_through_per_head():
 
     def grads(loss):  # the last bias does not move an input gradient: zero, not None
         return [torch.zeros_like(p) if g is None else g for p, g in
-                zip(params, torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True))]  # fmt: skip
+                zip(params, torch.autograd.grad(loss, params, retain_graph=True,
+                                                allow_unused=True))]  # fmt: skip
 
     ours = grads(terms["gradient_penalty"])
     rows, norms = rows_of(expert, rollout), []
     for h in range(2):
-        o, a = rows["observations"].clone().requires_grad_(), rows["actions"].clone().requires_grad_()
+        o, a = (
+            rows["observations"].clone().requires_grad_(),
+            rows["actions"].clone().requires_grad_(),
+        )
         go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a), create_graph=True)
         norms.append(torch.cat([go, ga], 1).abs().amax(1))
     reference = (torch.stack(norms) - 0.01).clamp_min(0).pow(2).mean()
@@ -429,7 +491,9 @@ def test_gradient_penalty_is_differentiated_through_per_head():
     for g, r in zip(ours, grads(reference)):
         torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-12)
     assert any(g.abs().sum() > 0 for g in ours)
-    assert irmirl.hinge_gradient_penalty(torch.tensor([0.5, 2.0, 4.0]), 1.0).item() == pytest.approx((1 + 9) / 3)
+    assert irmirl.hinge_gradient_penalty(
+        torch.tensor([0.5, 2.0, 4.0]), 1.0
+    ).item() == pytest.approx((1 + 9) / 3)
 
 
 @given(seed=st.integers(0, 1000), rows=st.integers(1, 6), shared=st.booleans())
@@ -441,11 +505,16 @@ def test_the_written_out_input_gradient_equals_autograds(seed, rows, shared):
     actor, critic, target, expert, rollout, _ = tiny_setup(seed=seed)
     obs, act = expert["observations"], expert["actions"]
     if not shared:  # one slice of rows per head, as the eager penalty feeds it
-        obs, act = obs.expand(2, -1, -1) + 0.1 * torch.randn(2, *obs.shape, dtype=f64), act.expand(2, -1, -1)
+        obs, act = (
+            obs.expand(2, -1, -1) + 0.1 * torch.randn(2, *obs.shape, dtype=f64),
+            act.expand(2, -1, -1),
+        )
     q, grad = irmirl.critic_with_input_grad(critic, obs, act, rows)
     heads = [o.clone().requires_grad_() for o in (obs.expand(2, -1, -1), act.expand(2, -1, -1))]
     q_ref = critic(*heads)
-    reference = torch.cat(torch.autograd.grad(q_ref[:, :rows].sum(), heads, create_graph=True), -1)[:, :rows]
+    reference = torch.cat(torch.autograd.grad(q_ref[:, :rows].sum(), heads, create_graph=True), -1)[
+        :, :rows
+    ]
     torch.testing.assert_close(q, q_ref, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(grad, reference, rtol=1e-10, atol=1e-14)
     params = list(critic.parameters())[:-1]  # the last bias moves no input gradient
@@ -484,11 +553,15 @@ def test_compiled_losses_equal_the_eager_ones():
 
 
 def test_critic_lr_cosine_schedule():
-    args = tiny_args("--critic-lr", "3e-4", "--critic-lr-min", "1e-5", "--critic-lr-anneal-epochs", "300")
+    args = tiny_args(
+        "--critic-lr", "3e-4", "--critic-lr-min", "1e-5", "--critic-lr-anneal-epochs", "300"
+    )
     t = 300 * 1000
     assert irmirl.critic_lr(0, args) == pytest.approx(3e-4)
     assert irmirl.critic_lr(t // 2, args) == pytest.approx((3e-4 + 1e-5) / 2)
-    assert irmirl.critic_lr(t, args) == pytest.approx(1e-5) and irmirl.critic_lr(10 * t, args) == pytest.approx(1e-5)
+    assert irmirl.critic_lr(t, args) == pytest.approx(1e-5) and irmirl.critic_lr(
+        10 * t, args
+    ) == pytest.approx(1e-5)
     lrs = [irmirl.critic_lr(s, args) for s in range(0, t, 1000)]
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
 
@@ -503,7 +576,9 @@ def test_rollout_start_states_follow_the_expert_ratio(ratio):
 
 
 @pytest.mark.parametrize("ratio,expected", [(0.0, 0.25), (0.5, 0.625), (1.0, 1.0)])
-def test_release_expert_ratio_forces_floor_n_kappa_expert_starts_and_draws_the_rest_from_both(ratio, expected):
+def test_release_expert_ratio_forces_floor_n_kappa_expert_starts_and_draws_the_rest_from_both(
+    ratio, expected
+):
     torch.manual_seed(0)
     expert, subopt = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
     starts = irmirl.mixed_start_states(expert, subopt, 20_000, ratio, mode="release")
@@ -538,11 +613,14 @@ def test_the_actor_step_reads_the_online_critic_just_updated(tiny_run, monkeypat
     after its update, and they must differ from the ones before the step."""
     run, args = tiny_run()
     before = [p.detach().clone() for p in run.critic_params]
-    critic, params = critic_read_by_the_actor_step(irmirl, run, args, monkeypatch, common.RunningMeans(0))
+    critic, params = critic_read_by_the_actor_step(
+        irmirl, run, args, monkeypatch, common.RunningMeans(0)
+    )
     seen = {"critic": critic, "params": params}
     assert seen["critic"] is run.critic, "the actor step read another critic than run.critic"
     assert all(torch.equal(s, p) for s, p in zip(seen["params"], run.critic_params))
-    assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))  # after the critic's update
+    # after the critic's update
+    assert all(not torch.equal(s, b) for s, b in zip(seen["params"], before))
 
 
 def test_the_adversarial_phase_reads_the_online_critic(tiny_run, monkeypatch):
@@ -550,7 +628,9 @@ def test_the_adversarial_phase_reads_the_online_critic(tiny_run, monkeypatch):
     (the release's); the target critic lags it by the Polyak average."""
     run, args = tiny_run()
     for s in spy_adversarial_phase(irmirl, run, args, monkeypatch):
-        assert s["critic"] is run.critic, "the adversarial phase read another critic than run.critic"
+        assert s["critic"] is run.critic, (
+            "the adversarial phase read another critic than run.critic"
+        )
 
 
 def test_the_model_step_descends_reinforce_plus_nll_plus_weight_decay(tiny_run, monkeypatch):
@@ -563,7 +643,9 @@ def test_the_model_step_descends_reinforce_plus_nll_plus_weight_decay(tiny_run, 
         assert len(s["params"]) == len(list(run.dynamics.parameters()))
         assert all(p is q for p, q in zip(s["params"], run.dynamics.parameters()))
         for name, grad in s["d_loss"].items():
-            assert grad is not None and grad.item() == 1.0, f"d model loss / d {name} = {grad}, not 1"
+            assert grad is not None and grad.item() == 1.0, (
+                f"d model loss / d {name} = {grad}, not 1"
+            )
 
 
 def test_rollouts_sample_the_stochastic_policy_not_its_mean(tiny_run):
@@ -576,7 +658,10 @@ def test_rollouts_sample_the_stochastic_policy_not_its_mean(tiny_run):
     obs, act = run.rollout_buffer.data["observations"][:n], run.rollout_buffer.data["actions"][:n]
     noise = pre_tanh_noise(run.actor, obs, act)
     assert noise.numel() > 300
-    assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
+    assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (
+        noise.mean(),
+        noise.std(),
+    )
 
 
 @pytest.mark.parametrize("ratio", ["0", "1"])
@@ -584,7 +669,8 @@ def test_rollouts_start_from_the_states_the_expert_ratio_names(tiny_run, ratio):
     run, args = tiny_run("--expert-ratio", ratio)
     starts = irmirl.start_states(run, args, 256)
     source = run.expert["observations"] if ratio == "1" else run.subopt["observations"]
-    assert (starts[:, None] == source[None]).all(-1).any(-1).all()  # every start is a row of that set
+    # every start is a row of that set
+    assert (starts[:, None] == source[None]).all(-1).any(-1).all()
 
 
 # ---------------------------------------------------------------- golden float64 values
@@ -608,7 +694,10 @@ def golden_values():
     torch.manual_seed(3)
     model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2).double()
     model.elites.copy_(torch.tensor([2, 0]))
-    for name, extra in (("model", []), ("model_release", ["--adv-entropy", "--model-nll-members", "all"])):
+    for name, extra in (
+        ("model", []),
+        ("model_release", ["--adv-entropy", "--model-nll-members", "all"]),
+    ):
         torch.manual_seed(3)
         terms, next_obs = irmirl.adversarial_loss_terms(
             model, actor, critic, rollout["observations"], expert, tiny_args(*extra)
@@ -650,8 +739,9 @@ def test_golden_values():
 # (smoke, determinism, resume, bad shared flags, benchmark: tests/test_scripts.py, for every script)
 TINY_FLAGS = [
     "--steps-per-epoch", "20", "--batch-size", "32", "--gp-target", "0.01",
-    "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10", "--adv-every", "20",
-    "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2", "--dynamics-epoch-steps", "0",
+    "--rollout-batch-size", "64", "--rollout-length", "3", "--rollout-every", "10",
+    "--adv-every", "20", "--adv-steps", "3", "--adv-batch-size", "32", "--dynamics-max-epochs", "2",
+    "--dynamics-epoch-steps", "0",
 ]  # fmt: skip
 METRICS = (
     "losses/contrastive", "losses/td", "losses/critic_total", "losses/actor", "losses/model_nll",
@@ -688,16 +778,19 @@ SMOKE_BRANCHES = [
     ("rollouts from expert states only", ["--expert-ratio", "1"]),
     ("no gradient penalty", ["--gp-weight", "0"]),
     ("single Q", ["--num-q", "1"]),
-    ("release options", ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--grad-clip", "0",
-                         "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4", "--adv-q-clip",
-                         "--actor-grad-clip", "1000"]),
+    ("release options",
+     ["--bc-weight", "1", "--separate-td-batch", "--zero-init-critic", "--grad-clip", "0",
+      "--use-terminals", "--no-dynamics-expert-data", "--adv-steps", "4", "--adv-q-clip",
+      "--actor-grad-clip", "1000"]),
     ("torch.compile", ["--compile", "default"]),
 ]  # fmt: skip
 
 
 @pytest.mark.parametrize("name,extra", SMOKE_BRANCHES, ids=[name for name, _ in SMOKE_BRANCHES])
 def test_smoke_non_default_branches(hopper_files, tmp_path, cache_dir, name, extra):
-    metrics = irmirl.main(smoke_args(hopper_files, tmp_path, cache_dir, "--total-steps", "20", *extra))
+    metrics = irmirl.main(
+        smoke_args(hopper_files, tmp_path, cache_dir, "--total-steps", "20", *extra)
+    )
     for key in METRICS:
         assert np.isfinite(metrics[key]), (name, key)
     if "--td-weight" in extra:
@@ -710,16 +803,26 @@ def test_smoke_non_default_branches(hopper_files, tmp_path, cache_dir, name, ext
     assert ckpt["critic"]["layers.0.weight"].shape[0] == (1 if "--num-q" in extra else 2)
 
 
-def test_dynamics_path_is_loaded_not_retrained(hopper_files, tmp_path, cache_dir, monkeypatch, capsys):
+def test_dynamics_path_is_loaded_not_retrained(
+    hopper_files, tmp_path, cache_dir, monkeypatch, capsys
+):
     path = str(tmp_path / "model.pt")
-    irmirl.main(smoke_args(hopper_files, tmp_path / "a", cache_dir, "--total-steps", "10", "--dynamics-path", path))
+    irmirl.main(
+        smoke_args(
+            hopper_files, tmp_path / "a", cache_dir, "--total-steps", "10", "--dynamics-path", path
+        )
+    )
     assert f"saved to {path}" in capsys.readouterr().out
 
     def no_training(*a, **k):
         raise AssertionError("retrained a cached dynamics model")
 
     monkeypatch.setattr(dynamics, "train_dynamics", no_training)
-    irmirl.main(smoke_args(hopper_files, tmp_path / "b", cache_dir, "--total-steps", "10", "--dynamics-path", path))
+    irmirl.main(
+        smoke_args(
+            hopper_files, tmp_path / "b", cache_dir, "--total-steps", "10", "--dynamics-path", path
+        )
+    )
     assert f"loaded {path}" in capsys.readouterr().out
 
 
@@ -729,7 +832,9 @@ def test_benchmark_runs_the_training_steps_of_main(hopper_files, tmp_path, cache
     calls = []
     for phase in ("train_step", "refresh_rollouts", "adversarial_phase"):
         original = getattr(irmirl, phase)
-        monkeypatch.setattr(irmirl, phase, lambda *a, _f=original, _n=phase, **k: calls.append(_n) or _f(*a, **k))
+        monkeypatch.setattr(
+            irmirl, phase, lambda *a, _f=original, _n=phase, **k: calls.append(_n) or _f(*a, **k)
+        )
     irmirl.main(smoke_args(hopper_files, tmp_path / "b", cache_dir, "--benchmark", "40"))
     # 50 warm-up + 40 timed steps, then one refresh and one adversarial phase alone
     assert calls.count("train_step") == 90
@@ -739,11 +844,16 @@ def test_benchmark_runs_the_training_steps_of_main(hopper_files, tmp_path, cache
 
 def test_non_finite_loss_stops_with_its_name(hopper_files, tmp_path, cache_dir, monkeypatch):
     # a constant NaN: the logged term is non-finite while the gradients stay finite
-    monkeypatch.setattr(irmirl, "td_regulariser", lambda q, v, gamma, beta: torch.tensor(float("nan")))
+    monkeypatch.setattr(
+        irmirl, "td_regulariser", lambda q, v, gamma, beta: torch.tensor(float("nan"))
+    )
     with pytest.raises(common.UserError, match="loss losses/td became non-finite at step 20"):
         irmirl.main(smoke_args(hopper_files, tmp_path, cache_dir, "--checkpoint-every", "10"))
     # the last good checkpoint (step 10) is kept
-    assert torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)["step"] == 10
+    assert (
+        torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)["step"]
+        == 10
+    )
 
 
 # ---------------------------------------------------------------- bad input
@@ -770,12 +880,18 @@ def test_bad_flags_are_clear_one_line_errors(flags, message, capsys):
 def test_the_adversarial_step_feeds_the_model_policy_samples_not_the_mean(tiny_run, monkeypatch):
     """Eq. 14-15: d_M^pi is the stochastic policy's state-action distribution, so the actions the
     adversarial step feeds the model at its rollout states are samples of pi(.|s): their pre-tanh
-    noise (atanh(a) - mean(s)) / std(s) is standard normal (it is ~0 for the deterministic tanh(mean))."""
+    noise (atanh(a) - mean(s)) / std(s) is standard normal (it is ~0 for the
+    deterministic tanh(mean))."""
     run, args = tiny_run()
     obs = irmirl.start_states(run, args, 512)
     data = common.sample_batch(run.model_data, 64, run.generator)
     seen, forward = [], run.dynamics.forward
-    monkeypatch.setattr(run.dynamics, "forward", lambda o, a, *m: seen.append(a[:512].detach()) or forward(o, a, *m))
+    monkeypatch.setattr(
+        run.dynamics, "forward", lambda o, a, *m: seen.append(a[:512].detach()) or forward(o, a, *m)
+    )
     irmirl.adversarial_loss_terms(run.dynamics, run.actor, run.critic, obs, data, args)
     noise = pre_tanh_noise(run.actor, obs, seen[0])
-    assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (noise.mean(), noise.std())
+    assert 0.8 < noise.std().item() < 1.2 and abs(noise.mean().item()) < 0.2, (
+        noise.mean(),
+        noise.std(),
+    )

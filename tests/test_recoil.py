@@ -68,7 +68,8 @@ def np_(t):
 
 
 def wide_np(obs, flag):
-    """The critic's state input written out: [s, 0] for a real state, [0, ..., 0, 1] for the absorbing one."""
+    """The critic's state input written out: [s, 0] for a real state, [0, ..., 0, 1]
+    for the absorbing one."""
     obs, flag = np_(obs), np_(flag)
     return np.concatenate([np.where(flag[:, None] == 1, 0.0, obs), flag[:, None]], 1)
 
@@ -79,7 +80,12 @@ def q_np(critic, obs, act):
 
 
 # ---------------------------------------------------------------- the critic's terms, one by one
-@given(seed=st.integers(0, 10_000), heads=st.integers(1, 3), n=st.integers(1, 9), gamma=st.floats(0.5, 0.999))
+@given(
+    seed=st.integers(0, 10_000),
+    heads=st.integers(1, 3),
+    n=st.integers(1, 9),
+    gamma=st.floats(0.5, 0.999),
+)
 @settings(max_examples=40)
 def test_each_critic_term_matches_float64_numpy(seed, heads, n, gamma):
     g = torch.Generator().manual_seed(seed)
@@ -88,14 +94,24 @@ def test_each_critic_term_matches_float64_numpy(seed, heads, n, gamma):
     d = (torch.rand(n, generator=g) < 0.3).double()
     e, p, t, v_, d_ = np_(q_e), np_(q_pi), np_(q_td), np_(v), np_(d)
     # per head means, then the head average
-    assert recoil.contrastive_loss(q_e, q_pi).item() == pytest.approx(np.mean(p.mean(1) - e.mean(1)), rel=1e-12)
+    assert recoil.contrastive_loss(q_e, q_pi).item() == pytest.approx(
+        np.mean(p.mean(1) - e.mean(1)), rel=1e-12
+    )
     y = gamma * (1 - d_) * v_
-    torch.testing.assert_close(recoil.td_target(v, d, gamma), torch.as_tensor(y), rtol=1e-14, atol=1e-12)
-    assert recoil.td_loss(q_td, torch.as_tensor(y)).item() == pytest.approx(np.mean((t - y) ** 2), rel=1e-12)
-    assert recoil.expert_target_loss(q_e, 200.0).item() == pytest.approx(np.mean((e - 200) ** 2), rel=1e-12)
+    torch.testing.assert_close(
+        recoil.td_target(v, d, gamma), torch.as_tensor(y), rtol=1e-14, atol=1e-12
+    )
+    assert recoil.td_loss(q_td, torch.as_tensor(y)).item() == pytest.approx(
+        np.mean((t - y) ** 2), rel=1e-12
+    )
+    assert recoil.expert_target_loss(q_e, 200.0).item() == pytest.approx(
+        np.mean((e - 200) ** 2), rel=1e-12
+    )
     # the release's hinge is -E[min(Q, -200)]; ours is that minus the constant 200
     release_hinge = -np.mean(np.minimum(p, -200.0))
-    assert recoil.q_floor_loss(q_pi, 200.0).item() == pytest.approx(release_hinge - 200.0, rel=1e-12, abs=1e-9)
+    assert recoil.q_floor_loss(q_pi, 200.0).item() == pytest.approx(
+        release_hinge - 200.0, rel=1e-12, abs=1e-9
+    )
     assert recoil.soft_value(q_td[0], v, 0.1).numpy() == pytest.approx(t[0] - 0.1 * v_, rel=1e-14)
 
 
@@ -151,7 +167,9 @@ def test_critic_loss_terms_match_the_float64_reference(beta):
     torch.manual_seed(7)
     terms, diag = recoil.critic_loss_terms(critic, target, actor, expert, offline, args)
     ref, extra = reference_critic_terms(critic, target, actor, expert, offline, args, seed=7)
-    assert (extra["q_pi"] < -0.02).any() and (extra["q_pi"] > -0.02).any(), "the hinge should be partly active"
+    assert (extra["q_pi"] < -0.02).any() and (extra["q_pi"] > -0.02).any(), (
+        "the hinge should be partly active"
+    )
     assert set(terms) == set(ref)
     for k, v in ref.items():
         assert terms[k].item() == pytest.approx(v, rel=1e-10, abs=1e-13), k
@@ -197,7 +215,8 @@ def test_absorbing_rows_are_one_point_and_terminal_next_states_bootstrap_from_it
     assert x[2].tolist() == [0.0, 0.0, 0.0, 1.0]
     real = torch.cat([offline["observations"] + 5, torch.zeros(N, 1, dtype=f64)], 1)
     assert torch.equal(x[d == 0], real[d == 0])
-    # a terminal row's V(s') sees the absorbing state, whatever s' is (only a' ~ pi(s') depends on it)
+    # a terminal row's V(s') sees the absorbing state, whatever s' is (only
+    # a' ~ pi(s') depends on it)
     moved = {k: v.clone() for k, v in offline.items()}
     moved["next_observations"][1] += 3.0
     with torch.no_grad():
@@ -207,7 +226,9 @@ def test_absorbing_rows_are_one_point_and_terminal_next_states_bootstrap_from_it
     assert torch.equal(q0[:, 1], q1[:, 1]) and torch.equal(q0[:, 2], q1[:, 2])
     # without the absorbing state the critic input is the bare state and terminals are unused
     plain = tiny_args("--no-absorbing")
-    assert torch.equal(recoil.critic_obs(offline["observations"], d, plain), offline["observations"])
+    assert torch.equal(
+        recoil.critic_obs(offline["observations"], d, plain), offline["observations"]
+    )
 
 
 def test_critic_loss_without_absorbing_state_ignores_terminals():
@@ -243,14 +264,18 @@ def test_gradient_penalty_is_the_hinge_on_interpolates_of_expert_and_policy_pair
     assert terms["critic_total"].item() == pytest.approx(ref["critic_total"] + 10 * gp, rel=1e-10)
     assert diag["values/grad_inf_norm"].item() == pytest.approx(np.mean(norms), rel=1e-10)
     # the penalty is differentiated through (double backward)
-    grads = torch.autograd.grad(terms["gradient_penalty"], list(critic.parameters()), allow_unused=True)
+    grads = torch.autograd.grad(
+        terms["gradient_penalty"], list(critic.parameters()), allow_unused=True
+    )
     assert any(g is not None and g.abs().sum() > 0 for g in grads)
 
 
 # ---------------------------------------------------------------- RECOIL <-> i-RMIRL (eq. 3)
 @given(seed=st.integers(0, 10_000), beta=st.floats(0.0, 0.99), gamma=st.floats(0.5, 0.999))
 @settings(max_examples=40)
-def test_recoil_critic_is_eq3_with_policy_actions_at_suboptimal_states_weighted_1_minus_beta(seed, beta, gamma):
+def test_recoil_critic_is_eq3_with_policy_actions_at_suboptimal_states_weighted_1_minus_beta(
+    seed, beta, gamma
+):
     """(1 - beta) contrast + beta TD = (1 - beta) x [eq. 3 with TD weight beta / (1 - beta)], where
     i-RMIRL's learner pairs are RECOIL's policy actions at suboptimal states and D^mix = E u D."""
     g = torch.Generator().manual_seed(seed)
@@ -259,7 +284,9 @@ def test_recoil_critic_is_eq3_with_policy_actions_at_suboptimal_states_weighted_
     ours = (1 - beta) * recoil.contrastive_loss(q_e, q_pi) + beta * recoil.td_loss(
         q_td, recoil.td_target(v, torch.zeros(7, dtype=f64), gamma)
     )
-    eq3 = irmirl.contrastive_loss(q_e, q_pi) + irmirl.td_regulariser(q_td, v, gamma, beta / (1 - beta))
+    eq3 = irmirl.contrastive_loss(q_e, q_pi) + irmirl.td_regulariser(
+        q_td, v, gamma, beta / (1 - beta)
+    )
     torch.testing.assert_close(ours, (1 - beta) * eq3, rtol=1e-12, atol=1e-12)
 
 
@@ -268,7 +295,9 @@ def test_recoil_and_irmirl_objectives_agree_on_the_same_batch(beta):
     """The script's whole critic loss, l2 and hinge off, against i-RMIRL's own eq. 3 functions
     evaluated with the same networks and random draws on the same (non-terminal) batch."""
     actor, critic, target, expert, offline = tiny_setup(terminal_rows=False)
-    args = tiny_args("--td-weight", str(beta), "--expert-target-weight", "0", "--q-floor-weight", "0")
+    args = tiny_args(
+        "--td-weight", str(beta), "--expert-target-weight", "0", "--q-floor-weight", "0"
+    )
     torch.manual_seed(11)
     terms, _ = recoil.critic_loss_terms(critic, target, actor, expert, offline, args)
     torch.manual_seed(11)
@@ -276,18 +305,30 @@ def test_recoil_and_irmirl_objectives_agree_on_the_same_batch(beta):
     with torch.no_grad():
         next_obs = torch.cat([expert["next_observations"], offline["next_observations"]])
         next_act, next_logp = actor.sample(next_obs)
-        policy_act = actor.sample(offline["observations"])[0]  # RECOIL's learner: pi at suboptimal states
-        q_next = target(recoil.critic_obs(next_obs, torch.cat([zero, zero]), args), next_act).min(0).values
+        # RECOIL's learner: pi at suboptimal states
+        policy_act = actor.sample(offline["observations"])[0]
+        q_next = (
+            target(recoil.critic_obs(next_obs, torch.cat([zero, zero]), args), next_act)
+            .min(0)
+            .values
+        )
         v_next = irmirl.soft_value(q_next, next_logp, args.alpha)
     s_e = recoil.critic_obs(expert["observations"], zero, args)
     s_d = recoil.critic_obs(offline["observations"], zero, args)
-    q_e, q_d, q_pi = critic(s_e, expert["actions"]), critic(s_d, offline["actions"]), critic(s_d, policy_act)
+    q_e, q_d, q_pi = (
+        critic(s_e, expert["actions"]),
+        critic(s_d, offline["actions"]),
+        critic(s_d, policy_act),
+    )
     eq3 = irmirl.contrastive_loss(q_e, q_pi) + irmirl.td_regulariser(
         torch.cat([q_e, q_d], 1), v_next, args.gamma, beta / (1 - beta)
     )
     torch.testing.assert_close(terms["critic_total"], (1 - beta) * eq3, rtol=1e-12, atol=1e-14)
     params = list(critic.parameters())
-    for a, b in zip(torch.autograd.grad(terms["critic_total"], params), torch.autograd.grad((1 - beta) * eq3, params)):
+    for a, b in zip(
+        torch.autograd.grad(terms["critic_total"], params),
+        torch.autograd.grad((1 - beta) * eq3, params),
+    ):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
 
 
@@ -325,7 +366,8 @@ def test_noisy_actions_touch_only_the_chosen_rows_and_stay_in_the_batch_range():
     noisy, mask = recoil.noisy_actions(actions, 0.1, 0.5, torch.Generator().manual_seed(1))
     changed = (noisy != actions).any(1)
     assert mask.sum().item() == 64 and torch.equal(changed, mask.bool())  # 64 of 128 rows, all dims
-    assert noisy.min() >= actions.min() and noisy.max() <= actions.max()  # the release's scalar batch range
+    # the release's scalar batch range
+    assert noisy.min() >= actions.min() and noisy.max() <= actions.max()
     assert recoil.noisy_actions(actions, 0.1, 0.0)[1].sum().item() == 0
     # the noise is N(0, 0.1^2) per dimension (a wide range so the clip almost never binds)
     wide = torch.zeros(20_000, 3, dtype=f64)
@@ -364,14 +406,23 @@ def test_policy_loss_matches_the_float64_reference_and_its_gradient(cap):
         critic.layers[-1].weight.mul_(100)
     args = tiny_args("--awr-weight-cap", cap)
     torch.manual_seed(5)
-    loss, stats = recoil.policy_loss_terms(actor, critic, expert, offline, args, torch.Generator().manual_seed(9))
-    ref, w, keep, _ = reference_policy_loss(actor, critic, expert, offline, args, seed=5, gen_seed=9)
+    loss, stats = recoil.policy_loss_terms(
+        actor, critic, expert, offline, args, torch.Generator().manual_seed(9)
+    )
+    ref, w, keep, _ = reference_policy_loss(
+        actor, critic, expert, offline, args, seed=5, gen_seed=9
+    )
     clipped = (w == float(cap)) & (keep == 1)
     assert clipped.any() and (~clipped & (keep == 1)).any()  # some rows at the cap, some below
     assert loss.item() == pytest.approx(ref.item(), rel=1e-10)
-    assert stats["awr/clipped_fraction"].item() == pytest.approx(clipped.sum() / keep.sum(), rel=1e-12)
-    assert stats["awr/weight_mean"].item() == pytest.approx((w * keep).sum() / keep.sum(), rel=1e-10)
-    # the actor's gradient is that of -E[w log pi(a|s)] with w constant: nothing flows through V's sample
+    assert stats["awr/clipped_fraction"].item() == pytest.approx(
+        clipped.sum() / keep.sum(), rel=1e-12
+    )
+    assert stats["awr/weight_mean"].item() == pytest.approx(
+        (w * keep).sum() / keep.sum(), rel=1e-10
+    )
+    # the actor's gradient is that of -E[w log pi(a|s)] with w constant:
+    # nothing flows through V's sample
     params = list(actor.parameters())
     for a, b in zip(torch.autograd.grad(loss, params), torch.autograd.grad(ref, params)):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
@@ -382,7 +433,9 @@ def test_policy_loss_regresses_onto_expert_actions_and_noisy_offline_actions(mon
     actor, critic, target, expert, offline = tiny_setup()
     seen = []
     original = actor.log_prob
-    monkeypatch.setattr(actor, "log_prob", lambda obs, act: seen.append((obs, act)) or original(obs, act))
+    monkeypatch.setattr(
+        actor, "log_prob", lambda obs, act: seen.append((obs, act)) or original(obs, act)
+    )
     args = tiny_args()
     recoil.policy_loss_terms(actor, critic, expert, offline, args, torch.Generator().manual_seed(3))
     ((obs, act),) = seen
@@ -394,7 +447,9 @@ def test_policy_loss_regresses_onto_expert_actions_and_noisy_offline_actions(mon
 
 
 # ---------------------------------------------------------------- one iteration
-def test_train_step_critic_then_awr_on_the_updated_critic_then_polyak(hopper_files, tmp_path, monkeypatch):
+def test_train_step_critic_then_awr_on_the_updated_critic_then_polyak(
+    hopper_files, tmp_path, monkeypatch
+):
     args = recoil.parse_args(argv("recoil", hopper_files, tmp_path, tmp_path / "cache"))
     run = recoil.setup(args)
     seen = {}
@@ -409,14 +464,19 @@ def test_train_step_critic_then_awr_on_the_updated_critic_then_polyak(hopper_fil
     before = {k: [p.detach().clone() for p in m.parameters()] for k, m in nets.items()}
     recoil.train_step(run, args, common.RunningMeans(0))
     after = [p.detach() for p in run.critic.parameters()]
-    assert all(not torch.equal(a, b) for a, b in zip(after, before["critic"]))  # the critic stepped...
-    assert all(torch.equal(a, b) for a, b in zip(after, seen["critic_at_actor_step"]))  # ...before the AWR step
+    # the critic stepped...
+    assert all(not torch.equal(a, b) for a, b in zip(after, before["critic"]))
+    # ...before the AWR step
+    assert all(torch.equal(a, b) for a, b in zip(after, seen["critic_at_actor_step"]))
     assert any(not torch.equal(a, b) for a, b in zip(run.actor.parameters(), before["actor"]))
     for new, old, online in zip(run.critic_target.parameters(), before["target"], after):
-        torch.testing.assert_close(new, old + args.tau * (online - old), rtol=1e-6, atol=1e-7)  # Polyak, rate tau
+        # Polyak, rate tau
+        torch.testing.assert_close(new, old + args.tau * (online - old), rtol=1e-6, atol=1e-7)
 
 
-def test_train_step_draws_the_expert_batch_from_e_and_the_offline_batch_from_d(hopper_files, tmp_path, monkeypatch):
+def test_train_step_draws_the_expert_batch_from_e_and_the_offline_batch_from_d(
+    hopper_files, tmp_path, monkeypatch
+):
     """Eq. 3 / the release: the critic's expert term and the AWR expert rows read E (the expert
     trajectories) and the suboptimal terms read D (offline + expert rows); swapped sources would
     push Q up on suboptimal pairs. D holds E, so a D batch must also hold rows that are not E's."""
@@ -446,20 +506,28 @@ def test_train_step_draws_the_expert_batch_from_e_and_the_offline_batch_from_d(h
     for name, expert, offline in seen:
         assert rows_in(expert, run.expert).all(), f"{name} step: expert batch rows outside E"
         assert rows_in(offline, run.offline).all(), f"{name} step: offline batch rows outside D"
-        assert not rows_in(offline, run.expert).all(), f"{name} step: offline batch drawn from E only"
+        assert not rows_in(offline, run.expert).all(), (
+            f"{name} step: offline batch drawn from E only"
+        )
 
 
 def test_optimizer_step_clips_the_gradient_norm():
     w = torch.nn.Parameter(torch.zeros(4))
     opt = torch.optim.SGD([w], lr=1.0)
-    recoil.optimizer_step(opt, (torch.tensor([300.0, 400.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=5.0)
+    recoil.optimizer_step(
+        opt, (torch.tensor([300.0, 400.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=5.0
+    )
     torch.testing.assert_close(w.detach(), torch.tensor([-3.0, -4.0, 0.0, 0.0]))  # norm 500 -> 5
-    recoil.optimizer_step(opt, (torch.tensor([3.0, 0.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=0.0)
+    recoil.optimizer_step(
+        opt, (torch.tensor([3.0, 0.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=0.0
+    )
     torch.testing.assert_close(w.detach(), torch.tensor([-6.0, -4.0, 0.0, 0.0]))  # 0 = off
 
 
 # ---------------------------------------------------------------- data
-def test_setup_builds_d_with_expert_rows_and_one_absorbing_row_per_termination(hopper_files, tmp_path):
+def test_setup_builds_d_with_expert_rows_and_one_absorbing_row_per_termination(
+    hopper_files, tmp_path
+):
     args = recoil.parse_args(argv("recoil", hopper_files, tmp_path, tmp_path / "cache"))
     run = recoil.setup(args)
     subopt = common.load_dataset("hopper", hopper_files["suboptimal"])
@@ -467,10 +535,18 @@ def test_setup_builds_d_with_expert_rows_and_one_absorbing_row_per_termination(h
     n_term = int(subopt["terminals"].sum()) + int(run.expert["terminals"].sum().item())
     assert n_term > 0
     assert run.offline["observations"].shape[0] == n_sub + n_exp + n_term
-    assert torch.equal(run.offline["observations"][n_sub : n_sub + n_exp], run.expert["observations"])
+    assert torch.equal(
+        run.offline["observations"][n_sub : n_sub + n_exp], run.expert["observations"]
+    )
     tail = {k: v[n_sub + n_exp :] for k, v in run.offline.items()}
-    assert (tail["absorbing"] == 1).all() and (tail["terminals"] == 1).all() and (tail["observations"] == 0).all()
-    assert (run.offline["absorbing"][: n_sub + n_exp] == 0).all() and (run.expert["absorbing"] == 0).all()
+    assert (
+        (tail["absorbing"] == 1).all()
+        and (tail["terminals"] == 1).all()
+        and (tail["observations"] == 0).all()
+    )
+    assert (run.offline["absorbing"][: n_sub + n_exp] == 0).all() and (
+        run.expert["absorbing"] == 0
+    ).all()
     assert run.critic.layers[0].weight.shape[1] == 11 + 1 + 3  # state, absorbing flag, action
     # statistics of expert + offline rows (release), the expert drawn at random with the seed
     expert_all = common.load_dataset("hopper", hopper_files["expert"])
@@ -478,18 +554,37 @@ def test_setup_builds_d_with_expert_rows_and_one_absorbing_row_per_termination(h
     mean, std = common.obs_stats(expert, subopt)
     assert np.array_equal(run.obs_mean, mean) and np.array_equal(run.obs_std, std)
     flags = ("--no-absorbing", "--no-expert-in-offline")
-    plain = recoil.setup(recoil.parse_args(argv("recoil", hopper_files, tmp_path, tmp_path / "c", *flags)))
-    assert plain.offline["observations"].shape[0] == n_sub and plain.critic.layers[0].weight.shape[1] == 14
+    plain = recoil.setup(
+        recoil.parse_args(argv("recoil", hopper_files, tmp_path, tmp_path / "c", *flags))
+    )
+    assert (
+        plain.offline["observations"].shape[0] == n_sub
+        and plain.critic.layers[0].weight.shape[1] == 14
+    )
 
 
 def test_defaults_are_the_paper_and_the_release():
     args = tiny_args()
-    assert (args.batch_size, args.td_weight, args.alpha, args.tau, args.gamma) == (128, 0.8, 0.1, 5e-3, 0.99)
+    assert (args.batch_size, args.td_weight, args.alpha, args.tau, args.gamma) == (
+        128,
+        0.8,
+        0.1,
+        5e-3,
+        0.99,
+    )
     assert (args.awr_weight_cap, args.action_noise, args.noise_fraction) == (100.0, 0.1, 0.5)
-    assert (args.expert_target, args.expert_target_weight, args.q_floor, args.q_floor_weight) == (200, 1, 200, 1)
+    assert (args.expert_target, args.expert_target_weight, args.q_floor, args.q_floor_weight) == (
+        200,
+        1,
+        200,
+        1,
+    )
     assert (args.gp_target, args.grad_clip, args.q_clip, args.num_q) == (100.0, 1000.0, None, 2)
     assert args.absorbing and args.expert_in_offline
-    gp = {env: recoil.parse_args(["--env", env]).gp_weight for env in ("hopper", "halfcheetah", "walker2d")}
+    gp = {
+        env: recoil.parse_args(["--env", env]).gp_weight
+        for env in ("hopper", "halfcheetah", "walker2d")
+    }
     assert gp == {"hopper": 0.0, "halfcheetah": 10.0, "walker2d": 0.0}
     assert recoil.parse_args(["--env", "halfcheetah", "--gp-weight", "0"]).gp_weight == 0.0
 
@@ -505,9 +600,13 @@ def golden_values():
         ("no_absorbing", ("--no-absorbing", *SMALL_TARGETS)),
     ):
         absorbing = "--no-absorbing" not in extra  # without it there are no absorbing rows either
-        actor, critic, target, expert, offline = tiny_setup(seed=0, absorbing=absorbing, terminal_rows=absorbing)
+        actor, critic, target, expert, offline = tiny_setup(
+            seed=0, absorbing=absorbing, terminal_rows=absorbing
+        )
         torch.manual_seed(1)
-        terms, diag = recoil.critic_loss_terms(critic, target, actor, expert, offline, tiny_args(*extra))
+        terms, diag = recoil.critic_loss_terms(
+            critic, target, actor, expert, offline, tiny_args(*extra)
+        )
         values.update({f"critic_{name}/{k}": v.item() for k, v in {**terms, **diag}.items()})
     actor, critic, target, expert, offline = tiny_setup(seed=0)
     with torch.no_grad():
@@ -515,9 +614,19 @@ def golden_values():
     for name, cap in (("cap100", "100"), ("cap1.5", "1.5")):
         torch.manual_seed(2)
         loss, stats = recoil.policy_loss_terms(
-            actor, critic, expert, offline, tiny_args("--awr-weight-cap", cap), torch.Generator().manual_seed(3)
+            actor,
+            critic,
+            expert,
+            offline,
+            tiny_args("--awr-weight-cap", cap),
+            torch.Generator().manual_seed(3),
         )
-        values.update({f"actor_{name}/loss": loss.item(), **{f"actor_{name}/{k}": v.item() for k, v in stats.items()}})
+        values.update(
+            {
+                f"actor_{name}/loss": loss.item(),
+                **{f"actor_{name}/{k}": v.item() for k, v in stats.items()},
+            }
+        )
     return values
 
 
@@ -548,10 +657,11 @@ def test_golden_values():
 # ---------------------------------------------------------------- script-specific runs
 # (smoke, determinism, resume, bad shared flags, benchmark: tests/test_scripts.py, for every script)
 METRICS = (
-    "losses/contrastive", "losses/td", "losses/expert_target", "losses/q_floor", "losses/critic_total",
-    "losses/actor", "values/q_expert", "values/q_offline", "values/q_policy", "values/v_next",
-    "values/implicit_reward_expert", "values/implicit_reward_offline", "awr/weight_mean", "awr/clipped_fraction",
-    "awr/advantage_mean", "charts/entropy", "diagnostics/reward_correlation", "diagnostics/heldout_expert_nll",
+    "losses/contrastive", "losses/td", "losses/expert_target", "losses/q_floor",
+    "losses/critic_total", "losses/actor", "values/q_expert", "values/q_offline", "values/q_policy",
+    "values/v_next", "values/implicit_reward_expert", "values/implicit_reward_offline",
+    "awr/weight_mean", "awr/clipped_fraction", "awr/advantage_mean", "charts/entropy",
+    "diagnostics/reward_correlation", "diagnostics/heldout_expert_nll",
 )  # fmt: skip
 
 
@@ -569,7 +679,8 @@ SMOKE_BRANCHES = [
     ("gradient penalty on", ["--gp-weight", "10", "--gp-target", "0.01"]),
     ("no absorbing state", ["--no-absorbing"]),
     ("single Q", ["--num-q", "1"]),
-    ("offline data only, no clips", ["--no-expert-in-offline", "--grad-clip", "0", "--q-clip", "50"]),
+    ("offline data only, no clips",
+     ["--no-expert-in-offline", "--grad-clip", "0", "--q-clip", "50"]),
     ("TD only", ["--td-weight", "1", "--expert-target-weight", "0", "--q-floor-weight", "0"]),
     ("contrast only, no noise", ["--td-weight", "0", "--action-noise", "0"]),
 ]  # fmt: skip
@@ -581,7 +692,9 @@ def test_smoke_branches_log_every_term(hopper_files, tmp_path, name, extra):
     for key in METRICS:
         assert np.isfinite(metrics[key]), (name, key)
     if "--gp-weight" in extra:
-        assert metrics["losses/gradient_penalty"] > 0 and np.isfinite(metrics["values/grad_inf_norm"])
+        assert metrics["losses/gradient_penalty"] > 0 and np.isfinite(
+            metrics["values/grad_inf_norm"]
+        )
     else:
         assert "losses/gradient_penalty" not in metrics
     ckpt = torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)
@@ -594,7 +707,10 @@ def test_non_finite_loss_stops_with_its_name(hopper_files, tmp_path, monkeypatch
     monkeypatch.setattr(recoil, "td_loss", lambda q, target: torch.tensor(float("nan")))
     with pytest.raises(common.UserError, match="loss losses/td became non-finite at step 20"):
         run_recoil(hopper_files, tmp_path, "--checkpoint-every", "10")
-    assert torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)["step"] == 10
+    assert (
+        torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)["step"]
+        == 10
+    )
 
 
 BAD_FLAGS = [

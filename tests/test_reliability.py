@@ -58,11 +58,13 @@ def snapshot(folder):
 
 def dead_pid():
     """The id of a process that has ended."""
-    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    child = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
     return int(child.stdout)
 
 
-# ---------------------------------------------------------------- 1. resume refuses another run's settings
+# --------------------------------------------------------- 1. resume refuses another run's settings
 @pytest.fixture(scope="module")
 def walker_run(tmp_path_factory):
     """A 20-step bc run on walker2d, and a halfcheetah file of the same dimensions (17, 6)."""
@@ -72,8 +74,25 @@ def walker_run(tmp_path_factory):
         files[env] = str(root / f"{env}.hdf5")
         common.write_d4rl_hdf5(files[env], rollout_d4rl(env, 400, 0, max_episode_steps=12))
     flags = ["--env", "walker2d", "--expert-dataset", files["walker2d"], "--num-expert-trajs", "10"]
-    flags += ["--total-steps", "20", "--eval-every", "20", "--log-every", "10", "--eval-episodes", "1"]
-    flags += ["--final-eval-episodes", "1", "--threads", "1", "--no-progress", "--out", str(root / "runs")]
+    flags += [
+        "--total-steps",
+        "20",
+        "--eval-every",
+        "20",
+        "--log-every",
+        "10",
+        "--eval-episodes",
+        "1",
+    ]
+    flags += [
+        "--final-eval-episodes",
+        "1",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--out",
+        str(root / "runs"),
+    ]
     bc.main(bc.parse_args(flags))
     return {"files": files, "flags": flags, "folder": only_run_dir(root / "runs")}
 
@@ -90,7 +109,13 @@ def test_resume_refuses_another_envs_data_and_touches_nothing(walker, capsys):
     overwrote that run's files. Now one line names the differing flags and the fix."""
     before = snapshot(walker["folder"])
     other = ["--env", "halfcheetah", "--expert-dataset", walker["files"]["halfcheetah"]]
-    err = refused("bc", [*walker["flags"], *other, "--resume", walker["checkpoint"]], capsys, "--env", "walker2d")
+    err = refused(
+        "bc",
+        [*walker["flags"], *other, "--resume", walker["checkpoint"]],
+        capsys,
+        "--env",
+        "walker2d",
+    )
     assert "--expert-dataset" in err
     may = set(err.split("a resume may change only ")[1].split(", "))  # bc has no --dynamics-path
     assert may == {"--" + k.replace("_", "-") for k in common.RESUME_MAY_CHANGE - {"dynamics_path"}}
@@ -98,7 +123,13 @@ def test_resume_refuses_another_envs_data_and_touches_nothing(walker, capsys):
 
 
 @pytest.mark.parametrize(
-    "change", [["--seed", "2"], ["--actor-lr", "0.001"], ["--num-expert-trajs", "5"], ["--allow-terminated-demos"]]
+    "change",
+    [
+        ["--seed", "2"],
+        ["--actor-lr", "0.001"],
+        ["--num-expert-trajs", "5"],
+        ["--allow-terminated-demos"],
+    ],
 )
 def test_resume_refuses_any_other_training_setting(walker, change, capsys):
     before = snapshot(walker["folder"])
@@ -108,9 +139,33 @@ def test_resume_refuses_any_other_training_setting(walker, change, capsys):
 
 def test_resume_may_change_what_is_in_resume_may_change(walker, tmp_path):
     """Length, logging, evaluation, checkpoints, threads, device spelling, --out and the cache."""
-    allowed = ["--total-steps", "30", "--eval-every", "30", "--log-every", "5", "--checkpoint-every", "15"]
-    allowed += ["--eval-episodes", "2", "--final-eval-episodes", "2", "--device", "cpu", "--threads", "2"]
-    allowed += ["--out", str(tmp_path / "elsewhere"), "--data-dir", str(tmp_path / "cache"), "--save-model"]
+    allowed = [
+        "--total-steps",
+        "30",
+        "--eval-every",
+        "30",
+        "--log-every",
+        "5",
+        "--checkpoint-every",
+        "15",
+    ]
+    allowed += [
+        "--eval-episodes",
+        "2",
+        "--final-eval-episodes",
+        "2",
+        "--device",
+        "cpu",
+        "--threads",
+        "2",
+    ]
+    allowed += [
+        "--out",
+        str(tmp_path / "elsewhere"),
+        "--data-dir",
+        str(tmp_path / "cache"),
+        "--save-model",
+    ]
     # the run folder itself stands for its checkpoint.pt
     bc.main(bc.parse_args([*walker["flags"], *allowed, "--resume", walker["folder"]]))
     assert torch.load(walker["checkpoint"], weights_only=False)["step"] == 30
@@ -119,13 +174,18 @@ def test_resume_may_change_what_is_in_resume_may_change(walker, tmp_path):
 
 @pytest.mark.skipif("recoil" not in PRESENT, reason="recoil.py is not in this checkout")
 def test_resume_refuses_a_setting_the_script_fills_in_after_parsing(hopper_files, tmp_path, capsys):
-    """recoil's --gp-weight defaults to the env's value, set after parsing: a run given --gp-weight 5
-    and resumed without it would train on with hopper's; compared once the script has filled it in."""
+    """recoil's --gp-weight defaults to the env's value, set after parsing: a run given
+    --gp-weight 5 and resumed without it would train on with hopper's; compared once the
+    script has filled it in."""
     out, cache = tmp_path / "out", tmp_path / "cache"
-    script("recoil").main(script("recoil").parse_args(argv("recoil", hopper_files, out, cache, "--gp-weight", "5")))
+    script("recoil").main(
+        script("recoil").parse_args(argv("recoil", hopper_files, out, cache, "--gp-weight", "5"))
+    )
     folder = only_run_dir(out)
     before = snapshot(folder)
-    resume = argv("recoil", hopper_files, out, cache, "--resume", os.path.join(folder, "checkpoint.pt"))
+    resume = argv(
+        "recoil", hopper_files, out, cache, "--resume", os.path.join(folder, "checkpoint.pt")
+    )
     refused("recoil", [*resume, "--total-steps", "60"], capsys, "--gp-weight 5.0, now")
     assert snapshot(folder) == before
 
@@ -138,13 +198,29 @@ def test_resume_may_change_names_flags_of_every_script():
 
 def test_resume_a_dataset_given_by_another_path_to_the_same_file(walker):
     relative = os.path.relpath(walker["files"]["walker2d"])
-    flags = [*walker["flags"], "--expert-dataset", relative, "--total-steps", "30", "--resume", walker["checkpoint"]]
+    flags = [
+        *walker["flags"],
+        "--expert-dataset",
+        relative,
+        "--total-steps",
+        "30",
+        "--resume",
+        walker["checkpoint"],
+    ]
     assert bc.parse_args(flags).expert_dataset == relative
 
 
-def test_resume_refuses_a_finished_length_a_model_another_script_and_device(walker, tmp_path, capsys):
+def test_resume_refuses_a_finished_length_a_model_another_script_and_device(
+    walker, tmp_path, capsys
+):
     flags = [*walker["flags"], "--resume"]
-    refused("bc", [*flags, walker["checkpoint"], "--total-steps", "10"], capsys, "at step 20", "--total-steps 20")
+    refused(
+        "bc",
+        [*flags, walker["checkpoint"], "--total-steps", "10"],
+        capsys,
+        "at step 20",
+        "--total-steps 20",
+    )
     ckpt = torch.load(walker["checkpoint"], weights_only=False)
     model = str(tmp_path / "model.pt")
     torch.save({"actor": ckpt["actor"], "args": ckpt["args"]}, model)
@@ -159,7 +235,9 @@ def test_resume_refuses_a_finished_length_a_model_another_script_and_device(walk
 
 
 @pytest.mark.parametrize("damage", ["truncated", "garbage", "read-only folder"])
-def test_resume_from_a_damaged_checkpoint_or_read_only_folder_is_one_line(walker, damage, monkeypatch, capsys):
+def test_resume_from_a_damaged_checkpoint_or_read_only_folder_is_one_line(
+    walker, damage, monkeypatch, capsys
+):
     if damage == "truncated":  # a full disk before checkpoints were atomic, or a copy cut short
         data = open(walker["checkpoint"], "rb").read()
         open(walker["checkpoint"], "wb").write(data[: len(data) // 2])
@@ -167,10 +245,17 @@ def test_resume_from_a_damaged_checkpoint_or_read_only_folder_is_one_line(walker
         open(walker["checkpoint"], "wb").write(b"not a checkpoint")
     else:
         real_access = os.access
-        monkeypatch.setattr(os, "access", lambda p, mode: real_access(p, mode) and str(p) != walker["folder"])
+        monkeypatch.setattr(
+            os, "access", lambda p, mode: real_access(p, mode) and str(p) != walker["folder"]
+        )
     before = snapshot(walker["folder"])
     expected = "not writable" if damage == "read-only folder" else "cannot read checkpoint"
-    refused("bc", [*walker["flags"], "--total-steps", "30", "--resume", walker["checkpoint"]], capsys, expected)
+    refused(
+        "bc",
+        [*walker["flags"], "--total-steps", "30", "--resume", walker["checkpoint"]],
+        capsys,
+        expected,
+    )
     assert snapshot(walker["folder"]) == before
 
 
@@ -194,7 +279,9 @@ def test_two_processes_resuming_one_run_do_not_interleave(walker):
 # ---------------------------------------------------------------- 2. a run folder each
 def test_runs_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch):
     monkeypatch.setattr(common.time, "strftime", lambda *a: "20260101-000000")
-    args = SimpleNamespace(resume=None, out=str(tmp_path / "runs"), env="hopper", dataset="medium-replay", seed=1)
+    args = SimpleNamespace(
+        resume=None, out=str(tmp_path / "runs"), env="hopper", dataset="medium-replay", seed=1
+    )
     with ThreadPoolExecutor(8) as pool:
         folders = list(pool.map(lambda _: common.run_dir_for(args, "bc"), range(8)))
     assert len(set(folders)) == 8 and all(os.path.isdir(f) for f in folders)
@@ -216,15 +303,24 @@ def test_two_runs_in_one_second_keep_their_own_metrics(hopper_files, tmp_path, m
 # ---------------------------------------------------------------- 3. --out checked before any work
 @pytest.mark.parametrize("kind", ["a file", "under a file", "read-only", "empty"])
 @pytest.mark.parametrize("name", PRESENT)
-def test_an_unwritable_out_is_refused_before_any_work(name, kind, hopper_files, tmp_path, monkeypatch, capsys):
+def test_an_unwritable_out_is_refused_before_any_work(
+    name, kind, hopper_files, tmp_path, monkeypatch, capsys
+):
     (tmp_path / "file").write_text("not a folder")
     readonly = tmp_path / "readonly"
     readonly.mkdir()
     readonly.chmod(0o555)
     real_access = os.access
     # root writes in read-only folders; a read-only file system refuses it too, as os.access reports
-    monkeypatch.setattr(os, "access", lambda p, mode: real_access(p, mode) and os.path.abspath(p) != str(readonly))
-    out = {"a file": "file", "under a file": "file/runs", "read-only": "readonly/runs", "empty": ""}[kind]
+    monkeypatch.setattr(
+        os, "access", lambda p, mode: real_access(p, mode) and os.path.abspath(p) != str(readonly)
+    )
+    out = {
+        "a file": "file",
+        "under a file": "file/runs",
+        "read-only": "readonly/runs",
+        "empty": "",
+    }[kind]
     out = str(tmp_path / out) if out else ""
 
     def loaded(*args, **kwargs):
@@ -232,13 +328,23 @@ def test_an_unwritable_out_is_refused_before_any_work(name, kind, hopper_files, 
 
     monkeypatch.setattr(offline_data, "load_dataset", loaded)
     monkeypatch.setattr(common, "load_dataset", loaded)
-    expected = {"a file": "is a file", "under a file": "is a file", "read-only": "not writable", "empty": "empty"}
-    refused(name, argv(name, hopper_files, tmp_path / "x", tmp_path / "cache", "--out", out), capsys, expected[kind])
+    expected = {
+        "a file": "is a file",
+        "under a file": "is a file",
+        "read-only": "not writable",
+        "empty": "empty",
+    }
+    refused(
+        name,
+        argv(name, hopper_files, tmp_path / "x", tmp_path / "cache", "--out", out),
+        capsys,
+        expected[kind],
+    )
     readonly.chmod(0o755)
     assert sorted(os.listdir(tmp_path)) == ["file", "readonly"] and os.listdir(readonly) == []
 
 
-# ---------------------------------------------------------------- 4. actions out of the env's bounds
+# --------------------------------------------------------------- 4. actions out of the env's bounds
 def test_out_of_range_actions_are_refused(tmp_path):
     data = rollout_d4rl("hopper", 100, 0)
     path = str(tmp_path / "scaled.hdf5")
@@ -246,7 +352,11 @@ def test_out_of_range_actions_are_refused(tmp_path):
     with pytest.raises(common.UserError) as e:
         common.load_dataset("hopper", path)
     message = str(e.value)
-    assert path in message and "Hopper-v5's bounds [-1, 1]" in message and "max |action| 4.9" in message
+    assert (
+        path in message
+        and "Hopper-v5's bounds [-1, 1]" in message
+        and "max |action| 4.9" in message
+    )
     # D4RL's actions sit on the bounds, give or take a float's round-off
     on_bound = np.clip(data["actions"] * 5, -1, 1) * np.float32(1 + 1e-6)
     common.write_d4rl_hdf5(path, dict(data, actions=on_bound))
@@ -265,7 +375,9 @@ def test_out_of_range_actions_stop_a_run_in_one_line(hopper_files, tmp_path, cap
 # ---------------------------------------------------------------- 5. seeds numpy accepts
 @pytest.mark.parametrize("seed", ["-1", str(2**40)])
 @pytest.mark.parametrize("name", PRESENT)
-def test_a_seed_numpy_cannot_take_is_refused_by_argparse(name, seed, hopper_files, tmp_path, capsys):
+def test_a_seed_numpy_cannot_take_is_refused_by_argparse(
+    name, seed, hopper_files, tmp_path, capsys
+):
     flags = argv(name, hopper_files, tmp_path / "out", tmp_path / "cache", "--seed", seed)
     refused(name, flags, capsys, f"--seed must be in [0, 4294967295], got {seed}")
     assert not os.path.exists(tmp_path / "out")
@@ -307,13 +419,15 @@ def test_arrays_that_are_not_numbers_are_refused(tmp_path):
             common.load_dataset("hopper", path)
 
 
-# ---------------------------------------------------------------- 7. folders and permissions named as such
+# --------------------------------------------------------- 7. folders and permissions named as such
 def test_a_folder_given_as_a_dataset_is_called_a_folder(tmp_path, capsys):
     for given in (str(tmp_path), str(tmp_path) + os.sep, str(tmp_path / "d.hdf5")):
         os.makedirs(given, exist_ok=True)
         with pytest.raises(common.UserError) as e:
             common.load_dataset("hopper", given)
-        assert "is a folder, not a dataset file" in str(e.value) and "does not exist" not in str(e.value)
+        assert "is a folder, not a dataset file" in str(e.value) and "does not exist" not in str(
+            e.value
+        )
 
 
 def test_a_device_given_as_a_dataset_is_not_called_missing():
@@ -326,7 +440,9 @@ def test_an_unreadable_file_is_permission_denied_not_corrupt(tmp_path, monkeypat
     common.write_d4rl_hdf5(path, rollout_d4rl("hopper", 20, 0))
 
     def denied(*args, **kwargs):  # what h5py raises for a file of mode 000 (root reads it anyway)
-        raise PermissionError(13, "Unable to synchronously open file (errno = 13, 'Permission denied')")
+        raise PermissionError(
+            13, "Unable to synchronously open file (errno = 13, 'Permission denied')"
+        )
 
     monkeypatch.setattr(h5py, "File", denied)
     with pytest.raises(common.UserError) as e:
@@ -352,8 +468,13 @@ def test_a_corrupt_cached_dataset_is_moved_aside_and_rebuilt(tiny_builds, tmp_pa
     again = common.load_dataset("hopper", "random", str(tmp_path))
     for k in first:
         np.testing.assert_array_equal(first[k], again[k])
-    notes = [line for line in capsys.readouterr().err.splitlines() if line and not line.startswith("hopper-random:")]
-    assert len(notes) == 1 and "is corrupt" in notes[0] and "moved it aside" in notes[0], notes  # + the build's bar
+    notes = [
+        line
+        for line in capsys.readouterr().err.splitlines()
+        if line and not line.startswith("hopper-random:")
+    ]
+    # one note (+ the build's bar)
+    assert len(notes) == 1 and "is corrupt" in notes[0] and "moved it aside" in notes[0], notes
     (aside,) = [n for n in os.listdir(tmp_path) if ".corrupt-" in n]
     assert open(tmp_path / aside, "rb").read() == cut  # kept, not deleted
 
@@ -369,11 +490,12 @@ def test_a_corrupt_cache_that_cannot_be_written_is_refused(tiny_builds, tmp_path
     assert open(path, "rb").read() == b"garbage"
 
 
-# ---------------------------------------------------------------- 9. stale temporaries, one build at a time
+# -------------------------------------------------------- 9. stale temporaries, one build at a time
 def test_temporaries_of_dead_writers_are_removed(tmp_path):
     path = str(tmp_path / "checkpoint.pt")
     dead, live = dead_pid(), os.getppid()
-    stale = [f"{path}.tmp.{dead}", f"{path}.tmp.{dead}.{HOST}"]  # before and since temporaries name the host
+    # before and since temporaries name the host
+    stale = [f"{path}.tmp.{dead}", f"{path}.tmp.{dead}.{HOST}"]
     kept = [f"{path}.tmp.{live}.{HOST}", f"{path}.tmp.{dead}.another-machine", f"{path}.tmpfile"]
     for name in stale + kept:
         open(name, "w").close()
@@ -410,27 +532,44 @@ def test_two_runs_needing_one_dataset_build_it_once(tiny_builds, tmp_path, monke
 def test_a_file_built_for_another_env_is_refused(tmp_path):
     """walker2d and halfcheetah data have the same dimensions; our files say which env they are."""
     path = str(tmp_path / "walker.hdf5")
-    common.write_d4rl_hdf5(path, {**rollout_d4rl("walker2d", 30, 0), "metadata": {"env_id": "Walker2d-v5"}})
+    common.write_d4rl_hdf5(
+        path, {**rollout_d4rl("walker2d", 30, 0), "metadata": {"env_id": "Walker2d-v5"}}
+    )
     with pytest.raises(common.UserError, match="built for Walker2d-v5, not HalfCheetah-v5"):
         common.load_dataset("halfcheetah", path)
     assert len(common.load_dataset("walker2d", path)["observations"]) == 30
 
 
-def test_track_without_wandb_is_refused_before_any_work(hopper_files, tmp_path, monkeypatch, capsys):
+def test_track_without_wandb_is_refused_before_any_work(
+    hopper_files, tmp_path, monkeypatch, capsys
+):
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a)
+    )
     flags = argv("bc", hopper_files, tmp_path / "out", tmp_path / "cache", "--track")
     refused("bc", flags, capsys, "pip install wandb")
     assert not os.path.exists(tmp_path / "out")
 
 
 @pytest.mark.skipif("irmirl" not in PRESENT, reason="irmirl.py is not in this checkout")
-def test_a_dynamics_cache_that_cannot_be_written_is_refused_before_pretraining(hopper_files, tmp_path, capsys):
-    flags = argv("irmirl", hopper_files, tmp_path / "out", tmp_path / "cache", "--dynamics-path", str(tmp_path))
+def test_a_dynamics_cache_that_cannot_be_written_is_refused_before_pretraining(
+    hopper_files, tmp_path, capsys
+):
+    flags = argv(
+        "irmirl",
+        hopper_files,
+        tmp_path / "out",
+        tmp_path / "cache",
+        "--dynamics-path",
+        str(tmp_path),
+    )
     refused("irmirl", flags, capsys, "--dynamics-path", "is a folder")
     (tmp_path / "file").write_text("")
     flags = argv("irmirl", hopper_files, tmp_path / "out", tmp_path / "file")
-    refused("irmirl", flags, capsys, "dynamics model cache in --data-dir", "is a file, not a folder")
+    refused(
+        "irmirl", flags, capsys, "dynamics model cache in --data-dir", "is a file, not a folder"
+    )
     assert not os.path.exists(tmp_path / "out")
 
 
@@ -443,7 +582,11 @@ def test_sweep_refuses_an_unwritable_sweep_dir_and_report_out(tmp_path, capsys):
         with pytest.raises(SystemExit) as exit_:
             common.run_cli(program.main, program.parse_args, args)
         err = capsys.readouterr().err.strip()
-        assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "is a file, not a folder" in err, err
+        assert (
+            exit_.value.code == 2
+            and len(err.splitlines()) == 1
+            and "is a file, not a folder" in err
+        ), err
 
 
 def test_sweep_refuses_a_garbled_sweep_json(tmp_path, capsys):
@@ -451,4 +594,6 @@ def test_sweep_refuses_a_garbled_sweep_json(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
         common.run_cli(report.main, report.parse_args, [str(tmp_path), "--no-figures"])
     err = capsys.readouterr().err.strip()
-    assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "sweep.json is unreadable" in err, err
+    assert (
+        exit_.value.code == 2 and len(err.splitlines()) == 1 and "sweep.json is unreadable" in err
+    ), err

@@ -20,30 +20,38 @@ HAS_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
 
 
 # ---------------------------------------------------------------- the report on fabricated runs
-def fabricate(root, algo, env, dataset, seed, final=None, step=None, evals=(), failed=False, ups=(), wall=None,
-              **flags):  # fmt: skip
+def fabricate(root, algo, env, dataset, seed, final=None, step=None, evals=(), failed=False,
+              ups=(), wall=None, **flags):  # fmt: skip
     """A run folder as the scripts write it: args.json and metrics.jsonl (the final line at
     total_steps when `final` is given; the logged updates/s `ups` in rows of their own), plus
     checkpoint.pt when unfinished; and the sweep's status.json with the wall time `wall`."""
     key = f"{algo}-{env}-{dataset}-s{seed}" + "".join(f"-{k}={v}" for k, v in flags.items())
     folder = os.path.join(root, key, f"{algo}-{env}-{dataset}-s{seed}-20260101-000000")
     os.makedirs(folder)
-    args = {"env": env, "dataset": dataset, "expert_dataset": "expert", "seed": seed, "total_steps": 1000,
-            "final_eval_episodes": 30, **flags}  # fmt: skip
+    args = {"env": env, "dataset": dataset, "expert_dataset": "expert", "seed": seed,
+            "total_steps": 1000, "final_eval_episodes": 30, **flags}  # fmt: skip
     json.dump(args, open(os.path.join(folder, "args.json"), "w"))
     with open(os.path.join(folder, "metrics.jsonl"), "w") as f:
         for s, score in evals:
-            f.write(json.dumps({"step": s, sweep.SCORE: score, "eval/normalized_score": score}) + "\n")
+            f.write(
+                json.dumps({"step": s, sweep.SCORE: score, "eval/normalized_score": score}) + "\n"
+            )
         for i, speed in enumerate(ups):
             f.write(json.dumps({"step": 10 * (i + 1), "charts/updates_per_second": speed}) + "\n")
         if final is not None:
-            f.write(json.dumps({"step": 1000, sweep.SCORE: final, "eval/normalized_score": final + 1}) + "\n")
+            f.write(
+                json.dumps({"step": 1000, sweep.SCORE: final, "eval/normalized_score": final + 1})
+                + "\n"
+            )
     if final is None:
         open(os.path.join(folder, "checkpoint.pt"), "w").close()
     if failed:
         json.dump({"status": "failed", "rc": 1}, open(os.path.join(root, key, "status.json"), "w"))
     if wall is not None:
-        json.dump({"status": "finished", "seconds_total": wall}, open(os.path.join(root, key, "status.json"), "w"))
+        json.dump(
+            {"status": "finished", "seconds_total": wall},
+            open(os.path.join(root, key, "status.json"), "w"),
+        )
 
 
 @pytest.fixture
@@ -52,19 +60,37 @@ def fabricated(tmp_path):
     for env in ("hopper", "walker2d"):
         for ds in ("medium-expert", "medium-replay"):
             for seed, final in zip((1, 2, 3), (90.0, 95.0, 100.0)):
-                fabricate(root, "irmirl", env, ds, seed, final + (ds == "medium-replay"), evals=[(500, final / 2)])
+                fabricate(
+                    root,
+                    "irmirl",
+                    env,
+                    ds,
+                    seed,
+                    final + (ds == "medium-replay"),
+                    evals=[(500, final / 2)],
+                )
                 unfinished = (env, ds, seed) == ("hopper", "medium-replay", 3)
-                fabricate(root, "recoil", env, ds, seed, None if unfinished else final - 10, evals=[(500, 10.0)])
+                fabricate(
+                    root,
+                    "recoil",
+                    env,
+                    ds,
+                    seed,
+                    None if unfinished else final - 10,
+                    evals=[(500, 10.0)],
+                )
         for seed in (1, 2, 3):
             fabricate(root, "bc", env, "expert", seed, 80.0 + seed, evals=[(500, 40.0)])
-    fabricate(root, "recoil", "walker2d", "medium-replay", 4, failed=True)  # a fourth seed that failed
+    # a fourth seed that failed
+    fabricate(root, "recoil", "walker2d", "medium-replay", 4, failed=True)
     for td in (0.5, 1.0, 2.0):
         for ratio in (0.0, 0.5, 1.0):
             if (td, ratio) != (0.5, 0.5):  # that cell is Table 1's run
                 for seed in (1, 2, 3):
                     done = not (td == 2.0 and ratio == 0.0 and seed == 3)
-                    fabricate(root, "irmirl", "hopper", "medium-expert", seed, 50.0 * ratio + 10 / td if done else None,
-                              td_weight=td, expert_ratio=ratio)  # fmt: skip
+                    fabricate(root, "irmirl", "hopper", "medium-expert", seed,
+                              50.0 * ratio + 10 / td if done else None, td_weight=td,
+                              expert_ratio=ratio)  # fmt: skip
     return root
 
 
@@ -76,24 +102,35 @@ def test_report_table_marks_unfinished_runs_and_quotes_the_paper(fabricated):
     cell = rows[("hopper", "medium-expert")]["irmirl"]
     # Table 1's cell uses the default setting (td 0.5, ratio 0.5), not the Fig. 2 runs
     assert cell["finished"] == cell["runs"] == 3
-    assert cell["mean"] == pytest.approx(95.0) and cell["std"] == pytest.approx(np.std([90, 95, 100]))
+    assert cell["mean"] == pytest.approx(95.0) and cell["std"] == pytest.approx(
+        np.std([90, 95, 100])
+    )
     assert cell["paper"] == {"mean": 96.74, "std": 4.02}
-    assert rows[("walker2d", "medium-replay")]["bc"]["mean"] == pytest.approx(82.0)  # BC fills every dataset row
+    # BC fills every dataset row
+    assert rows[("walker2d", "medium-replay")]["bc"]["mean"] == pytest.approx(82.0)
     unfinished = rows[("hopper", "medium-replay")]["recoil"]
-    assert (unfinished["finished"], unfinished["runs"]) == (2, 3) and unfinished["mean"] == pytest.approx(82.5)
+    assert (unfinished["finished"], unfinished["runs"]) == (2, 3) and unfinished[
+        "mean"
+    ] == pytest.approx(82.5)
     assert unfinished["seeds"][3]["status"] == "in progress"
     assert rows[("walker2d", "medium-replay")]["recoil"]["seeds"][4]["status"] == "failed"
     md = result["markdown"]
     assert "| hopper | medium-expert | 82.0 ± 0.8 (89.76 ± 10.85) |" in md
     assert "95.0 ± 4.1 (96.74 ± 4.02)" in md
     assert "82.5 ± 2.5 †2/3 (81.28 ± 15.77)" in md
-    assert "`recoil-hopper-medium-replay-s3`: in progress" in md and "`recoil-walker2d-medium-replay-s4`: failed" in md
+    assert (
+        "`recoil-hopper-medium-replay-s3`: in progress" in md
+        and "`recoil-walker2d-medium-replay-s4`: failed" in md
+    )
     # the aggregate waits for every run of an algorithm
     assert "iqm" not in result["aggregate"]["recoil"] and "— (11/13)" in md
     agg = result["aggregate"]["irmirl"]
     per_env = [90, 95, 100, 91, 96, 101]  # medium-expert, medium-replay
     scores = per_env * 2
-    assert agg["iqm"] == pytest.approx(common.iqm(scores)) and agg["ci95"][0] <= agg["iqm"] <= agg["ci95"][1]
+    assert (
+        agg["iqm"] == pytest.approx(common.iqm(scores))
+        and agg["ci95"][0] <= agg["iqm"] <= agg["ci95"][1]
+    )
     assert result["aggregate"]["bc"]["tasks"] == 2  # one per env
 
 
@@ -107,14 +144,19 @@ def test_report_fig2_grid_and_fig3_curves(fabricated, tmp_path):
     assert cells[(1.0, 1.0)]["iqm"] == pytest.approx(60.0)
     assert (cells[(2.0, 0.0)]["finished"], cells[(2.0, 0.0)]["iqm"]) == (2, pytest.approx(5.0))
     curve = next(
-        c for c in result["fig3"] if (c["algo"], c["env"], c["dataset"]) == ("irmirl", "hopper", "medium-expert")
+        c
+        for c in result["fig3"]
+        if (c["algo"], c["env"], c["dataset"]) == ("irmirl", "hopper", "medium-expert")
     )
     assert curve["steps"] == [500, 1000] and curve["iqm"] == pytest.approx([47.5, 95.0])
     assert curve["low"][1] <= 95.0 <= curve["high"][1]
     partial = next(
-        c for c in result["fig3"] if (c["algo"], c["env"], c["dataset"]) == ("recoil", "hopper", "medium-replay")
+        c
+        for c in result["fig3"]
+        if (c["algo"], c["env"], c["dataset"]) == ("recoil", "hopper", "medium-replay")
     )
-    assert partial["steps"] == [500] and partial["in_progress"] == 1  # cut where the unfinished run is
+    # cut where the unfinished run is
+    assert partial["steps"] == [500] and partial["in_progress"] == 1
     if importlib.util.find_spec("matplotlib"):
         report.main(report.parse_args([fabricated, "--out", str(tmp_path), "--reps", "100"]))
         for name in ("fig2.png", "fig3.png", "table1.md", "report.json"):
@@ -129,7 +171,8 @@ def test_aggregate_ci_rliable_matches_the_fallback(monkeypatch):
     monkeypatch.setitem(sys.modules, "rliable", None)
     p2, low2, high2, method2 = report.aggregate_iqm(scores, reps=4000)
     assert method2.startswith("bootstrap_iqm_ci") and p2 == pytest.approx(point)
-    assert low2 == pytest.approx(low, abs=1.5) and high2 == pytest.approx(high, abs=1.5)  # same statistic
+    # same statistic
+    assert low2 == pytest.approx(low, abs=1.5) and high2 == pytest.approx(high, abs=1.5)
 
 
 def test_report_cis_are_the_same_every_time_and_leave_numpys_rng_alone():
@@ -172,10 +215,14 @@ def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
     updates/s, times the paper's steps and its number of Table 1 runs; the time on N workers
     packs those runs longest first; recorded wall times scale by paper steps / run steps."""
     root = str(tmp_path / "runs")
-    fabricate(root, "irmirl", "hopper", "medium-expert", 1, 90.0, ups=(10.0, 20.0, 1000.0), wall=100.0)  # median 20
+    fabricate(
+        root, "irmirl", "hopper", "medium-expert", 1, 90.0, ups=(10.0, 20.0, 1000.0), wall=100.0
+    )  # median 20
     fabricate(root, "irmirl", "hopper", "medium-expert", 2, 90.0, ups=(40.0,), wall=300.0)
-    fabricate(root, "irmirl", "hopper", "medium-expert", 3, 90.0, ups=(50.0,))  # no wall time recorded
-    fabricate(root, "irmirl", "hopper", "medium-replay", 1, None, ups=(1.0,))  # unfinished: not counted
+    # no wall time recorded
+    fabricate(root, "irmirl", "hopper", "medium-expert", 3, 90.0, ups=(50.0,))
+    # unfinished: not counted
+    fabricate(root, "irmirl", "hopper", "medium-replay", 1, None, ups=(1.0,))
     fabricate(root, "bc", "hopper", "expert", 1, 80.0, ups=(500.0,), wall=20.0)
     cost = report.build_report(root, reps=50, curve_reps=20, workers=(1, 2, 36))["cost"]
     irmirl, bc = cost["algos"]["irmirl"], cost["algos"]["bc"]
@@ -184,12 +231,18 @@ def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
     assert paper == {"irmirl": 1_000_000, "bc": 200_000}
     assert irmirl["hours_per_run"] == pytest.approx(1e6 / 40 / 3600) and irmirl["table1_runs"] == 18
     assert bc["table1_runs"] == 9 and bc["core_hours"] == pytest.approx(9 * 2e5 / 500 / 3600)
-    assert irmirl["wall_runs"] == 2 and irmirl["wall_hours_per_run"] == pytest.approx(200 * 1000 / 3600)
+    assert irmirl["wall_runs"] == 2 and irmirl["wall_hours_per_run"] == pytest.approx(
+        200 * 1000 / 3600
+    )
     assert cost["not_measured"] == ["ibc", "recoil", "rmirl"]
     total = 18 * irmirl["hours_per_run"] + 9 * bc["hours_per_run"]
-    assert cost["core_hours"] == pytest.approx(total) and cost["hours_on_workers"][1] == pytest.approx(total)
-    assert cost["hours_on_workers"][2] == pytest.approx(total / 2, rel=0.01)  # 27 runs pack almost evenly
-    assert cost["hours_on_workers"][36] == pytest.approx(irmirl["hours_per_run"])  # never below the longest run
+    assert cost["core_hours"] == pytest.approx(total) and cost["hours_on_workers"][
+        1
+    ] == pytest.approx(total)
+    # 27 runs pack almost evenly
+    assert cost["hours_on_workers"][2] == pytest.approx(total / 2, rel=0.01)
+    # never below the longest run
+    assert cost["hours_on_workers"][36] == pytest.approx(irmirl["hours_per_run"])
     md = report.table_markdown(report.build_report(root, reps=50, curve_reps=20), ["bc", "irmirl"])
     assert "| i-RMIRL | 3 (hopper) | 40.0 | 1000 → 1000000 | 6.9 | 18 | 125 | 55.6 (2) |" in md
     assert "without IBC, RECOIL, RMIRL: not measured" in md
@@ -210,15 +263,34 @@ def test_report_py_and_sweep_py_report_write_the_same_files(fabricated, tmp_path
     written = {}
     for name, program in (("report", ["report.py"]), ("alias", ["sweep.py", "report"])):
         out = tmp_path / name
-        flags = [fabricated, "--out", str(out), "--reps", "50", "--curve-reps", "10", "--no-figures"]
-        r = subprocess.run([sys.executable, *program, *flags], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        flags = [
+            fabricated,
+            "--out",
+            str(out),
+            "--reps",
+            "50",
+            "--curve-reps",
+            "10",
+            "--no-figures",
+        ]
+        r = subprocess.run(
+            [sys.executable, *program, *flags],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert r.returncode == 0, r.stderr
         assert "| hopper | medium-expert |" in r.stdout and "wrote " in r.stdout
         written[name] = {f: (out / f).read_bytes() for f in ("table1.md", "report.json")}
     assert written["report"] == written["alias"]
-    r = subprocess.run([sys.executable, "sweep.py", "report", str(tmp_path / "none")], cwd=ROOT, capture_output=True,
-                       text=True, timeout=300)  # fmt: skip
-    assert r.returncode == 2 and r.stderr.strip().startswith("error: ") and "no such folder" in r.stderr
+    r = subprocess.run([sys.executable, "sweep.py", "report", str(tmp_path / "none")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert (
+        r.returncode == 2
+        and r.stderr.strip().startswith("error: ")
+        and "no such folder" in r.stderr
+    )
 
 
 def curve_run(root, name, points):
@@ -226,7 +298,9 @@ def curve_run(root, name, points):
     os.makedirs(folder)
     with open(os.path.join(folder, "metrics.jsonl"), "w") as f:
         for step, value in points:
-            f.write(json.dumps({"step": step, "eval/normalized_score": value, "losses/x": 1.0}) + "\n")
+            f.write(
+                json.dumps({"step": step, "eval/normalized_score": value, "losses/x": 1.0}) + "\n"
+            )
     return folder
 
 
@@ -261,6 +335,8 @@ def test_curves_average_runs_that_share_a_label(tmp_path, capsys):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(matplotlib.axes.Axes, "plot", spy)
-        report.main(report.parse_args(["curves", a, b, "--label", "x", "--label", "x", "--out", str(out)]))
+        report.main(
+            report.parse_args(["curves", a, b, "--label", "x", "--label", "x", "--out", str(out)])
+        )
     assert plotted == [([0.01, 0.02], [2.0, 3.0], "x (n=2)")]
     assert out.read_bytes()[:4] == b"\x89PNG"

@@ -34,7 +34,13 @@ SHARED_FLAGS = {
     "num_expert_trajs": {"irmirl": 10, "rmirl": 10, "recoil": 20, "ibc": 20, "bc": 20},
     "allow_terminated_demos": False,
     "seed": 1,
-    "total_steps": {"irmirl": 1_000_000, "rmirl": 1_000_000, "recoil": 500_000, "ibc": 500_000, "bc": 200_000},
+    "total_steps": {
+        "irmirl": 1_000_000,
+        "rmirl": 1_000_000,
+        "recoil": 500_000,
+        "ibc": 500_000,
+        "bc": 200_000,
+    },
     "eval_every": 10_000,
     "eval_episodes": 10,
     "final_eval_episodes": 30,
@@ -50,7 +56,12 @@ SHARED_FLAGS = {
     "track": False,
     "no_progress": False,
 }
-COMMON_METRICS = ("eval/return", "eval/normalized_score", "eval/d4rl_normalized_score", "charts/updates_per_second")
+COMMON_METRICS = (
+    "eval/return",
+    "eval/normalized_score",
+    "eval/d4rl_normalized_score",
+    "charts/updates_per_second",
+)
 
 
 def script(name):
@@ -60,16 +71,18 @@ def script(name):
 def tiny_flags(name):
     """The script's own speed flags, from tests/test_<name>.py (TINY_FLAGS)."""
     module = importlib.import_module(f"test_{name}")
-    assert hasattr(module, "TINY_FLAGS"), f"tests/test_{name}.py must define TINY_FLAGS (flags for a seconds-long run)"
+    assert hasattr(module, "TINY_FLAGS"), (
+        f"tests/test_{name}.py must define TINY_FLAGS (flags for a seconds-long run)"
+    )
     return list(module.TINY_FLAGS)
 
 
 def argv(name, files, out, cache, *extra):
     return [
         "--env", "hopper", "--dataset", files["suboptimal"], "--expert-dataset", files["expert"],
-        "--num-expert-trajs", "10", "--total-steps", "40", "--eval-every", "20", "--log-every", "20",
-        "--eval-episodes", "1", "--final-eval-episodes", "2", "--threads", "1", "--no-progress",
-        "--out", str(out), "--data-dir", str(cache), *tiny_flags(name), *extra,
+        "--num-expert-trajs", "10", "--total-steps", "40", "--eval-every", "20",
+        "--log-every", "20", "--eval-episodes", "1", "--final-eval-episodes", "2", "--threads", "1",
+        "--no-progress", "--out", str(out), "--data-dir", str(cache), *tiny_flags(name), *extra,
     ]  # fmt: skip
 
 
@@ -129,7 +142,9 @@ def test_parse_args_is_build_parser_and_parse_flags_leaves_the_disk_alone(name, 
     assert vars(parser.parse_args(argv)) == vars(script(name).parse_args(argv))
     assert vars(parser.parse_flags(argv)) == vars(script(name).parse_args(argv))
     assert (
-        parser.option("--total-steps").default == parser.get_default("total_steps") == SHARED_FLAGS["total_steps"][name]
+        parser.option("--total-steps").default
+        == parser.get_default("total_steps")
+        == SHARED_FLAGS["total_steps"][name]
     )
     assert parser.option("--no-such-flag") is None
     (tmp_path / "file").write_text("")
@@ -157,7 +172,9 @@ def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tm
 
 
 @pytest.mark.parametrize("name", PRESENT)
-def test_updates_per_second_leaves_out_evaluation_and_checkpoints(name, hopper_files, tmp_path, cache, monkeypatch):
+def test_updates_per_second_leaves_out_evaluation_and_checkpoints(
+    name, hopper_files, tmp_path, cache, monkeypatch
+):
     """charts/updates_per_second is training throughput (sweep.py prices the full Table 1
     with it): the evaluation and the checkpoint at step 20 stay out of the period (20, 40].
     On a clock that moves only while they run (1000 s each), that period took no time at all;
@@ -176,9 +193,16 @@ def test_updates_per_second_leaves_out_evaluation_and_checkpoints(name, hopper_f
     for fn in ("evaluate", "save_training_state"):
         monkeypatch.setattr(common, fn, slow(getattr(common, fn)))
     run(name, hopper_files, tmp_path, cache)
-    logged = [json.loads(line) for line in open(os.path.join(only_run_dir(tmp_path), "metrics.jsonl"))]
-    speed = {r["step"]: r["charts/updates_per_second"] for r in logged if "charts/updates_per_second" in r}
-    assert clock[0] >= 2000 and speed[40] > 1e6, speed  # 20 updates over the 1e-9 s floor of a zero period
+    logged = [
+        json.loads(line) for line in open(os.path.join(only_run_dir(tmp_path), "metrics.jsonl"))
+    ]
+    speed = {
+        r["step"]: r["charts/updates_per_second"]
+        for r in logged
+        if "charts/updates_per_second" in r
+    }
+    # 20 updates over the 1e-9 s floor of a zero period
+    assert clock[0] >= 2000 and speed[40] > 1e6, speed
 
 
 @pytest.mark.parametrize("name", PRESENT)
@@ -206,7 +230,9 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(name, hopper_files, tmp
     # it logged past 20 are logged again, and must then appear once
     shutil.copy(tmp_path / "at20.pt", checkpoint)
     run(name, hopper_files, tmp_path / "half", cache, "--resume", checkpoint, *extra)
-    full = torch.load(os.path.join(only_run_dir(tmp_path / "full"), "checkpoint.pt"), weights_only=False)
+    full = torch.load(
+        os.path.join(only_run_dir(tmp_path / "full"), "checkpoint.pt"), weights_only=False
+    )
     resumed = torch.load(checkpoint, weights_only=False)
     assert full["step"] == resumed["step"] == 40
     full.pop("args"), resumed.pop("args")  # differ by --resume only
@@ -239,7 +265,9 @@ BAD_FLAGS = [
 
 @pytest.mark.parametrize("flags,message", BAD_FLAGS, ids=[" ".join(f) for f, _ in BAD_FLAGS])
 @pytest.mark.parametrize("name", PRESENT)
-def test_bad_input_is_one_line_exit_2_nothing_written(name, flags, message, hopper_files, tmp_path, capsys):
+def test_bad_input_is_one_line_exit_2_nothing_written(
+    name, flags, message, hopper_files, tmp_path, capsys
+):
     out, cache = tmp_path / "out", tmp_path / "cache"
     module = script(name)
     with pytest.raises(SystemExit) as exit_:
@@ -253,7 +281,14 @@ def test_bad_input_is_one_line_exit_2_nothing_written(name, flags, message, hopp
 @pytest.mark.parametrize("name", PRESENT)
 def test_command_line_entry_point_errors_in_one_line(name, tmp_path):
     r = subprocess.run(
-        [sys.executable, os.path.join(ROOT, f"{name}.py"), "--total-steps", "0", "--out", str(tmp_path)],
+        [
+            sys.executable,
+            os.path.join(ROOT, f"{name}.py"),
+            "--total-steps",
+            "0",
+            "--out",
+            str(tmp_path),
+        ],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -265,7 +300,9 @@ def test_command_line_entry_point_errors_in_one_line(name, tmp_path):
 
 
 @pytest.mark.parametrize("name", PRESENT)
-def test_benchmark_prints_updates_per_second_and_writes_nothing(name, hopper_files, tmp_path, capsys):
+def test_benchmark_prints_updates_per_second_and_writes_nothing(
+    name, hopper_files, tmp_path, capsys
+):
     out, cache = tmp_path / "out", tmp_path / "cache"
     metrics = run(name, hopper_files, out, cache, "--benchmark", "5")
     assert metrics["charts/updates_per_second"] > 0
@@ -279,16 +316,27 @@ def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name,
     every script refuses it in one line naming the flag, and runs with --allow-terminated-demos."""
     from conftest import rollout_d4rl
 
-    falls = rollout_d4rl("hopper", 1500, 7, max_episode_steps=10_000)  # random actions: every episode falls
+    # random actions: every episode falls
+    falls = rollout_d4rl("hopper", 1500, 7, max_episode_steps=10_000)
     assert not falls["timeouts"].any()
     path = str(tmp_path / "falls.hdf5")
     common.write_d4rl_hdf5(path, falls)
     files = {"expert": path, "suboptimal": path}
     module = script(name)
     with pytest.raises(SystemExit):
-        common.run_cli(module.main, module.parse_args, argv(name, files, tmp_path / "a", tmp_path / "cache"))
+        common.run_cli(
+            module.main, module.parse_args, argv(name, files, tmp_path / "a", tmp_path / "cache")
+        )
     assert "--allow-terminated-demos" in capsys.readouterr().err
-    metrics = run(name, files, tmp_path / "b", tmp_path / "cache", "--allow-terminated-demos", "--total-steps", "20")
+    metrics = run(
+        name,
+        files,
+        tmp_path / "b",
+        tmp_path / "cache",
+        "--allow-terminated-demos",
+        "--total-steps",
+        "20",
+    )
     assert np.isfinite(metrics["eval/return"])
 
 
@@ -299,7 +347,9 @@ def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path):
     import gpu_bench
 
     out = tmp_path / "table.json"
-    rows = gpu_bench.main(["--device", "cpu", "--steps", "2", "--compile-modes", "default", "--out", str(out)])
+    rows = gpu_bench.main(
+        ["--device", "cpu", "--steps", "2", "--compile-modes", "default", "--out", str(out)]
+    )
     assert [(r["script"], r["flags"]) for r in rows] == [(s, "") for s in gpu_bench.SCRIPTS] + [
         ("irmirl", "--compile default")
     ]

@@ -29,8 +29,10 @@ import report
 import sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-REAL = [a for a in ("irmirl", "rmirl", "bc") if a in sweep.present_algos()]  # two share a dynamics model
-# the report's tables need no matplotlib (an optional extra); where it is absent they are tested alone
+# two share a dynamics model
+REAL = [a for a in ("irmirl", "rmirl", "bc") if a in sweep.present_algos()]
+# the report's tables need no matplotlib (an optional extra); where it is
+# absent they are tested alone
 NO_FIGURES_WITHOUT_MATPLOTLIB = [] if importlib.util.find_spec("matplotlib") else ["--no-figures"]
 
 
@@ -49,9 +51,10 @@ def tiny_sets(algos):
 
 def grid(files, sweep_dir, cache, algos=REAL, *extra):
     return [
-        "--algos", ",".join(algos), "--envs", "hopper", "--datasets", files["suboptimal"], "--seeds", "1",
-        "--set", f"expert-dataset={files['expert']}", "--set", "num-expert-trajs=10", "--set", "total-steps=40",
-        "--set", "eval-every=20", "--set", "log-every=20", "--set", "eval-episodes=1", "--set", "final-eval-episodes=2",
+        "--algos", ",".join(algos), "--envs", "hopper", "--datasets", files["suboptimal"],
+        "--seeds", "1", "--set", f"expert-dataset={files['expert']}",
+        "--set", "num-expert-trajs=10", "--set", "total-steps=40", "--set", "eval-every=20",
+        "--set", "log-every=20", "--set", "eval-episodes=1", "--set", "final-eval-episodes=2",
         *tiny_sets(algos), "--data-dir", str(cache), "--sweep-dir", str(sweep_dir), "--poll", "0.1",
         "--progress-every", "5", *extra,
     ]  # fmt: skip
@@ -68,13 +71,17 @@ def final_rows(sweep_dir):
         folder = sweep.run_folder(os.path.join(sweep_dir, key))
         if folder:
             rows = common.read_metrics(folder)
-            out[key] = {s: {k: v for k, v in r.items() if k != "charts/updates_per_second"} for s, r in rows.items()}
+            out[key] = {
+                s: {k: v for k, v in r.items() if k != "charts/updates_per_second"}
+                for s, r in rows.items()
+            }
     return out
 
 
 def checkpoint(sweep_dir, key):
     state = torch.load(
-        os.path.join(sweep.run_folder(os.path.join(sweep_dir, key)), "checkpoint.pt"), weights_only=False
+        os.path.join(sweep.run_folder(os.path.join(sweep_dir, key)), "checkpoint.pt"),
+        weights_only=False,
     )
     state.pop("args")  # differs by --resume and --out
     return state
@@ -82,11 +89,17 @@ def checkpoint(sweep_dir, key):
 
 @pytest.fixture(scope="module")
 def reference(hopper_files, tmp_path_factory):
-    """One uninterrupted sweep of irmirl, rmirl and bc (2 at a time), with its own dynamics cache."""
+    """One uninterrupted sweep of irmirl, rmirl and bc (2 at a time), with
+    its own dynamics cache."""
     root = tmp_path_factory.mktemp("reference")
     started = time.time()
     results = run_sweep(*grid(hopper_files, root / "sweep", root / "cache", REAL, "--jobs", "2"))
-    return {"dir": root / "sweep", "cache": root / "cache", "results": results, "seconds": time.time() - started}
+    return {
+        "dir": root / "sweep",
+        "cache": root / "cache",
+        "results": results,
+        "seconds": time.time() - started,
+    }
 
 
 # ---------------------------------------------------------------- the grid
@@ -98,15 +111,19 @@ def test_table1_preset_is_the_papers_grid():
     runs = sweep.expand(args_for("--preset", "table1"))
     by_algo = {a: [r for r in runs if r["algo"] == a] for a in sweep.present_algos()}
     for algo, mine in by_algo.items():
-        # BC and IBC learn from the expert data only: one run per env and seed fills both dataset rows
+        # BC and IBC learn from the expert data only: one run per env and seed
+        # fills both dataset rows
         assert len(mine) == (9 if algo in sweep.IGNORES_DATASET else 18), algo
         assert {r["env"] for r in mine} == {"hopper", "halfcheetah", "walker2d"}
         assert {r["seed"] for r in mine} == {1, 2, 3}
-        assert all("--total-steps" not in r["argv"] and "--threads" in r["argv"] for r in mine)  # defaults
+        # defaults
+        assert all("--total-steps" not in r["argv"] and "--threads" in r["argv"] for r in mine)
     assert len({r["key"] for r in runs}) == len(runs)
     if "irmirl" in by_algo:
         keys = {r["key"] for r in by_algo["irmirl"]}
-        assert "irmirl-hopper-medium-expert-s2" in keys and "irmirl-walker2d-medium-replay-s3" in keys
+        assert (
+            "irmirl-hopper-medium-expert-s2" in keys and "irmirl-walker2d-medium-replay-s3" in keys
+        )
         # the model-based runs (1M steps) go first
         assert runs[0]["algo"] in ("irmirl", "rmirl")
 
@@ -117,15 +134,21 @@ def test_fig2_preset_and_its_default_cell_is_table1s_run():
     keys = {r["key"] for r in runs}
     assert "irmirl-hopper-medium-expert-s1-expert-ratio=0-td-weight=2" in keys
     assert "irmirl-hopper-medium-expert-s1" in keys  # td 0.5, ratio 0.5: the defaults
-    table1 = {r["key"]: r for r in sweep.expand(args_for("--preset", "table1", "--algos", "irmirl"))}
+    table1 = {
+        r["key"]: r for r in sweep.expand(args_for("--preset", "table1", "--algos", "irmirl"))
+    }
     assert "irmirl-hopper-medium-expert-s1" in table1
     cell = next(r for r in runs if r["key"].endswith("medium-expert-s1-expert-ratio=1-td-weight=1"))
     argv = cell["argv"]
-    assert argv[argv.index("--td-weight") + 1] == "1" and argv[argv.index("--expert-ratio") + 1] == "1"
+    assert (
+        argv[argv.index("--td-weight") + 1] == "1" and argv[argv.index("--expert-ratio") + 1] == "1"
+    )
 
 
 def test_explicit_flags_narrow_a_preset():
-    runs = sweep.expand(args_for("--preset", "table1", "--envs", "hopper", "--seeds", "7", "--algos", "bc,irmirl"))
+    runs = sweep.expand(
+        args_for("--preset", "table1", "--envs", "hopper", "--seeds", "7", "--algos", "bc,irmirl")
+    )
     assert sorted(r["key"] for r in runs) == [
         "bc-hopper-expert-s7", "irmirl-hopper-medium-expert-s7", "irmirl-hopper-medium-replay-s7",
     ]  # fmt: skip
@@ -133,45 +156,73 @@ def test_explicit_flags_narrow_a_preset():
 
 def test_set_builds_axes_per_algorithm_and_scopes():
     runs = sweep.expand(
-        args_for("--algos", "bc,irmirl", "--seeds", "1,2", "--set", "td-weight=1,2", "--set", "bc:batch-size=64,128",
-                 "--set", "irmirl:use-terminals=true,false")
+        args_for("--algos", "bc,irmirl", "--seeds", "1,2", "--set", "td-weight=1,2",
+                 "--set", "bc:batch-size=64,128", "--set", "irmirl:use-terminals=true,false")
     )  # fmt: skip
     bc = [r for r in runs if r["algo"] == "bc"]
     irmirl = [r for r in runs if r["algo"] == "irmirl"]
-    assert len(bc) == 2 * 2 and len(irmirl) == 2 * 2 * 2  # td-weight is not bc's; batch-size is scoped to bc
+    # td-weight is not bc's; batch-size is scoped to bc
+    assert len(bc) == 2 * 2 and len(irmirl) == 2 * 2 * 2
     assert "bc-hopper-expert-s1-batch-size=64" in {r["key"] for r in bc}
-    on = next(r for r in irmirl if r["key"] == "irmirl-hopper-medium-replay-s2-td-weight=2-use-terminals=true")
+    on = next(
+        r
+        for r in irmirl
+        if r["key"] == "irmirl-hopper-medium-replay-s2-td-weight=2-use-terminals=true"
+    )
     off = next(r for r in irmirl if r["key"] == "irmirl-hopper-medium-replay-s2-td-weight=2")
     assert "--use-terminals" in on["argv"] and "--use-terminals" not in off["argv"]
 
 
 def test_budget_scales_steps_and_evaluations():
-    runs = {r["algo"]: r for r in sweep.expand(args_for("--preset", "table1", "--budget", "0.01", "--seeds", "1"))}
+    runs = {
+        r["algo"]: r
+        for r in sweep.expand(args_for("--preset", "table1", "--budget", "0.01", "--seeds", "1"))
+    }
 
     def flag(algo, name):
         argv = runs[algo]["argv"]
         return int(argv[argv.index(name) + 1]) if name in argv else None
 
-    assert (flag("bc", "--total-steps"), flag("bc", "--eval-every"), flag("bc", "--log-every")) == (2000, 100, 100)
+    assert (flag("bc", "--total-steps"), flag("bc", "--eval-every"), flag("bc", "--log-every")) == (
+        2000,
+        100,
+        100,
+    )
     if "irmirl" in runs:  # 1M -> 10k steps; evaluations capped at MAX_EVALS
         assert (flag("irmirl", "--total-steps"), flag("irmirl", "--eval-every")) == (10_000, 500)
         assert runs["irmirl"]["total_steps"] == 10_000
         # the critic's anneal shrinks with the steps (300 -> 3 epochs); pretraining, a budget of
         # gradient steps that does not grow with the data, stays as it is
-        assert (flag("irmirl", "--dynamics-max-epochs"), flag("irmirl", "--critic-lr-anneal-epochs")) == (None, 3)
-        assert flag("rmirl", "--dynamics-max-epochs") is None and flag("bc", "--critic-lr-anneal-epochs") is None
+        assert (
+            flag("irmirl", "--dynamics-max-epochs"),
+            flag("irmirl", "--critic-lr-anneal-epochs"),
+        ) == (None, 3)
+        assert (
+            flag("rmirl", "--dynamics-max-epochs") is None
+            and flag("bc", "--critic-lr-anneal-epochs") is None
+        )
         # RMIRL shares i-RMIRL's model at the same budget: one pretraining, not two
-        model = {a: {r for r in runs[a]["resources"] if r.startswith("dynamics:")} for a in ("irmirl", "rmirl")}
+        model = {
+            a: {r for r in runs[a]["resources"] if r.startswith("dynamics:")}
+            for a in ("irmirl", "rmirl")
+        }
         assert runs["irmirl"]["key"].replace("irmirl", "rmirl") == runs["rmirl"]["key"]
         assert model["irmirl"] == model["rmirl"] and len(model["irmirl"]) == 1
-        kept = sweep.expand(args_for("--algos", "irmirl", "--budget", "0.01", "--set", "dynamics-max-epochs=60"))
+        kept = sweep.expand(
+            args_for("--algos", "irmirl", "--budget", "0.01", "--set", "dynamics-max-epochs=60")
+        )
         assert kept[0]["argv"].count("--dynamics-max-epochs") == 1
         assert kept[0]["argv"][kept[0]["argv"].index("--dynamics-max-epochs") + 1] == "60"
     big = {r["algo"]: r for r in sweep.expand(args_for("--algos", "bc", "--budget", "0.5"))}
     argv = big["bc"]["argv"]
-    assert argv[argv.index("--total-steps") + 1] == "100000" and argv[argv.index("--eval-every") + 1] == "5000"
+    assert (
+        argv[argv.index("--total-steps") + 1] == "100000"
+        and argv[argv.index("--eval-every") + 1] == "5000"
+    )
     assert "--log-every" not in argv  # 1000 divides 5000
-    given = sweep.expand(args_for("--algos", "bc", "--budget", "0.5", "--set", "total-steps=300"))[0]["argv"]
+    given = sweep.expand(args_for("--algos", "bc", "--budget", "0.5", "--set", "total-steps=300"))[
+        0
+    ]["argv"]
     assert given.count("--total-steps") == 1 and given[given.index("--total-steps") + 1] == "300"
 
 
@@ -181,8 +232,14 @@ BAD = [
     (["--algos", "bc", "--set", "batch-size=x"], "--set batch-size=x: invalid int value 'x'"),
     (["--algos", "bc", "--set", "batch-size"], "write --set [algo:]flag=v1,v2"),
     (["--algos", "bc", "--set", "irmirl:td-weight=1"], "irmirl is not among --algos"),
-    (["--algos", "bc", "--set", "total-steps=0"], "--set total-steps=0: must be in (0, inf], got 0"),
-    (["--algos", "bc", "--set", "device=tpu"], "bc.py rejects a flag of the sweep: argument --device: invalid choice"),
+    (
+        ["--algos", "bc", "--set", "total-steps=0"],
+        "--set total-steps=0: must be in (0, inf], got 0",
+    ),
+    (
+        ["--algos", "bc", "--set", "device=tpu"],
+        "bc.py rejects a flag of the sweep: argument --device: invalid choice",
+    ),
     (["--algos", "bc", "--envs", "ant"], "unknown env 'ant'"),
     (["--algos", "sac"], "sac.py is not in this checkout"),
     (["--seeds", "1"], "give --algos"),
@@ -200,17 +257,22 @@ def test_bad_input_is_one_line_exit_2_nothing_written(argv, message, tmp_path, c
     assert not (tmp_path / "s").exists()
 
 
-@pytest.mark.parametrize("engine,launcher,extra", [("ray", "ray", "ray"), ("submitit", "slurm", "slurm")])
+@pytest.mark.parametrize(
+    "engine,launcher,extra", [("ray", "ray", "ray"), ("submitit", "slurm", "slurm")]
+)
 def test_a_missing_engine_names_its_extra(engine, launcher, extra, monkeypatch, tmp_path, capsys):
     monkeypatch.setitem(sys.modules, engine, None)  # import fails as if not installed
     with pytest.raises(SystemExit):
         common.run_cli(
-            sweep.main, sweep.parse_args, ["--algos", "bc", "--launcher", launcher, "--sweep-dir", str(tmp_path)]
+            sweep.main,
+            sweep.parse_args,
+            ["--algos", "bc", "--launcher", launcher, "--sweep-dir", str(tmp_path)],
         )
     err = capsys.readouterr().err.strip()
     assert (
         err
-        == f'error: --launcher {launcher} needs {"Ray" if engine == "ray" else "submitit"}: pip install -e ".[{extra}]"'
+        == f"error: --launcher {launcher} needs {'Ray' if engine == 'ray' else 'submitit'}: pip "
+        f'install -e ".[{extra}]"'
     )
     assert not os.path.exists(tmp_path / "sweep.json")
 
@@ -220,10 +282,16 @@ def test_a_sweep_folder_refuses_other_flags_for_its_runs(tmp_path):
     sweep.write_manifest(str(tmp_path), runs, [])
     sweep.write_manifest(str(tmp_path), runs, [])  # the same sweep again: fine
     other = sweep.expand(args_for("--algos", "bc", "--budget", "0.02"))
-    with pytest.raises(common.UserError, match="already holds run bc-hopper-expert-s1 with other flags"):
+    with pytest.raises(
+        common.UserError, match="already holds run bc-hopper-expert-s1 with other flags"
+    ):
         sweep.write_manifest(str(tmp_path), other, [])
     # both presets in one folder: Fig. 2's cells at the defaults are Table 1's runs, shared
-    sweep.write_manifest(str(tmp_path / "both"), sweep.expand(args_for("--preset", "table1", "--algos", "irmirl")), [])
+    sweep.write_manifest(
+        str(tmp_path / "both"),
+        sweep.expand(args_for("--preset", "table1", "--algos", "irmirl")),
+        [],
+    )
     sweep.write_manifest(str(tmp_path / "both"), sweep.expand(args_for("--preset", "fig2")), [])
     assert len(json.load(open(tmp_path / "both" / "sweep.json"))["runs"]) == 18 + 81 - 9
 
@@ -245,7 +313,9 @@ class FakeLauncher:
         def work():
             try:
                 prepare_and_train()
-                future.set_result({"key": spec["key"], "status": "finished", "final": {}, "seconds": 0.0})
+                future.set_result(
+                    {"key": spec["key"], "status": "finished", "final": {}, "seconds": 0.0}
+                )
             except Exception as e:
                 future.set_exception(e)
 
@@ -263,7 +333,9 @@ class FakeLauncher:
                 f.write(json.dumps({"step": 0}) + "\n")
             time.sleep(self.train)
             with open(os.path.join(folder, "metrics.jsonl"), "a") as f:
-                f.write(json.dumps({"step": spec["total_steps"], "eval/normalized_score": 1.0}) + "\n")
+                f.write(
+                    json.dumps({"step": spec["total_steps"], "eval/normalized_score": 1.0}) + "\n"
+                )
             self.ended[spec["key"]] = time.time()
 
         threading.Thread(target=work).start()
@@ -293,8 +365,13 @@ def test_runs_sharing_a_model_or_dataset_wait_for_the_first_to_prepare_it(tmp_pa
     results = sweep.run_sweep(specs, launcher, poll=0.02)
     assert all(r["status"] == "finished" for r in results.values())
     s, ready = launcher.started, launcher.prepared
-    assert max(s["a1"], s["b1"], s["c1"]) - min(s.values()) < 0.2  # independent preparations run side by side
-    assert s["a2"] >= ready["a1"] and s["c2"] >= ready["c1"] and s["a3"] >= max(ready["a1"], ready["c1"])
+    # independent preparations run side by side
+    assert max(s["a1"], s["b1"], s["c1"]) - min(s.values()) < 0.2
+    assert (
+        s["a2"] >= ready["a1"]
+        and s["c2"] >= ready["c1"]
+        and s["a3"] >= max(ready["a1"], ready["c1"])
+    )
     assert s["a2"] < launcher.ended["a1"]  # released once the model is there, not when a1 ends
 
 
@@ -306,14 +383,19 @@ def test_eta_scales_untimed_algorithms_by_the_machines_measured_speed(tmp_path):
     ]
     progress = sweep.Progress(runs, capacity=1, every=0)
     assert progress.eta({"i"}, set()) == pytest.approx(100)  # nothing timed: the benchmark speed
-    progress.speed["irmirl"] = [2 * sweep.UPDATES_PER_SECOND["irmirl"]]  # this machine: 2x the benchmark's
+    # this machine: 2x the benchmark's
+    progress.speed["irmirl"] = [2 * sweep.UPDATES_PER_SECOND["irmirl"]]
     assert progress.eta({"i"}, set()) == pytest.approx(50)
-    progress.speed["rmirl"] = [sweep.UPDATES_PER_SECOND["rmirl"] / 4]  # once timed, its own speed counts
+    # once timed, its own speed counts
+    progress.speed["rmirl"] = [sweep.UPDATES_PER_SECOND["rmirl"] / 4]
     assert progress.eta({"i"}, set()) == pytest.approx(400)
 
 
 def test_a_restarted_sweep_skips_finished_runs(tmp_path):
-    specs = [{"key": k, "algo": "bc", "out": str(tmp_path / k), "total_steps": 10, "resources": []} for k in "xy"]
+    specs = [
+        {"key": k, "algo": "bc", "out": str(tmp_path / k), "total_steps": 10, "resources": []}
+        for k in "xy"
+    ]
     sweep.run_sweep(specs, FakeLauncher(capacity=2, prepare=0, train=0), poll=0.02)
     again = FakeLauncher(capacity=2)
     results = sweep.run_sweep(specs, again, poll=0.02)
@@ -327,10 +409,16 @@ def test_earlier_attempts_count_until_the_last_write_of_a_killed_one(tmp_path):
     (out / "run-folder").mkdir(parents=True)
     assert sweep.earlier_attempts_seconds(str(out)) == 0.0  # never started
     status = out / "status.json"
-    status.write_text(json.dumps({"status": "interrupted", "seconds": 40.0, "seconds_total": 100.0}))
+    status.write_text(
+        json.dumps({"status": "interrupted", "seconds": 40.0, "seconds_total": 100.0})
+    )
     assert sweep.earlier_attempts_seconds(str(out)) == 100.0  # stopped by SIGTERM: its own total
     status.write_text(json.dumps({"status": "running", "started": 1000.0, "seconds_before": 100.0}))
-    writes = {"log.txt": 1010.0, "run-folder/metrics.jsonl": 1250.0, "run-folder/checkpoint.pt": 1200.0}
+    writes = {
+        "log.txt": 1010.0,
+        "run-folder/metrics.jsonl": 1250.0,
+        "run-folder/checkpoint.pt": 1200.0,
+    }
     for name, mtime in writes.items():
         (out / name).write_text("")
         os.utime(out / name, (mtime, mtime))
@@ -342,12 +430,17 @@ def test_earlier_attempts_count_until_the_last_write_of_a_killed_one(tmp_path):
 # ---------------------------------------------------------------- real tiny sweeps
 def test_reference_sweep_finishes_and_pretrains_the_shared_model_once(reference):
     assert {r["status"] for r in reference["results"].values()} == {"finished"}
-    logs = {key: open(os.path.join(reference["dir"], key, "log.txt")).read() for key in reference["results"]}
+    logs = {
+        key: open(os.path.join(reference["dir"], key, "log.txt")).read()
+        for key in reference["results"]
+    }
     for key, log in logs.items():
         assert "--threads 1" in log and "--no-progress" in log, key
     model_based = [k for k in logs if k.split("-")[0] in ("irmirl", "rmirl")]
     pretrained = [k for k in model_based if "dynamics: pretrained" in logs[k]]
-    assert len(pretrained) == 1 and all("dynamics: loaded" in logs[k] for k in model_based if k not in pretrained)
+    assert len(pretrained) == 1 and all(
+        "dynamics: loaded" in logs[k] for k in model_based if k not in pretrained
+    )
     models = [f for f in os.listdir(reference["cache"] / "dynamics") if f.endswith(".pt")]
     assert len(models) == 1  # (beside it, the lock file on which the runs took turns)
 
@@ -368,9 +461,12 @@ def test_killed_and_restarted_sweep_gives_the_same_results(reference, hopper_fil
     out = str(tmp_path / "sweep" / key)
     launched = time.time()
     with open(tmp_path / "sweep.log", "w") as log:
-        proc = subprocess.Popen([sys.executable, "sweep.py", *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "sweep.py", *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT
+        )
     deadline = time.time() + 120
-    while time.time() < deadline:  # kill the sweep (SIGKILL: no cleanup) once the run has a checkpoint
+    # kill the sweep (SIGKILL: no cleanup) once the run has a checkpoint
+    while time.time() < deadline:
         if sweep.run_state(out, 40)[0] == "resumable":
             proc.send_signal(signal.SIGKILL)
             killed = time.time()
@@ -415,7 +511,16 @@ def test_killed_and_restarted_sweep_gives_the_same_results(reference, hopper_fil
 
 def test_ray_launcher_on_a_local_instance(reference, hopper_files, tmp_path):
     pytest.importorskip("ray", reason='Ray is not installed (pip install -e ".[ray]")')
-    argv = grid(hopper_files, tmp_path / "sweep", reference["cache"], ["bc"], "--launcher", "ray", "--jobs", "1")
+    argv = grid(
+        hopper_files,
+        tmp_path / "sweep",
+        reference["cache"],
+        ["bc"],
+        "--launcher",
+        "ray",
+        "--jobs",
+        "1",
+    )
     results = run_sweep(*argv)
     (key,) = results
     assert results[key]["status"] == "finished"
@@ -425,7 +530,8 @@ def test_ray_launcher_on_a_local_instance(reference, hopper_files, tmp_path):
 def test_slurm_launcher_with_submitits_local_executor(reference, hopper_files, tmp_path):
     pytest.importorskip("submitit", reason='submitit is not installed (pip install -e ".[slurm]")')
     argv = grid(hopper_files, tmp_path / "sweep", reference["cache"], ["bc"], "--launcher", "slurm",
-                "--slurm-cluster", "local", "--time", "10", "--partition", "unused-here")  # fmt: skip
+                "--slurm-cluster", "local", "--time", "10",
+                "--partition", "unused-here")  # fmt: skip
     results = run_sweep(*argv)
     (key,) = results
     assert results[key]["status"] == "finished"
@@ -436,20 +542,31 @@ def test_slurm_launcher_with_submitits_local_executor(reference, hopper_files, t
 def test_report_on_the_real_tiny_runs(reference, tmp_path):
     result = report.main(
         report.parse_args(
-            [str(reference["dir"]), "--out", str(tmp_path), "--reps", "200", *NO_FIGURES_WITHOUT_MATPLOTLIB]
+            [
+                str(reference["dir"]),
+                "--out",
+                str(tmp_path),
+                "--reps",
+                "200",
+                *NO_FIGURES_WITHOUT_MATPLOTLIB,
+            ]
         )
     )
     finals = {k: r["final"][sweep.SCORE] for k, r in reference["results"].items()}
     (row,) = result["table1"]
     for algo in REAL:
         key = next(k for k in finals if k.startswith(algo + "-"))
-        assert row["cells"][algo]["mean"] == pytest.approx(finals[key]) and row["cells"][algo]["finished"] == 1
+        assert (
+            row["cells"][algo]["mean"] == pytest.approx(finals[key])
+            and row["cells"][algo]["finished"] == 1
+        )
     assert os.path.isfile(tmp_path / "table1.md") and os.path.isfile(tmp_path / "report.json")
     assert json.load(open(tmp_path / "report.json"))["table1"][0]["dataset"] == "hopper-suboptimal"
     # an uninterrupted run's wall time is that of its one attempt; its speed, what it logged
     for run in result["runs"]:
         assert run["wall_seconds"] == reference["results"][run["key"]]["seconds"] > 0
-        logged = [r["charts/updates_per_second"] for r in common.read_metrics(run["folder"]).values()
+        logged = [r["charts/updates_per_second"]
+                  for r in common.read_metrics(run["folder"]).values()
                   if "charts/updates_per_second" in r]  # fmt: skip
         assert run["updates_per_second"] == pytest.approx(np.median(logged))
     assert set(result["cost"]["algos"]) == set(REAL)
@@ -457,13 +574,16 @@ def test_report_on_the_real_tiny_runs(reference, tmp_path):
         assert open(tmp_path / "fig3.png", "rb").read(4) == b"\x89PNG"
 
 
-def test_a_sweep_kept_in_git_is_skipped_and_reported_without_its_ignored_files(reference, hopper_files, tmp_path):
+def test_a_sweep_kept_in_git_is_skipped_and_reported_without_its_ignored_files(
+    reference, hopper_files, tmp_path
+):
     """A sweep under results/ is committed without what .gitignore drops there (checkpoints,
     TensorBoard files, locks): what remains must still mark its runs finished for a restarted
     sweep on another machine, and give the same report."""
     if shutil.which("git") is None:
         pytest.skip("git is not installed")
-    # the checkout's .gitignore in a repository of its own: a copy of the tree without .git works too
+    # the checkout's .gitignore in a repository of its own: a copy of the
+    # tree without .git works too
     repo = tmp_path / "repo"
     repo.mkdir()
     subprocess.run(["git", "init", "-q", str(repo)], check=True)
@@ -476,7 +596,9 @@ def test_a_sweep_kept_in_git_is_skipped_and_reported_without_its_ignored_files(r
         ["git", "-C", str(repo), "check-ignore", "--no-index", "--stdin"],
         input="\n".join(probe), capture_output=True, text=True,
     ).stdout.split()  # fmt: skip
-    assert any(f.endswith("checkpoint.pt") for f in ignored) and any("tfevents" in f for f in ignored)
+    assert any(f.endswith("checkpoint.pt") for f in ignored) and any(
+        "tfevents" in f for f in ignored
+    )
     assert not any(f.endswith(("metrics.jsonl", "args.json", "sweep.json")) for f in ignored)
     for f in ignored:
         os.remove(kept / os.path.relpath(f, os.path.join("results", "table1")))

@@ -27,7 +27,8 @@ OBS, ACT = 3, 2
 # the flags of a seconds-long SAC run
 TINY_FLAGS = [
     "--total-steps", "60", "--learning-starts", "20", "--batch-size", "16", "--eval-every", "30",
-    "--log-every", "30", "--eval-episodes", "1", "--final-eval-episodes", "2", "--threads", "1", "--no-progress",
+    "--log-every", "30", "--eval-episodes", "1", "--final-eval-episodes", "2", "--threads", "1",
+    "--no-progress",
 ]  # fmt: skip
 
 
@@ -67,14 +68,18 @@ def test_irmirl_reward_is_the_implicit_reward_of_its_td_term(extra):
     expert, rollout = rows(4, 1, terminal_rows=[2]), rows(4, 2, terminal_rows=[0])
     for i in range(4):
         torch.manual_seed(10 + i)
-        _, diag = irmirl.critic_loss_terms(critic, target, actor, row(expert, i), row(rollout, i), args)
+        _, diag = irmirl.critic_loss_terms(
+            critic, target, actor, row(expert, i), row(rollout, i), args
+        )
         both = {k: torch.cat([expert[k][i : i + 1], rollout[k][i : i + 1]]) for k in expert}
         torch.manual_seed(10 + i)  # the same a' ~ pi(.|s')
         r = transfer.irmirl_reward(
             critic, target, actor, both["observations"], both["actions"], both["next_observations"],
             both["terminals"], args,
         )  # fmt: skip
-        training = torch.stack([diag["values/implicit_reward_expert"], diag["values/implicit_reward_rollout"]])
+        training = torch.stack(
+            [diag["values/implicit_reward_expert"], diag["values/implicit_reward_rollout"]]
+        )
         torch.testing.assert_close(r, training, rtol=1e-12, atol=1e-12)
     assert r.abs().min() > 1e-3  # a reward away from zero: the comparison means something
 
@@ -93,7 +98,9 @@ def test_rmirl_reward_is_the_reward_its_critic_is_trained_on(extra):
     r = transfer.rmirl_reward(reward_net, batch["observations"], batch["actions"], args)
     for i in range(5):
         b = row(batch, i) | {"n_data": 1}
-        _, diag = rmirl.critic_loss_terms(critic, target, actor, reward_net, b, args, torch.tensor(0.1, dtype=f64))
+        _, diag = rmirl.critic_loss_terms(
+            critic, target, actor, reward_net, b, args, torch.tensor(0.1, dtype=f64)
+        )
         torch.testing.assert_close(r[i], diag["values/reward_policy_batch"], rtol=1e-12, atol=1e-12)
     if extra:
         assert (r.abs() == 0.05).all()  # the clip binds, as in training
@@ -111,14 +118,18 @@ def test_recoil_reward_is_the_implicit_reward_of_its_td_term(extra):
         b["absorbing"] = torch.zeros(4, dtype=f64)
     for i in range(4):
         torch.manual_seed(20 + i)
-        _, diag = recoil.critic_loss_terms(critic, target, actor, row(expert, i), row(offline, i), args)
+        _, diag = recoil.critic_loss_terms(
+            critic, target, actor, row(expert, i), row(offline, i), args
+        )
         both = {k: torch.cat([expert[k][i : i + 1], offline[k][i : i + 1]]) for k in expert}
         torch.manual_seed(20 + i)
         r = transfer.recoil_reward(
             critic, target, actor, both["observations"], both["actions"], both["next_observations"],
             both["terminals"], args,
         )  # fmt: skip
-        training = torch.stack([diag["values/implicit_reward_expert"], diag["values/implicit_reward_offline"]])
+        training = torch.stack(
+            [diag["values/implicit_reward_expert"], diag["values/implicit_reward_offline"]]
+        )
         torch.testing.assert_close(r, training, rtol=1e-12, atol=1e-12)
 
 
@@ -126,7 +137,15 @@ def test_recoil_reward_is_the_implicit_reward_of_its_td_term(extra):
 def test_parse_shift_reads_name_and_positive_factor():
     assert transfer.parse_shift("torso-mass=1.5") == ("torso-mass", 1.5)
     assert transfer.parse_shift("Gravity=0.8") == ("gravity", 0.8)
-    for bad in ("torso-mass", "torso-mass=", "=1.5", "friction=abc", "friction=0", "friction=-1", "gravity=inf"):
+    for bad in (
+        "torso-mass",
+        "torso-mass=",
+        "=1.5",
+        "friction=abc",
+        "friction=0",
+        "friction=-1",
+        "gravity=inf",
+    ):
         with pytest.raises(Exception, match="NAME=FACTOR"):
             transfer.parse_shift(bad)
 
@@ -134,26 +153,46 @@ def test_parse_shift_reads_name_and_positive_factor():
 def test_hopper_offers_its_bodies_masses_and_the_global_fields():
     env = common.make_env("hopper")
     names = transfer.shift_names(env.unwrapped.model)
-    assert names == ["torso-mass", "thigh-mass", "leg-mass", "foot-mass", "friction", "gravity", "damping", "gear"]
+    assert names == [
+        "torso-mass",
+        "thigh-mass",
+        "leg-mass",
+        "foot-mass",
+        "friction",
+        "gravity",
+        "damping",
+        "gear",
+    ]
 
 
 def test_each_shift_scales_its_model_fields_and_nothing_else():
     base = common.make_env("hopper").unwrapped.model
     torso = mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_BODY, "torso")
-    shifts = [("torso-mass", 1.5), ("friction", 0.5), ("gravity", 0.8), ("damping", 2.0), ("gear", 0.7)]
+    shifts = [
+        ("torso-mass", 1.5),
+        ("friction", 0.5),
+        ("gravity", 0.8),
+        ("damping", 2.0),
+        ("gear", 0.7),
+    ]
     model = transfer.make_shifted_env("hopper", shifts).unwrapped.model
     expected_mass = base.body_mass.copy()
     expected_mass[torso] *= 1.5
     np.testing.assert_array_equal(model.body_mass, expected_mass)
     np.testing.assert_array_equal(model.body_inertia[torso], 1.5 * base.body_inertia[torso])
-    np.testing.assert_allclose(model.body_subtreemass[0], base.body_subtreemass[0] + 0.5 * base.body_mass[torso])
+    np.testing.assert_allclose(
+        model.body_subtreemass[0], base.body_subtreemass[0] + 0.5 * base.body_mass[torso]
+    )
     np.testing.assert_array_equal(model.geom_friction[:, 0], 0.5 * base.geom_friction[:, 0])
-    np.testing.assert_array_equal(model.geom_friction[:, 1:], base.geom_friction[:, 1:])  # torsional, rolling
+    # torsional, rolling
+    np.testing.assert_array_equal(model.geom_friction[:, 1:], base.geom_friction[:, 1:])
     np.testing.assert_array_equal(model.opt.gravity, 0.8 * base.opt.gravity)
     np.testing.assert_array_equal(model.dof_damping, 2.0 * base.dof_damping)
     np.testing.assert_array_equal(model.actuator_gear[:, 0], 0.7 * base.actuator_gear[:, 0])
     # a fresh env is untouched: every env has its own model
-    np.testing.assert_array_equal(common.make_env("hopper").unwrapped.model.body_mass, base.body_mass)
+    np.testing.assert_array_equal(
+        common.make_env("hopper").unwrapped.model.body_mass, base.body_mass
+    )
 
 
 def trajectory(shifts, steps=100):
@@ -170,7 +209,9 @@ def trajectory(shifts, steps=100):
 
 def test_a_factor_of_one_is_the_unshifted_env_and_a_shift_changes_the_dynamics():
     plain = trajectory([])
-    assert np.array_equal(trajectory([("torso-mass", 1.0), ("friction", 1.0), ("gravity", 1.0)]), plain)
+    assert np.array_equal(
+        trajectory([("torso-mass", 1.0), ("friction", 1.0), ("gravity", 1.0)]), plain
+    )
     for shift in (("torso-mass", 1.5), ("friction", 0.5), ("gravity", 0.8), ("gear", 0.5)):
         shifted = trajectory([shift])
         n = min(len(shifted), len(plain))
@@ -182,16 +223,24 @@ def test_evaluation_without_a_shift_is_the_projects_evaluation():
     common.evaluate (the scripts' evaluation, normalised observations) returns on the same seeds."""
     torch.manual_seed(0)
     actor = irmirl.Actor(11, 3)
-    mean, std = np.linspace(-1, 1, 11).astype(np.float32), np.linspace(0.5, 2, 11).astype(np.float32)
-    expected = common.evaluate(actor.act, "hopper", 3, 77, mean, std, torch.device("cpu"))["returns"]
-    returns, _ = transfer.evaluate(transfer.policy_fn(actor, mean, std, torch.device("cpu")), "hopper", [], 3, 77)
+    mean, std = (
+        np.linspace(-1, 1, 11).astype(np.float32),
+        np.linspace(0.5, 2, 11).astype(np.float32),
+    )
+    expected = common.evaluate(actor.act, "hopper", 3, 77, mean, std, torch.device("cpu"))[
+        "returns"
+    ]
+    returns, _ = transfer.evaluate(
+        transfer.policy_fn(actor, mean, std, torch.device("cpu")), "hopper", [], 3, 77
+    )
     np.testing.assert_array_equal(returns, expected)
 
 
 # ---------------------------------------------------------------- runs to transfer, end to end
 @pytest.fixture(scope="module")
 def irl_runs(hopper_files, tmp_path_factory):
-    """Seconds-long runs of the three IRL scripts and of bc.py with --save-model (the contract's tiny runs)."""
+    """Seconds-long runs of the three IRL scripts and of bc.py with --save-model (the
+    contract's tiny runs)."""
     root, cache = tmp_path_factory.mktemp("irl-runs"), tmp_path_factory.mktemp("irl-cache")
     runs = {}
     for name in ("irmirl", "rmirl", "recoil", "bc"):
@@ -208,19 +257,28 @@ def transfer_run(*flags):
 def test_save_model_stores_what_the_reward_needs(script, irl_runs):
     model = torch.load(os.path.join(irl_runs[script], "model.pt"), weights_only=False)
     assert model["script"] == script
-    assert set(transfer.REWARD_NETS[script]) | {"actor", "obs_mean", "obs_std", "args"} <= set(model)
+    assert set(transfer.REWARD_NETS[script]) | {"actor", "obs_mean", "obs_std", "args"} <= set(
+        model
+    )
     run = transfer.load_irl_run(irl_runs[script], torch.device("cpu"))
     assert run.script == script and run.args.env == "hopper"
 
 
 @pytest.mark.parametrize("script", ["irmirl", "rmirl", "recoil"])
 def test_smoke_run_on_a_learned_reward(script, irl_runs, tmp_path):
-    metrics = transfer_run("--run", irl_runs[script], "--shift", "torso-mass=1.5", "--bc-run", irl_runs["bc"],
-                           "--out", str(tmp_path), "--save-model")  # fmt: skip
+    metrics = transfer_run("--run", irl_runs[script], "--shift", "torso-mass=1.5",
+                           "--bc-run", irl_runs["bc"], "--out", str(tmp_path),
+                           "--save-model")  # fmt: skip
     for name in ("eval", "zero_shot/expert", f"zero_shot/{script}", "zero_shot/bc"):
         for key in ("return", "normalized_score", "d4rl_normalized_score"):
             assert np.isfinite(metrics[f"{name}/{key}"]), (name, key)
-    for key in ("losses/qf", "losses/actor", "losses/alpha", "charts/updates_per_second", "eval/reward_return"):
+    for key in (
+        "losses/qf",
+        "losses/actor",
+        "losses/alpha",
+        "charts/updates_per_second",
+        "eval/reward_return",
+    ):
         assert np.isfinite(metrics[key]), key
     folder = only_run_dir(tmp_path)
     assert os.path.basename(folder).startswith(f"transfer-hopper-{script}-torso-mass1.5-s1-")
@@ -229,7 +287,8 @@ def test_smoke_run_on_a_learned_reward(script, irl_runs, tmp_path):
         assert json.load(f)["shift"] == {"torso-mass": 1.5}
     logged = [json.loads(line) for line in open(os.path.join(folder, "metrics.jsonl"))]
     assert [r["step"] for r in logged if "eval/return" in r] == [30, 60]
-    _, meta = offline_data.load_snapshot(os.path.join(folder, "model.pt"))  # the SAC actor, in the snapshot format
+    # the SAC actor, in the snapshot format
+    _, meta = offline_data.load_snapshot(os.path.join(folder, "model.pt"))
     assert meta["env"] == "hopper" and meta["step"] == 60
 
 
@@ -237,7 +296,9 @@ def test_smoke_run_on_a_learned_reward(script, irl_runs, tmp_path):
 def test_sac_stores_the_reward_it_maximises(reward, irl_runs):
     """The replay buffer holds, for each (s, a, s') the shifted env produced, the run's learned
     reward of that transition, the constant bonus, or the env's own reward."""
-    args = transfer.parse_args([*TINY_FLAGS, "--reward", reward, "--run", irl_runs["irmirl"], "--alive-bonus", "2"])
+    args = transfer.parse_args(
+        [*TINY_FLAGS, "--reward", reward, "--run", irl_runs["irmirl"], "--alive-bonus", "2"]
+    )
     run = transfer.setup(args)
     seen, real_step, real_reward = {"true": [], "calls": []}, run.env.step, run.reward_fn
 
@@ -268,7 +329,9 @@ def test_sac_stores_the_reward_it_maximises(reward, irl_runs):
 
 
 @pytest.mark.parametrize("script", ["irmirl", "rmirl", "recoil"])
-def test_learned_reward_fn_is_the_kinds_reward_on_the_runs_normalised_observations(script, irl_runs):
+def test_learned_reward_fn_is_the_kinds_reward_on_the_runs_normalised_observations(
+    script, irl_runs
+):
     """learned_reward_fn (raw env arrays) = the kind's reward function on observations
     normalised with the run's statistics, with the run's own flags and networks."""
     run = transfer.load_irl_run(irl_runs[script], torch.device("cpu"))
@@ -290,8 +353,12 @@ def test_learned_reward_fn_is_the_kinds_reward_on_the_runs_normalised_observatio
 
 
 def test_same_seed_same_metrics(irl_runs, tmp_path):
-    a = transfer_run("--run", irl_runs["recoil"], "--shift", "friction=0.5", "--out", str(tmp_path / "a"))
-    b = transfer_run("--run", irl_runs["recoil"], "--shift", "friction=0.5", "--out", str(tmp_path / "b"))
+    a = transfer_run(
+        "--run", irl_runs["recoil"], "--shift", "friction=0.5", "--out", str(tmp_path / "a")
+    )
+    b = transfer_run(
+        "--run", irl_runs["recoil"], "--shift", "friction=0.5", "--out", str(tmp_path / "b")
+    )
     for m in (a, b):
         m.pop("charts/updates_per_second")
     assert a == b
@@ -309,14 +376,20 @@ def test_resume_continues_from_the_checkpoint_with_the_same_flags(irl_runs, tmp_
     assert at30["step"] == 30 and at30["buffer"]["obs"].shape == (30, 11)
     with pytest.raises(SystemExit) as exit_:
         common.run_cli(
-            transfer.main, transfer.parse_args, [*TINY_FLAGS, *flags[:3], "gear=0.5", "--resume", checkpoint]
+            transfer.main,
+            transfer.parse_args,
+            [*TINY_FLAGS, *flags[:3], "gear=0.5", "--resume", checkpoint],
         )
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith(f"error: --resume {checkpoint}: the run was trained with other settings (--shift ")
+    assert err.startswith(
+        f"error: --resume {checkpoint}: the run was trained with other settings (--shift "
+    )
     with pytest.raises(SystemExit):
         common.run_cli(
-            transfer.main, transfer.parse_args, [*TINY_FLAGS, *flags, "--resume", folder, "--total-steps", "20"]
+            transfer.main,
+            transfer.parse_args,
+            [*TINY_FLAGS, *flags, "--resume", folder, "--total-steps", "20"],
         )
     assert "is at step 30, past --total-steps 20" in capsys.readouterr().err
     final = transfer_run(*flags, "--resume", checkpoint)
@@ -340,9 +413,13 @@ def test_zero_shot_only_and_the_baselines(irl_runs, tmp_path):
         for p in ("expert", "irmirl")
         for k in ("return", "normalized_score", "d4rl_normalized_score")
     }
-    alive = transfer_run("--reward", "alive", "--shift", "gravity=0.8", "--out", str(tmp_path / "alive"))
+    alive = transfer_run(
+        "--reward", "alive", "--shift", "gravity=0.8", "--out", str(tmp_path / "alive")
+    )
     assert np.isfinite(alive["eval/return"]) and "zero_shot/expert/return" in alive
-    assert os.path.basename(only_run_dir(tmp_path / "alive")).startswith("transfer-hopper-alive-gravity0.8-s1-")
+    assert os.path.basename(only_run_dir(tmp_path / "alive")).startswith(
+        "transfer-hopper-alive-gravity0.8-s1-"
+    )
 
 
 def test_benchmark_prints_updates_per_second_and_writes_nothing(tmp_path, capsys):
@@ -357,7 +434,13 @@ def test_shared_flags_have_the_other_scripts_names_and_defaults():
     """transfer.py has the shared flags that apply to it (no data flags: it reads no dataset),
     with the same defaults; --env defaults to the run's, --total-steps to SAC's env steps."""
     args = vars(transfer.parse_args([]))
-    not_here = {"dataset", "expert_dataset", "num_expert_trajs", "allow_terminated_demos", "data_dir"}
+    not_here = {
+        "dataset",
+        "expert_dataset",
+        "num_expert_trajs",
+        "allow_terminated_demos",
+        "data_dir",
+    }
     for flag in not_here:
         assert flag not in args, flag
     for flag, default in SHARED_FLAGS.items():
@@ -366,26 +449,41 @@ def test_shared_flags_have_the_other_scripts_names_and_defaults():
     assert args["env"] is None and args["reward"] == "true"
 
 
-# ---------------------------------------------------------------- bad input: one line, exit 2, nothing written
+# ----------------------------------------------------- bad input: one line, exit 2, nothing written
 def bad_input_cases(runs):
     bc_model = os.path.join(runs["bc"], "model.pt")
     return [
-        (["--shift", "foo=1.5"], "--shift foo: unknown for this env; choose from: torso-mass, thigh-mass"),
+        (
+            ["--shift", "foo=1.5"],
+            "--shift foo: unknown for this env; choose from: torso-mass, thigh-mass",
+        ),
         (["--shift", "thigh_left-mass=2"], "--shift thigh_left-mass: unknown for this env"),
-        (["--shift", "torso-mass=abc"], "'torso-mass=abc' is not NAME=FACTOR with a positive factor"),
+        (
+            ["--shift", "torso-mass=abc"],
+            "'torso-mass=abc' is not NAME=FACTOR with a positive factor",
+        ),
         (["--shift", "torso-mass=0"], "'torso-mass=0' is not NAME=FACTOR"),
         (["--shift", "torso-mass"], "'torso-mass' is not NAME=FACTOR"),
         (["--shift", "gravity=0.8", "--shift", "gravity=0.9"], "--shift gravity is given twice"),
         (["--reward", "learned"], "--reward learned needs --run RUN"),
-        (["--run", "/nonexistent/run"], "--run /nonexistent/run: no model.pt there; train the run with --save-model"),
+        (
+            ["--run", "/nonexistent/run"],
+            "--run /nonexistent/run: no model.pt there; train the run with --save-model",
+        ),
         (["--run", bc_model], "is not from irmirl.py, rmirl.py or recoil.py --save-model"),
         (["--run", runs["irmirl"], "--env", "walker2d"], "--env walker2d: the run"),
         (["--bc-run", "/nonexistent/bc"], "--bc-run /nonexistent/bc: no model.pt there"),
         (["--bc-run", os.path.join(runs["rmirl"], "args.json")], "--bc-run"),
-        (["--env", "walker2d", "--bc-run", runs["bc"]], f"--bc-run {runs['bc']}: BC learned hopper, not walker2d"),
+        (
+            ["--env", "walker2d", "--bc-run", runs["bc"]],
+            f"--bc-run {runs['bc']}: BC learned hopper, not walker2d",
+        ),
         (["--total-steps", "0"], "--total-steps must be in (0, inf], got 0"),
         (["--seed", "-1"], "--seed must be in [0, 4294967295], got -1"),
-        (["--resume", runs["bc"]], "checkpoint.pt is not a transfer.py checkpoint; give one of its run folders"),
+        (
+            ["--resume", runs["bc"]],
+            "checkpoint.pt is not a transfer.py checkpoint; give one of its run folders",
+        ),
         (["--resume", runs["bc"] + "/model.pt"], "is not a transfer.py checkpoint"),
         (["--reward", "sparse"], "invalid choice: 'sparse'"),
     ]
@@ -395,8 +493,13 @@ def test_bad_input_is_one_line_exit_2_nothing_written(irl_runs, tmp_path, capsys
     for i, (flags, message) in enumerate(bad_input_cases(irl_runs)):
         out = tmp_path / f"out{i}"
         with pytest.raises(SystemExit) as exit_:
-            common.run_cli(transfer.main, transfer.parse_args, [*TINY_FLAGS, "--out", str(out), *flags])
+            common.run_cli(
+                transfer.main, transfer.parse_args, [*TINY_FLAGS, "--out", str(out), *flags]
+            )
         assert exit_.value.code == 2, flags
         err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and err.startswith("error: ") and message in err, (flags, err)
+        assert len(err.splitlines()) == 1 and err.startswith("error: ") and message in err, (
+            flags,
+            err,
+        )
         assert not out.exists(), flags
