@@ -133,7 +133,7 @@ def build_parser():
     g = p.add_argument_group("speed")
     g.add_argument("--compile", default="off", choices=COMPILE_MODES,
                    help="torch.compile the critic and actor losses in this mode "
-                   "(docs/irmirl.md: +~20%% updates/s on one CPU core after a ~1 min compile; "
+                   "(docs/irmirl.md: no gain on an idle CPU core, ~40 s to compile; "
                    "reduce-overhead adds CUDA graphs)")
     # fmt: on
     dynamics.add_dynamics_args(p)

@@ -441,7 +441,7 @@ def test_project_imports_are_acyclic():
 
 
 def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
-    """After `pip install -e .` (README: "Copying a script, and module names"), the top-level
+    """After `pip install -e .` (docs/usage.md: "Copying a script, and module names"), the top-level
     modules of pyproject.toml's py-modules import from any folder as this checkout's: `python -c
     "import common"` in another folder gets this common.py. Skipped where the project is not
     installed, or installed from another checkout."""
