@@ -1,5 +1,6 @@
 """offline_data.py's readers (D4RL hdf5, Minari) and checks; common.py's trajectories, statistics,
-sampling, evaluation, logging; and the import graph of the project's modules."""
+sampling, evaluation; runlog.py's logging, metrics and checkpoints (as the scripts call them,
+common.X); and the import graph of the project's modules."""
 
 import ast
 import json
@@ -426,11 +427,14 @@ def test_project_imports_are_acyclic():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
     graph = project_imports()
-    assert {"offline_data", "common", "collect"} <= set(graph)
+    assert {"offline_data", "runlog", "common", "collect"} <= set(graph)
     assert graph["offline_data"] == set()  # the data layer imports nothing from the project
-    # scripts -> dynamics -> common -> offline_data: the ensemble is the model-based scripts' alone,
-    # so bc.py, recoil.py and ibc.py run (and copy) with common.py and offline_data.py only
-    assert graph["dynamics"] == {"common"} and graph["common"] == {"offline_data"}
+    # a run's files (runlog) need only the data layer's UserError and atomic_write
+    assert graph["runlog"] == {"offline_data"}
+    # scripts -> dynamics -> common -> runlog -> offline_data: the ensemble is the model-based
+    # scripts' alone, so bc.py, recoil.py and ibc.py run (and copy) with common.py, runlog.py and
+    # offline_data.py only
+    assert graph["dynamics"] == {"common"} and graph["common"] == {"offline_data", "runlog"}
     for script in ("bc", "recoil", "ibc"):
         if script in graph:
             assert graph[script] == {"common"}, (script, graph[script])
@@ -464,7 +468,7 @@ def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
         )
     with open(os.path.join(ROOT, "pyproject.toml")) as f:
         modules = json.loads(re.search(r"^py-modules = (\[.*\])$", f.read(), re.M).group(1))
-    assert {"common", "dynamics", "offline_data", "report"} <= set(modules)
+    assert {"common", "dynamics", "offline_data", "report", "runlog"} <= set(modules)
     code = (
         "import importlib.util, json, common\n"
         f"specs = {{m: importlib.util.find_spec(m) for m in {modules!r}}}\n"

@@ -3,8 +3,8 @@ runs at once, an --out that cannot be written, out-of-range data, bad seeds, fil
 folders, unreadable or corrupt, and the temporaries and races a killed or parallel run leaves.
 Every refusal is one line naming the problem and its fix, exit code 2, and nothing written.
 
-Runs use bc.py, the fastest script; what they test lives in common.py and offline_data.py,
-which every script shares (the per-script contract is tests/test_scripts.py)."""
+Runs use bc.py, the fastest script; what they test lives in common.py, runlog.py and
+offline_data.py, which every script shares (the per-script contract is tests/test_scripts.py)."""
 
 import importlib.util
 import json
@@ -28,6 +28,7 @@ import bc
 import common
 import offline_data
 import report
+import runlog
 import sweep
 
 HOST = socket.gethostname()
@@ -268,7 +269,7 @@ def test_a_flag_added_since_the_checkpoint_counts_as_its_default(walker, tmp_pat
 
 
 def test_two_processes_resuming_one_run_do_not_interleave(walker):
-    held = common._lock_run_dir(walker["folder"])
+    held = runlog._lock_run_dir(walker["folder"])
     try:
         with pytest.raises(common.UserError, match="in use by another process"):
             common.Logger(walker["folder"], SimpleNamespace(), start_step=20)
@@ -278,7 +279,7 @@ def test_two_processes_resuming_one_run_do_not_interleave(walker):
 
 # ---------------------------------------------------------------- 2. a run folder each
 def test_runs_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch):
-    monkeypatch.setattr(common.time, "strftime", lambda *a: "20260101-000000")
+    monkeypatch.setattr(runlog.time, "strftime", lambda *a: "20260101-000000")
     args = SimpleNamespace(
         resume=None, out=str(tmp_path / "runs"), env="hopper", dataset="medium-replay", seed=1
     )
@@ -289,7 +290,7 @@ def test_runs_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch
 
 
 def test_two_runs_in_one_second_keep_their_own_metrics(hopper_files, tmp_path, monkeypatch):
-    monkeypatch.setattr(common.time, "strftime", lambda *a: "20260101-000000")
+    monkeypatch.setattr(runlog.time, "strftime", lambda *a: "20260101-000000")
     for _ in range(2):  # the same command twice, as two jobs of an array started together
         bc.main(bc.parse_args(argv("bc", hopper_files, tmp_path / "out", tmp_path / "cache")))
     folders = sorted(os.listdir(tmp_path / "out"))
