@@ -1,4 +1,4 @@
-"""common.py's dynamics ensemble: batched layer, losses, rollouts, pretraining, cache."""
+"""dynamics.py: the batched layer (common.EnsembleLinear), losses, rollouts, pretraining, cache."""
 
 import math
 

@@ -357,3 +357,24 @@ def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(SystemExit):
             gpu_bench.parse_args([])
+
+
+def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release():
+    """bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per step
+    are irmirl.py's and parse together; without the release installed, the driver and the
+    worker each stop with one line naming the fix."""
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import irmirl
+    import release_side_by_side as side
+
+    args = irmirl.build_parser().parse_flags(side.RELEASE_WORK)
+    assert args.separate_td_batch and args.zero_init_critic and args.adv_steps == 100
+    script = os.path.join(ROOT, "bench", "release_side_by_side.py")
+    for flags, said in (
+        (["--release-python", sys.executable], "cannot import the release"),
+        (["--release-python", "/no/such/python"], "cannot import the release"),
+        (["--worker", "--dataset", "x", "--expert-dataset", "y"], "the release is not importable"),
+    ):
+        out = subprocess.run([sys.executable, script, *flags], capture_output=True, text=True)
+        text = (out.stdout + out.stderr).strip()
+        assert out.returncode != 0 and said in text and len(text.splitlines()) == 1, text
