@@ -12,7 +12,7 @@ own (it pins torch 2.6 and torchrl 0.7.1; it also runs on torch 2.13 with torchr
 tensordict 0.15, which is how this script was checked):
 
     python -m venv /tmp/release-venv
-    /tmp/release-venv/bin/pip install torch tensordict torchrl optree tqdm h5py
+    /tmp/release-venv/bin/pip install torch tensordict torchrl optree tqdm h5py pyyaml
     git clone https://github.com/ran-weii/cleanil /tmp/cleanil
     /tmp/release-venv/bin/pip install --no-deps -e /tmp/cleanil
 

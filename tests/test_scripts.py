@@ -364,8 +364,9 @@ def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the
     are irmirl.py's and parse together; without the release installed, the driver and the
     worker each stop with one line naming the fix."""
     sys.path.insert(0, os.path.join(ROOT, "bench"))
-    import irmirl
     import release_side_by_side as side
+
+    import irmirl
 
     args = irmirl.build_parser().parse_flags(side.RELEASE_WORK)
     assert args.separate_td_batch and args.zero_init_critic and args.adv_steps == 100
