@@ -137,7 +137,7 @@ def named_flags(algo, argv):
 
 def collect_runs(sweep_dir):
     """Every run under `sweep_dir`: the sweep's own (sweep.json, started or not) and any other
-    run folder found there. Status: finished, in progress, failed or not started."""
+    run folder found there. Status: finished, in progress, interrupted, failed or not started."""
     expected = read_manifest(sweep_dir)["runs"]
     runs, seen = [], set()
 
@@ -154,7 +154,10 @@ def collect_runs(sweep_dir):
             with contextlib.suppress(OSError, ValueError), open(status_file) as f:
                 recorded = json.load(f)
         if status != "finished" and recorded is not None:
-            status = "failed" if recorded.get("status", "failed") == "failed" else "in progress"
+            # a run whose attempt ended without finishing (SIGTERM, a lost worker, a session's
+            # end that took its checkpoint) says so rather than "in progress"
+            said = recorded.get("status", "failed")
+            status = said if said in ("failed", "interrupted") else "in progress"
         evals = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
         speed = logged_speeds(rows.values())
         wall = recorded.get("seconds_total") if status == "finished" and recorded else None

@@ -94,6 +94,16 @@ def fabricated(tmp_path):
     return root
 
 
+def test_a_run_whose_attempt_was_interrupted_is_reported_so_not_as_in_progress(tmp_path):
+    # e.g. a session's end that took the run's checkpoint: its status.json says "interrupted"
+    fabricate(tmp_path, "recoil", "hopper", "medium-replay", 1, evals=[(500, 10.0)])
+    key = "recoil-hopper-medium-replay-s1"
+    json.dump({"status": "interrupted"}, open(tmp_path / key / "status.json", "w"))
+    result = report.build_report(str(tmp_path), reps=50, curve_reps=10)
+    assert [r["status"] for r in result["runs"]] == ["interrupted"]
+    assert f"`{key}`: interrupted (step 500)" in result["markdown"]
+
+
 def test_report_table_marks_unfinished_runs_and_quotes_the_paper(fabricated):
     result = report.build_report(fabricated, reps=500, curve_reps=50)
     rows = {(r["env"], r["dataset"]): r["cells"] for r in result["table1"]}
