@@ -340,10 +340,10 @@ def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name,
     assert np.isfinite(metrics["eval/return"])
 
 
-def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path):
+def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path, monkeypatch):
     """bench/gpu_bench.py (the GPU check's timing table) on the CPU: every script and i-RMIRL
     under --compile time a few steps and land in its table; without CUDA it refuses 'cuda'."""
-    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
     import gpu_bench
 
     out = tmp_path / "table.json"
@@ -359,11 +359,13 @@ def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path):
             gpu_bench.parse_args([])
 
 
-def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release():
+def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release(
+    monkeypatch,
+):
     """bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per step
     are irmirl.py's and parse together; without the release installed, the driver and the
     worker each stop with one line naming the fix."""
-    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
     import release_side_by_side as side
 
     import irmirl
