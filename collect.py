@@ -493,9 +493,9 @@ def build_command(args):
                 continue
             path = offline_data.builtin_path(env, dataset, args.data_dir)
             t0 = time.time()
-            if not args.force and offline_data._cached_matches(
+            if not args.force and offline_data.cached_matches(
                 path,
-                offline_data._metadata(
+                offline_data.dataset_metadata(
                     env, dataset, offline_data.read_manifest(env), args.seed, args.size
                 ),
             ):
@@ -682,7 +682,7 @@ def ship(args):
                 snap["file"], offline_data.load_snapshot(snap_path(snap))[0]
             )
         returns = offline_data.evaluate_returns(
-            args.env, policy, episodes, offline_data._seed_stream(args.seed, purpose), deterministic
+            args.env, policy, episodes, offline_data.seed_stream(args.seed, purpose), deterministic
         )
         measured[key] = {
             "return_mean": float(returns.mean()),
@@ -843,7 +843,7 @@ def ship(args):
             {
                 "file": f,
                 "step": by_file[f]["step"],
-                "sha256": offline_data._sha256(os.path.join(out_dir, f)),
+                "sha256": offline_data.file_sha256(os.path.join(out_dir, f)),
                 "train_eval_return_mean": by_file[f]["eval_return_mean"],
             }
             for f in shipped

@@ -634,7 +634,7 @@ def _shipped_snapshot(env, file):
     return load_snapshot(os.path.join(snapshot_dir(env), file))[0]
 
 
-def _seed_stream(seed, name):
+def seed_stream(seed, name):
     """Independent, reproducible random stream per (seed, purpose): the medium and
     expert datasets of one seed do not share start states or noise."""
     return np.random.SeedSequence([seed, zlib.crc32(name.encode())])
@@ -853,7 +853,7 @@ def _concat(episodes, rows):
 
 
 # ---------------------------------------------------------------- dataset builder
-def _sha256(path):
+def file_sha256(path):
     try:
         with open(path, "rb") as f:
             return hashlib.sha256(f.read()).hexdigest()
@@ -886,12 +886,12 @@ def _simulator():
     return f"mujoco {mujoco.__version__}"
 
 
-def _metadata(env, dataset, manifest, seed, size):
+def dataset_metadata(env, dataset, manifest, seed, size):
     """metadata/* of a built file; equal metadata means equal arrays, so a cached file
     whose metadata matches need not be rebuilt."""
     if dataset == "medium-expert":
         medium, expert = (
-            _metadata(env, part, manifest, seed, size) for part in ("medium", "expert")
+            dataset_metadata(env, part, manifest, seed, size) for part in ("medium", "expert")
         )
         return dict(
             medium,
@@ -916,7 +916,9 @@ def _metadata(env, dataset, manifest, seed, size):
         "simulator": _simulator(),
         "policy_files": ",".join(used) or "uniform",
         "policy_steps": np.array([steps[f] for f in used], np.int64),
-        "policy_sha256": ",".join(_sha256(os.path.join(snapshot_dir(env), f))[:16] for f in used),
+        "policy_sha256": ",".join(
+            file_sha256(os.path.join(snapshot_dir(env), f))[:16] for f in used
+        ),
     }
 
 
@@ -927,7 +929,7 @@ def _roll_recipe(env, dataset, manifest, seed, size, progress, num_envs):
     episodes = rollout(
         env,
         schedule,
-        _seed_stream(seed, dataset),
+        seed_stream(seed, dataset),
         rows=rows,
         num_envs=num_envs,
         progress=progress,
@@ -936,7 +938,7 @@ def _roll_recipe(env, dataset, manifest, seed, size, progress, num_envs):
     return _concat(episodes, rows)
 
 
-def _cached_matches(path, meta):
+def cached_matches(path, meta):
     """True when the file at `path` holds exactly the recipe `meta` describes."""
     import h5py
 
@@ -969,7 +971,7 @@ def built_is_current(env, dataset, path):
             seed, size = int(f["metadata/seed"][()]), int(f["metadata/size_arg"][()])
     except (OSError, KeyError, ValueError):
         return True  # not one of ours: read_d4rl_hdf5 and check_dataset judge it
-    return _cached_matches(path, _metadata(env, dataset, manifest, seed, size or None))
+    return cached_matches(path, dataset_metadata(env, dataset, manifest, seed, size or None))
 
 
 def _read_built(path):
@@ -1016,7 +1018,9 @@ def build_dataset(
                 # the next time either is asked for
                 sibling = builtin_path(env, part, os.path.dirname(path))
                 with file_lock(sibling, f"waiting for another run building {sibling}"):
-                    if not _cached_matches(sibling, _metadata(env, part, manifest, seed, size)):
+                    if not cached_matches(
+                        sibling, dataset_metadata(env, part, manifest, seed, size)
+                    ):
                         if seed == DEFAULT_SEED and size is None:
                             build_dataset(env, part, sibling, seed, None, progress, num_envs)
                         else:
@@ -1034,11 +1038,11 @@ def build_dataset(
     finally:
         torch.set_num_threads(threads)
     infos = {"qpos": data.pop("qpos"), "qvel": data.pop("qvel")}
-    metadata = _metadata(env, dataset, manifest, seed, size)
+    metadata = dataset_metadata(env, dataset, manifest, seed, size)
     ref = shipped_reference_returns(env)
     if ref is not None:
         # the normalisation travels with the file, as Minari's does; not part of the
-        # file's identity (_metadata), since re-measured references leave the arrays alone
+        # file's identity (dataset_metadata), since re-measured references leave the arrays alone
         metadata.update(ref_min_score=ref[0], ref_max_score=ref[1])
     write_d4rl_hdf5(path, {**data, "infos": infos, "metadata": metadata})
     return path

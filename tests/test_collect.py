@@ -243,7 +243,7 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     assert sched[-1]["until_step"] == m["medium"]["step"]
     for s in m["snapshots"]:
         path = os.path.join(shipped, "hopper", s["file"])
-        assert offline_data._sha256(path) == s["sha256"]
+        assert offline_data.file_sha256(path) == s["sha256"]
     shipped_files = sorted(
         f for f in os.listdir(os.path.join(shipped, "hopper")) if f.endswith(".pt")
     )
@@ -436,7 +436,7 @@ def test_ship_replay_run_dir_takes_medium_and_its_replay_from_that_run(
     ] == [(e["until_step"], e["file"]) for e in with_replay["replay_schedule"]]
     assert with_replay["source"]["replay_update_every"] == 1
     for entry in with_replay["snapshots"]:  # every named file shipped, with its hash
-        assert offline_data._sha256(str(tmp_path / "hopper" / entry["file"])) == entry["sha256"]
+        assert offline_data.file_sha256(str(tmp_path / "hopper" / entry["file"])) == entry["sha256"]
     built = {}
     for root in (shipped_root, str(tmp_path)):
         old = offline_data.DATA_ROOT
