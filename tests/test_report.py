@@ -202,7 +202,7 @@ def test_report_cis_are_the_same_every_time_and_leave_numpys_rng_alone():
     assert report.aggregate_iqm(scores, reps=500, seed=1)[1:3] != first[0][1:3]  # the seed is used
 
 
-@pytest.mark.parametrize("sweep_name", ["hopper-b0.05", "table1-b0.01"])
+@pytest.mark.parametrize("sweep_name", ["hopper-b0.05", "table1-b0.01", "table1-b0.05"])
 def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     """The run folders committed under results/ give the committed table again, and
     docs/results.md (and, for the hopper sweep, the README) quotes that table verbatim: no
