@@ -6,6 +6,7 @@
     python report.py curves runs/irmirl-hopper-* --out curves.png  # any metric of given run folders
     python report.py curves runs/a runs/b --metric eval/d4rl_normalized_score \\
         --label i-RMIRL --label BC
+    python report.py transfer results/transfer-hopper   # transfer.py's runs: transfer.md, .png
 
 It reads what the runs wrote: a sweep's sweep.json (its runs, started or not), each run
 folder's args.json (what it was started with) and metrics.jsonl (common.read_metrics), and the
@@ -14,7 +15,9 @@ final IQM, the paper's numbers beside them; the aggregate IQM with a stratified 
 (rliable, else bootstrap_iqm_ci); Fig. 2, i-RMIRL's TD weight x expert ratio grid; Fig. 3, the
 learning curves of Table 1's settings; the cost of the full-length Table 1 at the logged speeds.
 `curves` plots one metric of given run folders against the step, runs sharing a label averaged
-(e.g. seeds), the band their min-max. `python sweep.py report ...` is the same program.
+(e.g. seeds), the band their min-max; `transfer` tables transfer.py's runs (what SAC maximised,
+its true-reward scores in the shifted env, the zero-shot policies). `python sweep.py report ...`
+is the same program.
 Figures need matplotlib (pip install -e ".[report]"). Docs: docs/sweep.md.
 """
 
@@ -774,6 +777,139 @@ def curves_main(args):
     return args.out
 
 
+# ================================================================ reward transfer (transfer.py)
+TRANSFER_REWARDS = {
+    "true": "the true reward (the ceiling)",
+    "alive": "a constant alive bonus (the floor)",
+    "irmirl": "i-RMIRL's implicit reward",
+    "rmirl": "RMIRL's reward r(s,a)",
+    "recoil": "RECOIL's implicit reward",
+}
+ZERO_SHOT_POLICIES = {"expert": "the shipped expert", "bc": "BC", "irmirl": "i-RMIRL",
+                      "rmirl": "RMIRL", "recoil": "RECOIL"}  # fmt: skip
+
+
+def transfer_runs(folder):
+    """transfer.py's run folders under `folder` (those with shift.json), in TRANSFER_REWARDS'
+    order: what SAC maximised, its shift and seed, its metrics."""
+    runs = []
+    for name in sorted(os.listdir(folder)):
+        path = os.path.join(folder, name)
+        if not os.path.isfile(os.path.join(path, "shift.json")):
+            continue
+        with open(os.path.join(path, "shift.json")) as f:
+            shift = json.load(f)
+        args, rows = saved_args(path), read_metrics(path)
+        zero = {k.split("/")[1] for r in rows.values() for k in r if k.startswith("zero_shot/")}
+        # a learned reward is named by the script of its run (its zero-shot policy)
+        label = shift["reward"]
+        if label == "learned":
+            label = next(iter(zero & {"irmirl", "rmirl", "recoil"}), "learned")
+        runs.append(
+            dict(name=name, label=label, env=shift["env"], shift=shift["shift"], seed=args["seed"],
+                 total_steps=args["total_steps"], rows=rows)
+        )  # fmt: skip
+    order = list(TRANSFER_REWARDS) + ["none", "learned"]
+    return sorted(runs, key=lambda r: (r["env"], str(r["shift"]), _index(order, r["label"])))
+
+
+def transfer_markdown(runs):
+    """Two tables: SAC's true-reward scores in the shifted env per reward, and the zero-shot
+    scores of every policy the runs evaluated there."""
+    shift = lambda r: ", ".join(f"{k}={v:g}" for k, v in r["shift"].items()) or "none"  # noqa: E731
+    lines = [
+        "| env | shift | SAC maximises | seed | env steps | true return | normalised | D4RL "
+        "| best periodic normalised (step) | return under its reward | updates/s |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    zero_shot = {}
+    for run in runs:
+        rows = run["rows"]
+        for k, v in rows.get(0, {}).items():
+            if k.startswith("zero_shot/"):
+                _, policy, metric = k.split("/")
+                zero_shot.setdefault((run["env"], shift(run), run["seed"], policy), {})[metric] = v
+        if run["label"] == "none":
+            continue
+        last = max(rows) if rows else 0
+        final = rows.get(run["total_steps"], {}) if last == run["total_steps"] else {}
+        periodic = [(r["eval/normalized_score"], s) for s, r in rows.items()
+                    if "eval/normalized_score" in r and s != run["total_steps"]]  # fmt: skip
+        best = max(periodic, default=None)
+        speeds = [r["charts/updates_per_second"] for r in rows.values()
+                  if "charts/updates_per_second" in r]  # fmt: skip
+        steps = _steps(run["total_steps"]) + ("" if final else f" (at {_steps(last)})")
+        lines.append(
+            f"| {run['env']} | {shift(run)} | {TRANSFER_REWARDS.get(run['label'], run['label'])} "
+            f"| {run['seed']} | {steps} | {_one(final, 'eval/return')} "
+            f"| {_one(final, 'eval/normalized_score')} "
+            f"| {_one(final, 'eval/d4rl_normalized_score')} "
+            f"| {f'{best[0]:.1f} ({_steps(best[1])})' if best else '-'} "
+            f"| {_one(final, 'eval/reward_return')} "
+            f"| {f'{np.mean(speeds):.1f}' if speeds else '-'} |"
+        )
+    lines += [
+        "",
+        "| env | shift | zero-shot policy | seed | true return | normalised | D4RL |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for (env, shifted, seed, policy), m in sorted(
+        zero_shot.items(), key=lambda kv: (kv[0][:3], _index(list(ZERO_SHOT_POLICIES), kv[0][3]))
+    ):
+        lines.append(
+            f"| {env} | {shifted} | {ZERO_SHOT_POLICIES.get(policy, policy)} | {seed} "
+            f"| {m['return']:.1f} "
+            f"| {m['normalized_score']:.1f} | {m['d4rl_normalized_score']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _steps(n):
+    return f"{n // 1000}k" if n and n % 1000 == 0 else str(n)
+
+
+def _one(metrics, key):
+    return f"{metrics[key]:.1f}" if key in metrics else "-"
+
+
+def transfer_main(args):
+    """transfer.md (and with matplotlib transfer.png, SAC's true-reward curves) of a folder of
+    transfer.py runs."""
+    if not os.path.isdir(args.folder):
+        raise UserError(f"{args.folder}: no such folder; give the --out folder of transfer.py runs")
+    runs = transfer_runs(args.folder)
+    if not runs:
+        raise UserError(f"{args.folder}: no transfer.py run folders (with shift.json) in it")
+    out = args.out or os.path.join(args.folder, "report")
+    if problem := common.folder_problem(out):
+        raise UserError(f"{out}: {problem}; give the report an --out folder you can write")
+    os.makedirs(out, exist_ok=True)
+    markdown = transfer_markdown(runs)
+    written = [os.path.join(out, "transfer.md")]
+    with common.atomic_write(written[0]) as tmp, open(tmp, "w") as f:
+        f.write(markdown)
+    if not args.no_figures:
+        plt = pyplot()
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+        for run in runs:
+            points = sorted((s, r["eval/normalized_score"]) for s, r in run["rows"].items()
+                            if "eval/normalized_score" in r)  # fmt: skip
+            if points:
+                steps, values = np.array(points).T
+                label = TRANSFER_REWARDS.get(run["label"], run["label"])
+                ax.plot(steps / 1000, values, label=label)
+        ax.set_xlabel("SAC env steps in the shifted env (thousands)")
+        ax.set_ylabel("true return, normalised (100 = expert, unshifted)")
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        written.append(_save(fig, os.path.join(out, "transfer.png"), plt))
+    print(markdown)
+    print("wrote " + ", ".join(written))
+    return markdown
+
+
 def pyplot():
     try:
         import matplotlib
@@ -788,6 +924,17 @@ def pyplot():
 # ================================================================ command line
 def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["transfer"]:
+        p = common.ArgumentParser(
+            prog="report.py transfer",
+            description="The table (and curves) of a folder of transfer.py runs.",
+        )
+        p.add_argument("folder", help="the --out folder of transfer.py runs")
+        p.add_argument("--out", default=None, help="where to write (default FOLDER/report)")
+        p.add_argument("--no-figures", action="store_true", help="the table alone")
+        args = p.parse_args(argv[1:])
+        args.command = "transfer"
+        return args
     if argv[:1] == ["curves"]:
         p = common.ArgumentParser(
             prog="report.py curves", description="Curves of one metric of run folders, to a PNG."
@@ -806,7 +953,8 @@ def parse_args(argv=None):
         return args
     p = common.ArgumentParser(
         description=__doc__.split("\n\n")[0],
-        epilog="`report.py curves RUN...` plots a metric of given run folders.",
+        epilog="`report.py curves RUN...` plots a metric of given run folders; "
+        "`report.py transfer FOLDER` tables transfer.py's runs.",
     )
     p.add_argument("sweep_dir", help="a sweep's --sweep-dir, or any folder of run folders")
     p.add_argument("--out", default=None, help="where to write (default SWEEP_DIR/report)")
@@ -828,7 +976,7 @@ def parse_args(argv=None):
 
 
 def main(args):
-    return curves_main(args) if args.command == "curves" else report_main(args)
+    return {"curves": curves_main, "transfer": transfer_main}.get(args.command, report_main)(args)
 
 
 if __name__ == "__main__":

@@ -503,3 +503,60 @@ def test_bad_input_is_one_line_exit_2_nothing_written(irl_runs, tmp_path, capsys
             err,
         )
         assert not out.exists(), flags
+
+
+def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path, capsys):
+    """`report.py transfer` puts each run's final true-reward scores in the row of the reward SAC
+    maximised, and every zero-shot policy's scores in the second table, as the runs logged them."""
+    import report
+
+    out = str(tmp_path / "runs")
+    finals = {
+        "i-RMIRL's implicit reward": transfer_run(
+            "--run", irl_runs["irmirl"], "--bc-run", irl_runs["bc"], "--shift", "torso-mass=1.5",
+            "--out", out,
+        ),
+        "the true reward (the ceiling)": transfer_run(
+            "--reward", "true", "--shift", "torso-mass=1.5", "--out", out, "--seed", "2"
+        ),
+    }  # fmt: skip
+    # a run that has not reached its --total-steps: no final scores, its last step shown
+    transfer_run("--reward", "alive", "--shift", "torso-mass=1.5", "--out", out)
+    folder = next(p for p in os.listdir(out) if "-alive-" in p)
+    path = os.path.join(out, folder, "metrics.jsonl")
+    kept = [line for line in open(path) if json.loads(line)["step"] <= 30]
+    unfinished_at_30 = [json.loads(line) for line in kept if "eval/return" in line][-1][
+        "eval/normalized_score"
+    ]
+    with open(path, "w") as f:
+        f.writelines(kept)
+    markdown = report.main(report.parse_args(["transfer", out, "--no-figures"]))
+    assert os.path.isfile(os.path.join(out, "report", "transfer.md"))
+    table = {}
+    for line in markdown.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 11 and cells[0] == "hopper":
+            table[cells[2]] = cells
+    for label, final in finals.items():
+        cells = table[label]
+        assert cells[1] == "torso-mass=1.5" and cells[4] == "60"
+        assert cells[5:8] == [f"{final[f'eval/{k}']:.1f}" for k in
+                              ("return", "normalized_score", "d4rl_normalized_score")]  # fmt: skip
+    learned = finals["i-RMIRL's implicit reward"]
+    assert table["i-RMIRL's implicit reward"][9] == f"{learned['eval/reward_return']:.1f}"
+    assert table["the true reward (the ceiling)"][9] == "-"  # SAC maximised the true return
+    assert table["the true reward (the ceiling)"][3] == "2"
+    alive = table["a constant alive bonus (the floor)"]
+    assert alive[4] == "60 (at 30)" and alive[5:8] == ["-", "-", "-"]
+    assert alive[8] == f"{unfinished_at_30:.1f} (30)"  # its periodic evaluation stays
+    zero = {}
+    for line in markdown.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 7 and cells[0] == "hopper":
+            zero[(cells[2], cells[3])] = cells[4:]
+    for policy, name in (("the shipped expert", "expert"), ("i-RMIRL", "irmirl"), ("BC", "bc")):
+        assert zero[(policy, "1")] == [
+            f"{learned[f'zero_shot/{name}/{k}']:.1f}"
+            for k in ("return", "normalized_score", "d4rl_normalized_score")
+        ]
+    assert ("the shipped expert", "2") in zero and ("BC", "2") not in zero
