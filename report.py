@@ -361,8 +361,10 @@ def build_report(sweep_dir, reps=2000, curve_reps=500, workers=(1, 8, 24, 72)):
         per_task = [sorted(g, key=lambda r: r["seed"]) for g in cells.values()]
         total = sum(len(used[k]) for k in cells)
         finished = sum(len(t) for t in per_task)
-        entry = {"tasks": len(per_task), "runs": total, "finished": finished}
-        if per_task and finished == total and len({len(t) for t in per_task}) == 1:
+        entry = {"tasks": len(per_task), "runs": total, "finished": finished,
+                 "seeds_per_task": sorted({len(t) for t in per_task})}  # fmt: skip
+        # the stratified bootstrap resamples a runs x tasks matrix: equal seeds per task
+        if per_task and finished == total and len(entry["seeds_per_task"]) == 1:
             matrix = np.array([[r["final"] for r in t] for t in per_task]).T
             point, low, high, method = aggregate_iqm(matrix, reps)
             entry |= {"iqm": point, "ci95": [low, high], "method": method}
@@ -499,11 +501,13 @@ def table_markdown(report, algos):
     agg = []
     for algo in algos:
         a = report["aggregate"][algo]
-        agg.append(
-            f"{a['iqm']:.1f} [{a['ci95'][0]:.1f}, {a['ci95'][1]:.1f}]"
-            if "iqm" in a
-            else f"— ({a['finished']}/{a['runs']})"
-        )
+        if "iqm" in a:
+            agg.append(f"{a['iqm']:.1f} [{a['ci95'][0]:.1f}, {a['ci95'][1]:.1f}]")
+        elif a["finished"] == a["runs"] and a["runs"]:
+            seeds = ", ".join(map(str, a["seeds_per_task"]))
+            agg.append(f"— (unequal seeds per task: {seeds})")
+        else:
+            agg.append(f"— ({a['finished']}/{a['runs']})")
     lines.append("| **aggregate IQM** | 95% CI | " + " | ".join(agg) + " |")
     methods = sorted({a["method"] for a in report["aggregate"].values() if "method" in a})
     lines += ["",

@@ -104,6 +104,18 @@ def test_a_run_whose_attempt_was_interrupted_is_reported_so_not_as_in_progress(t
     assert f"`{key}`: interrupted (step 500)" in result["markdown"]
 
 
+def test_the_aggregate_waits_for_equal_seeds_per_task_and_says_so(tmp_path):
+    for env, seeds in (("hopper", (1, 2)), ("walker2d", (1,))):
+        for seed in seeds:
+            fabricate(tmp_path, "recoil", env, "medium-replay", seed, 80.0 + seed)
+    result = report.build_report(str(tmp_path), reps=50, curve_reps=10)
+    assert "iqm" not in result["aggregate"]["recoil"]
+    assert "| **aggregate IQM** | 95% CI | — (unequal seeds per task: 1, 2) |" in result["markdown"]
+    fabricate(tmp_path, "recoil", "walker2d", "medium-replay", 2, 82.0)
+    result = report.build_report(str(tmp_path), reps=50, curve_reps=10)
+    assert result["aggregate"]["recoil"]["iqm"] == pytest.approx(81.5)
+
+
 def test_report_table_marks_unfinished_runs_and_quotes_the_paper(fabricated):
     result = report.build_report(fabricated, reps=500, curve_reps=50)
     rows = {(r["env"], r["dataset"]): r["cells"] for r in result["table1"]}
