@@ -560,3 +560,17 @@ def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path,
             for k in ("return", "normalized_score", "d4rl_normalized_score")
         ]
     assert ("the shipped expert", "2") in zero and ("BC", "2") not in zero
+
+
+def test_the_committed_transfer_report_regenerates_and_is_the_docs():
+    """results/transfer-hopper's runs give its committed transfer.md again, and docs/transfer.md
+    quotes it verbatim: no number there drifts from the runs."""
+    import report
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    folder = os.path.join(root, "results", "transfer-hopper")
+    with open(os.path.join(folder, "report", "transfer.md")) as f:
+        committed = f.read().strip()
+    assert report.transfer_markdown(report.transfer_runs(folder)).strip() == committed
+    with open(os.path.join(root, "docs", "transfer.md")) as f:
+        assert committed in f.read()
