@@ -217,8 +217,8 @@ def test_report_cis_are_the_same_every_time_and_leave_numpys_rng_alone():
 @pytest.mark.parametrize("sweep_name", ["hopper-b0.05", "table1-b0.01", "table1-b0.05"])
 def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     """The run folders committed under results/ give the committed table again, and
-    docs/results.md (and, for the hopper sweep, the README) quotes that table verbatim: no
-    number there drifts from the code or the runs."""
+    docs/results.md quotes that table verbatim (and, for the hopper sweep, the README its
+    headline table and flags): no number there drifts from the code or the runs."""
     pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[result]")')
     folder = os.path.join(ROOT, "results", sweep_name)
     with open(os.path.join(folder, "report", "table1.md")) as f:
@@ -227,9 +227,13 @@ def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     assert result["markdown"].strip() == committed
     with open(os.path.join(ROOT, "docs", "results.md")) as f:
         assert committed in f.read()
-    if sweep_name == "hopper-b0.05":
+    if sweep_name == "hopper-b0.05":  # the README quotes the headline table and its flags
         with open(os.path.join(ROOT, "README.md")) as f:
-            assert committed in f.read()
+            readme = f.read()
+        headline = committed.split("\n\nThe same runs on our normalisation")[0]
+        assert headline.count("|\n") > 3 and headline in readme
+        flags = [line for line in committed.splitlines() if line.startswith("Non-default flags")]
+        assert len(flags) == 1 and flags[0] in readme
 
 
 def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
