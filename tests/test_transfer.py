@@ -564,7 +564,7 @@ def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path,
 
 def test_the_committed_transfer_report_regenerates_and_is_the_docs():
     """results/transfer-hopper's runs give its committed transfer.md again, and docs/transfer.md
-    quotes it verbatim: no number there drifts from the runs."""
+    quotes it verbatim (the README its SAC table): no number there drifts from the runs."""
     import report
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -574,3 +574,6 @@ def test_the_committed_transfer_report_regenerates_and_is_the_docs():
     assert report.transfer_markdown(report.transfer_runs(folder)).strip() == committed
     with open(os.path.join(root, "docs", "transfer.md")) as f:
         assert committed in f.read()
+    sac_table = committed.split("\n\n")[0]  # the README quotes the SAC rows
+    with open(os.path.join(root, "README.md")) as f:
+        assert sac_table.count("| hopper |") >= 4 and sac_table in f.read()
