@@ -817,10 +817,23 @@ def transfer_runs(folder):
     return sorted(runs, key=lambda r: (r["env"], str(r["shift"]), _index(order, r["label"])))
 
 
+def shift_text(run):
+    return ", ".join(f"{k}={v:g}" for k, v in run["shift"].items()) or "none"
+
+
+def transfer_curve_label(run, runs):
+    """What SAC maximised, plus the env, shift or seed where the runs of one figure differ in
+    it (a control run without the shift beside the shifted ones must not share their label)."""
+    label = TRANSFER_REWARDS.get(run["label"], run["label"])
+    parts = {"env": lambda r: r["env"], "shift": shift_text, "seed": lambda r: f"seed {r['seed']}"}
+    extra = [part(run) for part in parts.values() if len({part(r) for r in runs}) > 1]
+    return label + (f" ({', '.join(extra)})" if extra else "")
+
+
 def transfer_markdown(runs):
     """Two tables: SAC's true-reward scores in the shifted env per reward, and the zero-shot
     scores of every policy the runs evaluated there."""
-    shift = lambda r: ", ".join(f"{k}={v:g}" for k, v in r["shift"].items()) or "none"  # noqa: E731
+    shift = shift_text
     lines = [
         "| env | shift | SAC maximises | seed | env steps | true return | normalised | D4RL "
         "| best periodic normalised (step) | return under its reward | updates/s |",
@@ -894,19 +907,18 @@ def transfer_main(args):
         f.write(markdown)
     if not args.no_figures:
         plt = pyplot()
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+        fig, ax = plt.subplots(figsize=(9, 4), dpi=120)
         for run in runs:
             points = sorted((s, r["eval/normalized_score"]) for s, r in run["rows"].items()
                             if "eval/normalized_score" in r)  # fmt: skip
             if points:
                 steps, values = np.array(points).T
-                label = TRANSFER_REWARDS.get(run["label"], run["label"])
-                ax.plot(steps / 1000, values, label=label)
-        ax.set_xlabel("SAC env steps in the shifted env (thousands)")
+                ax.plot(steps / 1000, values, label=transfer_curve_label(run, runs))
+        ax.set_xlabel("SAC env steps (thousands)")
         ax.set_ylabel("true return, normalised (100 = expert, unshifted)")
         ax.grid(alpha=0.3)
         if ax.lines:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))  # off the curves
         fig.tight_layout()
         written.append(_save(fig, os.path.join(out, "transfer.png"), plt))
     print(markdown)

@@ -562,6 +562,25 @@ def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path,
     assert ("the shipped expert", "2") in zero and ("BC", "2") not in zero
 
 
+def test_transfer_curve_labels_name_the_shift_where_the_runs_differ_in_it():
+    """A control run without the shift beside the shifted runs of the same reward gets its own
+    label in transfer.png; where every run shares env, shift and seed, the label is the reward."""
+    import report
+
+    shifted = dict(label="recoil", env="hopper", shift={"torso-mass": 1.5}, seed=1)
+    control = dict(shifted, shift={"torso-mass": 1.0})
+    ceiling = dict(shifted, label="true")
+    runs = [shifted, control, ceiling]
+    assert [report.transfer_curve_label(r, runs) for r in runs] == [
+        "RECOIL's implicit reward (torso-mass=1.5)",
+        "RECOIL's implicit reward (torso-mass=1)",
+        "the true reward (the ceiling) (torso-mass=1.5)",
+    ]
+    assert report.transfer_curve_label(shifted, [shifted, ceiling]) == "RECOIL's implicit reward"
+    other_seed = dict(ceiling, seed=2)
+    assert report.transfer_curve_label(other_seed, [shifted, other_seed]).endswith("(seed 2)")
+
+
 def test_the_committed_transfer_report_regenerates_and_is_the_docs():
     """results/transfer-hopper's runs give its committed transfer.md again, and docs/transfer.md
     quotes it verbatim (the README its SAC table): no number there drifts from the runs."""
