@@ -132,7 +132,9 @@ def setup(args):
     device = common.get_device(args.device)
     common.set_seed(args.seed)
     # N random full-length expert trajectories + held-out ones for validation
-    expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
+    expert_all = common.load_dataset(
+        args.env, args.expert_dataset, args.data_dir, progress=not args.no_progress
+    )
     expert, heldout = common.sample_expert_trajectories(
         expert_all,
         args.num_expert_trajs,

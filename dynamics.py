@@ -475,7 +475,9 @@ def load_irl_data(args, device):
     a random subset), both normalised with the statistics of D^E and D^S combined, and D^ES,
     the rows the dynamics model is fitted to. irmirl.py and rmirl.py load here, so that they
     fit, and share, one dynamics model."""
-    expert_all = load_dataset(args.env, args.expert_dataset, args.data_dir)
+    expert_all = load_dataset(
+        args.env, args.expert_dataset, args.data_dir, progress=not args.no_progress
+    )
     expert, heldout = sample_expert_trajectories(
         expert_all,
         args.num_expert_trajs,
@@ -483,7 +485,7 @@ def load_irl_data(args, device):
         source=args.expert_dataset,
         allow_terminated=args.allow_terminated_demos,
     )
-    subopt = load_dataset(args.env, args.dataset, args.data_dir)
+    subopt = load_dataset(args.env, args.dataset, args.data_dir, progress=not args.no_progress)
     if len(subopt["observations"]) > args.max_suboptimal:
         rng = np.random.default_rng(args.seed)
         subopt = select(

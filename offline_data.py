@@ -197,11 +197,13 @@ def builtin_path(env, dataset, directory=None):
     return os.path.join(data_dir(directory), f"{env}-{dataset}-v1.hdf5")
 
 
-def load_dataset(env, dataset, data_dir=None):
+def load_dataset(env, dataset, data_dir=None, progress=True):
     """Load `dataset` for `env` as a dict of numpy arrays with D4RL's keys.
 
     `dataset` is a built-in name (built from the shipped snapshots on first use
     and cached), a path to a D4RL-layout hdf5 file, or `minari:<dataset_id>`.
+    `progress=False` (the scripts' --no-progress) builds without the bar, whose
+    carriage-return updates would fill a log file.
     """
     if env not in ENV_IDS:
         raise UserError(f"unknown env {env!r}; choose one of: {', '.join(ENV_IDS)}")
@@ -210,7 +212,7 @@ def load_dataset(env, dataset, data_dir=None):
         source = dataset
     elif dataset in BUILTIN_DATASETS:
         source = builtin_path(env, dataset, data_dir)
-        data = _load_builtin(env, dataset, source)
+        data = _load_builtin(env, dataset, source, progress)
     elif dataset.endswith((".hdf5", ".h5")) or os.path.sep in dataset or os.path.exists(dataset):
         if os.path.isdir(dataset):
             raise UserError(
@@ -245,7 +247,7 @@ def load_dataset(env, dataset, data_dir=None):
     return data
 
 
-def _load_builtin(env, dataset, path):
+def _load_builtin(env, dataset, path, progress=True):
     """The cached built-in dataset at `path`, built first when it is missing or stale. The cache
     is ours to repair: a corrupt file is moved aside (one line on stderr) and rebuilt. Checking and
     building hold a lock on the file, so that two runs that need it build it once. A cache folder
@@ -282,7 +284,7 @@ def _load_builtin(env, dataset, path):
             os.replace(path, aside)
         if note:
             print(note, file=sys.stderr, flush=True)
-        build_dataset(env, dataset, path)
+        build_dataset(env, dataset, path, progress=progress)
         return read_d4rl_hdf5(path)
 
 

@@ -440,7 +440,9 @@ def setup(args):
     device = common.get_device(args.device)
     common.set_seed(args.seed)
     # 20 random complete expert trajectories (+ held-out ones), the suboptimal data (<= 1M rows)
-    expert_all = common.load_dataset(args.env, args.expert_dataset, args.data_dir)
+    expert_all = common.load_dataset(
+        args.env, args.expert_dataset, args.data_dir, progress=not args.no_progress
+    )
     expert, heldout = common.sample_expert_trajectories(
         expert_all,
         args.num_expert_trajs,
@@ -448,7 +450,9 @@ def setup(args):
         source=args.expert_dataset,
         allow_terminated=args.allow_terminated_demos,
     )
-    subopt = common.load_dataset(args.env, args.dataset, args.data_dir)
+    subopt = common.load_dataset(
+        args.env, args.dataset, args.data_dir, progress=not args.no_progress
+    )
     if len(subopt["observations"]) > args.max_suboptimal:
         rng = np.random.default_rng(args.seed)
         subopt = common.select(

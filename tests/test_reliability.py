@@ -529,6 +529,32 @@ def test_two_runs_needing_one_dataset_build_it_once(tiny_builds, tmp_path, monke
     assert "waiting for another run building" in capsys.readouterr().err
 
 
+class BuildStarted(Exception):
+    """Raised by a stand-in for the dataset builder: the flag it was given is all a test needs."""
+
+
+@pytest.mark.parametrize("quiet", [True, False], ids=["no-progress", "progress"])
+@pytest.mark.parametrize("name", PRESENT)
+def test_no_progress_also_silences_a_built_in_dataset_build(
+    name, quiet, hopper_files, tmp_path, monkeypatch
+):
+    """--no-progress is for log files: a built-in dataset built on a run's first use must not write
+    its bar there either (before, a sweep's log.txt held a minute of carriage-return updates)."""
+    asked = []
+
+    def build(env, dataset, path, *args, progress=True, **kwargs):
+        asked.append(progress)
+        raise BuildStarted
+
+    monkeypatch.setattr(offline_data, "build_dataset", build)
+    flags = argv(name, hopper_files, tmp_path / "out", tmp_path / "cache")
+    flags = [f for f in flags if quiet or f != "--no-progress"] + ["--expert-dataset", "expert"]
+    module = script(name)
+    with pytest.raises(BuildStarted):
+        module.main(module.parse_args(flags))
+    assert asked == [not quiet]
+
+
 # ---------------------------------------------------------------- beyond the list
 def test_a_file_built_for_another_env_is_refused(tmp_path):
     """walker2d and halfcheetah data have the same dimensions; our files say which env they are."""
