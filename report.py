@@ -515,6 +515,7 @@ def table_markdown(report, algos):
               f"{', '.join(methods) or 'not computed yet'}; BC and IBC count each env once (they "
               "use no suboptimal data)."]  # fmt: skip
     lines += ours_markdown(report, algos)
+    lines += fig2_markdown(report)
     pending = [r for r in report["runs"] if r["status"] != "finished"]
     if pending:
         lines += ["", f"† seeds finished / runs. Not averaged in ({len(pending)}):"]
@@ -605,6 +606,99 @@ def fig2_data(groups):
             "cells": cells, "other_flags": json.loads(base),
         })  # fmt: skip
     return out
+
+
+def fig2_trends(grid):
+    """The paper's three Fig. 2 claims, read off one grid's IQMs (None where a cell the claim
+    needs has no finished run): higher TD weight hurts (at each expert ratio, the lowest TD
+    weight scores above the highest), a higher expert ratio helps (at each TD weight, the highest
+    ratio above the lowest), and the lowest ratio suffers most from a high TD weight (its drop
+    from the lowest to the highest TD weight exceeds the highest ratio's)."""
+    iqm = {(c["td_weight"], c["expert_ratio"]): c["iqm"] for c in grid["cells"]}
+    tds, ratios = grid["td_weight"], grid["expert_ratio"]
+    lo_td, hi_td, lo_ratio, hi_ratio = tds[0], tds[-1], ratios[0], ratios[-1]
+
+    def pairs(fixed, moved, key):  # (fixed value, score at the low end, at the high end)
+        out = [(f, iqm.get(key(f, moved[0])), iqm.get(key(f, moved[-1]))) for f in fixed]
+        return [(f, a, b) for f, a, b in out if a is not None and b is not None]
+
+    td_pairs = pairs(ratios, tds, lambda e, t: (t, e))
+    ratio_pairs = pairs(tds, ratios, lambda t, e: (t, e))
+    drops = {e: a - b for e, a, b in td_pairs}
+    trends = []
+    if len(tds) > 1 and td_pairs:
+        trends.append({
+            "claim": "higher TD weight hurts", "moved": "td_weight", "from": lo_td, "to": hi_td,
+            "per": "expert_ratio", "pairs": td_pairs,
+            "holds": sum(a > b for _, a, b in td_pairs), "of": len(td_pairs),
+        })  # fmt: skip
+    if len(ratios) > 1 and ratio_pairs:
+        trends.append({
+            "claim": "higher expert ratio helps", "moved": "expert_ratio", "from": lo_ratio,
+            "to": hi_ratio, "per": "td_weight", "pairs": ratio_pairs,
+            "holds": sum(b > a for _, a, b in ratio_pairs), "of": len(ratio_pairs),
+        })  # fmt: skip
+    if len(tds) > 1 and len(ratios) > 1 and lo_ratio in drops and hi_ratio in drops:
+        trends.append({
+            "claim": "the lowest expert ratio suffers most from a high TD weight",
+            "drops": {lo_ratio: drops[lo_ratio], hi_ratio: drops[hi_ratio]},
+            "holds": int(drops[lo_ratio] > drops[hi_ratio]), "of": 1,
+        })  # fmt: skip
+    return trends
+
+
+def fig2_markdown(report):
+    """Each Fig. 2 grid as a table (rows TD weight, columns expert ratio) and the paper's three
+    claims on it: which hold, with the numbers they rest on."""
+    lines = []
+    for g in report["fig2"]:
+        cells = {(c["td_weight"], c["expert_ratio"]): c for c in g["cells"]}
+        flags = f" (other non-default flags: {g['other_flags']})" if g["other_flags"] else ""
+        lines += [
+            "",
+            f"Fig. 2, i-RMIRL on {g['env']} {g['dataset']}{flags}: D4RL-normalised IQM across "
+            "seeds of each run's final score (IQM of its final episodes); † seeds finished / runs.",
+            "",
+            "| TD weight ↓, expert ratio → | "
+            + " | ".join(f"{e:g}" for e in g["expert_ratio"])
+            + " |",
+            "|---|" + "---:|" * len(g["expert_ratio"]),
+        ]
+        for t in g["td_weight"]:
+            row = []
+            for e in g["expert_ratio"]:
+                c = cells.get((t, e))
+                if c is None or c["iqm"] is None:
+                    row.append("—" if c is None else f"— (0/{c['runs']})")
+                else:
+                    mark = "" if c["finished"] == c["runs"] else f" †{c['finished']}/{c['runs']}"
+                    row.append(f"{c['iqm']:.1f}{mark}")
+            lines.append(f"| {t:g} | " + " | ".join(row) + " |")
+        lines += ["", "The paper's claims on this grid:"]
+        for tr in fig2_trends(g):
+            verdict = (
+                "holds"
+                if tr["holds"] == tr["of"]
+                else (
+                    "does not hold" if tr["holds"] == 0 else f"holds at {tr['holds']} of {tr['of']}"
+                )
+            )
+            if "drops" in tr:
+                (lo, d_lo), (hi, d_hi) = tr["drops"].items()
+                lines.append(
+                    f"- {tr['claim']}: **{verdict}** (drop from TD weight {g['td_weight'][0]:g} "
+                    f"to {g['td_weight'][-1]:g}: {d_lo:.1f} at ratio {lo:g}, {d_hi:.1f} at "
+                    f"ratio {hi:g})"
+                )
+            else:
+                names = {"td_weight": "TD weight", "expert_ratio": "expert ratio"}
+                per = names[tr["per"]]
+                numbers = ", ".join(f"{f:g}: {a:.1f} → {b:.1f}" for f, a, b in tr["pairs"])
+                lines.append(
+                    f"- {tr['claim']} ({names[tr['moved']]} {tr['from']:g} → "
+                    f"{tr['to']:g}, per {per}): **{verdict}** ({numbers})"
+                )
+    return lines
 
 
 def fig3_data(used, reps):

@@ -185,6 +185,55 @@ def test_report_fig2_grid_and_fig3_curves(fabricated, tmp_path):
             assert os.path.getsize(tmp_path / name) > 0
 
 
+def test_report_tables_fig2_and_says_which_of_the_papers_claims_hold(fabricated):
+    md = report.build_report(fabricated, reps=50, curve_reps=10)["markdown"]
+    # 50 x ratio + 10 / TD weight; (2, 0) has 2 of 3 seeds; (0.5, 0.5) is Table 1's 95.0
+    assert "| TD weight ↓, expert ratio → | 0 | 0.5 | 1 |" in md
+    assert "| 0.5 | 20.0 | 95.0 | 70.0 |" in md and "| 2 | 5.0 †2/3 | 30.0 | 55.0 |" in md
+    assert (
+        "- higher TD weight hurts (TD weight 0.5 → 2, per expert ratio): **holds** "
+        "(0: 20.0 → 5.0, 0.5: 95.0 → 30.0, 1: 70.0 → 55.0)" in md
+    )
+    assert (
+        "- higher expert ratio helps (expert ratio 0 → 1, per TD weight): **holds** "
+        "(0.5: 20.0 → 70.0, 1: 10.0 → 60.0, 2: 5.0 → 55.0)" in md
+    )
+    # both ends drop by 15: the lowest ratio does not suffer more
+    assert (
+        "- the lowest expert ratio suffers most from a high TD weight: **does not hold** "
+        "(drop from TD weight 0.5 to 2: 15.0 at ratio 0, 15.0 at ratio 1)" in md
+    )
+
+
+def grid(scores):
+    """A Fig. 2 grid of TD weight {0.5, 1, 2} x expert ratio {0, 0.5, 1}; `scores` by rows."""
+    tds, ratios = [0.5, 1.0, 2.0], [0.0, 0.5, 1.0]
+    cells = [
+        {"td_weight": t, "expert_ratio": e, "iqm": v, "finished": 2, "runs": 2}
+        for t, row in zip(tds, scores)
+        for e, v in zip(ratios, row)
+    ]
+    return {"td_weight": tds, "expert_ratio": ratios, "cells": cells}
+
+
+def test_fig2_trends_count_each_claim_where_it_holds_and_skip_missing_cells():
+    # the paper's shape: TD weight hurts, most at ratio 0; the ratio helps
+    hurts, helps, most = report.fig2_trends(grid([[60, 80, 95], [30, 70, 92], [5, 60, 90]]))
+    assert (hurts["holds"], hurts["of"], helps["holds"], helps["of"]) == (3, 3, 3, 3)
+    assert most["drops"] == {0.0: 55, 1.0: 5} and most["holds"] == 1
+    # the opposite grid: every claim fails
+    hurts, helps, most = report.fig2_trends(grid([[5, 60, 90], [30, 70, 92], [60, 80, 95]]))
+    assert (hurts["holds"], helps["holds"], most["holds"]) == (0, 3, 0)
+    hurts, helps, most = report.fig2_trends(grid([[90, 60, 5], [92, 70, 30], [95, 80, 60]]))
+    assert (hurts["holds"], helps["holds"], most["holds"]) == (0, 0, 1)
+    # a mixed grid, and a missing corner: the claims count only the pairs they can read
+    hurts, helps = report.fig2_trends(grid([[None, 80, 95], [30, 70, 92], [5, 85, 99]]))
+    assert (hurts["holds"], hurts["of"]) == (0, 2) and hurts["pairs"] == [
+        (0.5, 80, 85), (1.0, 95, 99)
+    ]  # fmt: skip
+    assert (helps["holds"], helps["of"]) == (2, 2)
+
+
 def test_aggregate_ci_rliable_matches_the_fallback(monkeypatch):
     pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[report]")')
     scores = np.random.default_rng(0).normal(80, 10, size=(3, 6))
