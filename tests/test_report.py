@@ -263,11 +263,25 @@ def test_report_cis_are_the_same_every_time_and_leave_numpys_rng_alone():
     assert report.aggregate_iqm(scores, reps=500, seed=1)[1:3] != first[0][1:3]  # the seed is used
 
 
-@pytest.mark.parametrize("sweep_name", ["hopper-b0.05", "table1-b0.01", "table1-b0.05"])
+COMMITTED_SWEEPS = sorted(
+    name
+    for name in os.listdir(os.path.join(ROOT, "results"))
+    if os.path.isfile(os.path.join(ROOT, "results", name, "report", "table1.md"))
+)
+# the reproductions, quoted whole; a one-off check (walker2d-anneal300-b0.05) only its table
+FULLY_QUOTED = {"hopper-b0.05", "table1-b0.01", "table1-b0.05"}
+
+
+def test_the_reproductions_are_committed_with_their_reports():
+    assert FULLY_QUOTED <= set(COMMITTED_SWEEPS)
+
+
+@pytest.mark.parametrize("sweep_name", COMMITTED_SWEEPS)
 def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     """The run folders committed under results/ give the committed table again, and
-    docs/results.md quotes that table verbatim (and, for the hopper sweep, the README its
-    headline table and flags): no number there drifts from the code or the runs."""
+    docs/results.md quotes that table verbatim (a one-off check: its score table; for the
+    hopper sweep, the README its headline table and flags): no number there drifts from the
+    code or the runs."""
     pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[result]")')
     folder = os.path.join(ROOT, "results", sweep_name)
     with open(os.path.join(folder, "report", "table1.md")) as f:
@@ -275,7 +289,8 @@ def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     result = report.build_report(folder, curve_reps=10)  # the curves' bootstrap is not in the table
     assert result["markdown"].strip() == committed
     with open(os.path.join(ROOT, "docs", "results.md")) as f:
-        assert committed in f.read()
+        quoted = committed if sweep_name in FULLY_QUOTED else committed.split("\n\nAggregate:")[0]
+        assert quoted.count("|\n") >= 3 and quoted in f.read()
     if sweep_name == "hopper-b0.05":  # the README quotes the headline table and its flags
         with open(os.path.join(ROOT, "README.md")) as f:
             readme = f.read()
