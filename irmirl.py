@@ -341,6 +341,19 @@ def critic_with_input_grad(critic, obs, act, rows):
     return last(x).squeeze(-1), torch.bmm(grad, critic.layers[0].weight.transpose(1, 2))
 
 
+def penalty_is_backpropagated(norm, target, compiling):
+    """Whether the hinge penalty's double backward runs this step. The hinge and its gradient
+    are exactly zero until some row's ||dQ/d(s,a)||_inf passes the target (the gradient norms
+    stay below it in most steps of the hopper, halfcheetah and walker2d runs of results/), so
+    leaving it out of the loss then changes no parameter gradient by a single bit, and saves
+    the double backward (~40% of the critic step's matmul work, docs/irmirl.md). Deciding needs
+    the norm on the host: free on a CPU, a stall of the queue on an accelerator and a graph break
+    under torch.compile, which therefore always backpropagate it."""
+    if compiling or norm.device.type != "cpu":
+        return True
+    return bool((norm.detach() > target).any())
+
+
 def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_batch=None):
     """Eq. 13 (negated), every term separately, from ONE critic forward over the rows
     [expert | rollout | the release's separate TD rows | expert states with policy actions]
@@ -413,7 +426,8 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
             grad_obs, grad_act = torch.autograd.grad(q[:, :n].sum(), (obs, act), create_graph=True)
             norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
-        total = total + args.gp_weight * terms["gradient_penalty"]
+        if penalty_is_backpropagated(norm, args.gp_target, explicit_grad):
+            total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()
     terms["critic_total"] = total
     with torch.no_grad():

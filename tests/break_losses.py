@@ -142,6 +142,16 @@ IRMIRL_BREAKS = [
         "(q[:, :n].sum(), (obs, act), create_graph=False)",
     ),
     (
+        "penalty left out while one row is past the hinge (any taken as all)",
+        "return bool((norm.detach() > target).any())",
+        "return bool((norm.detach() > target).all())",
+    ),
+    (
+        "penalty left out against the wrong hinge",
+        "if penalty_is_backpropagated(norm, args.gp_target, explicit_grad):",
+        "if penalty_is_backpropagated(norm, 1000 * args.gp_target, explicit_grad):",
+    ),
+    (
         "penalty: heads share one input (their gradients summed)",
         "obs, act = (x.expand(heads, -1, -1).clone().requires_grad_(True) for x in (obs, act))",
         "obs, act = (x.clone().requires_grad_(True) for x in (obs, act))",

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from conftest import critic_read_by_the_actor_step, pre_tanh_noise, spy_adversarial_phase
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_scripts import argv
+from test_scripts import argv, assert_same_state, only_run_dir, run
 
 import common
 import dynamics
@@ -215,6 +215,73 @@ def test_gradient_penalty_hinges_at_its_target_at_every_expert_and_rollout_row(t
     torch.testing.assert_close(terms["critic_total"], total, rtol=1e-12, atol=1e-12)
     if target_norm == 1e6:
         assert terms["gradient_penalty"].item() == 0.0
+
+
+@pytest.mark.parametrize("level", ["above every row", "between the rows", "below every row"])
+def test_a_flat_hinge_leaves_the_backward_with_every_gradient_bit_for_bit_the_same(
+    level, monkeypatch
+):
+    """penalty_is_backpropagated drops the penalty's double backward only while no row is past
+    the hinge: the parameter gradients of critic_total are then identical, bit for bit, to
+    those of the always-differentiated penalty, and with any row past it the penalty is kept."""
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    rows, norms = rows_of(expert, rollout), []
+    for h in range(2):
+        o, a = (
+            rows["observations"].clone().requires_grad_(),
+            rows["actions"].clone().requires_grad_(),
+        )
+        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a))
+        norms.append(torch.cat([go, ga], 1).abs().amax(1))
+    norms = torch.stack(norms)
+    hinge = {"above every row": 2 * norms.max(), "between the rows": norms.median(),
+             "below every row": torch.tensor(0.0)}[level].item()  # fmt: skip
+    args = tiny_args("--gp-target", repr(hinge))
+    params = list(critic.parameters())
+
+    def step():
+        torch.manual_seed(0)  # the same a' ~ pi(.|s') for V(s')
+        terms, _ = irmirl.critic_loss_terms(critic, target, actor, expert, rollout, args)
+        grads = torch.autograd.grad(terms["critic_total"], params, allow_unused=True)
+        return terms, grads
+
+    terms, grads = step()
+    monkeypatch.setattr(irmirl, "penalty_is_backpropagated", lambda *a: True)
+    kept_terms, kept_grads = step()
+    assert torch.equal(terms["critic_total"], kept_terms["critic_total"])
+    for g, k in zip(grads, kept_grads):
+        assert (g is None and k is None) or torch.equal(g, k)
+    flat = level == "above every row"
+    monkeypatch.undo()
+    assert irmirl.penalty_is_backpropagated(norms, hinge, False) is not flat
+    assert (terms["gradient_penalty"].item() == 0.0) is flat
+    # an accelerator (a host sync would stall it) and torch.compile (a graph break) always keep it
+    assert irmirl.penalty_is_backpropagated(torch.zeros(3, device="meta"), 1.0, False)
+    assert irmirl.penalty_is_backpropagated(torch.zeros(3), 1.0, True)
+
+
+def test_leaving_out_a_flat_hinge_changes_no_bit_of_a_training_run(
+    hopper_files, tmp_path, monkeypatch
+):
+    """Hopper's hinge (600) is above every row's gradient norm of a young critic: 20 steps of
+    irmirl.py skip the penalty's double backward at every step, and end in the very state (all
+    networks, optimisers, buffers, generator) of the same run that always backpropagates it."""
+    real, decided = irmirl.penalty_is_backpropagated, []
+    monkeypatch.setattr(
+        irmirl, "penalty_is_backpropagated", lambda *a: decided.append(real(*a)) or decided[-1]
+    )
+    flags = ("--gp-target", "600", "--total-steps", "20", "--checkpoint-every", "20")
+    cache = tmp_path / "cache"
+    run("irmirl", hopper_files, tmp_path / "skipped", cache, *flags)
+    assert decided and not any(decided)
+    monkeypatch.setattr(irmirl, "penalty_is_backpropagated", lambda *a: True)
+    run("irmirl", hopper_files, tmp_path / "kept", cache, *flags)
+    skipped, kept = (
+        torch.load(os.path.join(only_run_dir(tmp_path / o), "checkpoint.pt"), weights_only=False)
+        for o in ("skipped", "kept")
+    )
+    skipped.pop("args"), kept.pop("args")  # differ by --out only
+    assert_same_state(skipped, kept)
 
 
 def test_reinforce_surrogate_passes_no_gradient_into_the_advantage():

@@ -359,6 +359,19 @@ def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path, monke
             gpu_bench.parse_args([])
 
 
+def test_the_penalty_skip_ab_times_both_sides_and_restores_the_decision(monkeypatch):
+    """bench/penalty_skip_ab.py (docs/irmirl.md's flat-hinge timing) runs both sides of its A/B
+    and leaves irmirl.py's own decision in place for whatever runs next."""
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
+    import penalty_skip_ab
+
+    decide = script("irmirl").penalty_is_backpropagated
+    speeds = penalty_skip_ab.main(["--rounds", "1", "--steps", "3", "--rows", "2000"])
+    assert set(speeds) == {"always backpropagated", "left out while flat"}
+    assert all(len(v) == 1 and v[0] > 0 for v in speeds.values())
+    assert script("irmirl").penalty_is_backpropagated is decide
+
+
 def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release(
     monkeypatch,
 ):
