@@ -192,19 +192,24 @@ def test_actor_loss_is_alpha_log_pi_minus_the_min_q_of_a_reparameterised_sample(
     assert after < before
 
 
-@pytest.mark.parametrize("target_norm", [0.0, "median", 1e6])
-def test_gradient_penalty_hinges_at_its_target_at_every_expert_and_rollout_row(target_norm):
-    actor, critic, target, expert, rollout, _ = tiny_setup()
-    rows = rows_of(expert, rollout)
+def input_grad_norms(critic, rows, create_graph=False):
+    """||grad_(s,a) Q_h||_inf per head and row, head by head with plain autograd: the
+    independent computation the penalty tests compare against."""
     norms = []
-    for h in range(2):  # ||grad_(s,a) Q_h||_inf per row, head by head with plain autograd
+    for h in range(critic.layers[0].weight.shape[0]):
         o, a = (
             rows["observations"].clone().requires_grad_(),
             rows["actions"].clone().requires_grad_(),
         )
-        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a))
+        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a), create_graph=create_graph)
         norms.append(torch.cat([go, ga], 1).abs().amax(1))
-    norms = torch.stack(norms)
+    return torch.stack(norms)
+
+
+@pytest.mark.parametrize("target_norm", [0.0, "median", 1e6])
+def test_gradient_penalty_hinges_at_its_target_at_every_expert_and_rollout_row(target_norm):
+    actor, critic, target, expert, rollout, _ = tiny_setup()
+    norms = input_grad_norms(critic, rows_of(expert, rollout))
     level = norms.median().item() if target_norm == "median" else target_norm
     terms, _ = irmirl.critic_loss_terms(
         critic, target, actor, expert, rollout, tiny_args("--gp-target", str(level))
@@ -225,15 +230,7 @@ def test_a_flat_hinge_leaves_the_backward_with_every_gradient_bit_for_bit_the_sa
     the hinge: the parameter gradients of critic_total are then identical, bit for bit, to
     those of the always-differentiated penalty, and with any row past it the penalty is kept."""
     actor, critic, target, expert, rollout, _ = tiny_setup()
-    rows, norms = rows_of(expert, rollout), []
-    for h in range(2):
-        o, a = (
-            rows["observations"].clone().requires_grad_(),
-            rows["actions"].clone().requires_grad_(),
-        )
-        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a))
-        norms.append(torch.cat([go, ga], 1).abs().amax(1))
-    norms = torch.stack(norms)
+    norms = input_grad_norms(critic, rows_of(expert, rollout))
     hinge = {"above every row": 2 * norms.max(), "between the rows": norms.median(),
              "below every row": torch.tensor(0.0)}[level].item()  # fmt: skip
     args = tiny_args("--gp-target", repr(hinge))
@@ -545,15 +542,8 @@ def test_gradient_penalty_is_differentiated_through_per_head():
                                                 allow_unused=True))]  # fmt: skip
 
     ours = grads(terms["gradient_penalty"])
-    rows, norms = rows_of(expert, rollout), []
-    for h in range(2):
-        o, a = (
-            rows["observations"].clone().requires_grad_(),
-            rows["actions"].clone().requires_grad_(),
-        )
-        go, ga = torch.autograd.grad(critic(o, a)[h].sum(), (o, a), create_graph=True)
-        norms.append(torch.cat([go, ga], 1).abs().amax(1))
-    reference = (torch.stack(norms) - 0.01).clamp_min(0).pow(2).mean()
+    norms = input_grad_norms(critic, rows_of(expert, rollout), create_graph=True)
+    reference = (norms - 0.01).clamp_min(0).pow(2).mean()
     torch.testing.assert_close(terms["gradient_penalty"], reference, rtol=1e-12, atol=1e-14)
     for g, r in zip(ours, grads(reference)):
         torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-12)
