@@ -257,6 +257,12 @@ def expand(args):
         parser = script_parser(algo)
         mine = [(flag, flag_values(algo, flag, values)) for scope, flag, values in sets
                 if scope in (None, algo) and parser.option(f"--{flag}")]  # fmt: skip
+        twice = sorted({f for f, _ in mine if [g for g, _ in mine].count(f) > 1})
+        if twice:  # two axes of one flag: the later would win in every run and garble the keys
+            raise UserError(
+                f"--set {twice[0]} is given twice for {algo}.py; give its values once "
+                f"(--set {twice[0]}=v1,v2)"
+            )
         for env in args.envs:
             # BC and IBC: one run per env and seed, whatever --datasets says
             for dataset in [None] if algo in IGNORES_DATASET else args.datasets:
@@ -861,7 +867,10 @@ def parse_args(argv=None):
     args.envs = args.envs or list(preset.get("envs", ["hopper"]))
     args.datasets = args.datasets or list(preset.get("datasets", ["medium-replay"]))
     args.seeds = args.seeds or list(preset.get("seeds", [1]))
-    args.set = list(preset.get("set", ())) + args.set
+    # a flag the command line sets replaces the preset's axis for it (--preset fig2 --set
+    # td-weight=2: one TD weight, not the preset's three and a fourth)
+    given = {s.partition("=")[0].rpartition(":")[2].strip().removeprefix("--") for s in args.set}
+    args.set = [s for s in preset.get("set", ()) if s.partition("=")[0] not in given] + args.set
     if args.gpus_per_run and args.launcher == "local":
         p.error(
             "--gpus-per-run is for --launcher ray or slurm (local runs pick their device "
@@ -901,17 +910,21 @@ def read_manifest(sweep_dir):
         )
 
 
+def same_run(recorded, run):
+    """Whether a sweep.json entry (None: not there) is `run`: the same flags, or the same
+    values written otherwise (Fig. 2's cell at the defaults is Table 1's run)."""
+    if recorded is None or recorded["argv"] == run["argv"]:
+        return True
+    return vars(parse_script_args(run["algo"], recorded["argv"])) == vars(
+        parse_script_args(run["algo"], run["argv"])
+    )
+
+
 def _update_manifest(path, sweep_dir, runs, argv):
     manifest = read_manifest(sweep_dir)
     for r in runs:
         old = manifest["runs"].get(r["key"])
-        same = old is None or old["argv"] == r["argv"]
-        # the same values written otherwise (Fig. 2's cell at the defaults is Table 1's run)
-        if not same:
-            same = vars(parse_script_args(r["algo"], old["argv"])) == vars(
-                parse_script_args(r["algo"], r["argv"])
-            )
-        if not same:
+        if not same_run(old, r):
             raise UserError(
                 f"{sweep_dir} already holds run {r['key']} with other flags "
                 f"({shlex.join(old['argv'])}); give this sweep another --sweep-dir"
@@ -927,9 +940,12 @@ def main(args):
         raise UserError(f"--sweep-dir {args.sweep_dir}: {problem}; give a folder you can write")
     runs = expand(args)
     if args.dry_run:
+        recorded = read_manifest(args.sweep_dir)["runs"]
         for r in runs:
             state, _, step = run_state(r["out"], r["total_steps"])
             where = f"{state} at step {step}" if state == "resumable" else state
+            if not same_run(recorded.get(r["key"]), r):  # a real sweep refuses it
+                where = "held with other flags"
             print(f"{r['key']:<60} {where:<24} python {r['algo']}.py {shlex.join(r['argv'])}")
         print(f"{len(runs)} runs in {args.sweep_dir}")
         return {}

@@ -145,6 +145,31 @@ def test_fig2_preset_and_its_default_cell_is_table1s_run():
     )
 
 
+def test_a_set_flag_replaces_the_presets_axis_for_it():
+    runs = sweep.expand(args_for("--preset", "fig2", "--envs", "hopper", "--set", "td-weight=2"))
+    # the preset's expert-ratio axis stays; its TD weights give way to the one given
+    assert len(runs) == 3 * 3 and len({r["key"] for r in runs}) == len(runs)
+    for r in runs:
+        argv = r["argv"]
+        assert argv.count("--td-weight") == 1 and argv[argv.index("--td-weight") + 1] == "2"
+        assert argv.count("--expert-ratio") == 1
+    assert {r["key"] for r in runs if r["seed"] == 1} == {
+        "irmirl-hopper-medium-expert-s1",
+        "irmirl-hopper-medium-expert-s1-expert-ratio=0",
+        "irmirl-hopper-medium-expert-s1-expert-ratio=1",
+    }
+
+
+def test_dry_run_names_a_run_the_folder_holds_with_other_flags(tmp_path, capsys):
+    sweep.write_manifest(
+        str(tmp_path), sweep.expand(args_for("--algos", "bc", "--budget", "0.01")), []
+    )
+    for budget, state in (("0.01", "new"), ("0.02", "held with other flags")):
+        run_sweep("--algos", "bc", "--budget", budget, "--sweep-dir", str(tmp_path), "--dry-run")
+        line = capsys.readouterr().out.splitlines()[0]
+        assert line.split()[0] == "bc-hopper-expert-s1" and f" {state} " in line, line
+
+
 def test_explicit_flags_narrow_a_preset():
     runs = sweep.expand(
         args_for("--preset", "table1", "--envs", "hopper", "--seeds", "7", "--algos", "bc,irmirl")
@@ -232,6 +257,10 @@ BAD = [
     (["--algos", "bc", "--set", "batch-size=x"], "--set batch-size=x: invalid int value 'x'"),
     (["--algos", "bc", "--set", "batch-size"], "write --set [algo:]flag=v1,v2"),
     (["--algos", "bc", "--set", "irmirl:td-weight=1"], "irmirl is not among --algos"),
+    (
+        ["--algos", "irmirl", "--set", "td-weight=1", "--set", "irmirl:td-weight=2"],
+        "--set td-weight is given twice for irmirl.py; give its values once",
+    ),
     (
         ["--algos", "bc", "--set", "total-steps=0"],
         "--set total-steps=0: must be in (0, inf], got 0",
