@@ -456,6 +456,16 @@ def execute_run(spec):
     return result
 
 
+def attempt_seconds(out):
+    """Seconds since the running attempt of a run began (its status.json), 0 when unknown."""
+    with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+        with open(os.path.join(out, "status.json")) as f:
+            status = json.load(f)
+        if status.get("status") == "running":
+            return max(0.0, time.time() - float(status["started"]))
+    return 0.0
+
+
 def earlier_attempts_seconds(out):
     """Wall time of a run's earlier attempts, from its status.json: the total an attempt wrote
     when it ended, or, for one killed before it could ("running"), its time from start to the
@@ -650,8 +660,9 @@ class Progress:
     """The live line: runs done / running / failed / queued, and an ETA. A run's time is its steps
     at the updates/s its algorithm logs (until one has logged, the benchmark numbers of
     UPDATES_PER_SECOND scaled by how fast the timed algorithms run against theirs), plus, for a
-    run not started yet, what its finished siblings spent besides training
-    (start-up, data, pretraining, evaluation)."""
+    run not started yet, what its finished siblings spent besides training (start-up, data,
+    pretraining, evaluation), and for a running one what of that it has not spent yet: a run
+    still pretraining has its pretraining ahead of it."""
 
     def __init__(self, runs, capacity, every):
         self.runs, self.capacity, self.every = runs, capacity, every
@@ -670,10 +681,12 @@ class Progress:
 
     def eta(self, done, running):
         speed, steps = defaultdict(list, {a: v[-20:] for a, v in self.speed.items()}), {}
+        running_for = {}
         for key in running:
             spec = next(r for r in self.runs if r["key"] == key)
             rows = read_metrics(run_folder(spec["out"]))
             steps[key] = max(rows, default=0)
+            running_for[key] = attempt_seconds(spec["out"])
             logged = logged_speeds(rows.values())
             speed[spec["algo"]] += logged[-3:]
         # an algorithm not timed yet runs at its benchmark speed times this machine's factor:
@@ -689,12 +702,10 @@ class Progress:
                     if speed[r["algo"]]
                     else UPDATES_PER_SECOND[r["algo"]] * machine
                 )
-                extra = (
-                    0.0
-                    if r["key"] in running
-                    else float(np.mean(self.overhead[r["algo"]] or [0.0]))
-                )
-                left.append((r["total_steps"] - steps.get(r["key"], 0)) / rate + extra)
+                extra = float(np.mean(self.overhead[r["algo"]] or [0.0]))
+                if r["key"] in running:  # what it spent so far besides its logged steps
+                    extra -= max(0.0, running_for[r["key"]] - steps[r["key"]] / rate)
+                left.append((r["total_steps"] - steps.get(r["key"], 0)) / rate + max(0.0, extra))
         return max(sum(left) / self.capacity, max(left, default=0))
 
     def show(self, done, running, failed, queued, force=False):

@@ -420,6 +420,29 @@ def test_eta_scales_untimed_algorithms_by_the_machines_measured_speed(tmp_path):
     assert progress.eta({"i"}, set()) == pytest.approx(400)
 
 
+def test_eta_counts_the_overhead_a_running_run_has_still_ahead(tmp_path):
+    speed = sweep.UPDATES_PER_SECOND["bc"]
+    runs = [
+        {"key": "b", "algo": "bc", "out": str(tmp_path / "b"), "total_steps": round(speed * 100)}
+    ]
+    progress = sweep.Progress(runs, capacity=1, every=0)
+    progress.speed["bc"], progress.overhead["bc"] = (
+        [speed],
+        [60.0],
+    )  # a sibling: 60 s besides training
+    (tmp_path / "b").mkdir()
+
+    def started(seconds_ago):
+        status = {"status": "running", "started": time.time() - seconds_ago}
+        (tmp_path / "b" / "status.json").write_text(json.dumps(status))
+        return progress.eta(set(), {"b"})
+
+    # no step logged, 20 s in (pretraining, say): 40 s of overhead and all 100 s of training left
+    assert started(20) == pytest.approx(140, abs=1)
+    assert started(90) == pytest.approx(100, abs=1)  # past the overhead: training only
+    assert progress.eta(set(), set()) == pytest.approx(160)  # queued: all of it
+
+
 def test_a_restarted_sweep_skips_finished_runs(tmp_path):
     specs = [
         {"key": k, "algo": "bc", "out": str(tmp_path / k), "total_steps": 10, "resources": []}
