@@ -36,6 +36,7 @@ from sweep import (
     ALGOS,
     IGNORES_DATASET,
     PRESETS,
+    SCALED_EPOCH_FLAGS,
     SCORE,
     csv,
     logged_speeds,
@@ -297,15 +298,23 @@ def iqm_curve(values, reps, seed=0):
 
 
 # ========================================================== Table 1, the cost table, Fig. 2, Fig. 3
+# flags a reduced --budget shrinks with the steps: a run at the defaults of its budget differs
+# from the scripts' defaults in these alone
+BUDGET_SCALED = {f.replace("-", "_") for f in SCALED_EPOCH_FLAGS}
+
+
 def pick_group(groups, algo, env, dataset):
-    """The runs of one Table 1 cell: the setting with the scripts' defaults (the paper's),
-    or the only setting there is; several other settings are ambiguous and give none."""
+    """The runs of one Table 1 cell: the setting with the scripts' defaults (the paper's; at a
+    reduced budget, with its shrunk schedules), or the only setting there is; several other
+    settings are ambiguous and give none."""
     cands = [
         (k, g)
         for k, g in groups.items()
         if k[:2] == (algo, env) and k[2] == (None if algo in IGNORES_DATASET else dataset)
     ]
-    default = [c for c in cands if c[0][3] == "{}"] or (cands if len(cands) == 1 else [])
+    default = [c for c in cands if set(json.loads(c[0][3])) <= BUDGET_SCALED] or (
+        cands if len(cands) == 1 else []
+    )
     return max(
         default,
         key=lambda c: (sum(r["status"] == "finished" for r in c[1]), c[0][4]),

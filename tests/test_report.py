@@ -185,6 +185,20 @@ def test_report_fig2_grid_and_fig3_curves(fabricated, tmp_path):
             assert os.path.getsize(tmp_path / name) > 0
 
 
+def test_at_a_reduced_budget_table1_takes_fig2s_cell_at_the_defaults(tmp_path):
+    # a sweep at --budget 0.05 gives every i-RMIRL run the shrunk anneal (15 epochs): the cell
+    # whose only other difference is that is Table 1's, not an ambiguous pick among the grid's
+    root = str(tmp_path / "runs")
+    for ratio, final in ((0.0, 15.0), (0.5, 100.0), (1.0, 90.0)):
+        fabricate(root, "irmirl", "hopper", "medium-expert", 1, final, critic_lr_anneal_epochs=15,
+                  expert_ratio=ratio)  # fmt: skip
+    result = report.build_report(root, reps=50, curve_reps=10)
+    (row,) = result["table1"]
+    assert row["cells"]["irmirl"]["mean"] == 100.0
+    assert row["cells"]["irmirl"]["config"] == {"critic_lr_anneal_epochs": 15}
+    assert len(result["fig2"][0]["cells"]) == 3
+
+
 def test_report_tables_fig2_and_says_which_of_the_papers_claims_hold(fabricated):
     md = report.build_report(fabricated, reps=50, curve_reps=10)["markdown"]
     # 50 x ratio + 10 / TD weight; (2, 0) has 2 of 3 seeds; (0.5, 0.5) is Table 1's 95.0
