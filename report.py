@@ -577,6 +577,12 @@ def ours_markdown(report, algos):
     return lines
 
 
+def late_mean(run):
+    """A run's mean score over its evaluations in the second half of training (the final one
+    included): a reading that one dip at the end does not decide, as it can the final score."""
+    return float(np.mean([v for s, v in run["curve"].items() if s > run["total_steps"] / 2]))
+
+
 def fig2_data(groups):
     """i-RMIRL's TD weight x expert ratio grids: per env and dataset, the runs that differ only
     in those two flags (medium-expert first, as in the paper)."""
@@ -590,9 +596,12 @@ def fig2_data(groups):
             config.pop("td_weight", defaults("td_weight")),
             config.pop("expert_ratio", defaults("expert_ratio")),
         )
-        scores = [r["final"] for r in group if r["status"] == "finished"]
+        finished = [r for r in group if r["status"] == "finished"]
+        scores = [r["final"] for r in finished]
+        late = [late_mean(r) for r in finished]
         grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
             "iqm": common.iqm(scores) if scores else None,
+            "late": common.iqm(late) if late else None,
             "finished": len(scores), "runs": len(group),
         }  # fmt: skip
     best = {}
@@ -661,52 +670,63 @@ def fig2_markdown(report):
     claims on it: which hold, with the numbers they rest on."""
     lines = []
     for g in report["fig2"]:
-        cells = {(c["td_weight"], c["expert_ratio"]): c for c in g["cells"]}
         flags = f" (other non-default flags: {g['other_flags']})" if g["other_flags"] else ""
         lines += [
             "",
             f"Fig. 2, i-RMIRL on {g['env']} {g['dataset']}{flags}: D4RL-normalised IQM across "
             "seeds of each run's final score (IQM of its final episodes); † seeds finished / runs.",
-            "",
-            "| TD weight ↓, expert ratio → | "
-            + " | ".join(f"{e:g}" for e in g["expert_ratio"])
-            + " |",
-            "|---|" + "---:|" * len(g["expert_ratio"]),
         ]
-        for t in g["td_weight"]:
-            row = []
-            for e in g["expert_ratio"]:
-                c = cells.get((t, e))
-                if c is None or c["iqm"] is None:
-                    row.append("—" if c is None else f"— (0/{c['runs']})")
-                else:
-                    mark = "" if c["finished"] == c["runs"] else f" †{c['finished']}/{c['runs']}"
-                    row.append(f"{c['iqm']:.1f}{mark}")
-            lines.append(f"| {t:g} | " + " | ".join(row) + " |")
-        lines += ["", "The paper's claims on this grid:"]
-        for tr in fig2_trends(g):
-            verdict = (
-                "holds"
-                if tr["holds"] == tr["of"]
-                else (
-                    "does not hold" if tr["holds"] == 0 else f"holds at {tr['holds']} of {tr['of']}"
-                )
-            )
-            if "drops" in tr:
-                (lo, d_lo), (hi, d_hi) = tr["drops"].items()
-                lines.append(
-                    f"- {tr['claim']}: **{verdict}** (drop from TD weight {g['td_weight'][0]:g} "
-                    f"to {g['td_weight'][-1]:g}: {d_lo:.1f} at ratio {lo:g}, {d_hi:.1f} at "
-                    f"ratio {hi:g})"
-                )
+        lines += fig2_grid_markdown(g, "iqm")
+        lines += [
+            "",
+            "The same grid by each run's mean evaluation score over the second half of training "
+            "(IQM across seeds), which one dip at the final evaluation does not decide:",
+        ]
+        lines += fig2_grid_markdown(g, "late")
+    return lines
+
+
+def fig2_grid_markdown(g, value):
+    """One Fig. 2 grid's table of the cells' `value` and the paper's claims on it."""
+    cells = {(c["td_weight"], c["expert_ratio"]): c for c in g["cells"]}
+    g = g | {"cells": [c | {"iqm": c[value]} for c in g["cells"]]}
+    lines = [
+        "",
+        "| TD weight ↓, expert ratio → | " + " | ".join(f"{e:g}" for e in g["expert_ratio"]) + " |",
+        "|---|" + "---:|" * len(g["expert_ratio"]),
+    ]
+    for t in g["td_weight"]:
+        row = []
+        for e in g["expert_ratio"]:
+            c = cells.get((t, e))
+            if c is None or c[value] is None:
+                row.append("—" if c is None else f"— (0/{c['runs']})")
             else:
-                names = {"td_weight": "TD weight", "expert_ratio": "expert ratio"}
-                per = names[tr["per"]]
-                numbers = ", ".join(f"{f:g}: {a:.1f} → {b:.1f}" for f, a, b in tr["pairs"])
-                lines.append(
-                    f"- {tr['claim']} ({names[tr['moved']]} {tr['from']:g} → "
-                    f"{tr['to']:g}, per {per}): **{verdict}** ({numbers})"
-                )
+                mark = "" if c["finished"] == c["runs"] else f" †{c['finished']}/{c['runs']}"
+                row.append(f"{c[value]:.1f}{mark}")
+        lines.append(f"| {t:g} | " + " | ".join(row) + " |")
+    lines += ["", "The paper's claims on this grid:"]
+    for tr in fig2_trends(g):
+        verdict = (
+            "holds"
+            if tr["holds"] == tr["of"]
+            else ("does not hold" if tr["holds"] == 0 else f"holds at {tr['holds']} of {tr['of']}")
+        )
+        if "drops" in tr:
+            (lo, d_lo), (hi, d_hi) = tr["drops"].items()
+            lines.append(
+                f"- {tr['claim']}: **{verdict}** (drop from TD weight {g['td_weight'][0]:g} "
+                f"to {g['td_weight'][-1]:g}: {d_lo:.1f} at ratio {lo:g}, {d_hi:.1f} at "
+                f"ratio {hi:g})"
+            )
+        else:
+            names = {"td_weight": "TD weight", "expert_ratio": "expert ratio"}
+            per = names[tr["per"]]
+            numbers = ", ".join(f"{f:g}: {a:.1f} → {b:.1f}" for f, a, b in tr["pairs"])
+            lines.append(
+                f"- {tr['claim']} ({names[tr['moved']]} {tr['from']:g} → "
+                f"{tr['to']:g}, per {per}): **{verdict}** ({numbers})"
+            )
     return lines
 
 
@@ -731,46 +751,45 @@ def fig3_data(used, reps):
     return out
 
 
+def fig2_panel(ax, g, value, reading):
+    """One Fig. 2 grid as a heat map of its cells' `value`, each cell's number written on it."""
+    values = np.full((len(g["td_weight"]), len(g["expert_ratio"])), np.nan)
+    for c in g["cells"]:
+        i, j = g["td_weight"].index(c["td_weight"]), g["expert_ratio"].index(c["expert_ratio"])
+        values[i, j] = np.nan if c[value] is None else c[value]
+        mark = "" if c["finished"] == c["runs"] else f"\n{c['finished']}/{c['runs']} seeds"
+        text = "—" if c[value] is None else f"{c[value]:.1f}"
+        dark = c[value] is None or c[value] < 60  # white on the dark end of viridis
+        ax.text(j, i, text + mark, ha="center", va="center", fontsize=8,
+                color="white" if dark else "black")  # fmt: skip
+    ax.imshow(values, cmap="viridis", vmin=0, vmax=110, origin="lower")
+    ax.set_xticks(range(len(g["expert_ratio"])), [f"{v:g}" for v in g["expert_ratio"]])
+    ax.set_yticks(range(len(g["td_weight"])), [f"{v:g}" for v in g["td_weight"]])
+    ax.set_xlabel("expert rollout ratio")
+    ax.set_ylabel("TD weight")
+    ax.set_title(f"{g['env']} {g['dataset']}: {reading}")
+
+
 def plot_figures(report, out_dir):
     plt = pyplot()
     written = []
     if report["fig2"]:
         grids = report["fig2"]
+        # top: the final scores (the paper's reading); below: the second-half means
+        readings = (("iqm", "final score"), ("late", "mean over the second half"))
         fig, axes = plt.subplots(
-            1,
+            2,
             len(grids),
-            figsize=(4.2 * len(grids), 3.6),
+            figsize=(4.2 * len(grids), 7.0),
             dpi=120,
             squeeze=False,
             layout="constrained",
         )
-        for ax, g in zip(axes[0], grids):
-            values = np.full((len(g["td_weight"]), len(g["expert_ratio"])), np.nan)
-            for c in g["cells"]:
-                i, j = (
-                    g["td_weight"].index(c["td_weight"]),
-                    g["expert_ratio"].index(c["expert_ratio"]),
-                )
-                values[i, j] = np.nan if c["iqm"] is None else c["iqm"]
-                mark = "" if c["finished"] == c["runs"] else f"\n{c['finished']}/{c['runs']} seeds"
-                text = "—" if c["iqm"] is None else f"{c['iqm']:.1f}"
-                dark = c["iqm"] is None or c["iqm"] < 60  # white on the dark end of viridis
-                ax.text(
-                    j,
-                    i,
-                    text + mark,
-                    ha="center",
-                    va="center",
-                    fontsize=8,
-                    color="white" if dark else "black",
-                )
-            image = ax.imshow(values, cmap="viridis", vmin=0, vmax=110, origin="lower")
-            ax.set_xticks(range(len(g["expert_ratio"])), [f"{v:g}" for v in g["expert_ratio"]])
-            ax.set_yticks(range(len(g["td_weight"])), [f"{v:g}" for v in g["td_weight"]])
-            ax.set_xlabel("expert rollout ratio")
-            ax.set_ylabel("TD weight")
-            ax.set_title(f"{g['env']} {g['dataset']}")
-        fig.colorbar(image, ax=axes[0].tolist(), label="D4RL-normalised IQM across seeds")
+        for row, (value, reading) in enumerate(readings):
+            for ax, g in zip(axes[row], grids):
+                fig2_panel(ax, g, value, reading)
+                image = ax.images[0]
+        fig.colorbar(image, ax=axes.ravel().tolist(), label="D4RL-normalised IQM across seeds")
         written.append(_save(fig, os.path.join(out_dir, "fig2.png"), plt))
     if report["fig3"]:
         panels = sorted(

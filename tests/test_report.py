@@ -199,6 +199,22 @@ def test_at_a_reduced_budget_table1_takes_fig2s_cell_at_the_defaults(tmp_path):
     assert len(result["fig2"][0]["cells"]) == 3
 
 
+def test_fig2_also_reads_each_run_by_its_second_half_mean(tmp_path):
+    # ratio 0 dips at its final evaluation (10) after 100 at the evaluations before it; the
+    # second half of its 1000 steps is the evaluation at 750 and the final: (100 + 10) / 2
+    root = str(tmp_path / "runs")
+    fabricate(root, "irmirl", "hopper", "medium-expert", 1, 10.0, evals=[(500, 0.0), (750, 100.0)],
+              expert_ratio=0.0)  # fmt: skip
+    fabricate(root, "irmirl", "hopper", "medium-expert", 1, 90.0, evals=[(500, 0.0), (750, 80.0)])
+    result = report.build_report(root, reps=50, curve_reps=10)
+    cells = {c["expert_ratio"]: c for c in result["fig2"][0]["cells"]}
+    assert (cells[0.0]["iqm"], cells[0.0]["late"]) == (10.0, 55.0)
+    assert (cells[0.5]["iqm"], cells[0.5]["late"]) == (90.0, 85.0)
+    final, late = result["markdown"].split("over the second half of training")
+    assert "| 0.5 | 10.0 | 90.0 |" in final and "(0.5: 10.0 → 90.0)" in final
+    assert "| 0.5 | 55.0 | 85.0 |" in late and "(0.5: 55.0 → 85.0)" in late
+
+
 def test_report_tables_fig2_and_says_which_of_the_papers_claims_hold(fabricated):
     md = report.build_report(fabricated, reps=50, curve_reps=10)["markdown"]
     # 50 x ratio + 10 / TD weight; (2, 0) has 2 of 3 seeds; (0.5, 0.5) is Table 1's 95.0
