@@ -767,7 +767,7 @@ def fig2_panel(ax, g, value, reading):
     ax.set_yticks(range(len(g["td_weight"])), [f"{v:g}" for v in g["td_weight"]])
     ax.set_xlabel("expert rollout ratio")
     ax.set_ylabel("TD weight")
-    ax.set_title(f"{g['env']} {g['dataset']}: {reading}")
+    ax.set_title(f"{g['env']} {g['dataset']}\n{reading}", fontsize=10)
 
 
 def plot_figures(report, out_dir):
@@ -776,7 +776,7 @@ def plot_figures(report, out_dir):
     if report["fig2"]:
         grids = report["fig2"]
         # top: the final scores (the paper's reading); below: the second-half means
-        readings = (("iqm", "final score"), ("late", "mean over the second half"))
+        readings = (("iqm", "final score"), ("late", "mean of the second half's evaluations"))
         fig, axes = plt.subplots(
             2,
             len(grids),
