@@ -321,6 +321,11 @@ def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     with open(os.path.join(ROOT, "docs", "results.md")) as f:
         quoted = committed if sweep_name in FULLY_QUOTED else committed.split("\n\nAggregate:")[0]
         assert quoted.count("|\n") >= 3 and quoted in f.read()
+    if "\nFig. 2, i-RMIRL on " in committed:  # a Fig. 2 sweep: both quote its grids and claims
+        fig2 = committed[committed.index("Fig. 2, i-RMIRL") : committed.index("\n\nNon-default")]
+        for path in ("README.md", os.path.join("docs", "results.md")):
+            with open(os.path.join(ROOT, path)) as f:
+                assert fig2.count("|\n") >= 4 and fig2 in f.read(), path
     if sweep_name == "hopper-b0.05":  # the README quotes the headline table and its flags
         with open(os.path.join(ROOT, "README.md")) as f:
             readme = f.read()
