@@ -676,6 +676,7 @@ def fig2_markdown(report):
             f"Fig. 2, i-RMIRL on {g['env']} {g['dataset']}{flags}: D4RL-normalised IQM across "
             "seeds of each run's final score (IQM of its final episodes); † seeds finished / runs.",
         ]
+        lines += fig2_runs_per_cell(g)
         lines += fig2_grid_markdown(g, "iqm")
         lines += [
             "",
@@ -684,6 +685,24 @@ def fig2_markdown(report):
         ]
         lines += fig2_grid_markdown(g, "late")
     return lines
+
+
+def fig2_runs_per_cell(g):
+    """A grid that is still filling in (seed 2 in some cells only) says which cells hold more or
+    fewer runs than most: an IQM over two seeds beside one over a single seed is a different
+    reading, and the † mark only counts a cell's unfinished runs."""
+    by_runs = defaultdict(list)
+    for c in g["cells"]:
+        by_runs[c["runs"]].append(f"({c['td_weight']:g}, {c['expert_ratio']:g})")
+    if len(by_runs) < 2:
+        return []
+    usual = max(sorted(by_runs), key=lambda n: len(by_runs[n]))
+    odd = [f"{n} at {', '.join(cells)}" for n, cells in sorted(by_runs.items()) if n != usual]
+    return [
+        "",
+        f"Runs per cell (TD weight, expert ratio): {'; '.join(odd)}; {usual} in the other "
+        f"{len(by_runs[usual])}.",
+    ]
 
 
 def fig2_grid_markdown(g, value):

@@ -215,6 +215,20 @@ def test_fig2_also_reads_each_run_by_its_second_half_mean(tmp_path):
     assert "| 0.5 | 55.0 | 85.0 |" in late and "(0.5: 55.0 → 85.0)" in late
 
 
+def test_a_fig2_grid_still_filling_in_says_which_cells_hold_more_runs(tmp_path):
+    # seed 2 has run at the defaults only: that cell's IQM is over two seeds, the others' one
+    root = str(tmp_path / "runs")
+    for ratio in (0.0, 1.0):
+        fabricate(root, "irmirl", "hopper", "medium-expert", 1, 50.0, expert_ratio=ratio)
+    for seed in (1, 2):
+        fabricate(root, "irmirl", "hopper", "medium-expert", seed, 90.0)
+    md = report.build_report(root, reps=50, curve_reps=10)["markdown"]
+    assert "Runs per cell (TD weight, expert ratio): 2 at (0.5, 0.5); 1 in the other 2." in md
+    fabricate(root, "irmirl", "hopper", "medium-expert", 2, 50.0, expert_ratio=0.0)
+    fabricate(root, "irmirl", "hopper", "medium-expert", 2, 50.0, expert_ratio=1.0)
+    assert "Runs per cell" not in report.build_report(root, reps=50, curve_reps=10)["markdown"]
+
+
 def test_report_tables_fig2_and_says_which_of_the_papers_claims_hold(fabricated):
     md = report.build_report(fabricated, reps=50, curve_reps=10)["markdown"]
     # 50 x ratio + 10 / TD weight; (2, 0) has 2 of 3 seeds; (0.5, 0.5) is Table 1's 95.0
