@@ -48,6 +48,7 @@ from sweep import (
 
 # The paper's Table 1 (mean +- std over 3 seeds of each run's 30-episode IQM, D4RL-normalised).
 PAPER_ALGOS = ("bc", "ibc", "recoil", "rmirl", "irmirl")
+OURS = "eval/normalized_score"  # 100 = our expert's deterministic return (SCORE is D4RL's)
 ALGO_NAMES = {"bc": "BC", "ibc": "IBC", "recoil": "RECOIL", "rmirl": "RMIRL", "irmirl": "i-RMIRL"}
 PAPER_TABLE1 = {
     ("halfcheetah", "medium-expert"): (
@@ -163,6 +164,7 @@ def collect_runs(sweep_dir):
             said = recorded.get("status", "failed")
             status = said if said in ("failed", "interrupted") else "in progress"
         evals = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
+        ours = {s: r[OURS] for s, r in sorted(rows.items()) if OURS in r}
         speed = logged_speeds(rows.values())
         wall = recorded.get("seconds_total") if status == "finished" and recorded else None
         runs.append({
@@ -173,7 +175,7 @@ def collect_runs(sweep_dir):
             "status": status, "folder": folder,
             "final": final.get(SCORE) if status == "finished" else None,
             "final_ours": final.get("eval/normalized_score") if status == "finished" else None,
-            "curve": evals, "last_step": max(rows, default=0),
+            "curve": evals, "curve_ours": ours, "last_step": max(rows, default=0),
             "updates_per_second": float(np.median(speed)) if speed else None, "wall_seconds": wall,
         })  # fmt: skip
         if folder:
@@ -544,6 +546,7 @@ def table_markdown(report, algos):
             "",
             "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs)),
         ]
+    lines += fig2_per_run_markdown(report)
     lines += cost_markdown(report["cost"])
     return "\n".join(lines) + "\n"
 
@@ -583,6 +586,20 @@ def late_mean(run):
     return float(np.mean([v for s, v in run["curve"].items() if s > run["total_steps"] / 2]))
 
 
+def fig2_run_summary(run):
+    """What one finished run of a Fig. 2 cell did along the way, which its final score and an
+    IQM across seeds hide: how often it fell (evaluations below half of our expert's score),
+    when it first came near the expert (90% of it), its second-half mean, its wall time."""
+    ours = run["curve_ours"]
+    near = [s for s, v in ours.items() if v >= 90]
+    return {
+        "seed": run["seed"], "final": run["final"], "late": late_mean(run),
+        "evaluations": len(ours), "below_half": sum(v < 50 for v in ours.values()),
+        "first_near_expert": near[0] if near else None,
+        "wall_minutes": run["wall_seconds"] / 60 if run["wall_seconds"] is not None else None,
+    }  # fmt: skip
+
+
 def fig2_data(groups):
     """i-RMIRL's TD weight x expert ratio grids: per env and dataset, the runs that differ only
     in those two flags (medium-expert first, as in the paper)."""
@@ -596,13 +613,14 @@ def fig2_data(groups):
             config.pop("td_weight", defaults("td_weight")),
             config.pop("expert_ratio", defaults("expert_ratio")),
         )
-        finished = [r for r in group if r["status"] == "finished"]
+        finished = sorted((r for r in group if r["status"] == "finished"), key=lambda r: r["seed"])
         scores = [r["final"] for r in finished]
         late = [late_mean(r) for r in finished]
         grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
             "iqm": common.iqm(scores) if scores else None,
             "late": common.iqm(late) if late else None,
             "finished": len(scores), "runs": len(group),
+            "per_run": [fig2_run_summary(r) for r in finished],
         }  # fmt: skip
     best = {}
     for (env, dataset, base), grid in grids.items():
@@ -703,6 +721,34 @@ def fig2_runs_per_cell(g):
         f"Runs per cell (TD weight, expert ratio): {'; '.join(odd)}; {usual} in the other "
         f"{len(by_runs[usual])}.",
     ]
+
+
+def fig2_per_run_markdown(report):
+    """Every finished run of each Fig. 2 grid, one row per seed: with two or three seeds a
+    cell's IQM is their mean, and a cell at 60 may be one seed at the expert and one fallen."""
+    lines = []
+    for g in report["fig2"]:
+        rows = [(c, r) for c in g["cells"] for r in c["per_run"]]
+        if not rows:
+            continue
+        lines += [
+            "",
+            f"Fig. 2's runs on {g['env']} {g['dataset']}, one row per seed: final and "
+            "second-half mean D4RL-normalised as in the grids; the evaluations (every periodic "
+            "one and the final) on our normalisation, 100 = our expert:",
+            "",
+            "| TD weight | expert ratio | seed | final | second-half mean | evaluations below 50 "
+            "| first evaluation ≥ 90 (step) | wall (min) |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for c, r in rows:
+            near = _steps(r["first_near_expert"]) if r["first_near_expert"] is not None else "—"
+            wall = f"{r['wall_minutes']:.1f}" if r["wall_minutes"] is not None else "—"
+            lines.append(
+                f"| {c['td_weight']:g} | {c['expert_ratio']:g} | {r['seed']} | {r['final']:.1f} | "
+                f"{r['late']:.1f} | {r['below_half']} of {r['evaluations']} | {near} | {wall} |"
+            )
+    return lines
 
 
 def fig2_grid_markdown(g, value):

@@ -229,6 +229,30 @@ def test_a_fig2_grid_still_filling_in_says_which_cells_hold_more_runs(tmp_path):
     assert "Runs per cell" not in report.build_report(root, reps=50, curve_reps=10)["markdown"]
 
 
+def test_fig2_lists_every_finished_run_with_its_falls_and_first_evaluation_near_the_expert(
+    tmp_path,
+):
+    # the defaults' two seeds: one near the expert from 500 on; one that falls at 750 and comes
+    # near the expert only at its final evaluation, on our normalisation alone (the final is
+    # logged at D4RL's 89 and our 90)
+    root = str(tmp_path / "runs")
+    fabricate(root, "irmirl", "hopper", "medium-expert", 1, 99.0,
+              evals=[(250, 10.0), (500, 95.0), (750, 97.0)], wall=120.0)  # fmt: skip
+    fabricate(root, "irmirl", "hopper", "medium-expert", 2, 89.0,
+              evals=[(250, 40.0), (500, 89.0), (750, 49.0)])  # fmt: skip
+    fabricate(root, "irmirl", "hopper", "medium-expert", 1, 30.0, expert_ratio=0.0, wall=60.0)
+    fabricate(root, "irmirl", "hopper", "medium-expert", 2, expert_ratio=0.0)  # unfinished
+    md = report.build_report(root, reps=50, curve_reps=10)["markdown"]
+    per_run = md[md.index("Fig. 2's runs on hopper medium-expert") :]
+    # the second half of 1000 steps: the evaluation at 750 and the final one
+    assert "| 0.5 | 0 | 1 | 30.0 | 30.0 | 1 of 1 | — | 1.0 |" in per_run
+    assert "| 0.5 | 0.5 | 1 | 99.0 | 98.0 | 1 of 4 | 500 | 2.0 |" in per_run
+    assert "| 0.5 | 0.5 | 2 | 89.0 | 69.0 | 2 of 4 | 1k | — |" in per_run
+    assert "| 0.5 | 0 | 2 |" not in per_run  # not finished
+    # after the grids and their claims, which the README quotes (it does not quote this table)
+    assert md.index("Fig. 2's runs") > md.rindex("The paper's claims on this grid")
+
+
 def test_report_tables_fig2_and_says_which_of_the_papers_claims_hold(fabricated):
     md = report.build_report(fabricated, reps=50, curve_reps=10)["markdown"]
     # 50 x ratio + 10 / TD weight; (2, 0) has 2 of 3 seeds; (0.5, 0.5) is Table 1's 95.0
@@ -313,7 +337,7 @@ COMMITTED_SWEEPS = sorted(
     if os.path.isfile(os.path.join(ROOT, "results", name, "report", "table1.md"))
 )
 # the reproductions, quoted whole; a one-off check (walker2d-anneal300-b0.05) only its table
-FULLY_QUOTED = {"hopper-b0.05", "table1-b0.01", "table1-b0.05"}
+FULLY_QUOTED = {"fig2-hopper-b0.05", "hopper-b0.05", "table1-b0.01", "table1-b0.05"}
 
 
 def test_the_reproductions_are_committed_with_their_reports():
