@@ -648,8 +648,8 @@ def fig2_trends(grid):
     """The paper's three Fig. 2 claims, read off one grid's IQMs (None where a cell the claim
     needs has no finished run): higher TD weight hurts (at each expert ratio, the lowest TD
     weight scores above the highest), a higher expert ratio helps (at each TD weight, the highest
-    ratio above the lowest), and the lowest ratio suffers most from a high TD weight (its drop
-    from the lowest to the highest TD weight exceeds the highest ratio's)."""
+    ratio above the lowest), and the lowest ratio suffers most from a high TD weight (it drops
+    from the lowest to the highest TD weight, and by more than the highest ratio does)."""
     iqm = {(c["td_weight"], c["expert_ratio"]): c["iqm"] for c in grid["cells"]}
     tds, ratios = grid["td_weight"], grid["expert_ratio"]
     lo_td, hi_td, lo_ratio, hi_ratio = tds[0], tds[-1], ratios[0], ratios[-1]
@@ -678,7 +678,9 @@ def fig2_trends(grid):
         trends.append({
             "claim": "the lowest expert ratio suffers most from a high TD weight",
             "drops": {lo_ratio: drops[lo_ratio], hi_ratio: drops[hi_ratio]},
-            "holds": int(drops[lo_ratio] > drops[hi_ratio]), "of": 1,
+            # it suffers (a drop, not a gain) and more than the highest ratio: where a high TD
+            # weight helps at both ends, a smaller gain at ratio 0 is not "suffering most"
+            "holds": int(drops[lo_ratio] > max(drops[hi_ratio], 0)), "of": 1,
         })  # fmt: skip
     return trends
 

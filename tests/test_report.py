@@ -292,8 +292,17 @@ def test_fig2_trends_count_each_claim_where_it_holds_and_skip_missing_cells():
     # the opposite grid: every claim fails
     hurts, helps, most = report.fig2_trends(grid([[5, 60, 90], [30, 70, 92], [60, 80, 95]]))
     assert (hurts["holds"], helps["holds"], most["holds"]) == (0, 3, 0)
+    # a high TD weight helps at both ends, less at ratio 0 (a gain of 5 against 55): ratio 0
+    # does not suffer at all, so it does not suffer most
     hurts, helps, most = report.fig2_trends(grid([[90, 60, 5], [92, 70, 30], [95, 80, 60]]))
-    assert (hurts["holds"], helps["holds"], most["holds"]) == (0, 0, 1)
+    assert (hurts["holds"], helps["holds"], most["holds"]) == (0, 0, 0)
+    assert most["drops"] == {0.0: -5, 1.0: -55}
+    # ratio 0 drops, ratio 1 gains: it suffers most
+    most = report.fig2_trends(grid([[90, 60, 5], [92, 70, 30], [85, 80, 60]]))[2]
+    assert most["drops"] == {0.0: 5, 1.0: -55} and most["holds"] == 1
+    # both drop, ratio 1 by more
+    most = report.fig2_trends(grid([[60, 80, 95], [30, 70, 92], [50, 60, 40]]))[2]
+    assert most["drops"] == {0.0: 10, 1.0: 55} and most["holds"] == 0
     # a mixed grid, and a missing corner: the claims count only the pairs they can read
     hurts, helps = report.fig2_trends(grid([[None, 80, 95], [30, 70, 92], [5, 85, 99]]))
     assert (hurts["holds"], hurts["of"]) == (0, 2) and hurts["pairs"] == [
