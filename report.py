@@ -174,7 +174,7 @@ def collect_runs(sweep_dir):
             "final_eval_episodes": values["final_eval_episodes"],
             "status": status, "folder": folder,
             "final": final.get(SCORE) if status == "finished" else None,
-            "final_ours": final.get("eval/normalized_score") if status == "finished" else None,
+            "final_ours": final.get(OURS) if status == "finished" else None,
             "curve": evals, "curve_ours": ours, "last_step": max(rows, default=0),
             "updates_per_second": float(np.median(speed)) if speed else None, "wall_seconds": wall,
         })  # fmt: skip
@@ -614,13 +614,12 @@ def fig2_data(groups):
             config.pop("expert_ratio", defaults("expert_ratio")),
         )
         finished = sorted((r for r in group if r["status"] == "finished"), key=lambda r: r["seed"])
-        scores = [r["final"] for r in finished]
-        late = [late_mean(r) for r in finished]
+        per_run = [fig2_run_summary(r) for r in finished]
+        scores, late = [p["final"] for p in per_run], [p["late"] for p in per_run]
         grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
             "iqm": common.iqm(scores) if scores else None,
             "late": common.iqm(late) if late else None,
-            "finished": len(scores), "runs": len(group),
-            "per_run": [fig2_run_summary(r) for r in finished],
+            "finished": len(scores), "runs": len(group), "per_run": per_run,
         }  # fmt: skip
     best = {}
     for (env, dataset, base), grid in grids.items():
