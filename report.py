@@ -390,6 +390,7 @@ def build_report(sweep_dir, reps=2000, curve_reps=500, workers=(1, 8, 24, 72)):
     }  # fmt: skip
     report["cost"] = cost_data(runs, workers)
     report["markdown"] = table_markdown(report, algos)
+    report["runs_markdown"] = runs_markdown(runs)
     return report
 
 
@@ -586,18 +587,75 @@ def late_mean(run):
     return float(np.mean([v for s, v in run["curve"].items() if s > run["total_steps"] / 2]))
 
 
-def fig2_run_summary(run):
-    """What one finished run of a Fig. 2 cell did along the way, which its final score and an
-    IQM across seeds hide: how often it fell (evaluations below half of our expert's score),
-    when it first came near the expert (90% of it), its second-half mean, its wall time."""
+def run_summary(run):
+    """What one finished run did along the way, which its final score and a mean across seeds
+    hide: its lowest and highest evaluation, how often it fell (evaluations below half of our
+    expert's score), when it first came near the expert (90% of it), its second-half mean, its
+    speed and wall time."""
     ours = run["curve_ours"]
     near = [s for s, v in ours.items() if v >= 90]
     return {
         "seed": run["seed"], "final": run["final"], "late": late_mean(run),
+        "lowest": min(run["curve"].values()), "highest": max(run["curve"].values()),
         "evaluations": len(ours), "below_half": sum(v < 50 for v in ours.values()),
         "first_near_expert": near[0] if near else None,
+        "updates_per_second": run["updates_per_second"],
         "wall_minutes": run["wall_seconds"] / 60 if run["wall_seconds"] is not None else None,
     }  # fmt: skip
+
+
+def runs_markdown(runs):
+    """runs.md: every finished run of the folder, one row, in Table 1's order (env, dataset,
+    algorithm, then seed): with two seeds a cell's mean can be one run at the expert and one
+    fallen, and a final score one evaluation that caught a dip. Flags are shown where they are
+    not the same for every finished run of that algorithm (those are in table1.md)."""
+    finished = [r for r in runs if r["status"] == "finished"]
+    if not finished:
+        return "No finished run yet.\n"
+    shared = {}
+    for algo in {r["algo"] for r in finished}:
+        configs = [r["config"] for r in finished if r["algo"] == algo]
+        shared[algo] = {k: v for k, v in configs[0].items() if all(c.get(k) == v for c in configs)}
+
+    def flags(r):
+        own = {k: v for k, v in r["config"].items() if shared[r["algo"]].get(k) != v}
+        return ", ".join(f"{k.replace('_', '-')}={v:g}" if isinstance(v, float) else
+                         f"{k.replace('_', '-')}={v}" for k, v in sorted(own.items()))  # fmt: skip
+
+    def place(r):  # Table 1's row order, then the algorithm's column, then the run
+        return (_index(ENV_ORDER, r["env"]), _index(DATASET_ORDER, r["dataset"]),
+                r["dataset"] or "", _index(PAPER_ALGOS, r["algo"]),
+                [(k, 0, v) if isinstance(v, (int, float)) else (k, 1, str(v))
+                 for k, v in sorted(r["config"].items())], r["seed"])  # fmt: skip
+
+    order = sorted(finished, key=place)
+    with_flags = any(flags(r) for r in order)
+    lines = [
+        "Every finished run, one row: its final score, the mean of its evaluations over the "
+        "second half of training (the final one included) and the lowest and highest of all its "
+        "evaluations, D4RL-normalised as in Table 1; how many evaluations fell below 50 and the "
+        "first that reached 90 on our normalisation (100 = our expert); its median updates/s "
+        "and recorded wall time (start-up, data, pretraining and evaluations included).",
+        "",
+        "| Algorithm | Environment | Dataset | seed |"
+        + (" flags |" if with_flags else "")
+        + " steps | final | second-half mean | lowest | highest | evaluations below 50 "
+        "| first evaluation ≥ 90 (step) | updates/s | wall (min) |",
+        "|---|---|---|---:|" + ("---|" if with_flags else "") + "---:|" * 9,
+    ]
+    for r in order:
+        s = run_summary(r)
+        near = _steps(s["first_near_expert"]) if s["first_near_expert"] is not None else "—"
+        ups = f"{s['updates_per_second']:.1f}" if s["updates_per_second"] is not None else "—"
+        wall = f"{s['wall_minutes']:.1f}" if s["wall_minutes"] is not None else "—"
+        lines.append(
+            f"| {ALGO_NAMES[r['algo']]} | {r['env']} | {r['dataset'] or '—'} | {r['seed']} |"
+            + (f" {flags(r) or '—'} |" if with_flags else "")
+            + f" {_steps(r['total_steps'])} | {s['final']:.1f} | {s['late']:.1f} | "
+            f"{s['lowest']:.1f} | {s['highest']:.1f} | {s['below_half']} of {s['evaluations']} | "
+            f"{near} | {ups} | {wall} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def fig2_data(groups):
@@ -614,7 +672,7 @@ def fig2_data(groups):
             config.pop("expert_ratio", defaults("expert_ratio")),
         )
         finished = sorted((r for r in group if r["status"] == "finished"), key=lambda r: r["seed"])
-        per_run = [fig2_run_summary(r) for r in finished]
+        per_run = [run_summary(r) for r in finished]
         scores, late = [p["final"] for p in per_run], [p["late"] for p in per_run]
         grids[(env, dataset, json.dumps(config))][(td, ratio)] = {
             "iqm": common.iqm(scores) if scores else None,
@@ -920,6 +978,9 @@ def report_main(args):
     with common.atomic_write(os.path.join(out, "report.json")) as tmp, open(tmp, "w") as f:
         json.dump(report, f, indent=1, default=str)
     written.append(os.path.join(out, "report.json"))
+    with common.atomic_write(os.path.join(out, "runs.md")) as tmp, open(tmp, "w") as f:
+        f.write(report["runs_markdown"])
+    written.append(os.path.join(out, "runs.md"))
     if not args.no_figures:
         written += plot_figures(report, out)
     print(report["markdown"])

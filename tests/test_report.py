@@ -253,6 +253,46 @@ def test_fig2_lists_every_finished_run_with_its_falls_and_first_evaluation_near_
     assert md.index("Fig. 2's runs") > md.rindex("The paper's claims on this grid")
 
 
+def test_runs_md_lists_every_finished_run_with_its_lowest_highest_and_second_half(tmp_path):
+    # three i-RMIRL seeds sharing one non-default flag (not repeated per row), one of them with
+    # another (shown, its row after the others); BC on the expert data; an unfinished run (not
+    # listed)
+    root = str(tmp_path / "runs")
+    fabricate(root, "irmirl", "hopper", "medium-expert", 1, 99.0, evals=[(250, 10.0),
+              (500, 95.0), (750, 97.0)], ups=(20.0, 30.0), wall=120.0, actor_lr=1e-4)  # fmt: skip
+    fabricate(root, "irmirl", "hopper", "medium-expert", 2, 49.6, evals=[(250, 80.0),
+              (500, 20.0), (750, 40.0)], actor_lr=1e-4, td_weight=2.0)  # fmt: skip
+    fabricate(
+        root, "irmirl", "hopper", "medium-expert", 3, 90.0, evals=[(750, 90.0)], actor_lr=1e-4
+    )
+    fabricate(root, "bc", "hopper", "expert", 1, 89.5, evals=[(500, 85.0)], ups=(500.0,), wall=30.0)
+    fabricate(root, "irmirl", "hopper", "medium-replay", 1, step=500, evals=[(500, 50.0)])
+    md = report.build_report(root, reps=50, curve_reps=10)["runs_markdown"]
+    rows = [line for line in md.splitlines() if line.startswith("| ") and "---" not in line]
+    assert rows[0].startswith("| Algorithm | Environment | Dataset | seed | flags | steps |")
+    # the second half of 1000 steps: the evaluations at 750 and 1000. Our score is D4RL's + 1 at
+    # the final evaluation only (fabricate): seed 1's evaluations on ours are 10 95 97 100; seed
+    # 2 falls below 50 twice on ours (three times on D4RL's); BC reaches 90 on ours alone
+    assert rows[1:] == [
+        "| i-RMIRL | hopper | medium-expert | 1 | — | 1k | 99.0 | 98.0 | 10.0 | 99.0 | 1 of 4 "
+        "| 500 | 25.0 | 2.0 |",
+        "| i-RMIRL | hopper | medium-expert | 3 | — | 1k | 90.0 | 90.0 | 90.0 | 90.0 | 0 of 2 "
+        "| 750 | — | — |",
+        "| i-RMIRL | hopper | medium-expert | 2 | td-weight=2 | 1k | 49.6 | 44.8 | 20.0 | 80.0 "
+        "| 2 of 4 | — | — | — |",
+        "| BC | hopper | — | 1 | — | 1k | 89.5 | 89.5 | 85.0 | 89.5 | 0 of 2 | 1k | 500.0 | 0.5 |",
+    ]
+    # written beside table1.md by report.py
+    report.main(report.parse_args([root, "--no-figures", "--reps", "50", "--curve-reps", "10"]))
+    with open(os.path.join(root, "report", "runs.md")) as f:
+        assert f.read() == md
+    empty = str(tmp_path / "empty")
+    fabricate(empty, "irmirl", "hopper", "medium-expert", 1, step=500)
+    assert report.build_report(empty, reps=50, curve_reps=10)["runs_markdown"] == (
+        "No finished run yet.\n"
+    )
+
+
 def test_report_tables_fig2_and_says_which_of_the_papers_claims_hold(fabricated):
     md = report.build_report(fabricated, reps=50, curve_reps=10)["markdown"]
     # 50 x ratio + 10 / TD weight; (2, 0) has 2 of 3 seeds; (0.5, 0.5) is Table 1's 95.0
@@ -347,10 +387,12 @@ COMMITTED_SWEEPS = sorted(
 )
 # the reproductions, quoted whole; a one-off check (walker2d-anneal300-b0.05) only its table
 FULLY_QUOTED = {"fig2-hopper-b0.05", "hopper-b0.05", "table1-b0.01", "table1-b0.05"}
+# a sweep in progress: docs/results.md quotes its runs.md (one row per finished run) as well
+RUNS_QUOTED = {"table1-b0.1"}
 
 
 def test_the_reproductions_are_committed_with_their_reports():
-    assert FULLY_QUOTED <= set(COMMITTED_SWEEPS)
+    assert FULLY_QUOTED | RUNS_QUOTED <= set(COMMITTED_SWEEPS)
 
 
 @pytest.mark.parametrize("sweep_name", COMMITTED_SWEEPS)
@@ -365,9 +407,15 @@ def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
         committed = f.read().strip()
     result = report.build_report(folder, curve_reps=10)  # the curves' bootstrap is not in the table
     assert result["markdown"].strip() == committed
+    with open(os.path.join(folder, "report", "runs.md")) as f:
+        runs = f.read()
+    assert result["runs_markdown"] == runs
     with open(os.path.join(ROOT, "docs", "results.md")) as f:
-        quoted = committed if sweep_name in FULLY_QUOTED else committed.split("\n\nAggregate:")[0]
-        assert quoted.count("|\n") >= 3 and quoted in f.read()
+        docs = f.read()
+    quoted = committed if sweep_name in FULLY_QUOTED else committed.split("\n\nAggregate:")[0]
+    assert quoted.count("|\n") >= 3 and quoted in docs
+    if sweep_name in RUNS_QUOTED:
+        assert runs.count("|\n") >= 3 and runs.strip() in docs
     if "\nFig. 2, i-RMIRL on " in committed:  # a Fig. 2 sweep: both quote its grids and claims
         fig2 = committed[committed.index("Fig. 2, i-RMIRL") : committed.index("\n\nNon-default")]
         for path in ("README.md", os.path.join("docs", "results.md")):
