@@ -387,7 +387,8 @@ COMMITTED_SWEEPS = sorted(
 )
 # the reproductions, quoted whole; a one-off check (walker2d-anneal300-b0.05) only its table
 FULLY_QUOTED = {"fig2-hopper-b0.05", "hopper-b0.05", "table1-b0.01", "table1-b0.05"}
-# a sweep in progress: docs/results.md quotes its runs.md (one row per finished run) as well
+# a sweep in progress: docs/results.md quotes its runs.md (one row per finished run) as well,
+# and the README its score table
 RUNS_QUOTED = {"table1-b0.1"}
 
 
@@ -416,6 +417,8 @@ def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     assert quoted.count("|\n") >= 3 and quoted in docs
     if sweep_name in RUNS_QUOTED:
         assert runs.count("|\n") >= 3 and runs.strip() in docs
+        with open(os.path.join(ROOT, "README.md")) as f:
+            assert committed.split("\n\nAggregate:")[0] in f.read()
     if "\nFig. 2, i-RMIRL on " in committed:  # a Fig. 2 sweep: both quote its grids and claims
         fig2 = committed[committed.index("Fig. 2, i-RMIRL") : committed.index("\n\nNon-default")]
         for path in ("README.md", os.path.join("docs", "results.md")):
