@@ -55,8 +55,10 @@ DYNAMICS_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
 # looser than they need, and are learned either way
 LOGVAR_BOUNDS_INIT = (math.log(0.04**2), math.log(1.6**2))
 # the saved model's format, part of its cache key: v2 (2026-12-18) is the release's decay and
-# bounds, so a model pretrained under the old loss is not loaded as if it were one of these
-DYNAMICS_FORMAT = "offline-irl-dynamics-v2"
+# bounds, so a model pretrained under the old loss is not loaded as if it were one of these; v3
+# (2026-12-24) draws the model's weights and pretraining from the seed alone (pretrain_dynamics):
+# a v2 file's weights depend on which script pretrained it
+DYNAMICS_FORMAT = "offline-irl-dynamics-v3"
 
 
 class DynamicsEnsemble(nn.Module):
@@ -81,6 +83,20 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("delta_mean", torch.zeros(obs_dim))
         self.register_buffer("delta_std", torch.ones(obs_dim))
         self.register_buffer("elites", torch.arange(elites))
+
+    @torch.no_grad()
+    def reset_parameters(self):
+        """The weights and bounds a fresh ensemble has (EnsembleLinear's init, nn.Linear's
+        default per member), drawn from the current torch RNG."""
+        for layer in self.layers:
+            bound = 1 / math.sqrt(layer.weight.shape[1])
+            layer.weight.uniform_(-bound, bound)
+            layer.bias.uniform_(-bound, bound)
+        self.min_logvar.fill_(LOGVAR_BOUNDS_INIT[0])
+        self.max_logvar.fill_(LOGVAR_BOUNDS_INIT[1])
+        self.delta_mean.zero_()
+        self.delta_std.fill_(1.0)
+        self.elites.copy_(torch.arange(self.elites.numel()))
 
     def forward(self, obs, act, members=None):
         """-> (mean, logvar) of z, each [members, batch, obs_dim]."""
@@ -561,6 +577,12 @@ DYNAMICS_SOURCE_FLAGS = (
 )  # fmt: skip
 
 
+def pretraining_seed(seed):
+    """The torch seed of a run's dynamics pretraining: its own stream, apart from the one the
+    script seeds with --seed (its networks' initial weights)."""
+    return int(np.random.SeedSequence([seed, 0xD1A]).generate_state(1)[0])
+
+
 def pretrain_dynamics(args, model, data, device):
     """Supervised MBPO pretraining of `model` on D^ES (`data`: normalised observations,
     actions, next observations), cached per (env, dataset, seed, exact data, settings) under
@@ -579,8 +601,13 @@ def pretrain_dynamics(args, model, data, device):
         "epoch_steps": args.dynamics_epoch_steps or None,
     }  # fmt: skip
     # a forked RNG: training draws the same random numbers whether the model was
-    # pretrained now or loaded
+    # pretrained now or loaded. Inside it, the model's initial weights and every draw of its
+    # pretraining come from the seed alone, not from the RNG state the script left: the cache
+    # key names data, seed and flags, and irmirl.py and rmirl.py build different networks
+    # before this (measured: the same key gave different elites, whichever script ran first)
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(pretraining_seed(args.seed))
+        model.reset_parameters()
         info = pretrained_dynamics(
             path, model, obs, act, next_obs, config, train_kwargs, fingerprint
         )

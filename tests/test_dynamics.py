@@ -1,6 +1,7 @@
 """dynamics.py: the batched layer (common.EnsembleLinear), losses, rollouts, pretraining, cache."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -415,6 +416,46 @@ def test_pretrained_dynamics_cache_roundtrip_and_mismatch(tmp_path, monkeypatch)
         f.write(b"not a torch file")
     with pytest.raises(common.UserError, match="cannot read dynamics model"):
         dynamics.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)
+
+
+def test_pretraining_draws_from_the_seed_not_from_the_rng_the_script_left(tmp_path):
+    """pretrain_dynamics's model is a function of its cache key (data, seed, flags): two runs
+    that reach it with different torch RNG states and differently initialised models (irmirl.py
+    and rmirl.py build other networks first) pretrain the same weights, and leave the caller's
+    RNG where it was; another seed pretrains other weights."""
+    obs, act, nxt = linear_system(600, 1)
+    data = {"observations": obs, "actions": act, "next_observations": nxt}
+    args = SimpleNamespace(
+        env="toy", dataset="toy", expert_dataset="toy", seed=3, num_expert_trajs=1,
+        num_members=3, num_elites=2, dynamics_pretrain_lr=1e-3, dynamics_batch_size=128,
+        dynamics_patience=5, dynamics_max_epochs=2, dynamics_final_lr=None,
+        dynamics_time_budget=None, dynamics_epoch_steps=20, data_dir=None, no_progress=True,
+    )  # fmt: skip
+
+    def pretrain(rng_seed, seed, name):
+        torch.manual_seed(rng_seed)
+        model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2)
+        after_init = torch.random.get_rng_state()
+        run = SimpleNamespace(**{**vars(args), "seed": seed})
+        run.dynamics_path = str(tmp_path / name)
+        dynamics.pretrain_dynamics(run, model, data, torch.device("cpu"))
+        assert torch.equal(torch.random.get_rng_state(), after_init)  # the script's RNG is forked
+        return model.state_dict()
+
+    first, second, other_seed = (
+        pretrain(0, 3, "a.pt"),
+        pretrain(1, 3, "b.pt"),
+        pretrain(0, 4, "c.pt"),
+    )
+    for key in first:
+        assert torch.equal(first[key], second[key]), key
+    assert not torch.equal(first["layers.0.weight"], other_seed["layers.0.weight"])
+    torch.manual_seed(5)  # and a reset ensemble is a fresh one, drawn the same way
+    fresh, reset = (dynamics.DynamicsEnsemble(3, 2, members=3, elites=2) for _ in range(2))
+    torch.manual_seed(5)
+    reset.reset_parameters()
+    for (key, value), again in zip(fresh.state_dict().items(), reset.state_dict().values()):
+        assert torch.equal(value, again), key
 
 
 def test_runs_sharing_a_model_path_pretrain_it_once(tmp_path, monkeypatch):

@@ -640,6 +640,25 @@ def test_loads_the_dynamics_model_irmirl_pretrained(hopper_files, tmp_path, monk
         assert np.isfinite(metrics[key]), key
 
 
+def test_a_fresh_cache_gives_the_same_dynamics_model_whichever_script_pretrains_it(
+    hopper_files, tmp_path, capsys
+):
+    """The cached model is keyed by data, seed and dynamics flags only, so its weights must be a
+    function of those alone: irmirl.py and rmirl.py, each on an empty cache, pretrain the same
+    model bit for bit (they build different networks before it, so the global RNG differs)."""
+    flags = ("--total-steps", "5", "--dynamics-max-epochs", "2")
+    irmirl.main(
+        irmirl.parse_args(argv("irmirl", hopper_files, tmp_path / "i", tmp_path / "ci", *flags))
+    )
+    rmirl.main(smoke_args(hopper_files, tmp_path / "r", tmp_path / "cr", *flags))
+    saved = [p for p in capsys.readouterr().out.split() if p.endswith(".pt")]
+    assert len(saved) == 2 and os.path.basename(saved[0]) == os.path.basename(saved[1])
+    by_irmirl, by_rmirl = (torch.load(p, weights_only=True)["state_dict"] for p in saved)
+    assert by_irmirl.keys() == by_rmirl.keys()
+    for key in by_irmirl:
+        assert torch.equal(by_irmirl[key], by_rmirl[key]), key
+
+
 NO_ADVERSARIAL = {"losses/adversarial", "losses/model_nll", "rollout/adv_restart_rate"}
 SMOKE_BRANCHES = [  # (name, flags, metrics the branch does not have)
     ("terminal masks (release)", ["--use-terminals"], set()),
