@@ -664,11 +664,14 @@ class Progress:
     pretraining, evaluation), and for a running one what of that it has not spent yet: a run
     still pretraining has its pretraining ahead of it."""
 
-    def __init__(self, runs, capacity, every):
+    def __init__(self, runs, capacity, every, history=()):
         self.runs, self.capacity, self.every = runs, capacity, every
         self.tty, self.last_print, self.start = sys.stdout.isatty(), 0.0, time.time()
-        # per algo, from finished runs
+        # per algo, from finished runs: those `history` names (finished_in_folder), then this
+        # sweep's as they finish
         self.speed, self.overhead = defaultdict(list), defaultdict(list)
+        for spec, seconds in history:
+            self.finished(spec, seconds)
 
     def finished(self, spec, seconds):
         rows = read_metrics(run_folder(spec["out"])).values()
@@ -727,6 +730,29 @@ class Progress:
         print(text, flush=True)
 
 
+def finished_in_folder(sweep_dir):
+    """(spec, wall seconds over all its attempts) of every finished run sweep.json lists, this
+    sweep's or another's sharing the folder: the ETA's speeds and overheads before a run of this
+    sweep has finished. Without them a sweep started beside finished siblings (one `sweep.py`
+    per core, each with its own seeds) guessed from the benchmark table: 2h37m for RMIRL runs
+    whose finished sibling had taken 85 min."""
+    history = []
+    for key, entry in read_manifest(sweep_dir)["runs"].items():
+        out = os.path.join(os.path.abspath(sweep_dir), key)
+        with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+            with open(os.path.join(run_folder(out) or out, "args.json")) as f:
+                total_steps = json.load(f)["total_steps"]
+            with open(os.path.join(out, "status.json")) as f:
+                status = json.load(f)
+            if run_state(out, total_steps)[0] == "finished" and entry["algo"] in ALGOS:
+                seconds = status.get("seconds_total", status["seconds"])
+                history.append(
+                    ({"key": key, "algo": entry["algo"], "out": out, "total_steps": total_steps},
+                     float(seconds))
+                )  # fmt: skip
+    return history
+
+
 def hms(seconds):
     seconds = int(seconds)
     return (
@@ -736,9 +762,10 @@ def hms(seconds):
     )
 
 
-def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60):
-    """Launch the runs as capacity and shared preparations allow; returns {key: result}."""
-    progress = Progress(runs, launcher.capacity, progress_every)
+def run_sweep(runs, launcher, poll=2.0, retries=2, progress_every=60, history=()):
+    """Launch the runs as capacity and shared preparations allow; returns {key: result}.
+    `history`: finished runs the ETA learns from before any of these finishes."""
+    progress = Progress(runs, launcher.capacity, progress_every, history)
     done, failed, results, running, attempts = set(), set(), {}, {}, defaultdict(int)
     queue = []
     for r in runs:
@@ -980,8 +1007,9 @@ def main(args):
     previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
     try:
         results = run_sweep(
-            runs, launcher, poll=args.poll, retries=args.retries, progress_every=args.progress_every
-        )
+            runs, launcher, poll=args.poll, retries=args.retries,
+            progress_every=args.progress_every, history=finished_in_folder(args.sweep_dir),
+        )  # fmt: skip
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)

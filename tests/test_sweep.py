@@ -6,9 +6,11 @@ The real runs use the `hopper_files` fixture and each script's TINY_FLAGS (tests
 the killed-and-restarted sweep and the other launchers are compared with.
 """
 
+import contextlib
 import fcntl
 import importlib
 import importlib.util
+import io
 import json
 import os
 import shutil
@@ -443,6 +445,43 @@ def test_eta_counts_the_overhead_a_running_run_has_still_ahead(tmp_path):
     assert progress.eta(set(), set()) == pytest.approx(160)  # queued: all of it
 
 
+def test_the_eta_learns_from_runs_the_folder_finished_before_this_sweep(tmp_path):
+    """One `sweep.py` per core, each with its own seeds: a sweep whose siblings finished in an
+    earlier invocation starts from their speed and overhead, not from the benchmark table."""
+    speed = sweep.UPDATES_PER_SECOND["rmirl"] * 2
+    steps = round(speed * 100)  # 100 s of training at the sibling's speed
+
+    def finished_run(key, seconds, last_step=steps):
+        folder = tmp_path / key / f"{key}-20260101-000000"
+        folder.mkdir(parents=True)
+        (folder / "args.json").write_text(json.dumps({"total_steps": steps}))
+        rows = [{"step": s, "charts/updates_per_second": speed} for s in (steps // 2, last_step)]
+        rows[-1]["eval/normalized_score"] = 50.0
+        (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (tmp_path / key / "status.json").write_text(
+            json.dumps({"status": "finished", "seconds": 10.0, "seconds_total": seconds})
+        )
+
+    finished_run("rmirl-s1", seconds=130.0)  # 30 s besides training, over two attempts
+    finished_run("rmirl-s3", seconds=999.0, last_step=steps // 2)  # cut off: teaches nothing
+    (tmp_path / "sweep.json").write_text(json.dumps({
+        "runs": {k: {"algo": "rmirl", "argv": []} for k in ("rmirl-s1", "rmirl-s2", "rmirl-s3")},
+        "commands": [],
+    }))  # fmt: skip
+    history = sweep.finished_in_folder(str(tmp_path))
+    assert [(spec["key"], seconds) for spec, seconds in history] == [("rmirl-s1", 130.0)]
+    queued = [{"key": "rmirl-s2", "algo": "rmirl", "out": str(tmp_path / "rmirl-s2"),
+               "total_steps": steps, "resources": []}]  # fmt: skip
+    assert sweep.Progress(queued, 1, 0, history).eta(set(), set()) == pytest.approx(130)
+    # the sweep passes them on: its first line's ETA is the sibling's 130 s, not the benchmark's
+    # 200 s (FakeLauncher's runs end at once, so only the first line is before any finished)
+    lines = io.StringIO()
+    with contextlib.redirect_stdout(lines):
+        sweep.run_sweep(queued, FakeLauncher(capacity=1), poll=0.01, progress_every=0,
+                        history=history)  # fmt: skip
+    assert "ETA 2m10s" in lines.getvalue().splitlines()[0]
+
+
 def test_a_restarted_sweep_skips_finished_runs(tmp_path):
     specs = [
         {"key": k, "algo": "bc", "out": str(tmp_path / k), "total_steps": 10, "resources": []}
@@ -495,6 +534,26 @@ def test_reference_sweep_finishes_and_pretrains_the_shared_model_once(reference)
     )
     models = [f for f in os.listdir(reference["cache"] / "dynamics") if f.endswith(".pt")]
     assert len(models) == 1  # (beside it, the lock file on which the runs took turns)
+
+
+def test_a_sweep_run_again_times_its_eta_by_the_runs_its_folder_finished(
+    reference, hopper_files, tmp_path, monkeypatch
+):
+    shutil.copytree(reference["dir"], tmp_path / "sweep")
+    seen = {}
+
+    def recording_run_sweep(runs, launcher, **kwargs):
+        seen.update(kwargs)
+        return {}
+
+    monkeypatch.setattr(sweep, "run_sweep", recording_run_sweep)
+    run_sweep(*grid(hopper_files, tmp_path / "sweep", reference["cache"]))
+    history = {spec["key"]: (spec, seconds) for spec, seconds in seen["history"]}
+    assert set(history) == set(reference["results"])
+    for key, (spec, seconds) in history.items():
+        status = json.loads((tmp_path / "sweep" / key / "status.json").read_text())
+        assert seconds == status["seconds_total"] > 0
+        assert spec["algo"] == key.split("-")[0] and spec["total_steps"] == 40
 
 
 def sweep_lock_is_free(out):
