@@ -386,9 +386,9 @@ COMMITTED_SWEEPS = sorted(
     if os.path.isfile(os.path.join(ROOT, "results", name, "report", "table1.md"))
 )
 # the reproductions, quoted whole; a one-off check (walker2d-anneal300-b0.05) only its table
-FULLY_QUOTED = {"fig2-hopper-b0.05", "hopper-b0.05", "table1-b0.01", "table1-b0.05"}
-# a sweep in progress: docs/results.md quotes its runs.md (one row per finished run) as well,
-# and the README its score table
+FULLY_QUOTED = {"fig2-hopper-b0.05", "hopper-b0.05", "table1-b0.01", "table1-b0.05", "table1-b0.1"}
+# docs/results.md quotes its runs.md (one row per finished run) as well, and the README its
+# score table
 RUNS_QUOTED = {"table1-b0.1"}
 
 
