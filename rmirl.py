@@ -710,7 +710,9 @@ def main(args):
     if args.resume:
         start_step = common.load_training_state(args.resume, modules, run.generator, args)
     else:
-        dynamics_info = dynamics.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
+        dynamics_info = dynamics.pretrain_dynamics(
+            args, run.dynamics, run.model_data, run.device, (run.obs_mean, run.obs_std)
+        )
     run_dir = common.run_dir_for(args, "rmirl")
     logger = common.Logger(run_dir, args, args.track, start_step)
     if dynamics_info:

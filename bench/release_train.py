@@ -94,6 +94,13 @@ def parse_args(argv=None):
         default=None,
         help="cap on pretraining passes in place of the YAML's (500); for tests",
     )
+    p.add_argument(
+        "--write-dynamics-fixture",
+        metavar="PATH",
+        default=None,
+        help="write tests/golden/release_dynamics.pt (the release's ensemble and its "
+        "predictions, for tests/test_release_train.py) and exit",
+    )
     args = p.parse_args(argv)
     for flag in ("total_steps", "eval_every"):
         if getattr(args, flag) <= 0 or getattr(args, flag) % 1000:
@@ -566,5 +573,52 @@ def write_expert_episodes(trajs, path, args, common):
     print(f"release expert trajectories: {len(rows)} rows, written to {path}", flush=True)
 
 
+def write_dynamics_fixture(path):
+    """A small random ensemble of the release's own class (3-dim observations, 2-dim actions,
+    three hidden layers of 8, 7 members, 5 elites, a reward head), its file as
+    train_ensemble.py saves it, and its predictions on fixed inputs, so that a test without the
+    release can check dynamics.load_release_dynamics against the release's forward pass."""
+    import torch
+
+    try:
+        from cleanil.dynamics.ensemble_dynamics import EnsembleConfig, EnsembleDynamics
+    except ImportError:
+        fail(INSTALL)
+    torch.manual_seed(0)
+    obs_dim, act_dim = 3, 2
+    model = EnsembleDynamics(obs_dim, act_dim, obs_dim + 1, EnsembleConfig(hidden_dims=[8, 8, 8]))
+    with torch.no_grad():  # a trained model's scaler, bounds and selection, not the defaults
+        model.input_scaler.mean.copy_(torch.randn(obs_dim + act_dim) * 0.3)
+        model.input_scaler.variance.copy_(torch.rand(obs_dim + act_dim) + 0.5)
+        model.min_lv.add_(torch.randn(obs_dim + 1) * 0.2)
+        model.max_lv.add_(torch.randn(obs_dim + 1) * 0.2)
+        model.topk_dist.copy_(torch.tensor([0.2, 0, 0.2, 0.2, 0, 0.2, 0.2]))
+    obs_mean, obs_std = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 3.0])
+    raw_obs = obs_mean + obs_std * torch.randn(64, obs_dim) * 1.5
+    act = torch.rand(64, act_dim) * 2 - 1
+    with torch.no_grad():
+        mu, lv = model.compute_stats(torch.cat([(raw_obs - obs_mean) / obs_std, act], -1))
+    torch.save(
+        {
+            "release_file": {
+                "dynamics": model.state_dict(),
+                "obs_mean": obs_mean,
+                "obs_std": obs_std,
+            },
+            "raw_obs": raw_obs,
+            "act": act,
+            # [batch, members, obs_dim]: the change of the release's normalised observation
+            "mean": mu[..., :obs_dim].clone(),
+            "logvar": lv[..., :obs_dim].clone(),
+        },
+        path,
+    )
+    print(f"wrote {path}")
+
+
 if __name__ == "__main__":
-    main(parse_args())
+    args = parse_args()
+    if args.write_dynamics_fixture:
+        write_dynamics_fixture(args.write_dynamics_fixture)
+    else:
+        main(args)

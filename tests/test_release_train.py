@@ -1,0 +1,142 @@
+"""The bridge to the authors' release (issue 46): its pretrained dynamics model read as ours, and
+bench/release_train.py, which trains the release itself on our data.
+
+tests/golden/release_dynamics.pt holds a small ensemble of the release's own class and its
+predictions; regenerate it with the release installed (bench/release_train.py's docstring):
+    /tmp/release-venv/bin/python bench/release_train.py \
+        --write-dynamics-fixture tests/golden/release_dynamics.pt
+The end-to-end test runs when RELEASE_PYTHON names an interpreter that imports the release.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import dynamics
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIXTURE = os.path.join(ROOT, "tests", "golden", "release_dynamics.pt")
+TOOL = os.path.join(ROOT, "bench", "release_train.py")
+# this run's normalisation, unlike the release's (mean 1, -2, 0.5; std 2, 0.5, 3)
+OUR_MEAN, OUR_STD = torch.tensor([0.8, -1.5, 0.3]), torch.tensor([2.2, 0.6, 2.5])
+
+
+def converted():
+    fixture = torch.load(FIXTURE, weights_only=True)
+    model = dynamics.DynamicsEnsemble(3, 2, members=7, elites=5, hidden=8)
+    elites = dynamics.load_release_dynamics(model, fixture["release_file"], OUR_MEAN, OUR_STD)
+    return fixture, model, elites
+
+
+def test_release_file_is_recognised_and_ours_is_not(tmp_path):
+    fixture = torch.load(FIXTURE, weights_only=True)
+    assert dynamics.is_release_model(fixture["release_file"])
+    ours = {"format": dynamics.DYNAMICS_FORMAT, "state_dict": {}, "fingerprint": "x"}
+    assert not dynamics.is_release_model(ours)
+
+
+def test_converted_model_predicts_the_releases_mean_and_variance():
+    """Same raw inputs, each in its own normalisation: our z equals the release's predicted
+    change (mean and log-variance, every member), and the next observation in raw units too."""
+    fixture, model, elites = converted()
+    raw_obs, act = fixture["raw_obs"], fixture["act"]
+    x = (raw_obs - OUR_MEAN) / OUR_STD
+    with torch.no_grad():
+        mean, logvar = model(x, act)  # [members, batch, obs_dim]
+    torch.testing.assert_close(mean, fixture["mean"].transpose(0, 1), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(logvar, fixture["logvar"].transpose(0, 1), atol=1e-5, rtol=1e-5)
+    release = fixture["release_file"]
+    theirs = release["obs_mean"] + release["obs_std"] * (
+        (raw_obs - release["obs_mean"]) / release["obs_std"] + fixture["mean"].transpose(0, 1)
+    )
+    ours = OUR_MEAN + OUR_STD * model.next_obs(x, mean)
+    torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-5)
+    # the release samples from the members with positive selection weight
+    assert elites == [0, 2, 3, 5, 6] and model.elites.tolist() == elites
+
+
+def test_converted_model_variance_in_raw_units():
+    """The predicted variance of the raw next observation is the release's: our z-variance
+    scaled by (s delta_std)^2 equals its variance scaled by s_r^2."""
+    fixture, model, _ = converted()
+    x = (fixture["raw_obs"] - OUR_MEAN) / OUR_STD
+    with torch.no_grad():
+        _, logvar = model(x, fixture["act"])
+    ours = logvar.exp() * (OUR_STD * model.delta_std) ** 2
+    theirs = fixture["logvar"].transpose(0, 1).exp() * fixture["release_file"]["obs_std"] ** 2
+    torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-4)
+
+
+def test_release_model_refuses_other_dimensions():
+    fixture = torch.load(FIXTURE, weights_only=True)
+    model = dynamics.DynamicsEnsemble(4, 2, members=7, elites=5, hidden=8)
+    with pytest.raises(dynamics.UserError, match="other dimensions"):
+        dynamics.load_release_dynamics(
+            model, fixture["release_file"], torch.zeros(4), torch.ones(4)
+        )
+
+
+def test_without_the_release_one_line_and_exit_2(tmp_path):
+    """Under an interpreter that cannot import the release: one line naming the install recipe,
+    exit 2, nothing written."""
+    probe = subprocess.run([sys.executable, "-c", "import cleanil"], capture_output=True)
+    if probe.returncode == 0:
+        pytest.skip("the release is importable here")
+    out = subprocess.run(
+        [sys.executable, TOOL, "--out", str(tmp_path / "runs"), "--total-steps", "1000"],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "pip install" in lines[0] and "cleanil" in lines[0]
+    assert not (tmp_path / "runs").exists()
+
+
+def release_python():
+    python = os.environ.get("RELEASE_PYTHON")
+    if not python:
+        return None
+    probe = subprocess.run([python, "-c", "import cleanil.il.rmirl_implicit"], capture_output=True)
+    return python if probe.returncode == 0 else None
+
+
+@pytest.mark.skipif(release_python() is None, reason="RELEASE_PYTHON does not import the release")
+def test_release_trains_a_few_steps_on_our_data(tmp_path):
+    """The release's own pretraining and Trainer on small built datasets: a run folder in our
+    layout, our metric names, its model beside it, the expert trajectories it chose."""
+    data = tmp_path / "data"
+    for dataset in ("expert", "medium-replay"):
+        subprocess.run(
+            [sys.executable, os.path.join(ROOT, "collect.py"), "build", "--env", "hopper",
+             "--dataset", dataset, "--size", "20000", "--data-dir", str(data), "--no-progress"],
+            check=True, capture_output=True,
+        )  # fmt: skip
+    out = tmp_path / "out"
+    subprocess.run(
+        [release_python(), TOOL, "--env", "hopper", "--total-steps", "1000", "--eval-every",
+         "1000", "--eval-episodes", "1", "--final-eval-episodes", "2", "--pretrain-epochs", "1",
+         "--data-dir", str(data), "--out", str(out)],
+        check=True, capture_output=True, env=os.environ | {"TQDM_DISABLE": "1"},
+    )  # fmt: skip
+    (run,) = [p for p in out.iterdir() if p.is_dir()]
+    assert run.name.startswith("release-irmirl-hopper-medium-replay-s1-")
+    rows = [json.loads(line) for line in open(run / "metrics.jsonl")]
+    assert rows[0]["step"] == 0 and "dynamics/holdout_mse_elites" in rows[0]
+    last = rows[-1]
+    assert last["step"] == 1000
+    for key in ("eval/d4rl_normalized_score", "eval/normalized_score", "losses/td",
+                "values/q_expert", "values/q_rollout"):  # fmt: skip
+        assert key in last
+    assert json.load(open(run / "args.json"))["release_commit"]
+    assert json.load(open(out / "status.json"))["status"] == "finished"
+    saved = torch.load(run / "dynamics" / "model.p", weights_only=True)
+    assert dynamics.is_release_model(saved)
+    import offline_data
+
+    expert = offline_data.read_d4rl_hdf5(str(run / "expert_episodes.hdf5"))
+    assert len(offline_data.split_trajectories(expert)) == 10  # the release's --num-expert-trajs
