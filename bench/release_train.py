@@ -191,13 +191,12 @@ class MetricsLog:
     OURS = {
         "critic/critic_td_loss": ("losses/td", "td_penalty"),
         "critic/critic_cd_loss": ("losses/contrastive", None),
-        "critic/critic_ibc_loss": ("losses/bc", None),
+        "critic/critic_ibc_loss": ("losses/implicit_bc", None),
         "critic/critic_loss": ("losses/critic_total", None),
         "critic/critic_expert_value": ("values/q_expert", None),
         "critic/critic_transition_value": ("values/q_rollout", None),
         "critic/critic_grad_norm": ("values/grad_inf_norm", None),
         "actor/actor_loss": ("losses/actor", None),
-        "dynamics/model_rollout_steps": ("rollout/mean_length", None),
         "dynamics/model_buffer_size": ("rollout/buffer_size", None),
     }
 
@@ -311,12 +310,8 @@ def pretrain(root, args, run_dir, scratch, logger):
 def main(args):
     root, commit = release_checkout(args)
     sys.path.insert(0, ROOT)
-    import numpy as np
     import torch
-    from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    import common
     import offline_data
 
     torch.set_num_threads(args.threads)
@@ -381,6 +376,15 @@ def main(args):
     log = MetricsLog(os.path.join(run_dir, "metrics.jsonl"), config["algo"])
     try:
         with our_files_behind_its_loader(args.env, args.dataset, args.data_dir, scratch):
+            # the release's choice of expert trajectories (its first N full-length ones: the
+            # loader's order, no randomness), written before anything trains, for arm B; the
+            # script's own call below reads the same rows back from the loader's cache
+            from cleanil.data import load_d4rl_expert_trajs
+
+            trajs = load_d4rl_expert_trajs(
+                f"{D4RL_NAMES[args.env]}-expert-v2", config["algo"]["num_expert_trajs"]
+            )
+            write_expert_episodes(trajs, os.path.join(run_dir, "expert_episodes.hdf5"), args)
             model_path = os.path.join(run_dir, "dynamics", "model.p")
             if args.dynamics_from:
                 shutil.copyfile(args.dynamics_from, model_path)
@@ -401,21 +405,7 @@ def main(args):
             if args.pretrain_only:
                 status("finished", final=None)
                 return
-            final = train(
-                root,
-                args,
-                config,
-                run_dir,
-                scratch,
-                model_path,
-                log,
-                common,
-                np,
-                torch,
-                TensorDict,
-                ExplorationType,
-                set_exploration_type,
-            )
+            final = train(root, args, config, run_dir, scratch, model_path, log)
         status("finished", final=final)
     except BaseException as e:
         status(
@@ -427,22 +417,14 @@ def main(args):
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def train(
-    root,
-    args,
-    config,
-    run_dir,
-    scratch,
-    model_path,
-    log,
-    common,
-    np,
-    torch,
-    TensorDict,
-    ExplorationType,
-    set_exploration_type,
-):
+def train(root, args, config, run_dir, scratch, model_path, log):
     """The release's scripts/il/train_<algo>.py main(), its config the env's YAML."""
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    import common
+
     algo_name, script_name = ALGOS[args.algo]
     module = importlib.import_module(f"cleanil.il.{algo_name}")
     script = load_script(root, "il", script_name)
@@ -507,29 +489,17 @@ def train(
 
     module.Trainer = Instrumented
     saved = torch.load(model_path, map_location="cpu")
-    original_expert = script.load_d4rl_expert_trajs
-
-    def keep_expert(*a, **k):  # the trajectories the release chose, for arm B
-        data = original_expert(*a, **k)
-        trajs = data.clone()
-        keep_expert.data = trajs
-        return data
-
-    script.load_d4rl_expert_trajs = keep_expert
     try:
         # the Trainer normalises with the model file's statistics (train_rmirl_implicit.py)
         Instrumented.obs_mean_std = (saved["obs_mean"].float(), saved["obs_std"].float())
         script.main()
     finally:
         module.Trainer = Trainer
-    write_expert_episodes(
-        keep_expert.data, os.path.join(run_dir, "expert_episodes.hdf5"), args, common
-    )
     rows = common.read_metrics(run_dir)
     return rows.get(args.total_steps)
 
 
-def write_expert_episodes(trajs, path, args, common):
+def write_expert_episodes(trajs, path, args):
     """The release's expert trajectories in D4RL layout, located in our expert file: the loader
     zeroed each episode's last next observation, so the rows are looked up by observation and
     action and written from the file, with its own flags."""
