@@ -1,0 +1,194 @@
+"""The report of issue 46's A/B: the authors' release (arm R) against irmirl.py (arms B, D, ...).
+
+    python bench/release_ab_report.py results/release-ab      # -> results/release-ab/report/
+
+Each arm is a folder of results/release-ab (R: bench/release_train.py's runs; B: irmirl.py with
+every release flag from R's pretrained model and expert trajectories; D: irmirl.py at its
+defaults; any other folder: an arm of the bisection, named by its folder), holding run folders
+(args.json + metrics.jsonl) at any depth. Per task (env, dataset): one figure of the arms' curves
+(D4RL-normalised evaluation against the step, one line per seed), and a table per arm and seed of
+the mean evaluation over the second half of the run (25k-50k at 50k steps, the 10-episode
+evaluations, the final one excluded), the final 30-episode IQM (D4RL's normalisation and ours),
+the elites' held-out MSE after pretraining, and Q on expert / rollout rows and the TD term at
+10k / 30k / 50k steps. Then the verdict by issue 46's rule, fixed before the runs: on a task,
+arm B's late mean (over its seeds) within max(10 points, the spread of the two seeds) of arm R's
+clears our loop there; the spread is the larger of R's and B's max-min over their seeds.
+"""
+
+import json
+import os
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+from common import ArgumentParser, UserError, dataset_tag, read_metrics, run_cli  # noqa: E402
+
+SCORE, OURS = "eval/d4rl_normalized_score", "eval/normalized_score"
+ARM_NAMES = {
+    "R": "R: the release, end to end",
+    "B": "B: irmirl.py, release flags, R's model and expert trajectories",
+    "D": "D: irmirl.py defaults, its own pretraining",
+}
+PROBES = ("values/q_expert", "values/q_rollout", "losses/td")
+
+
+def find_runs(root):
+    runs = []
+    for arm in sorted(os.listdir(root)):
+        if arm == "report" or not os.path.isdir(os.path.join(root, arm)):
+            continue
+        for parent, dirs, files in os.walk(os.path.join(root, arm)):
+            dirs.sort()
+            if "args.json" in files and "metrics.jsonl" in files:
+                with open(os.path.join(parent, "args.json")) as f:
+                    args = json.load(f)
+                runs.append(summarise(arm, parent, args))
+    if not runs:
+        raise UserError(f"{root}: no run folders (args.json + metrics.jsonl) in its arm folders")
+    return runs
+
+
+def summarise(arm, folder, args):
+    rows = read_metrics(folder)
+    total = int(args["total_steps"])
+    curve = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
+    late = [v for s, v in curve.items() if total / 2 <= s < total]
+    final = rows.get(total, {})
+    finished = SCORE in final
+    speeds = [r["charts/updates_per_second"] for r in rows.values()
+              if "charts/updates_per_second" in r]  # fmt: skip
+    probes = {
+        (k, s): rows[s][k] for k in PROBES for s in (total // 5, 3 * total // 5, total)
+        if s in rows and k in rows[s]
+    }  # fmt: skip
+    return {
+        "arm": arm, "folder": folder, "env": args["env"], "dataset": dataset_tag(args["dataset"]),
+        "seed": args["seed"], "total_steps": total, "finished": finished, "curve": curve,
+        "last_step": max(rows, default=0),
+        "late_mean": float(np.mean(late)) if late and finished else None,
+        "final": final.get(SCORE) if finished else None,
+        "final_ours": final.get(OURS) if finished else None,
+        "holdout_mse": rows.get(0, {}).get("dynamics/holdout_mse_elites"),
+        "probes": probes,
+        "updates_per_second": float(np.median(speeds)) if speeds else None,
+    }  # fmt: skip
+
+
+def fmt(v, digits=1):
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+def verdict(runs):
+    """Issue 46's rule on one task, or why it cannot be read yet."""
+    arms = {a: [r for r in runs if r["arm"] == a] for a in ("R", "B")}
+    if any(not rs or any(r["late_mean"] is None for r in rs) for rs in arms.values()):
+        return "pending (arms R and B not both finished)"
+    means = {a: float(np.mean([r["late_mean"] for r in rs])) for a, rs in arms.items()}
+    spread = max(
+        max(r["late_mean"] for r in rs) - min(r["late_mean"] for r in rs) for rs in arms.values()
+    )
+    tolerance = max(10.0, spread)
+    gap = means["B"] - means["R"]
+    cleared = abs(gap) <= tolerance
+    return (
+        f"B {means['B']:.1f} vs R {means['R']:.1f} (late means over {len(arms['R'])} and "
+        f"{len(arms['B'])} seeds): gap {gap:+.1f}, tolerance {tolerance:.1f} -> "
+        + (
+            "**cleared**: our loop does what the release's does here"
+            if cleared
+            else "**not cleared**: bisect"
+        )  # fmt: skip
+    )
+
+
+def task_markdown(task, runs):
+    env, dataset = task
+    total = runs[0]["total_steps"]
+    marks = (total // 5, 3 * total // 5, total)
+    head = " / ".join(f"{m // 1000}k" for m in marks)
+    lines = [
+        f"### {env} {dataset}",
+        "",
+        f"| arm | seed | steps | late mean ({total // 2000}k-{total // 1000}k) | final IQM "
+        f"(D4RL / ours) | elites' held-out MSE | Q expert {head} | Q rollout {head} | "
+        f"TD {head} | updates/s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+
+    def probe(r, k):
+        return " / ".join(fmt(r["probes"].get((k, m))) for m in marks)
+
+    for r in sorted(runs, key=lambda r: (r["arm"], r["seed"])):
+        lines.append(
+            f"| {r['arm']} | {r['seed']} | {r['last_step']} | {fmt(r['late_mean'])} | "
+            f"{fmt(r['final'])} / {fmt(r['final_ours'])} | {fmt(r['holdout_mse'], 4)} | "
+            + " | ".join(probe(r, k) for k in PROBES)
+            + f" | {fmt(r['updates_per_second'])} |"
+        )
+    lines += ["", f"Verdict: {verdict(runs)}", "", f"![{env} {dataset}]({env}-{dataset}.png)", ""]
+    return lines
+
+
+def plot(task, runs, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    colours = {}
+    for r in sorted(runs, key=lambda r: (r["arm"], r["seed"])):
+        colour = colours.setdefault(r["arm"], f"C{len(colours)}")
+        steps = np.array(list(r["curve"])) / 1000
+        style = "-" if r["seed"] == min(x["seed"] for x in runs) else "--"
+        label = f"{ARM_NAMES.get(r['arm'], r['arm'])}, seed {r['seed']}"
+        ax.plot(steps, list(r["curve"].values()), style, color=colour, label=label)
+    ax.set_xlabel("policy updates (thousands)")
+    ax.set_ylabel("D4RL-normalised score (10 episodes; last: 30)")
+    ax.set_title(f"{task[0]} {task[1]}: the release (R) and irmirl.py")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def parse_args(argv=None):
+    p = ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("root", help="the A/B folder, e.g. results/release-ab")
+    p.add_argument("--no-figures", action="store_true", help="the tables alone")
+    return p.parse_args(argv)
+
+
+def main(args):
+    if not os.path.isdir(args.root):
+        raise UserError(f"{args.root} is not a folder; give the A/B folder (results/release-ab)")
+    runs = find_runs(args.root)
+    out = os.path.join(args.root, "report")
+    os.makedirs(out, exist_ok=True)
+    tasks = {}
+    for r in runs:
+        tasks.setdefault((r["env"], r["dataset"]), []).append(r)
+    lines = [
+        "# The authors' release against irmirl.py on our data (issue 46)",
+        "",
+        "Arms: " + "; ".join(ARM_NAMES.get(a, a) for a in sorted({r["arm"] for r in runs})) + ".",
+        "Scores are D4RL-normalised; 'ours' is normalised by our expert. Late mean: the mean of "
+        "the 10-episode evaluations over the second half of the run. Q and TD: the logged means "
+        "of the 1000 steps before each mark (TD with its weight 0.5, as irmirl.py logs it).",
+        "",
+    ]
+    for task in sorted(tasks):
+        lines += task_markdown(task, tasks[task])
+        if not args.no_figures:
+            plot(task, tasks[task], os.path.join(out, f"{task[0]}-{task[1]}.png"))
+    with open(os.path.join(out, "ab.md"), "w") as f:
+        f.write("\n".join(lines))
+    print(f"wrote {os.path.join(out, 'ab.md')} ({len(runs)} runs, {len(tasks)} tasks)")
+
+
+if __name__ == "__main__":
+    run_cli(main, parse_args)
