@@ -175,7 +175,9 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    modules = {"actor": run.actor, "actor_opt": run.actor_opt}
+    # the open log period travels with the checkpoint, so a resume logs the same rows
+    means, logged = common.RunningMeans(), {}
+    modules = {"actor": run.actor, "actor_opt": run.actor_opt, "metrics": means}
     start_step = (
         common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
     )
@@ -185,7 +187,7 @@ def main(args):
 
     # ---- training loop: losses stay on the device; the host syncs once per log period
     bar = common.progress(args.total_steps, start_step, f"bc {args.env}", args.no_progress)
-    means, logged = common.RunningMeans(start_step), {}
+    means.start(start_step)
     for step in range(start_step + 1, args.total_steps + 1):
         means.add(update(run, args))
         if step % args.log_every == 0 or step == args.total_steps:

@@ -468,6 +468,9 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
+    # the open log period travels with the checkpoint, so a resume logs the same rows
+    means, logged = common.RunningMeans(), {}
+    run.modules["metrics"] = means
     start_step = (
         common.load_training_state(args.resume, run.modules, run.generator, args)
         if args.resume
@@ -481,7 +484,7 @@ def main(args):
 
     # ---- training loop: losses stay on the device; the host syncs once per log period
     bar = common.progress(args.total_steps, start_step, f"ibc {args.env}", args.no_progress)
-    means, logged = common.RunningMeans(start_step), {}
+    means.start(start_step)
     for step in range(start_step + 1, args.total_steps + 1):
         train_step(run, args, means)
         if step % args.log_every == 0 or step == args.total_steps:

@@ -727,11 +727,13 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
+    # the open log period travels with the checkpoint, so a resume logs the same rows
+    means, logged = common.RunningMeans(), {}
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "dynamics": run.dynamics, "actor_opt": run.actor_opt, "critic_opt": run.critic_opt,
         "dynamics_opt": run.dynamics_opt,
-        "rollout_buffer": run.rollout_buffer,
+        "rollout_buffer": run.rollout_buffer, "metrics": means,
     }  # fmt: skip
     start_step, dynamics_info = 0, None
     if args.resume:
@@ -756,7 +758,7 @@ def main(args):
     saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
     bar = common.progress(args.total_steps, start_step, f"irmirl {args.env}", args.no_progress)
-    means, logged = common.RunningMeans(start_step), {}
+    means.start(start_step)
     for step in range(start_step + 1, args.total_steps + 1):
         train_step(run, args, step, means)  # Algorithm 1, lines 2-8
         # one host sync per log period, then evaluation and checkpoint

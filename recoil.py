@@ -567,9 +567,11 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
+    # the open log period travels with the checkpoint, so a resume logs the same rows
+    means, logged = common.RunningMeans(), {}
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
-        "actor_opt": run.actor_opt, "critic_opt": run.critic_opt,
+        "actor_opt": run.actor_opt, "critic_opt": run.critic_opt, "metrics": means,
     }  # fmt: skip
     start_step = (
         common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
@@ -581,7 +583,7 @@ def main(args):
     saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
     bar = common.progress(args.total_steps, start_step, f"recoil {args.env}", args.no_progress)
-    means, logged = common.RunningMeans(start_step), {}
+    means.start(start_step)
     for step in range(start_step + 1, args.total_steps + 1):
         train_step(run, args, means)
         # one host sync per log period, then evaluation and checkpoint

@@ -699,12 +699,15 @@ def main(args):
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
+    # the open log period travels with the checkpoint, so a resume logs the same rows
+    means, logged = common.RunningMeans(), {}
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "reward": run.reward, "log_alpha": run.log_alpha, "dynamics": run.dynamics,
         "actor_opt": run.actor_opt,
         "critic_opt": run.critic_opt, "alpha_opt": run.alpha_opt, "reward_opt": run.reward_opt,
         "dynamics_opt": run.dynamics_opt, "rollout_buffer": run.rollout_buffer,
+        "metrics": means, "reward_metrics": run.reward_means,
     }  # fmt: skip
     start_step, dynamics_info = 0, None
     if args.resume:
@@ -729,7 +732,7 @@ def main(args):
     saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
     bar = common.progress(args.total_steps, start_step, f"rmirl {args.env}", args.no_progress)
-    means, logged = common.RunningMeans(start_step), {}
+    means.start(start_step)
     for step in range(start_step + 1, args.total_steps + 1):
         train_step(run, args, step, means)
         # one host sync per log period, then evaluation and checkpoint

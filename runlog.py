@@ -207,16 +207,33 @@ class RunningMeans:
     every few hundred steps logs the speed a full-length run trains at (sweep.py prices
     the full Table 1 with it)."""
 
-    def __init__(self, start_step):
+    def __init__(self, start_step=0):
         self.names, self.sums, self.count, self.latest = None, None, 0, {}
         self.t0, self.t0_step = time.perf_counter(), start_step
+
+    def start(self, step):
+        """The clock of updates/s starts now, at `step` (0, or the step a resume continues)."""
+        self.t0, self.t0_step = time.perf_counter(), step
 
     def add(self, metrics):
         values = torch.stack([v.detach() for v in metrics.values()])
         if self.names is None:
             self.names, self.sums = list(metrics), torch.zeros_like(values)
+        elif self.sums.device != values.device:  # restored from a checkpoint (on the CPU)
+            self.sums = self.sums.to(values.device)
         self.sums += values
         self.count += 1
+
+    def state_dict(self):
+        """What a checkpoint keeps so that a resumed run logs the rows the uninterrupted one
+        does: the sums and count of the open log period and the last value of each periodic
+        metric (an adversarial phase's losses are logged until the next phase)."""
+        return {"names": self.names, "sums": self.sums, "count": self.count,
+                "latest": dict(self.latest)}  # fmt: skip
+
+    def load_state_dict(self, state):
+        self.names, self.sums, self.count = state["names"], state["sums"], state["count"]
+        self.latest = dict(state["latest"])
 
     @contextlib.contextmanager
     def paused(self):
@@ -318,6 +335,8 @@ def load_training_state(path, modules, generator, args=None):
         refuse_other_settings(path, ckpt.get("args", {}), vars(args))
     try:
         for name, m in modules.items():
+            if isinstance(m, RunningMeans) and name not in ckpt:
+                continue  # a checkpoint from before the metrics travelled with it
             m.load_state_dict(ckpt[name])
         generator.set_state(ckpt["generator"])
     except (KeyError, RuntimeError, ValueError) as e:

@@ -248,6 +248,49 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(name, hopper_files, tmp
     assert after_20[0] == after_20[1]
 
 
+KILLED_AFTER_CHECKPOINT = """
+import os, sys
+sys.path.insert(0, {root!r})
+import common, {name} as script
+save = common.save_training_state
+def save_then_die(path, step, *a, **k):
+    save(path, step, *a, **k)
+    if step == {at}:
+        os._exit(9)  # killed: no cleanup, no final row
+common.save_training_state = save_then_die
+script.main(script.parse_args({argv!r}))
+"""
+
+
+@pytest.mark.parametrize("name", PRESENT)
+def test_a_run_killed_inside_a_log_period_resumes_to_the_uninterrupted_rows(
+    name, hopper_files, tmp_path, cache
+):
+    """Killed at step 15, after its checkpoint and after the adversarial phase of step 10 (the
+    model-based scripts), before the log row of step 20: resumed, its metrics.jsonl holds the
+    uninterrupted run's rows, row for row (the speed columns aside): the open period's means
+    and the last adversarial losses travel with the checkpoint."""
+    extra = ("--checkpoint-every", "15", "--eval-every", "40", "--log-every", "20")
+    if name in ("irmirl", "rmirl"):
+        extra += ("--adv-every", "10")
+    run(name, hopper_files, tmp_path / "full", cache, *extra)
+    killed = argv(name, hopper_files, tmp_path / "half", cache, *extra)
+    code = KILLED_AFTER_CHECKPOINT.format(root=ROOT, name=name, at=15, argv=killed)
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 9, done.stderr[-2000:]
+    checkpoint = os.path.join(only_run_dir(tmp_path / "half"), "checkpoint.pt")
+    assert torch.load(checkpoint, weights_only=False)["step"] == 15
+    run(name, hopper_files, tmp_path / "half", cache, "--resume", checkpoint, *extra)
+
+    def rows(out):
+        with open(os.path.join(only_run_dir(out), "metrics.jsonl")) as f:
+            return [
+                {k: v for k, v in json.loads(line).items() if "per_second" not in k} for line in f
+            ]
+
+    assert rows(tmp_path / "half") == rows(tmp_path / "full")
+
+
 BAD_FLAGS = [
     (["--total-steps", "0"], "--total-steps must be in (0, inf], got 0"),
     (["--eval-every", "-5"], "--eval-every must be in (0, inf], got -5"),
