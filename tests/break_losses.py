@@ -7,6 +7,7 @@ that names the math. Run from the repository root (minutes; it works on a copy o
     python tests/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of
                                                    # docs/<script>.md
     python tests/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
+    python tests/break_losses.py irmirl-loop       # the loop's breaks, against tests/test_loops.py
 
 tests/test_copies.py checks that every break's source text is still in its script, so the
 table cannot silently stop breaking anything.
@@ -368,20 +369,210 @@ DYNAMICS_BREAKS = [
     ),
 ]
 
+# the loops around the losses (tests/test_loops.py): which rows, states, rates, clips, periods
+# and restarts each line of train_step feeds the loss it calls; checked against the loop tests
+SHARED_LOOP_BREAKS = [
+    (
+        "rollouts: refreshed one step late (at step % rollout_every)",
+        "if (step - 1) % args.rollout_every == 0 or run.rollout_buffer.size == 0:",
+        "if step % args.rollout_every == 0 or run.rollout_buffer.size == 0:",
+    ),
+    (
+        "adversarial phase: one step early",
+        "if step % args.adv_every == 0 and args.adv_steps > 0:",
+        "if (step - 1) % args.adv_every == 0 and args.adv_steps > 0:",
+    ),
+]
+IRMIRL_LOOP_BREAKS = [
+    (
+        "expert pairs from the offline data",
+        "expert = common.sample_batch(run.expert, half, run.generator, BATCH_KEYS)",
+        "expert = common.sample_batch(run.subopt, half, run.generator, BATCH_KEYS)",
+    ),
+    (
+        "learner pairs from the offline data, not the rollout buffer",
+        "rollout = run.rollout_buffer.sample(half, run.generator)",
+        "rollout = common.sample_batch(run.subopt, half, run.generator, BATCH_KEYS)",
+    ),
+    (
+        "separate TD batch: the contrast's rows again",
+        "        td_batch = (\n            common.sample_batch(run.expert, half, run.generator, "
+        "BATCH_KEYS),\n            run.rollout_buffer.sample(half, run.generator),\n        )",
+        "        td_batch = (expert, rollout)",
+    ),
+    (
+        "actor: expert states only",
+        'policy_obs = torch.cat([expert["observations"], rollout["observations"]])',
+        'policy_obs = torch.cat([expert["observations"], expert["observations"]])',
+    ),
+    (
+        "critic rate: the schedule one step late",
+        'group["lr"] = critic_lr(step, args)',
+        'group["lr"] = critic_lr(step - 1, args)',
+    ),
+    (
+        "critic rate: never annealed",
+        'group["lr"] = critic_lr(step, args)',
+        'group["lr"] = args.critic_lr',
+    ),
+    (
+        "critic step: the actor's clip",
+        'optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)',
+        'optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, '
+        "args.actor_grad_clip)",
+    ),
+    (
+        "actor step: the critic's clip",
+        "optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)",
+        "optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)",
+    ),
+    (
+        "model step: unclipped",
+        "optimizer_step(run.dynamics_opt, model_loss, params, args.grad_clip)",
+        "optimizer_step(run.dynamics_opt, model_loss, params)",
+    ),
+    (
+        "model step: fitted to the expert data, not D^ES",
+        "data = common.sample_batch(run.model_data, args.adv_batch_size, run.generator)",
+        "data = common.sample_batch(run.expert, args.adv_batch_size, run.generator)",
+    ),
+    (
+        "adversarial restart: no age rule",
+        "restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)",
+        "restart = (next_obs.abs() > args.obs_limit).any(-1)",
+    ),
+    (
+        "adversarial restart: no obs-limit rule",
+        "restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)",
+        "restart = age >= args.rollout_length",
+    ),
+    (
+        "adversarial restart: rows go on from their last state",
+        "obs = torch.where(restart[:, None], start_states(run, args, args.adv_batch_size), "
+        "next_obs)",
+        "obs = next_obs",
+    ),
+    (
+        "adversarial restart: age not reset",
+        "age = torch.where(restart, torch.zeros_like(age), age)",
+        "age = age",
+    ),
+]
+RMIRL_LOOP_BREAKS = [
+    (
+        "policy batch: offline part from the expert data",
+        "data = common.sample_batch(run.policy_data, n_data, run.generator, BATCH_KEYS)",
+        "data = common.sample_batch(run.expert, n_data, run.generator, BATCH_KEYS)",
+    ),
+    (
+        "policy batch: rollout part from the offline data",
+        "rollout = run.rollout_buffer.sample(args.batch_size - n_data, run.generator)",
+        "rollout = common.sample_batch(run.policy_data, args.batch_size - n_data, run.generator, "
+        "BATCH_KEYS)",
+    ),
+    (
+        "actor: offline states only",
+        'policy_loss_terms(run.actor, run.critic, batch["observations"], alpha)',
+        'policy_loss_terms(run.actor, run.critic, batch["observations"][: batch["n_data"]], alpha)',
+    ),
+    (
+        "reward step: one step early",
+        "if step % args.reward_every == 0:",
+        "if (step - 1) % args.reward_every == 0:",
+    ),
+    (
+        "reward step: expert pairs from the offline data",
+        "expert = common.sample_batch(run.expert, args.reward_batch_size, run.generator)",
+        "expert = common.sample_batch(run.subopt, args.reward_batch_size, run.generator)",
+    ),
+    (
+        "reward step: learner pairs from the offline data",
+        "rollout = run.rollout_buffer.sample(args.reward_batch_size, run.generator)",
+        "rollout = common.sample_batch(run.subopt, args.reward_batch_size, run.generator)",
+    ),
+    (
+        "reward step: unclipped",
+        'optimizer_step(run.reward_opt, terms["reward_total"], run.reward_params, args.grad_clip)',
+        'optimizer_step(run.reward_opt, terms["reward_total"], run.reward_params)',
+    ),
+    (
+        "temperature: the actor's rate",
+        "run.alpha_opt = torch.optim.Adam(run.log_alpha.parameters(), lr=args.alpha_lr, **adam)",
+        "run.alpha_opt = torch.optim.Adam(run.log_alpha.parameters(), lr=args.actor_lr, **adam)",
+    ),
+    (
+        "adversarial restart: no whole-batch restart",
+        "if (i + 1) % args.adv_rollout_length == 0:",
+        "if False:",
+    ),
+    (
+        "adversarial restart: rows past the limit go on",
+        "obs = torch.where(restart[:, None], start_states(run, args, n), next_obs)",
+        "obs = next_obs",
+    ),
+    (
+        "model step: fitted to the expert data, not D^ES",
+        "data = common.sample_batch(run.model_data, n, run.generator)",
+        "data = common.sample_batch(run.expert, n, run.generator)",
+    ),
+]
+RECOIL_LOOP_BREAKS = RECOIL_BREAKS + [
+    (
+        "actor step: unclipped",
+        "optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)",
+        "optimizer_step(run.actor_opt, loss_actor, run.actor_params)",
+    ),
+    (
+        "actor: the critic's rate",
+        "run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)",
+        "run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.critic_lr, **adam)",
+    ),
+]
+IBC_LOOP_BREAKS = [
+    (
+        "energy step: unclipped",
+        'run.energy_opt, terms["energy_total"], run.energy_params, args.grad_clip',
+        'run.energy_opt, terms["energy_total"], run.energy_params',
+    ),
+    (
+        "energy: the actor's rate",
+        "run.energy_opt = torch.optim.Adam(run.energy.parameters(), lr=args.energy_lr, **adam)",
+        "run.energy_opt = torch.optim.Adam(run.energy.parameters(), lr=args.actor_lr, **adam)",
+    ),
+]
+COMMON_LOOP_BREAKS = [
+    (
+        "minibatch: a fresh index per column (pairs torn apart)",
+        "return {k: tensors[k][idx] for k in keys}",
+        "return {k: tensors[k][torch.randperm(first.shape[0], device=first.device)[:batch_size]] "
+        "for k in keys}",
+    ),
+]
+
 BREAKS = {
     "dynamics": DYNAMICS_BREAKS,
     "irmirl": IRMIRL_BREAKS + SHARED_BREAKS,
     "rmirl": RMIRL_BREAKS + SHARED_BREAKS,
     "recoil": RECOIL_BREAKS,
     "ibc": IBC_BREAKS,
+    "irmirl-loop": IRMIRL_LOOP_BREAKS + SHARED_LOOP_BREAKS,
+    "rmirl-loop": RMIRL_LOOP_BREAKS + SHARED_LOOP_BREAKS,
+    "recoil-loop": RECOIL_LOOP_BREAKS,
+    "ibc-loop": IBC_LOOP_BREAKS,
+    "common-loop": COMMON_LOOP_BREAKS,
 }
 # the file each set of breaks edits (default: <name>.py)
-SOURCE = {"dynamics": "dynamics.py"}
+SOURCE = {
+    "dynamics": "dynamics.py",
+    **{f"{name}-loop": f"{name}.py" for name in ("irmirl", "rmirl", "recoil", "ibc", "common")},
+}
 # the test files each set runs: the model-based scripts' dynamics ensemble is tested in its own file
 TESTS = {
     "dynamics": ["tests/test_dynamics.py", "tests/test_irmirl.py", "tests/test_rmirl.py"],
     "irmirl": ["tests/test_irmirl.py", "tests/test_dynamics.py"],
     "rmirl": ["tests/test_rmirl.py", "tests/test_dynamics.py"],
+    **{f"{name}-loop": ["tests/test_loops.py"] for name in ("irmirl", "rmirl", "recoil", "ibc")},
+    "common-loop": ["tests/test_loops.py"],
 }
 
 
