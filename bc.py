@@ -142,6 +142,7 @@ def setup(args):
         source=args.expert_dataset,
         allow_terminated=args.allow_terminated_demos,
     )
+    common.record_data(args, expert=expert_all)
     obs_mean, obs_std = common.obs_stats(expert)
     actor = Actor(expert["observations"].shape[1], expert["actions"].shape[1]).to(device)
     return SimpleNamespace(

@@ -865,10 +865,90 @@ def ship(args):
     return manifest
 
 
+# ---------------------------------------------------------------- verify command
+def parse_verify_args(argv):
+    p = common.ArgumentParser(
+        prog="collect.py verify",
+        description="Rebuild a cached built-in dataset on this machine and tell whether its "
+        "arrays come out the same bytes.",
+    )
+    p.add_argument("--env", required=True, help=f"one of {', '.join(ENV_IDS)}")
+    p.add_argument(
+        "--dataset", required=True, help=f"one of {', '.join(offline_data.BUILTIN_DATASETS)}"
+    )
+    p.add_argument("--data-dir", default=None, help="the cache holding the file to compare with")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
+    args = p.parse_args(argv)
+    if args.env not in ENV_IDS:
+        raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
+    if args.dataset not in offline_data.BUILTIN_DATASETS:
+        raise UserError(
+            f"unknown dataset {args.dataset!r}; choose one of: "
+            f"{', '.join(offline_data.BUILTIN_DATASETS)}"
+        )
+    return args
+
+
+def verify_command(args):
+    """Rebuild the recipe of the cached file (its seed and size) into a temporary folder and
+    compare array by array: 0 when every array has the same bytes, 1 when one differs (then
+    each differing array's first row and largest difference, and both builds' machines)."""
+    import tempfile
+
+    import h5py
+
+    path = offline_data.builtin_path(args.env, args.dataset, args.data_dir)
+    if not os.path.isfile(path):
+        raise UserError(
+            f"no cached {path} to compare with; build it first (python collect.py build --env "
+            f"{args.env} --dataset {args.dataset}) or copy it from the machine that built it"
+        )
+    with h5py.File(path, "r") as f:
+        try:
+            seed, size = int(f["metadata/seed"][()]), int(f["metadata/size_arg"][()])
+        except KeyError:
+            raise UserError(f"{path} was not written by this builder; nothing to rebuild")
+        theirs = f["metadata/built_with"][()] if "metadata/built_with" in f else None
+    cached = offline_data.read_d4rl_hdf5(path)
+    start = time.time()
+    with tempfile.TemporaryDirectory() as tmp:
+        rebuilt_path = offline_data.builtin_path(args.env, args.dataset, tmp)
+        offline_data.build_dataset(
+            args.env, args.dataset, rebuilt_path, seed=seed, size=size or None,
+            progress=not args.no_progress,
+        )  # fmt: skip
+        rebuilt = offline_data.read_d4rl_hdf5(rebuilt_path)
+    differ = []
+    for key in offline_data.D4RL_KEYS:
+        a, b = np.asarray(cached[key]), np.asarray(rebuilt[key])
+        if a.shape != b.shape:
+            differ.append(f"{key}: shape {a.shape} here {b.shape}")
+        elif a.tobytes() != b.tobytes():
+            rows = np.flatnonzero((a != b).reshape(len(a), -1).any(-1))
+            gap = float(np.abs(a.astype(np.float64) - b.astype(np.float64)).max())
+            differ.append(f"{key}: {len(rows)} rows differ from row {rows[0]}, largest {gap:.3g}")
+    print(
+        f"{args.env}-{args.dataset} (seed {seed}): rebuilt in {time.time() - start:.0f} s; "
+        f"sha256 cached {offline_data.array_fingerprint(cached)[:16]}, "
+        f"here {offline_data.array_fingerprint(rebuilt)[:16]}",
+        flush=True,
+    )
+    if not differ:
+        print("same bytes: this machine rebuilds the shipped recipe exactly")
+        return 0
+    print("different bytes:\n  " + "\n  ".join(differ))
+    here = json.dumps(offline_data.build_environment(), sort_keys=True)
+    mine = theirs.decode() if isinstance(theirs, bytes) else theirs
+    print(f"  the cached file was built with: {mine or 'not recorded (an older build)'}")
+    print(f"  this machine: {here}")
+    return 1
+
+
 COMMANDS = {
     "train": (parse_train_args, train),
     "ship": (parse_ship_args, ship),
     "build": (parse_build_args, build_command),
+    "verify": (parse_verify_args, verify_command),
 }
 
 
@@ -884,7 +964,7 @@ def main(argv=None):
     try:
         args = parse(argv[1:])
         args.command = "python collect.py " + " ".join(argv)
-        command(args)
+        rc = command(args)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -895,7 +975,7 @@ def main(argv=None):
             file=sys.stderr,
         )
         return 130
-    return 0
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from offline_data import D4RL_REF as D4RL_REF
 from offline_data import DATA_DIR_ENV as DATA_DIR_ENV
 from offline_data import ENV_IDS as ENV_IDS
 from offline_data import UserError as UserError
+from offline_data import array_fingerprint as array_fingerprint
 from offline_data import atomic_write as atomic_write
 from offline_data import builtin_path as builtin_path
 from offline_data import data_dir as data_dir
@@ -273,7 +274,11 @@ def check_resume(parser, args):
             "a run's checkpoint.pt"
         )
     saved, given = ckpt["args"], vars(args)
-    foreign = ", ".join("--" + k.replace("_", "-") for k in sorted(set(saved) - set(given))[:4])
+    # what the run recorded beside its flags (record_data) is no flag of a script
+    recorded = {"data_sha256"}
+    foreign = ", ".join(
+        "--" + k.replace("_", "-") for k in sorted(set(saved) - set(given) - recorded)[:4]
+    )
     if foreign:
         raise UserError(
             f"--resume {path} was written by another script or version (its flags {foreign} are "
@@ -365,6 +370,13 @@ def sample_expert_trajectories(
         return select(data, np.concatenate([np.arange(s, e) for s, e in eps]))
 
     return gather(chosen), gather(rest)
+
+
+def record_data(args, **datasets):
+    """args.data_sha256: the fingerprint (array_fingerprint) of each dataset the run loaded, by
+    role (expert, suboptimal), so its args.json names the bytes it trained on and a resume
+    refuses other ones (runlog.refuse_other_settings)."""
+    args.data_sha256 = {role: array_fingerprint(d) for role, d in datasets.items()}
 
 
 def obs_stats(*datasets, eps=1e-3):

@@ -39,6 +39,7 @@ from common import (
     load_dataset,
     obs_stats,
     progress,
+    record_data,
     sample_expert_trajectories,
     save_checkpoint,
     select,
@@ -566,6 +567,7 @@ def load_irl_data(args, device):
         allow_terminated=args.allow_terminated_demos,
     )
     subopt = load_dataset(args.env, args.dataset, args.data_dir, progress=not args.no_progress)
+    record_data(args, expert=expert_all, suboptimal=subopt)
     if len(subopt["observations"]) > args.max_suboptimal:
         rng = np.random.default_rng(args.seed)
         subopt = select(

@@ -368,6 +368,7 @@ def setup(args):
         source=args.expert_dataset,
         allow_terminated=args.allow_terminated_demos,
     )
+    common.record_data(args, expert=expert_all)
     obs_mean, obs_std = common.obs_stats(expert)
     obs_dim, act_dim = expert["observations"].shape[1], expert["actions"].shape[1]
     run = SimpleNamespace(device=device, obs_mean=obs_mean, obs_std=obs_std)

@@ -473,6 +473,50 @@ def _env_spaces(env):
     return _SPACES[env]
 
 
+def array_fingerprint(data):
+    """sha256 of a dataset's D4RL arrays as loaded (observations, actions, rewards, next
+    observations, terminals, timeouts; each in its canonical dtype, with its name and shape):
+    two files with the same fingerprint hold the same data, whatever else they store. Runs
+    record it (args.json) so that a rebuilt dataset that came out other bytes shows."""
+    h = hashlib.sha256()
+    for key in D4RL_KEYS:
+        kind = np.bool_ if key in ("terminals", "timeouts") else np.float32
+        a = np.ascontiguousarray(np.asarray(data[key], kind))
+        h.update(f"{key}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def build_environment():
+    """What a built file records of the machine that built it (not part of its identity): the
+    versions of the packages that compute its arrays and the CPU (its model and the vector
+    instruction sets the float kernels may use), so that two builds that came out different
+    bytes can be told apart."""
+    import platform
+
+    versions = {"python": platform.python_version(), "numpy": np.__version__,
+                "torch": torch.__version__}  # fmt: skip
+    for name in ("mujoco", "gymnasium"):
+        try:
+            versions[name] = __import__(name).__version__
+        except ImportError:
+            versions[name] = None
+    cpu = {"machine": platform.machine(), "model": platform.processor() or None, "flags": []}
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and not cpu["model"]:
+                    cpu["model"] = value.strip()
+                if key.strip() in ("flags", "Features"):
+                    wanted = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "amx",
+                              "neon", "asimd", "sve")  # fmt: skip
+                    cpu["flags"] = sorted(set(value.split()) & set(wanted))
+                    break
+    cpu["torch_capability"] = torch.backends.cpu.get_cpu_capability()
+    return {"versions": versions, "cpu": cpu}
+
+
 def write_d4rl_hdf5(path, data, attrs=None):
     """Write a dict of arrays in D4RL's layout, atomically (temp file, then rename)."""
     import h5py
@@ -1046,6 +1090,9 @@ def build_dataset(
         # the normalisation travels with the file, as Minari's does; not part of the
         # file's identity (dataset_metadata), since re-measured references leave the arrays alone
         metadata.update(ref_min_score=ref[0], ref_max_score=ref[1])
+    # where and with what it was built: not its identity either (dataset_metadata)
+    metadata["built_with"] = json.dumps(build_environment(), sort_keys=True)
+    metadata["array_sha256"] = array_fingerprint(data)
     write_d4rl_hdf5(path, {**data, "infos": infos, "metadata": metadata})
     return path
 

@@ -453,6 +453,7 @@ def setup(args):
     subopt = common.load_dataset(
         args.env, args.dataset, args.data_dir, progress=not args.no_progress
     )
+    common.record_data(args, expert=expert_all, suboptimal=subopt)
     if len(subopt["observations"]) > args.max_suboptimal:
         rng = np.random.default_rng(args.seed)
         subopt = common.select(

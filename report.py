@@ -177,6 +177,7 @@ def collect_runs(sweep_dir):
             "final_ours": final.get(OURS) if status == "finished" else None,
             "curve": evals, "curve_ours": ours, "last_step": max(rows, default=0),
             "updates_per_second": float(np.median(speed)) if speed else None, "wall_seconds": wall,
+            "data_sha256": values.get("data_sha256"),
         })  # fmt: skip
         if folder:
             seen.add(os.path.abspath(folder))
@@ -630,6 +631,7 @@ def runs_markdown(runs):
 
     order = sorted(finished, key=place)
     with_flags = any(flags(r) for r in order)
+    with_data = any(r.get("data_sha256") for r in order)
     lines = [
         "Every finished run, one row: its final score, the mean of its evaluations over the "
         "second half of training (the final one included) and the lowest and highest of all its "
@@ -640,8 +642,12 @@ def runs_markdown(runs):
         "| Algorithm | Environment | Dataset | seed |"
         + (" flags |" if with_flags else "")
         + " steps | final | second-half mean | lowest | highest | evaluations below 50 "
-        "| first evaluation ≥ 90 (step) | updates/s | wall (min) |",
-        "|---|---|---|---:|" + ("---|" if with_flags else "") + "---:|" * 9,
+        "| first evaluation ≥ 90 (step) | updates/s | wall (min) |"
+        + (" data sha256 (expert / suboptimal) |" if with_data else ""),
+        "|---|---|---|---:|"
+        + ("---|" if with_flags else "")
+        + "---:|" * 9
+        + ("---|" if with_data else ""),
     ]
     for r in order:
         s = run_summary(r)
@@ -653,9 +659,34 @@ def runs_markdown(runs):
             + (f" {flags(r) or '—'} |" if with_flags else "")
             + f" {_steps(r['total_steps'])} | {s['final']:.1f} | {s['late']:.1f} | "
             f"{s['lowest']:.1f} | {s['highest']:.1f} | {s['below_half']} of {s['evaluations']} | "
-            f"{near} | {ups} | {wall} |"
+            f"{near} | {ups} | {wall} |" + (f" {data_fingerprint(r)} |" if with_data else "")
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + data_warnings(order)) + "\n"
+
+
+def data_fingerprint(r):
+    """The first 12 hex digits of each dataset's sha256 a run recorded (args.json), or —."""
+    sha = r.get("data_sha256") or {}
+    return " / ".join(sha[k][:12] for k in ("expert", "suboptimal") if k in sha) or "—"
+
+
+def data_warnings(runs):
+    """A line per cell (algorithm, env, dataset, flags) whose runs trained on different bytes:
+    their scores are not seeds of one experiment (a dataset rebuilt elsewhere can differ)."""
+    cells = defaultdict(list)
+    for r in runs:
+        if r.get("data_sha256"):
+            key = (r["algo"], r["env"], r["dataset"], json.dumps(r["config"], default=str))
+            cells[key].append(r)
+    lines = []
+    for (algo, env, dataset, _), group in cells.items():
+        if len({json.dumps(r["data_sha256"], sort_keys=True) for r in group}) > 1:
+            seen = ", ".join(f"seed {r['seed']} {data_fingerprint(r)}" for r in group)
+            lines.append(
+                f"\n**Warning:** the {ALGO_NAMES[algo]} runs of {env} {dataset or ''} trained on "
+                f"different data bytes ({seen}); they are not seeds of one experiment."
+            )
+    return lines
 
 
 def fig2_data(groups):

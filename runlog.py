@@ -294,7 +294,22 @@ def _same_setting(saved, given):
 
 def refuse_other_settings(path, saved, given, flag=lambda k: "--" + k.replace("_", "-")):
     """UserError when a flag outside RESUME_MAY_CHANGE has another value in `given` (this run's
-    arguments) than in `saved` (the checkpoint's); `flag` names a flag from its dest."""
+    arguments) than in `saved` (the checkpoint's); `flag` names a flag from its dest. Data: the
+    fingerprints of the datasets loaded (data_sha256) must be the checkpoint's, so that another
+    file under the same name, or a dataset rebuilt to other bytes, is refused."""
+    other = {
+        role: (sha, given.get("data_sha256", {}).get(role))
+        for role, sha in (saved.get("data_sha256") or {}).items()
+        if "data_sha256" in given and given["data_sha256"].get(role) != sha
+    }
+    if other:
+        diff = "; ".join(
+            f"{role} sha256 {a[:12]}, now {(b or 'none')[:12]}" for role, (a, b) in other.items()
+        )
+        raise UserError(
+            f"--resume {path}: the run trained on other data ({diff}); resume it on the dataset "
+            "files it trained on (args.json in its folder names them and their data_sha256)"
+        )
     changed = [
         k
         for k in given

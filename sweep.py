@@ -449,6 +449,10 @@ def execute_run(spec):
             "final": None,
             "error": last_error(os.path.join(out, "log.txt")),
         }
+    # the bytes the run trained on (its args.json), so that runs of one cell can be compared
+    with contextlib.suppress(OSError, ValueError, TypeError):
+        with open(os.path.join(folder, "args.json")) as f:
+            result["data_sha256"] = json.load(f).get("data_sha256")
     with common.atomic_write(status_path) as tmp, open(tmp, "w") as f:
         # the final row is in metrics.jsonl
         kept = {k: v for k, v in result.items() if k != "final"}

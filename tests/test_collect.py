@@ -860,3 +860,39 @@ def test_ship_expert_select_episodes_measures_only_the_candidates_longer(sac_run
     assert [c["episodes"] for c in sel["expert_candidates"]] == [3, 3]
     # the medium scan keeps --select-episodes, also where it re-visits an expert candidate
     assert {s["episodes"] for s in sel["medium_scan"]} == {2}
+
+
+def test_a_built_file_records_its_arrays_sha256_and_the_machine_that_built_it(tmp_path):
+    rc, out, _ = run_main(["build", "--env", "hopper", "--dataset", "random", "--size", "400",
+                           "--data-dir", str(tmp_path), "--no-progress"])  # fmt: skip
+    assert rc == 0
+    path = offline_data.builtin_path("hopper", "random", str(tmp_path))
+    data = offline_data.read_d4rl_hdf5(path)
+    assert read_meta(path, "array_sha256") == offline_data.array_fingerprint(data)
+    built_with = json.loads(read_meta(path, "built_with"))
+    assert built_with["versions"]["torch"] == torch.__version__
+    assert built_with["versions"]["mujoco"] and built_with["cpu"]["machine"]
+    # the record is not the file's identity: the cache still matches its recipe
+    assert offline_data.built_is_current("hopper", "random", path)
+
+
+def test_verify_rebuilds_here_and_names_the_arrays_that_came_out_other_bytes(tmp_path):
+    """collect.py verify: 0 when this machine rebuilds the cached file's recipe to the same
+    bytes; 1, naming the array, its first differing row and both machines, when not."""
+    build = ["--env", "hopper", "--dataset", "random", "--data-dir", str(tmp_path),
+             "--no-progress"]  # fmt: skip
+    assert run_main(["build", "--size", "400", *build])[0] == 0
+    rc, out, _ = run_main(["verify", *build])
+    assert rc == 0 and "same bytes" in out
+    path = offline_data.builtin_path("hopper", "random", str(tmp_path))
+    with h5py.File(path, "r+") as f:  # one float off by one ulp-ish, as another CPU could give
+        a = f["actions"][()]
+        a[7, 1] = np.nextafter(a[7, 1], np.float32(2))
+        f["actions"][...] = a
+    rc, out, _ = run_main(["verify", *build])
+    assert rc == 1 and "different bytes" in out
+    assert "actions: 1 rows differ from row 7" in out and "built with" in out
+    assert "observations" not in out.split("different bytes")[1].split("the cached")[0]
+    rc, _, err = run_main(["verify", "--env", "hopper", "--dataset", "random", "--data-dir",
+                           str(tmp_path / "none")])  # fmt: skip
+    assert rc == 2 and "no cached" in err and len(err.strip().splitlines()) == 1

@@ -244,10 +244,15 @@ def start_state_rows(run):
 def test_irmirl_line7_the_model_is_fitted_to_whole_rows_of_d_es(
     hopper_files, tmp_path, monkeypatch
 ):
+    """D^ES = the 10 expert trajectories and the suboptimal data: the batches are whole rows of
+    it, mostly suboptimal ones here (120 expert rows beside 1500)."""
     run, args = make_run(irmirl, hopper_files, tmp_path)
     source = rows(run.model_data, MODEL_KEYS)
-    for s in adversarial_trace(irmirl, run, args, monkeypatch):
-        assert share_in(rows(s["data"], MODEL_KEYS), source) == 1.0
+    batches = torch.cat(
+        [rows(s["data"], MODEL_KEYS) for s in adversarial_trace(irmirl, run, args, monkeypatch)]
+    )
+    assert share_in(batches, source) == 1.0
+    assert share_in(batches, rows(run.subopt, MODEL_KEYS)) > 0.5
 
 
 def test_irmirl_adversarial_rows_restart_alone_at_the_limit_or_after_rollout_length_steps(
@@ -349,8 +354,9 @@ def test_rmirl_adversarial_batch_restarts_whole_every_adv_rollout_length_rows_at
         restart = (before["next"].abs() > args.obs_limit).any(-1)
         assert torch.equal(after["obs"][~restart], before["next"][~restart])
         assert share_in(after["obs"][restart], starts) == 1.0
-    source = rows(run.model_data, MODEL_KEYS)
-    assert all(share_in(rows(s["data"], MODEL_KEYS), source) == 1.0 for s in trace)
+    batches = torch.cat([rows(s["data"], MODEL_KEYS) for s in trace])
+    assert share_in(batches, rows(run.model_data, MODEL_KEYS)) == 1.0
+    assert share_in(batches, rows(run.subopt, MODEL_KEYS)) > 0.5  # all of D^ES, not D^E
 
 
 # ================================================================ RECOIL and IBC

@@ -563,3 +563,25 @@ def test_curves_average_runs_that_share_a_label(tmp_path, capsys):
         )
     assert plotted == [([0.01, 0.02], [2.0, 3.0], "x (n=2)")]
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_runs_md_names_the_data_of_each_run_and_warns_when_a_cells_seeds_trained_on_other_bytes(
+    tmp_path,
+):
+    root = str(tmp_path / "runs")
+    one, other = (
+        {"expert": "a" * 16, "suboptimal": "b" * 16},
+        {"expert": "a" * 16, "suboptimal": "c" * 16},
+    )
+    fabricate(root, "irmirl", "walker2d", "medium-expert", 1, 60.0, evals=[(500, 50.0)],
+              data_sha256=one)  # fmt: skip
+    fabricate(root, "irmirl", "walker2d", "medium-expert", 2, 62.0, evals=[(500, 50.0)],
+              data_sha256=other)  # fmt: skip
+    for seed in (1, 2):
+        fabricate(root, "recoil", "walker2d", "medium-expert", seed, 80.0, evals=[(500, 70.0)],
+                  data_sha256=one)  # fmt: skip
+    md = report.build_report(root, reps=50, curve_reps=10)["runs_markdown"]
+    assert "data sha256 (expert / suboptimal)" in md
+    assert md.count("aaaaaaaaaaaa / bbbbbbbbbbbb") == 3 and "aaaaaaaaaaaa / cccccccccccc" in md
+    warnings = [line for line in md.splitlines() if line.startswith("**Warning:**")]
+    assert len(warnings) == 1 and "i-RMIRL runs of walker2d medium-expert" in warnings[0]

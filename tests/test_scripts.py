@@ -248,6 +248,38 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(name, hopper_files, tmp
     assert after_20[0] == after_20[1]
 
 
+@pytest.mark.parametrize("name", PRESENT)
+def test_a_run_records_its_datas_sha256_and_a_resume_refuses_other_bytes(
+    name, hopper_files, tmp_path, cache
+):
+    """args.json names the bytes of each dataset the run loaded; a resume on a file of the same
+    name and dimensions but other contents (another env's, a rebuild that came out different)
+    is refused before anything is written."""
+    files = {}
+    for role, path in hopper_files.items():
+        files[role] = str(tmp_path / os.path.basename(path))
+        shutil.copy(path, files[role])
+    extra = ("--total-steps", "20", "--checkpoint-every", "20", "--eval-every", "20")
+    run(name, files, tmp_path / "r", cache, *extra)
+    folder = only_run_dir(tmp_path / "r")
+    with open(os.path.join(folder, "args.json")) as f:
+        recorded = json.load(f)["data_sha256"]
+    expected = {"expert": common.array_fingerprint(common.read_d4rl_hdf5(files["expert"]))}
+    if name not in ("bc", "ibc"):
+        expected["suboptimal"] = common.array_fingerprint(
+            common.read_d4rl_hdf5(files["suboptimal"])
+        )
+    assert recorded == expected
+    data = common.read_d4rl_hdf5(files["expert"])
+    data["observations"][3, 0] += 0.5
+    common.write_d4rl_hdf5(files["expert"], data)
+    before = open(os.path.join(folder, "metrics.jsonl")).read()
+    checkpoint = os.path.join(folder, "checkpoint.pt")
+    with pytest.raises(common.UserError, match="trained on other data \\(expert sha256"):
+        run(name, files, tmp_path / "r", cache, "--resume", checkpoint, "--total-steps", "40")
+    assert open(os.path.join(folder, "metrics.jsonl")).read() == before
+
+
 KILLED_AFTER_CHECKPOINT = """
 import os, sys
 sys.path.insert(0, {root!r})
