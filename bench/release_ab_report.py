@@ -45,7 +45,8 @@ def find_runs(root):
             if "args.json" in files and "metrics.jsonl" in files:
                 with open(os.path.join(parent, "args.json")) as f:
                     args = json.load(f)
-                runs.append(summarise(arm, parent, args))
+                if not args.get("pretrain_only"):  # a release model for later runs, no arm
+                    runs.append(summarise(arm, parent, args))
     if not runs:
         raise UserError(f"{root}: no run folders (args.json + metrics.jsonl) in its arm folders")
     return runs

@@ -101,23 +101,20 @@ MODEL_KEYS = ("observations", "actions", "next_observations")
 
 
 # ================================================================ i-RMIRL (Algorithm 1)
-def test_irmirl_line2_rollouts_refresh_every_rollout_every_steps(
-    hopper_files, tmp_path, monkeypatch
+@pytest.mark.parametrize("script", [irmirl, rmirl], ids=["irmirl", "rmirl"])
+def test_line2_rollouts_refresh_every_rollout_every_steps_from_the_first(
+    script, hopper_files, tmp_path, monkeypatch
 ):
-    run, args = make_run(irmirl, hopper_files, tmp_path, "--rollout-every", "4")
-    calls = []
-    original = irmirl.refresh_rollouts
-    step = {"now": 0}
+    run, args = make_run(script, hopper_files, tmp_path, "--rollout-every", "4")
+    calls, steps = [], Steps(script, monkeypatch)
+    original = script.refresh_rollouts
 
     def spy(run, args):
-        calls.append(step["now"])
+        calls.append(steps.step)
         return original(run, args)
 
-    monkeypatch.setattr(irmirl, "refresh_rollouts", spy)
-    means = common.RunningMeans(0)
-    for t in range(1, 14):
-        step["now"] = t
-        irmirl.train_step(run, args, t, means)
+    monkeypatch.setattr(script, "refresh_rollouts", spy)
+    train(script, run, args, 13, steps)
     assert calls == [1, 5, 9, 13]
 
 
@@ -214,12 +211,13 @@ def test_irmirl_each_optimizer_step_sees_its_clipped_gradient(
             assert c["seen"] > 1e-3 * 10
 
 
-def test_irmirl_lines6_8_an_adversarial_phase_every_adv_every_steps_of_adv_steps_model_steps(
-    hopper_files, tmp_path, monkeypatch
+@pytest.mark.parametrize("script", [irmirl, rmirl], ids=["irmirl", "rmirl"])
+def test_lines6_8_an_adversarial_phase_every_adv_every_steps_of_adv_steps_model_steps(
+    script, hopper_files, tmp_path, monkeypatch
 ):
-    run, args = make_run(irmirl, hopper_files, tmp_path, "--adv-every", "3", "--adv-steps", "2")
-    steps = Steps(irmirl, monkeypatch)
-    train(irmirl, run, args, 10, steps)
+    run, args = make_run(script, hopper_files, tmp_path, "--adv-every", "3", "--adv-steps", "2")
+    steps = Steps(script, monkeypatch)
+    train(script, run, args, 10, steps)
     assert [c["step"] for c in steps.of(run.dynamics_opt)] == [3, 3, 6, 6, 9, 9]
 
 
