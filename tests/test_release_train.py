@@ -10,6 +10,7 @@ The end-to-end test runs when RELEASE_PYTHON names an interpreter that imports t
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -140,3 +141,47 @@ def test_release_trains_a_few_steps_on_our_data(tmp_path):
 
     expert = offline_data.read_d4rl_hdf5(str(run / "expert_episodes.hdf5"))
     assert len(offline_data.split_trajectories(expert)) == 10  # the release's --num-expert-trajs
+
+
+def fake_run(root, arm, seed, evals, final, total=50_000, **args):
+    """A run folder of `arm` (args.json + metrics.jsonl): 10-episode evaluations `evals` (step ->
+    score) and the final one at `total`."""
+    folder = root / arm / f"run-s{seed}" / "folder"
+    folder.mkdir(parents=True)
+    values = {"env": "walker2d", "dataset": "medium-replay", "seed": seed, "total_steps": total}
+    (folder / "args.json").write_text(json.dumps(values | args))
+    rows = [{"step": 0, "dynamics/holdout_mse_elites": 0.07}]
+    rows += [{"step": s, "eval/d4rl_normalized_score": v} for s, v in sorted(evals.items())]
+    rows += [{"step": total, "eval/d4rl_normalized_score": final, "eval/normalized_score": final,
+              "values/q_expert": 1.0, "losses/td": 2.0}]  # fmt: skip
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def ab_verdict(root):
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import release_ab_report
+
+    release_ab_report.main(release_ab_report.parse_args([str(root), "--no-figures"]))
+    return (root / "report" / "ab.md").read_text().split("Verdict: ")[1].splitlines()[0]
+
+
+def test_ab_verdict_follows_the_rule_fixed_in_issue_46(tmp_path):
+    """Arm B's late mean (the 10-episode evaluations of the run's second half, over seeds) within
+    max(10, the larger seed spread of R and B) of arm R's clears the loop; else bisect; without
+    both arms finished, no verdict. The first half and the final evaluation do not count."""
+    late = lambda v: {s: v for s in range(26_000, 50_000, 2000)} | {2000: -50.0}  # noqa: E731
+    fake_run(tmp_path, "R", 1, late(80.0), final=0.0)
+    assert ab_verdict(tmp_path).startswith("pending")
+    fake_run(tmp_path, "R", 2, late(90.0), final=0.0)
+    fake_run(tmp_path, "B", 1, late(70.0), final=100.0)
+    fake_run(tmp_path, "B", 2, late(72.0), final=100.0)
+    # R 85, B 71: gap -14 beyond max(10, spread 10)
+    assert "not cleared" in ab_verdict(tmp_path)
+    for seed, v in ((1, 60.0), (2, 90.0)):  # B 75 with a spread of 30
+        shutil.rmtree(tmp_path / "B" / f"run-s{seed}")
+        fake_run(tmp_path, "B", seed, late(v), final=0.0)
+    verdict = ab_verdict(tmp_path)
+    assert "**cleared**" in verdict and "tolerance 30.0" in verdict
+    fake_run(tmp_path, "R-models", 1, {}, final=0.0, pretrain_only=True)  # no arm
+    assert ab_verdict(tmp_path) == verdict
+    assert "R-models" not in (tmp_path / "report" / "ab.md").read_text()
