@@ -683,7 +683,9 @@ def pretrain_dynamics(args, model, data, device, obs_stats_of_run=None):
     irmirl.py or rmirl.py, loads the model at once. A --dynamics-path that holds the authors'
     release's model.p is loaded as that (load_release_dynamics), re-expressed in the run's
     normalised space `obs_stats_of_run` (mean, std). Returns the training diagnostics."""
-    config = dynamics_config(args)
+    # the key: the settings, the fingerprints of the dataset files (load_irl_data's record_data)
+    # and the exact rows the model is fitted to
+    config = dynamics_config(args) | {"data_sha256": getattr(args, "data_sha256", None)}
     obs, act, next_obs = data["observations"], data["actions"], data["next_observations"]
     fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
     name = f"{args.env}-{dataset_tag(args.dataset)}-s{args.seed}-{fingerprint}.pt"
