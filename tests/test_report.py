@@ -582,6 +582,8 @@ def test_runs_md_names_the_data_of_each_run_and_warns_when_a_cells_seeds_trained
                   data_sha256=one)  # fmt: skip
     md = report.build_report(root, reps=50, curve_reps=10)["runs_markdown"]
     assert "data sha256 (expert / suboptimal)" in md
-    assert md.count("aaaaaaaaaaaa / bbbbbbbbbbbb") == 3 and "aaaaaaaaaaaa / cccccccccccc" in md
+    rows = [line for line in md.splitlines() if line.startswith("| ") and "---" not in line]
+    assert sum("| aaaaaaaaaaaa / bbbbbbbbbbbb |" in r for r in rows) == 3
+    assert sum("| aaaaaaaaaaaa / cccccccccccc |" in r for r in rows) == 1
     warnings = [line for line in md.splitlines() if line.startswith("**Warning:**")]
     assert len(warnings) == 1 and "i-RMIRL runs of walker2d medium-expert" in warnings[0]
