@@ -370,10 +370,13 @@ def test_recoil_critic_and_actor_read_expert_rows_and_offline_rows(
     train(recoil, run, args, 3, steps)
     keys = recoil.BATCH_KEYS
     expert_rows, offline_rows = rows(run.expert, keys), rows(run.offline, keys)
+    subopt_rows = rows(run.subopt, keys)
     for c, a in zip(critic_calls, actor_calls, strict=True):
         expert, offline = c["args"][3], c["args"][4]
         assert share_in(rows(expert, keys), expert_rows) == 1.0
         assert share_in(rows(offline, keys), offline_rows) == 1.0
+        # D = the suboptimal data + the expert trajectories (release): mostly suboptimal rows
+        assert share_in(rows(offline, keys), subopt_rows) > 0.5
         assert a["args"][2] is expert and a["args"][3] is offline  # the actor: the same rows
     for opt, lr in ((run.critic_opt, args.critic_lr), (run.actor_opt, args.actor_lr)):
         calls = steps.of(opt)
