@@ -24,7 +24,7 @@ import common
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
     common.add_common_args(p, total_steps=200_000, num_expert_trajs=20)

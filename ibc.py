@@ -25,7 +25,7 @@ import common
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -24,7 +24,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import dynamics
 
 # gradient-penalty targets of the authors' release, per env (Appendix C: a target that is
 # too small hurts; walker2d needs the tighter one)
@@ -32,7 +31,7 @@ GP_TARGETS = {"hopper": 600.0, "halfcheetah": 600.0, "walker2d": 100.0}
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -136,7 +135,7 @@ def build_parser():
                    "(docs/irmirl.md: no gain on an idle CPU core, ~40 s to compile; "
                    "reduce-overhead adds CUDA graphs)")
     # fmt: on
-    dynamics.add_dynamics_args(p)
+    common.add_dynamics_args(p)
     p.checks.append(default_gp_target)
     return p
 
@@ -484,11 +483,11 @@ def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=No
         if terminal_fn is not None:
             q_next = q_next * (~terminal_fn(next_obs)).float()
         advantage = normalise_advantage(model_advantage(q_next, q_now, args.gamma), args.adv_clip)
-    log_m = dynamics.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, elites)
+    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, elites)
     # the release divides the surrogate by the model's output size (obs_dim + its reward head)
     scale = args.adv_weight / (obs_dim + 1) if args.adv_dim_scale else args.adv_weight
     target = model.target(data["observations"], data["next_observations"])
-    nll = dynamics.dynamics_nll(
+    nll = common.dynamics_nll(
         mean[:, n:],
         logvar[:, n:],
         target,
@@ -531,11 +530,11 @@ def setup(args):
     device = common.get_device(args.device)
     common.set_seed(args.seed)
     # D^E (10 random full trajectories), D^S, D^ES, obs statistics
-    run = dynamics.load_irl_data(args, device)
+    run = common.load_irl_data(args, device)
     run.device = device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
     run.terminal_fn = (
-        dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+        common.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
     )
 
     run.actor = Actor(obs_dim, act_dim).to(device)
@@ -543,9 +542,9 @@ def setup(args):
         device
     )
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
-    run.dynamics = dynamics.DynamicsEnsemble(
-        obs_dim, act_dim, args.num_members, args.num_elites
-    ).to(device)
+    run.dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(
+        device
+    )
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
@@ -565,7 +564,7 @@ def setup(args):
         * args.rollout_length
     )
     capacity = min(retained, args.rollout_buffer_size)
-    run.rollout_buffer = dynamics.TransitionBuffer(capacity, obs_dim, act_dim, device)
+    run.rollout_buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
     return run
 
 
@@ -577,7 +576,7 @@ def start_states(run, args, n):
 def refresh_rollouts(run, args):
     """Algorithm 1 line 2: --rollout-batch-size model rollouts of pi from
     D^ES_kappa, added to the buffer."""
-    rollout = dynamics.model_rollout(
+    rollout = common.model_rollout(
         run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
         args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
     )  # fmt: skip
@@ -739,7 +738,7 @@ def main(args):
     if args.resume:
         start_step = common.load_training_state(args.resume, modules, run.generator, args)
     else:
-        dynamics_info = dynamics.pretrain_dynamics(
+        dynamics_info = common.pretrain_dynamics(
             args, run.dynamics, run.model_data, run.device, (run.obs_mean, run.obs_std)
         )
     run_dir = common.run_dir_for(args, "irmirl")
@@ -789,7 +788,7 @@ def main(args):
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
             {
-                "script": "irmirl",  # transfer.py reads the reward from here
+                "script": "irmirl",  # tools/transfer.py reads the reward from here
                 "actor": run.actor.state_dict(),
                 "critic": run.critic.state_dict(),
                 "critic_target": run.critic_target.state_dict(),  # V(s') of the reward

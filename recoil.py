@@ -36,7 +36,7 @@ GP_WEIGHTS = {"hopper": 0.0, "halfcheetah": 10.0, "walker2d": 0.0}
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -612,7 +612,7 @@ def main(args):
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
             {
-                "script": "recoil",  # transfer.py reads the implicit reward from here
+                "script": "recoil",  # tools/transfer.py reads the implicit reward from here
                 "actor": run.actor.state_dict(),
                 "critic": run.critic.state_dict(),
                 "critic_target": run.critic_target.state_dict(),  # V(s') of the reward

@@ -28,11 +28,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import dynamics
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -132,7 +131,7 @@ def build_parser():
                    help="draw the data half of each policy batch from D^ES, suboptimal + "
                    "expert rows (release)")
     # fmt: on
-    dynamics.add_dynamics_args(p)
+    common.add_dynamics_args(p)
     return p
 
 
@@ -453,11 +452,9 @@ def adversarial_loss_terms(
         advantage = normalise_advantage(
             model_advantage(reward, v_next, q_now, args.gamma), args.adv_clip
         )
-    log_m = dynamics.elite_log_likelihood(
-        mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel())
-    )
+    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel()))
     target = model.target(data["observations"], data["next_observations"])
-    nll = dynamics.dynamics_nll(
+    nll = common.dynamics_nll(
         mean[:, n:], logvar[:, n:], target, model.max_logvar, model.min_logvar, "mean"
     )
     # the release divides by its model's output size, obs_dim + 1 (it also predicted the reward):
@@ -491,11 +488,11 @@ def setup(args):
     device = common.get_device(args.device)
     common.set_seed(args.seed)
     # D^E (10 random full trajectories), D^S, D^ES, obs statistics
-    run = dynamics.load_irl_data(args, device)
+    run = common.load_irl_data(args, device)
     run.device = device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
     run.terminal_fn = (
-        dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+        common.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
     )
     run.target_entropy = -float(act_dim) if args.target_entropy is None else args.target_entropy
     # the data half of each policy batch: D^S (default) or D^ES with its terminal
@@ -510,9 +507,9 @@ def setup(args):
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
     run.reward = Critic(obs_dim, act_dim, heads=1).to(device)
     run.log_alpha = LogAlpha(args.alpha).to(device)
-    run.dynamics = dynamics.DynamicsEnsemble(
-        obs_dim, act_dim, args.num_members, args.num_elites
-    ).to(device)
+    run.dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(
+        device
+    )
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
@@ -529,9 +526,7 @@ def setup(args):
     )
     run.dynamics_params = [p for group in run.dynamics_opt.param_groups for p in group["params"]]
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
-    run.rollout_buffer = dynamics.TransitionBuffer(
-        args.rollout_buffer_size, obs_dim, act_dim, device
-    )
+    run.rollout_buffer = common.TransitionBuffer(args.rollout_buffer_size, obs_dim, act_dim, device)
     # the reward step's metrics, averaged over its own steps
     run.reward_means = common.RunningMeans(0)
     return run
@@ -546,7 +541,7 @@ def start_states(run, args, n):
 def refresh_rollouts(run, args):
     """--rollout-batch-size model rollouts of the stochastic policy, half from expert states
     (Appendix C), --rollout-length steps, restarted at the obs limit; added to the buffer."""
-    rollout = dynamics.model_rollout(
+    rollout = common.model_rollout(
         run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
         args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
     )  # fmt: skip
@@ -713,7 +708,7 @@ def main(args):
     if args.resume:
         start_step = common.load_training_state(args.resume, modules, run.generator, args)
     else:
-        dynamics_info = dynamics.pretrain_dynamics(
+        dynamics_info = common.pretrain_dynamics(
             args, run.dynamics, run.model_data, run.device, (run.obs_mean, run.obs_std)
         )
     run_dir = common.run_dir_for(args, "rmirl")
@@ -762,7 +757,7 @@ def main(args):
         common.save_checkpoint(
             os.path.join(run_dir, "model.pt"),
             {
-                "script": "rmirl",  # transfer.py reads the reward from here
+                "script": "rmirl",  # tools/transfer.py reads the reward from here
                 "actor": run.actor.state_dict(),
                 "critic": run.critic.state_dict(),
                 # as irmirl.py and recoil.py save it

@@ -1,4 +1,4 @@
-"""collect.py's SAC training + resume, snapshots and shipping, and offline_data.py's
+"""tools/collect.py's SAC training + resume, snapshots and shipping, and offline_data.py's
 built-in dataset builder (snapshot loading, vectorised rollouts, recipes, cache).
 
 Everything runs on a tiny SAC run trained here (600 steps), shipped into a temporary
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-import collect
-import offline_data
+import common
+from tools import collect, datasets
 
 TRAIN_FLAGS = [
     "--env",
@@ -93,19 +93,19 @@ def shipped_root(sac_run, tmp_path_factory):
 @pytest.fixture
 def shipped(shipped_root, monkeypatch):
     """The builder reads its snapshots from the tiny shipped run."""
-    monkeypatch.setattr(offline_data, "DATA_ROOT", shipped_root)
+    monkeypatch.setattr(common, "DATA_ROOT", shipped_root)
     return shipped_root
 
 
 def build(tmp_path, dataset, seed=0, size=2000, name=None, **kw):
     path = str(tmp_path / (name or f"hopper-{dataset}-s{seed}.hdf5"))
-    offline_data.build_dataset("hopper", dataset, path, seed=seed, size=size, progress=False, **kw)
+    datasets.build_dataset("hopper", dataset, path, seed=seed, size=size, progress=False, **kw)
     return path
 
 
 def read_all(path):
     with h5py.File(path, "r") as f:
-        return {k: f[k][()] for k in (*offline_data.D4RL_KEYS, "infos/qpos", "infos/qvel")}
+        return {k: f[k][()] for k in (*common.D4RL_KEYS, "infos/qpos", "infos/qvel")}
 
 
 def read_meta(path, key):
@@ -136,12 +136,12 @@ def test_train_writes_snapshots_and_resumes_from_checkpoint(sac_run):
 
 
 def test_snapshot_loads_the_actor_that_was_trained(sac_run):
-    actor, meta = offline_data.load_snapshot(
+    actor, meta = datasets.load_snapshot(
         os.path.join(sac_run["dir"], "snapshots", "step0000600.pt")
     )
     assert meta["step"] == 600 and meta["env_id"] == "Hopper-v5" and len(meta["eval_returns"]) == 1
     ckpt = torch.load(os.path.join(sac_run["dir"], "checkpoint.pt"), weights_only=False)
-    reference = offline_data.Actor(11, 3, -np.ones(3), np.ones(3))
+    reference = datasets.Actor(11, 3, -np.ones(3), np.ones(3))
     reference.load_state_dict(ckpt["actor"])
     obs = torch.randn(7, 11, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
@@ -150,14 +150,14 @@ def test_snapshot_loads_the_actor_that_was_trained(sac_run):
 
 
 def test_load_snapshot_rejects_missing_and_foreign_files(tmp_path):
-    with pytest.raises(offline_data.UserError, match="does not exist"):
-        offline_data.load_snapshot(str(tmp_path / "nope.pt"))
+    with pytest.raises(common.UserError, match="does not exist"):
+        datasets.load_snapshot(str(tmp_path / "nope.pt"))
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
-    with pytest.raises(offline_data.UserError, match="not an actor snapshot"):
-        offline_data.load_snapshot(str(tmp_path / "other.pt"))
+    with pytest.raises(common.UserError, match="not an actor snapshot"):
+        datasets.load_snapshot(str(tmp_path / "other.pt"))
     (tmp_path / "cut.pt").write_bytes(b"PK\x03\x04 truncated")
-    with pytest.raises(offline_data.UserError, match="unreadable"):
-        offline_data.load_snapshot(str(tmp_path / "cut.pt"))
+    with pytest.raises(common.UserError, match="unreadable"):
+        datasets.load_snapshot(str(tmp_path / "cut.pt"))
 
 
 @pytest.mark.parametrize("kind", ["garbage", "empty", "truncated", "foreign"])
@@ -191,7 +191,7 @@ def test_train_cli_with_a_corrupt_checkpoint_prints_no_traceback(tmp_path):
     out = subprocess.run(
         [
             sys.executable,
-            os.path.join(repo, "collect.py"),
+            os.path.join(repo, "tools/collect.py"),
             "train",
             *TRAIN_FLAGS,
             "--run-dir",
@@ -243,17 +243,17 @@ def test_ship_picks_expert_and_medium_and_stores_references(shipped):
     assert sched[-1]["until_step"] == m["medium"]["step"]
     for s in m["snapshots"]:
         path = os.path.join(shipped, "hopper", s["file"])
-        assert offline_data.file_sha256(path) == s["sha256"]
+        assert datasets.file_sha256(path) == s["sha256"]
     shipped_files = sorted(
         f for f in os.listdir(os.path.join(shipped, "hopper")) if f.endswith(".pt")
     )
     needed = {m["expert"]["file"], m["medium"]["file"], *(e["file"] for e in sched if e["file"])}
     assert shipped_files == sorted(needed)
-    assert offline_data.shipped_reference_returns("hopper") == (
+    assert common.shipped_reference_returns("hopper") == (
         ref["random_return_mean"],
         ref["expert_return_mean"],
     )
-    assert offline_data.reference_returns("hopper") == (
+    assert common.reference_returns("hopper") == (
         ref["random_return_mean"],
         ref["expert_return_mean"],
     )
@@ -299,12 +299,12 @@ def test_ship_expert_step_pins_the_expert_and_reference_actions_choose_the_100(s
 def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, monkeypatch):
     import shutil
 
-    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)
+    monkeypatch.setattr(datasets, "DEFAULT_SIZE", 600)
     cache = str(tmp_path / "cache")
-    offline_data.load_dataset("hopper", "expert", data_dir=cache)
-    path = offline_data.builtin_path("hopper", "expert", cache)
+    common.load_dataset("hopper", "expert", data_dir=cache)
+    path = common.builtin_path("hopper", "expert", cache)
     old_expert = read_meta(path, "policy_files")
-    assert offline_data.built_is_current("hopper", "expert", path)
+    assert datasets.built_is_current("hopper", "expert", path)
     # re-ship: the expert is now another snapshot of the same run
     root = tmp_path / "root"
     shutil.copytree(shipped, root)
@@ -314,35 +314,35 @@ def test_reshipped_snapshots_make_the_cached_dataset_stale(shipped, tmp_path, mo
     m["expert"] = {"file": other["file"], "step": other["step"]}
     with open(root / "hopper" / "manifest.json", "w") as f:
         json.dump(m, f)
-    monkeypatch.setattr(offline_data, "DATA_ROOT", str(root))
-    assert not offline_data.built_is_current("hopper", "expert", path)
-    offline_data.load_dataset("hopper", "expert", data_dir=cache)
+    monkeypatch.setattr(common, "DATA_ROOT", str(root))
+    assert not datasets.built_is_current("hopper", "expert", path)
+    common.load_dataset("hopper", "expert", data_dir=cache)
     assert read_meta(path, "policy_files") == other["file"]
-    assert offline_data.built_is_current("hopper", "expert", path)
+    assert datasets.built_is_current("hopper", "expert", path)
     # another seed under the cache name is that seed's dataset, not a stale one
-    offline_data.build_dataset("hopper", "expert", path, seed=5, progress=False)
+    datasets.build_dataset("hopper", "expert", path, seed=5, progress=False)
     monkeypatch.setattr(
-        offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt a current file")
+        datasets, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt a current file")
     )
-    offline_data.load_dataset("hopper", "expert", data_dir=cache)
+    common.load_dataset("hopper", "expert", data_dir=cache)
     assert read_meta(path, "seed") == 5
 
 
 def test_a_cache_built_under_another_mujoco_is_rebuilt(shipped, tmp_path, monkeypatch, capsys):
     import mujoco
 
-    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)
+    monkeypatch.setattr(datasets, "DEFAULT_SIZE", 600)
     cache = str(tmp_path / "cache")
-    offline_data.load_dataset("hopper", "medium-expert", data_dir=cache)
-    path = offline_data.builtin_path("hopper", "medium-expert", cache)
+    common.load_dataset("hopper", "medium-expert", data_dir=cache)
+    path = common.builtin_path("hopper", "medium-expert", cache)
     assert read_meta(path, "simulator") == f"mujoco {mujoco.__version__}"
-    assert offline_data.built_is_current("hopper", "medium-expert", path)
-    monkeypatch.setattr(offline_data, "_simulator", lambda: "mujoco 0.0.1")
-    assert not offline_data.built_is_current("hopper", "medium-expert", path)
-    offline_data.load_dataset("hopper", "medium-expert", data_dir=cache)
+    assert datasets.built_is_current("hopper", "medium-expert", path)
+    monkeypatch.setattr(datasets, "simulator", lambda: "mujoco 0.0.1")
+    assert not datasets.built_is_current("hopper", "medium-expert", path)
+    common.load_dataset("hopper", "medium-expert", data_dir=cache)
     assert "another simulator than mujoco 0.0.1; rebuilding" in capsys.readouterr().err
     assert read_meta(path, "simulator") == "mujoco 0.0.1"
-    assert offline_data.built_is_current("hopper", "medium-expert", path)
+    assert datasets.built_is_current("hopper", "medium-expert", path)
 
 
 def test_ship_replay_stride_keeps_at_most_the_requested_snapshots(sac_run, tmp_path):
@@ -436,35 +436,35 @@ def test_ship_replay_run_dir_takes_medium_and_its_replay_from_that_run(
     ] == [(e["until_step"], e["file"]) for e in with_replay["replay_schedule"]]
     assert with_replay["source"]["replay_update_every"] == 1
     for entry in with_replay["snapshots"]:  # every named file shipped, with its hash
-        assert offline_data.file_sha256(str(tmp_path / "hopper" / entry["file"])) == entry["sha256"]
+        assert datasets.file_sha256(str(tmp_path / "hopper" / entry["file"])) == entry["sha256"]
     built = {}
     for root in (shipped_root, str(tmp_path)):
-        old = offline_data.DATA_ROOT
-        offline_data.DATA_ROOT = root
+        old = common.DATA_ROOT
+        common.DATA_ROOT = root
         try:
             built[root] = read_all(
                 build(tmp_path, "medium-replay", name=f"mr-{len(built)}.hdf5", size=600)
             )
         finally:
-            offline_data.DATA_ROOT = old
+            common.DATA_ROOT = old
     a, b = built.values()
     assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
 # ---------------------------------------------------------------- builder
 def episode_bounds(data):
-    return [(s, e) for s, e, _ in offline_data.split_trajectories(data)]
+    return [(s, e) for s, e, _ in common.split_trajectories(data)]
 
 
 def test_built_dataset_has_d4rl_layout_and_episode_boundaries(shipped, tmp_path):
     path = build(tmp_path, "medium")
-    data = offline_data.read_d4rl_hdf5(path)
+    data = common.read_d4rl_hdf5(path)
     raw = read_all(path)
     assert len(raw["observations"]) == 2000
     assert raw["observations"].dtype == np.float32 and raw["terminals"].dtype == bool
     assert raw["infos/qpos"].shape == (2000, 6) and raw["infos/qvel"].shape == (2000, 6)
     assert not (raw["terminals"] & raw["timeouts"]).any()
-    episodes = offline_data.split_trajectories(data)
+    episodes = common.split_trajectories(data)
     assert len(episodes) > 3 and all(ok for _, _, ok in episodes[:-1])
     # the budget-cut last episode carries no flag: it does not count as complete
     assert not episodes[-1][2] and not (data["terminals"][-1] or data["timeouts"][-1])
@@ -483,7 +483,7 @@ def test_built_transitions_replay_in_the_real_env(shipped, tmp_path):
     """Restoring infos/qpos, infos/qvel and stepping the recorded action reproduces
     next_observations, the reward and the terminal flag: the flags are the env's."""
     data = read_all(build(tmp_path, "expert", size=1500))
-    env = offline_data.make_env("hopper")
+    env = common.make_env("hopper")
     env.reset(seed=0)
     sim = env.unwrapped
     rows = np.concatenate([np.flatnonzero(data["terminals"]), np.arange(0, 1500, 97)])
@@ -504,15 +504,15 @@ def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatc
     import gymnasium as gym
 
     monkeypatch.setattr(
-        offline_data,
+        datasets,
         "make_env",
-        lambda env: gym.make(offline_data.ENV_IDS[env], max_episode_steps=40),
+        lambda env: gym.make(common.ENV_IDS[env], max_episode_steps=40),
     )
     path = build(tmp_path, "expert", size=1000)
-    data = offline_data.read_d4rl_hdf5(path)
+    data = common.read_d4rl_hdf5(path)
     assert data["timeouts"].any()
     lengths = []
-    for s, e, ok in offline_data.split_trajectories(data):
+    for s, e, ok in common.split_trajectories(data):
         if ok:
             assert data["timeouts"][e - 1] == (e - s == 40 and not data["terminals"][e - 1])
             lengths.append((e - s, bool(data["terminals"][e - 1])))
@@ -520,7 +520,7 @@ def test_time_limit_becomes_timeouts_not_terminals(shipped, tmp_path, monkeypatc
     # the table's "full length" share: complete episodes that reached the time limit
     full = sum(n == 40 and not fell for n, fell in lengths)
     assert full > 0
-    assert offline_data.dataset_summary("hopper", path)["full_length_share"] == pytest.approx(
+    assert datasets.dataset_summary("hopper", path)["full_length_share"] == pytest.approx(
         full / len(lengths)
     )
 
@@ -553,22 +553,22 @@ class ConstantPolicy:
 
 def test_rollout_switches_policy_at_the_schedules_env_step():
     # one env: rows are in step order, so the switch must land exactly at step 150
-    eps = offline_data.rollout(
+    eps = datasets.rollout(
         "hopper",
         [(150, ConstantPolicy(0.5)), (10**9, ConstantPolicy(-0.5))],
         seed=np.random.SeedSequence(0),
         rows=400,
         num_envs=1,
     )
-    actions = offline_data._concat(eps, 400)["actions"]
+    actions = datasets._concat(eps, 400)["actions"]
     assert (actions[:150] == 0.5).all() and (actions[150:] == -0.5).all()
 
 
 def test_rollout_episode_mode_runs_exactly_that_many_episodes():
-    returns = offline_data.evaluate_returns(
+    returns = datasets.evaluate_returns(
         "hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3
     )
-    again = offline_data.evaluate_returns(
+    again = datasets.evaluate_returns(
         "hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3
     )
     assert returns.shape == (5,) and np.array_equal(returns, again)
@@ -578,7 +578,7 @@ def test_medium_replay_follows_the_shipped_schedule(shipped, tmp_path):
     with open(os.path.join(shipped, "hopper", "manifest.json")) as f:
         m = json.load(f)
     path = build(tmp_path, "medium-replay", size=None)
-    data = offline_data.read_d4rl_hdf5(path)
+    data = common.read_d4rl_hdf5(path)
     # without --size it is as long as the training run up to the medium snapshot
     assert len(data["observations"]) == m["medium"]["step"]
     assert list(read_meta(path, "policy_steps")) == [
@@ -599,7 +599,7 @@ def test_medium_expert_is_medium_then_expert(shipped, tmp_path, monkeypatch):
         assert np.array_equal(both[k], np.concatenate([medium[k], expert[k]])), k
     # with the two halves cached next to it, medium-expert reads them instead of rolling out
     monkeypatch.setattr(
-        offline_data, "rollout", lambda *a, **kw: pytest.fail("rolled out although cached")
+        datasets, "rollout", lambda *a, **kw: pytest.fail("rolled out although cached")
     )
     again = read_all(
         build(tmp_path, "medium-expert", name="hopper-medium-expert-v1.hdf5", size=800)
@@ -614,7 +614,7 @@ def test_medium_expert_at_the_default_size_caches_its_two_halves_first(
     """A fresh cache asked for medium-expert builds medium and expert into it first (they are
     the same arrays) so a later medium or expert run costs nothing; a test-sized build, as
     above, never writes under their default names."""
-    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 600)  # "the default size", at test scale
+    monkeypatch.setattr(datasets, "DEFAULT_SIZE", 600)  # "the default size", at test scale
     both = read_all(
         build(tmp_path, "medium-expert", size=None, name="hopper-medium-expert-v1.hdf5")
     )
@@ -628,15 +628,13 @@ def test_medium_expert_at_the_default_size_caches_its_two_halves_first(
     medium["timeouts"][-1] |= not medium["terminals"][-1]
     for k in both:
         assert np.array_equal(both[k], np.concatenate([medium[k], expert[k]])), k
-    assert offline_data.built_is_current(
-        "hopper", "medium", str(tmp_path / "hopper-medium-v1.hdf5")
-    )
+    assert datasets.built_is_current("hopper", "medium", str(tmp_path / "hopper-medium-v1.hdf5"))
 
 
 def test_random_dataset_needs_no_snapshots(tmp_path, monkeypatch):
-    monkeypatch.setattr(offline_data, "DATA_ROOT", str(tmp_path / "empty"))
-    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 500)
-    data = offline_data.load_dataset("walker2d", "random", data_dir=str(tmp_path))
+    monkeypatch.setattr(common, "DATA_ROOT", str(tmp_path / "empty"))
+    monkeypatch.setattr(datasets, "DEFAULT_SIZE", 500)
+    data = common.load_dataset("walker2d", "random", data_dir=str(tmp_path))
     assert np.abs(data["actions"]).max() <= 1 and len(data["actions"]) == 500
 
 
@@ -653,7 +651,7 @@ def test_interrupted_write_leaves_no_file(shipped, tmp_path, monkeypatch):
 
     monkeypatch.setattr(h5py.Group, "create_dataset", dies_on_the_third_array)
     with pytest.raises(KeyboardInterrupt):
-        offline_data.build_dataset("hopper", "expert", str(path), size=300, progress=False)
+        datasets.build_dataset("hopper", "expert", str(path), size=300, progress=False)
     assert len(calls) == 3
     assert os.listdir(tmp_path) == []  # neither the target nor a temp file
 
@@ -662,7 +660,7 @@ def test_interrupted_rollout_leaves_no_file_and_exits_130(shipped, tmp_path, mon
     def interrupt(*a, **kw):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(offline_data, "_concat", interrupt)
+    monkeypatch.setattr(datasets, "_concat", interrupt)
     rc, _, err = run_main(
         [
             "build",
@@ -682,20 +680,20 @@ def test_interrupted_rollout_leaves_no_file_and_exits_130(shipped, tmp_path, mon
 
 
 def test_load_dataset_builds_on_first_use_then_reads_the_cache(shipped, tmp_path, monkeypatch):
-    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 1200)
-    first = offline_data.load_dataset("hopper", "expert", data_dir=str(tmp_path))
-    path = offline_data.builtin_path("hopper", "expert", str(tmp_path))
+    monkeypatch.setattr(datasets, "DEFAULT_SIZE", 1200)
+    first = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
+    path = common.builtin_path("hopper", "expert", str(tmp_path))
     assert os.path.isfile(path)
     # the file carries its normalisation (Minari's key names)
     assert (
         read_meta(path, "ref_min_score"),
         read_meta(path, "ref_max_score"),
-    ) == offline_data.shipped_reference_returns("hopper")
+    ) == common.shipped_reference_returns("hopper")
     assert len(first["observations"]) == 1200
     monkeypatch.setattr(
-        offline_data, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached")
+        datasets, "build_dataset", lambda *a, **kw: pytest.fail("rebuilt although cached")
     )
-    second = offline_data.load_dataset("hopper", "expert", data_dir=str(tmp_path))
+    second = common.load_dataset("hopper", "expert", data_dir=str(tmp_path))
     for k in first:
         assert np.array_equal(first[k], second[k])
 
@@ -715,9 +713,9 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     ]
     rc, out, err = run_main(argv)
     assert rc == 0, err
-    path = offline_data.builtin_path("hopper", "random", str(tmp_path))
-    s = offline_data.dataset_summary("hopper", path)
-    data = offline_data.read_d4rl_hdf5(path)
+    path = common.builtin_path("hopper", "random", str(tmp_path))
+    s = datasets.dataset_summary("hopper", path)
+    data = common.read_d4rl_hdf5(path)
     complete = int((data["terminals"] | data["timeouts"]).sum())
     assert s["episodes"] == complete and 0 < complete
     # random actions make hopper fall long before the 1000-step limit: no full-length episode
@@ -727,7 +725,7 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
     assert f"normalized {s['normalized']:.1f}" in out
     rc, out, _ = run_main(argv + ["--table"])
     assert rc == 0 and "[cached]" in out
-    low, high = offline_data.shipped_reference_returns("hopper")
+    low, high = common.shipped_reference_returns("hopper")
     assert (
         f"| hopper | random | 600 | {s['episodes']} | 0% | {s['return_mean']:.1f} | "
         f"{s['normalized']:.1f} " in out
@@ -769,7 +767,7 @@ def test_build_command_prints_a_summary_and_reuses_the_cache(shipped, tmp_path):
         (["train", "--env", "hopper", "--update-every", "0"], "--update-every must be > 0"),
         (
             ["ship", "--env", "hopper", "--run-dir", "SAC_RUN", "--replay-run-dir", "/no/run"],
-            "--replay-run-dir must be a `collect.py train` run folder",
+            "--replay-run-dir must be a `tools/collect.py train` run folder",
         ),
     ],
 )
@@ -784,9 +782,9 @@ def test_bad_input_is_one_line_error(argv, message, shipped, sac_run, capsys):
 
 
 def test_load_dataset_without_snapshots_says_what_to_do(tmp_path, monkeypatch):
-    monkeypatch.setattr(offline_data, "DATA_ROOT", str(tmp_path / "empty"))
-    with pytest.raises(offline_data.UserError, match="no policy snapshots for walker2d ship"):
-        offline_data.load_dataset("walker2d", "expert", data_dir=str(tmp_path))
+    monkeypatch.setattr(common, "DATA_ROOT", str(tmp_path / "empty"))
+    with pytest.raises(common.UserError, match="no policy snapshots for walker2d ship"):
+        common.load_dataset("walker2d", "expert", data_dir=str(tmp_path))
     assert not os.listdir(tmp_path)
 
 
@@ -795,12 +793,12 @@ def test_missing_shipped_snapshot_is_a_clear_error(shipped, tmp_path, monkeypatc
 
     root = tmp_path / "root"
     shutil.copytree(shipped, root)
-    manifest = offline_data.read_manifest("hopper")
+    manifest = common.read_manifest("hopper")
     os.remove(root / "hopper" / manifest["expert"]["file"])
-    monkeypatch.setattr(offline_data, "DATA_ROOT", str(root))
+    monkeypatch.setattr(common, "DATA_ROOT", str(root))
     with pytest.raises(
-        offline_data.UserError,
-        match="does not exist; re-run `collect.py ship` or restore data/ from git",
+        common.UserError,
+        match="does not exist; re-run `tools/collect.py ship` or restore data/ from git",
     ):
         build(tmp_path, "expert", size=100)
     assert not (tmp_path / "hopper-expert-s0.hdf5").exists()
@@ -808,14 +806,14 @@ def test_missing_shipped_snapshot_is_a_clear_error(shipped, tmp_path, monkeypatc
 
 # ---------------------------------------------------------------- the repository's own snapshots
 @pytest.mark.slow
-@pytest.mark.parametrize("env", list(offline_data.ENV_IDS))
+@pytest.mark.parametrize("env", list(common.ENV_IDS))
 def test_shipped_expert_still_reaches_its_recorded_return(env):
-    manifest = offline_data.read_manifest(env)
+    manifest = common.read_manifest(env)
     if manifest is None:
         pytest.skip(f"no snapshots ship for {env} yet")
     ref = manifest["reference"]
-    actor = offline_data._shipped_snapshot(env, manifest["expert"]["file"])
-    returns = offline_data.evaluate_returns(
+    actor = datasets._shipped_snapshot(env, manifest["expert"]["file"])
+    returns = datasets.evaluate_returns(
         env,
         actor,
         episodes=5,
@@ -866,25 +864,25 @@ def test_a_built_file_records_its_arrays_sha256_and_the_machine_that_built_it(tm
     rc, out, _ = run_main(["build", "--env", "hopper", "--dataset", "random", "--size", "400",
                            "--data-dir", str(tmp_path), "--no-progress"])  # fmt: skip
     assert rc == 0
-    path = offline_data.builtin_path("hopper", "random", str(tmp_path))
-    data = offline_data.read_d4rl_hdf5(path)
-    assert read_meta(path, "array_sha256") == offline_data.array_fingerprint(data)
+    path = common.builtin_path("hopper", "random", str(tmp_path))
+    data = common.read_d4rl_hdf5(path)
+    assert read_meta(path, "array_sha256") == common.array_fingerprint(data)
     built_with = json.loads(read_meta(path, "built_with"))
     assert built_with["versions"]["torch"] == torch.__version__
     assert built_with["versions"]["mujoco"] and built_with["cpu"]["machine"]
     # the record is not the file's identity: the cache still matches its recipe
-    assert offline_data.built_is_current("hopper", "random", path)
+    assert datasets.built_is_current("hopper", "random", path)
 
 
 def test_verify_rebuilds_here_and_names_the_arrays_that_came_out_other_bytes(tmp_path):
-    """collect.py verify: 0 when this machine rebuilds the cached file's recipe to the same
+    """tools/collect.py verify: 0 when this machine rebuilds the cached file's recipe to the same
     bytes; 1, naming the array, its first differing row and both machines, when not."""
     build = ["--env", "hopper", "--dataset", "random", "--data-dir", str(tmp_path),
              "--no-progress"]  # fmt: skip
     assert run_main(["build", "--size", "400", *build])[0] == 0
     rc, out, _ = run_main(["verify", *build])
     assert rc == 0 and "same bytes" in out
-    path = offline_data.builtin_path("hopper", "random", str(tmp_path))
+    path = common.builtin_path("hopper", "random", str(tmp_path))
     with h5py.File(path, "r+") as f:  # one float off by one ulp-ish, as another CPU could give
         a = f["actions"][()]
         a[7, 1] = np.nextafter(a[7, 1], np.float32(2))

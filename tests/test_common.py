@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import common
-import offline_data
+from tools import datasets
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +44,8 @@ def test_d4rl_roundtrip_uses_stored_next_observations(tmp_path, hopper_data):
     with h5py.File(path, "a") as f:  # extra D4RL groups must be tolerated
         f.create_dataset("infos/qpos", data=np.zeros((len(hopper_data["rewards"]), 6)))
         f.create_dataset("metadata/policy", data=np.bytes_("sac"))
-    loaded = offline_data.load_dataset("hopper", path)
-    for k in offline_data.D4RL_KEYS:
+    loaded = common.load_dataset("hopper", path)
+    for k in common.D4RL_KEYS:
         np.testing.assert_array_equal(loaded[k], hopper_data[k].astype(loaded[k].dtype))
     ends = np.flatnonzero(loaded["terminals"] | loaded["timeouts"])
     assert len(ends) > 3
@@ -60,7 +60,7 @@ def test_d4rl_roundtrip_uses_stored_next_observations(tmp_path, hopper_data):
 def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_path, hopper_data):
     path = str(tmp_path / "d.hdf5")
     write_raw(path, hopper_data, drop=("next_observations",))
-    loaded = offline_data.load_dataset("hopper", path)
+    loaded = common.load_dataset("hopper", path)
     n_ends = int((hopper_data["terminals"] | hopper_data["timeouts"]).sum())
     tail_open = not (hopper_data["terminals"][-1] or hopper_data["timeouts"][-1])
     assert len(loaded["observations"]) == len(hopper_data["observations"]) - n_ends - tail_open
@@ -71,13 +71,13 @@ def test_d4rl_without_next_observations_drops_rows_with_unknown_successor(tmp_pa
         j = int(np.flatnonzero((orig == loaded["observations"][i]).all(1))[0])
         np.testing.assert_array_equal(loaded["next_observations"][i], orig[j + 1])
     # the episode count is preserved: each episode now ends one row earlier
-    assert len([t for t in offline_data.split_trajectories(loaded) if t[2]]) == n_ends
+    assert len([t for t in common.split_trajectories(loaded) if t[2]]) == n_ends
 
 
 def test_timeouts_optional(tmp_path, hopper_data):
     path = str(tmp_path / "d.hdf5")
     write_raw(path, hopper_data, drop=("timeouts",))
-    loaded = offline_data.load_dataset("hopper", path)
+    loaded = common.load_dataset("hopper", path)
     assert not loaded["timeouts"].any()
 
 
@@ -94,13 +94,11 @@ def test_write_is_atomic(tmp_path, hopper_data, monkeypatch):
 
     monkeypatch.setattr(h5py.Group, "create_dataset", failing)
     with pytest.raises(KeyboardInterrupt):
-        offline_data.write_d4rl_hdf5(path, hopper_data)
+        datasets.write_d4rl_hdf5(path, hopper_data)
     assert os.listdir(tmp_path) == []  # neither the target nor a temp file is left behind
     monkeypatch.undo()
-    offline_data.write_d4rl_hdf5(path, hopper_data, attrs={"seed": 3})
-    assert (
-        offline_data.load_dataset("hopper", path)["rewards"].shape == hopper_data["rewards"].shape
-    )
+    datasets.write_d4rl_hdf5(path, hopper_data, attrs={"seed": 3})
+    assert common.load_dataset("hopper", path)["rewards"].shape == hopper_data["rewards"].shape
 
 
 # ---------------------------------------------------------------- Minari layout
@@ -130,57 +128,57 @@ def test_minari_reader(tmp_path, monkeypatch, hopper_data):
         )
     write_minari(str(tmp_path), "mujoco/hopper/test-v0", eps)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    d = offline_data.load_dataset("hopper", "minari:mujoco/hopper/test-v0")
+    d = common.load_dataset("hopper", "minari:mujoco/hopper/test-v0")
     assert len(d["observations"]) == 12
     np.testing.assert_array_equal(d["next_observations"][:5], eps[0]["observations"][1:])
     np.testing.assert_array_equal(d["observations"][5:], eps[1]["observations"][:-1])
     assert d["terminals"].tolist() == [False] * 4 + [True] + [False] * 7
     assert d["timeouts"].tolist() == [False] * 11 + [True]
-    assert [t[:2] for t in offline_data.split_trajectories(d)] == [(0, 5), (5, 12)]
+    assert [t[:2] for t in common.split_trajectories(d)] == [(0, 5), (5, 12)]
 
 
 def test_minari_missing_dataset_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    with pytest.raises(offline_data.UserError, match="not on disk"):
-        offline_data.load_dataset("hopper", "minari:mujoco/hopper/expert-v0")
+    with pytest.raises(common.UserError, match="not on disk"):
+        common.load_dataset("hopper", "minari:mujoco/hopper/expert-v0")
 
 
 # ---------------------------------------------------------------- bad data
 def test_bad_inputs(tmp_path, hopper_data):
-    with pytest.raises(offline_data.UserError, match="unknown env"):
-        offline_data.load_dataset("hoper", "expert")
-    with pytest.raises(offline_data.UserError, match="unknown dataset"):
-        offline_data.load_dataset("hopper", "medium-expertt")
-    with pytest.raises(offline_data.UserError, match="does not exist"):
-        offline_data.load_dataset("hopper", str(tmp_path / "missing.hdf5"))
+    with pytest.raises(common.UserError, match="unknown env"):
+        common.load_dataset("hoper", "expert")
+    with pytest.raises(common.UserError, match="unknown dataset"):
+        common.load_dataset("hopper", "medium-expertt")
+    with pytest.raises(common.UserError, match="does not exist"):
+        common.load_dataset("hopper", str(tmp_path / "missing.hdf5"))
     path = str(tmp_path / "d.hdf5")
     write_raw(path, hopper_data)
-    with pytest.raises(offline_data.UserError, match=r"do not match Walker2d-v5 \(17,\)"):
-        offline_data.load_dataset("walker2d", path)
+    with pytest.raises(common.UserError, match=r"do not match Walker2d-v5 \(17,\)"):
+        common.load_dataset("walker2d", path)
     bad = {k: v.copy() for k, v in hopper_data.items()}
     bad["observations"][[3, 10, 11]] = np.nan
     bad["actions"][20] = np.inf
     write_raw(path, bad)
-    with pytest.raises(offline_data.UserError, match="4 of 400 rows contain NaN or inf"):
-        offline_data.load_dataset("hopper", path)
+    with pytest.raises(common.UserError, match="4 of 400 rows contain NaN or inf"):
+        common.load_dataset("hopper", path)
     write_raw(path, hopper_data)
     size = os.path.getsize(path)
     with open(path, "r+b") as f:
         f.truncate(size // 2)
-    with pytest.raises(offline_data.UserError, match="corrupt or truncated"):
-        offline_data.load_dataset("hopper", path)
+    with pytest.raises(common.UserError, match="corrupt or truncated"):
+        common.load_dataset("hopper", path)
     with open(path, "wb") as f:
         f.write(b"not an hdf5 file at all")
-    with pytest.raises(offline_data.UserError, match="corrupt or truncated"):
-        offline_data.load_dataset("hopper", path)
+    with pytest.raises(common.UserError, match="corrupt or truncated"):
+        common.load_dataset("hopper", path)
     write_raw(path, hopper_data, drop=("actions",))
-    with pytest.raises(offline_data.UserError, match="missing key.*actions"):
-        offline_data.load_dataset("hopper", path)
+    with pytest.raises(common.UserError, match="missing key.*actions"):
+        common.load_dataset("hopper", path)
 
 
 # ---------------------------------------------------------------- trajectories
 def test_split_trajectories_and_sampling(hopper_data):
-    eps = offline_data.split_trajectories(hopper_data)
+    eps = common.split_trajectories(hopper_data)
     ends = hopper_data["terminals"] | hopper_data["timeouts"]
     for s, e, complete in eps:
         assert ends[s : e - 1].sum() == 0
@@ -193,7 +191,7 @@ def test_split_trajectories_and_sampling(hopper_data):
     other, _ = common.sample_expert_trajectories(hopper_data, 3, seed=8, num_heldout=2)
     np.testing.assert_array_equal(train["observations"], train2["observations"])
     assert not np.array_equal(train["observations"], other["observations"])
-    t_eps, h_eps = offline_data.split_trajectories(train), offline_data.split_trajectories(held)
+    t_eps, h_eps = common.split_trajectories(train), common.split_trajectories(held)
     assert len(t_eps) == 3 and all(c for *_, c in t_eps) and len(h_eps) == 2
     # held-out states never appear in the training trajectories
     assert not (held["observations"][:, None, :] == train["observations"][None]).all(-1).any()
@@ -216,18 +214,18 @@ def test_split_trajectories_and_sampling(hopper_data):
 def test_expert_demonstrations_are_full_length_unless_terminated_ones_are_allowed(hopper_data):
     ends_by_timeout = [
         e
-        for s, e, ok in offline_data.split_trajectories(hopper_data)
+        for s, e, ok in common.split_trajectories(hopper_data)
         if ok and hopper_data["timeouts"][e - 1]
     ]
     ends_by_fall = [
         e
-        for s, e, ok in offline_data.split_trajectories(hopper_data)
+        for s, e, ok in common.split_trajectories(hopper_data)
         if ok and hopper_data["terminals"][e - 1]
     ]
     assert len(ends_by_timeout) >= 3 and ends_by_fall  # the fixture has both kinds
     train, held = common.sample_expert_trajectories(hopper_data, 3, seed=0)
     for part in (train, held):
-        for s, e, ok in offline_data.split_trajectories(part):
+        for s, e, ok in common.split_trajectories(part):
             assert ok and part["timeouts"][e - 1] and not part["terminals"][s:e].any()
     n = len(ends_by_timeout)
     with pytest.raises(
@@ -268,9 +266,9 @@ def test_iqm_equals_scipy_trim_mean(x):
 
 
 def test_normalized_score_d4rl_reference():
-    low, high = offline_data.D4RL_REF["hopper"]
+    low, high = common.D4RL_REF["hopper"]
     np.testing.assert_allclose(
-        offline_data.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)),
+        common.normalized_score("hopper", [low, high, (low + high) / 2], (low, high)),
         [0, 100, 50],
     )
 
@@ -295,7 +293,7 @@ def test_evaluate_runs_episodes_in_parallel():
     assert calls[0] == 3  # one batched call for all live episodes
     np.testing.assert_allclose(
         out["d4rl_normalized"],
-        offline_data.normalized_score("hopper", out["returns"], offline_data.D4RL_REF["hopper"]),
+        common.normalized_score("hopper", out["returns"], common.D4RL_REF["hopper"]),
     )
     again = common.evaluate(
         zero_policy,
@@ -383,23 +381,29 @@ def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
 
 # ---------------------------------------------------------------- module layout
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPTS = ("bc", "irmirl", "rmirl", "recoil", "ibc")
 
 
 def project_imports():
-    """{top-level module: the project modules it imports anywhere in its file,
-    lazy imports included}."""
-    modules = {f[:-3] for f in os.listdir(ROOT) if f.endswith(".py")}
+    """{module: the project modules it imports anywhere in its file, lazy imports included}, over
+    the top-level files and tools/ (named tools.<name>, tools.bench.<name>)."""
+    files = {f[:-3]: os.path.join(ROOT, f) for f in os.listdir(ROOT) if f.endswith(".py")}
+    for folder, prefix in (("tools", "tools."), (os.path.join("tools", "bench"), "tools.bench.")):
+        for f in os.listdir(os.path.join(ROOT, folder)):
+            if f.endswith(".py") and f != "__init__.py":
+                files[prefix + f[:-3]] = os.path.join(ROOT, folder, f)
     graph = {}
-    for name in sorted(modules):
-        with open(os.path.join(ROOT, f"{name}.py")) as f:
+    for name, path in sorted(files.items()):
+        with open(path) as f:
             tree = ast.parse(f.read())
         found = set()
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
-                found.update(a.name.split(".")[0] for a in node.names)
+                found.update(a.name for a in node.names)
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                found.add(node.module.split(".")[0])
-        graph[name] = (found & modules) - {name}
+                found.add(node.module)
+                found.update(f"{node.module}.{a.name}" for a in node.names)
+        graph[name] = (found & set(files)) - {name}
     return graph
 
 
@@ -423,36 +427,36 @@ def find_cycle(graph):
     return None
 
 
-def test_project_imports_are_acyclic():
+def test_the_scripts_import_common_alone_and_tools_import_one_way():
+    """The brief's shape: each script imports only common.py, so a script and common.py are all
+    a copy needs; common.py imports no script and no tool but the dataset builder, lazily
+    (common._builder), and the scripts import no tool at all."""
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
     graph = project_imports()
-    assert {"offline_data", "runlog", "common", "collect"} <= set(graph)
-    assert graph["offline_data"] == set()  # the data layer imports nothing from the project
-    # a run's files (runlog) need only the data layer's UserError and atomic_write
-    assert graph["runlog"] == {"offline_data"}
-    # scripts -> dynamics -> common -> runlog -> offline_data: the ensemble is the model-based
-    # scripts' alone, so bc.py, recoil.py and ibc.py run (and copy) with common.py, runlog.py and
-    # offline_data.py only
-    assert graph["dynamics"] == {"common"} and graph["common"] == {"offline_data", "runlog"}
-    for script in ("bc", "recoil", "ibc"):
-        if script in graph:
-            assert graph[script] == {"common"}, (script, graph[script])
-    for script in ("irmirl", "rmirl"):
-        if script in graph:
-            assert graph[script] == {"common", "dynamics"}, (script, graph[script])
-    assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+    top = {f[:-3] for f in os.listdir(ROOT) if f.endswith(".py")}
+    assert top == {"common", *SCRIPTS}, "the top level holds the five scripts and common.py only"
+    for script in SCRIPTS:
+        assert graph[script] == {"common"}, (script, graph[script])
+    assert graph["common"] == {"tools.datasets"}
+    for tool, deps in graph.items():
+        if tool.startswith("tools."):
+            assert "common" in deps or tool in ("tools.break_losses",), (tool, deps)
+    assert find_cycle({k: v for k, v in graph.items() if k != "common"}) is None
 
 
-def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
-    """After `pip install -e .` (docs/usage.md: "Copying a script, and module names"), the top-level
-    modules of pyproject.toml's py-modules import from any folder as this checkout's: `python -c
-    "import common"` in another folder gets this common.py. Skipped where the project is not
-    installed, or installed from another checkout."""
+def test_installing_puts_no_module_on_a_users_path(tmp_path):
+    """`pip install -e .` installs the dependencies and no module (pyproject: py-modules and
+    packages empty): a generic top-level name (common, report, sweep) would shadow, or be
+    shadowed by, a user's own. Where this checkout is the editable install, `import common`
+    from another folder fails."""
     import importlib.metadata
 
-    # the checkout's own offline_irl.egg-info (setuptools leaves it in the source folder) is a
-    # distribution too, without direct_url.json: look past it for the installed one
+    with open(os.path.join(ROOT, "pyproject.toml")) as f:
+        text = f.read()
+    assert re.search(r"^py-modules = \[\]$", text, re.M) and re.search(
+        r"^packages = \[\]$", text, re.M
+    )
     found = [
         d
         for d in importlib.metadata.distributions(name="offline-irl")
@@ -462,60 +466,15 @@ def test_the_installed_modules_are_this_checkouts_from_any_folder(tmp_path):
         pytest.skip("offline-irl is not installed (pip install -e .)")
     origin = json.loads(found[0].read_text("direct_url.json"))
     where = origin.get("url", "").removeprefix("file://")
-    if not origin.get("dir_info", {}).get("editable") or not os.path.samefile(where, ROOT):
-        pytest.skip(
-            f"offline-irl is installed from {where or 'a wheel'}, not from this checkout ({ROOT})"
-        )
-    with open(os.path.join(ROOT, "pyproject.toml")) as f:
-        modules = json.loads(re.search(r"^py-modules = (\[.*\])$", f.read(), re.M).group(1))
-    assert {"common", "dynamics", "offline_data", "report", "runlog"} <= set(modules)
-    code = (
-        "import importlib.util, json, common\n"
-        f"specs = {{m: importlib.util.find_spec(m) for m in {modules!r}}}\n"
-        "print(json.dumps([common.__file__, {m: s and s.origin for m, s in specs.items()}]))"
-    )
+    if not os.path.samefile(where, ROOT):
+        pytest.skip(f"offline-irl is installed from {where}, not from this checkout ({ROOT})")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    out = subprocess.run(
-        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True
-    )
-    assert out.returncode == 0, out.stderr
-    common_file, found = json.loads(out.stdout)
-    assert os.path.samefile(common_file, os.path.join(ROOT, "common.py"))
-    for module, path in found.items():
-        assert path is None or os.path.samefile(path, os.path.join(ROOT, f"{module}.py")), (
-            module,
-            path,
-        )
-    stale = sorted(m for m, path in found.items() if path is None)
-    if stale:
-        pytest.skip(
-            f"the install predates {', '.join(stale)}: pip install -e . again to "
-            "import them from anywhere"
-        )
-
-
-def test_common_re_exports_the_data_layer():
-    names = [
-        "load_dataset",
-        "UserError",
-        "ENV_IDS",
-        "BUILTIN_DATASETS",
-        "D4RL_REF",
-        "D4RL_KEYS",
-        "DATA_DIR_ENV",
-    ]
-    names += [
-        "make_env",
-        "normalized_score",
-        "write_d4rl_hdf5",
-        "read_d4rl_hdf5",
-        "atomic_write",
-        "data_dir",
-    ]
-    names += ["builtin_path", "split_trajectories"]
-    for name in names:
-        assert getattr(common, name) is getattr(offline_data, name), name
-    assert common.progress is offline_data.progress_bar
+    for module in ("common", "sweep", "report", "tools"):
+        out = subprocess.run(
+            [sys.executable, "-c", f"import {module}"], cwd=tmp_path, env=env,
+            capture_output=True, text=True,
+        )  # fmt: skip
+        assert out.returncode != 0 and "ModuleNotFoundError" in out.stderr, module
 
 
 def test_tests_run_offline_but_loopback_stays_open():

@@ -88,7 +88,7 @@ def test_the_critics_batched_layer_is_the_dynamics_ensembles_layer():
 
 
 def test_every_break_of_the_mutation_tool_still_finds_its_source():
-    """tests/break_losses.py breaks each loss term by replacing its exact source text; a term that
+    """tools/break_losses.py breaks each loss term by replacing its exact source text; a term that
     was rewritten would silently stop being broken, and its row in the docs would lie."""
     import importlib.util
 
@@ -107,21 +107,21 @@ def test_every_break_of_the_mutation_tool_still_finds_its_source():
 
 
 def test_transfer_sac_update_is_collect_trains_line_for_line():
-    """transfer.py copies the SAC update of collect.py train (inline there, so not importable)
+    """tools/transfer.py copies the SAC update of tools/collect.py train (inline there, so not importable)
     between two marker comments; the copy stays the original, relative indentation included."""
     import textwrap
 
-    lines = open(os.path.join(ROOT, "transfer.py")).read().splitlines()
+    lines = open(os.path.join(ROOT, "tools/transfer.py")).read().splitlines()
     start, end = (
-        lines.index("    # ---- copied from collect.py train"),
+        lines.index("    # ---- copied from tools/collect.py train"),
         lines.index("    # ---- end of the copy"),
     )
     copy = textwrap.dedent("\n".join(lines[start + 1 : end])).splitlines()
     assert len(copy) > 20
-    original = open(os.path.join(ROOT, "collect.py")).read().splitlines()
+    original = open(os.path.join(ROOT, "tools/collect.py")).read().splitlines()
     first = [i for i, line in enumerate(original) if line.strip() == copy[0].strip()]
-    assert len(first) == 1, f"the copy's first line {copy[0]!r} is not once in collect.py"
+    assert len(first) == 1, f"the copy's first line {copy[0]!r} is not once in tools/collect.py"
     block = textwrap.dedent("\n".join(original[first[0] : first[0] + len(copy)])).splitlines()
     assert copy == block, (
-        "transfer.py's SAC update differs from collect.py train's; copy it verbatim"
+        "tools/transfer.py's SAC update differs from tools/collect.py train's; copy it verbatim"
     )

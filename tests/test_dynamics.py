@@ -13,7 +13,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import common
-import dynamics
 
 
 # ---------------------------------------------------------------- batched layer
@@ -45,7 +44,7 @@ def test_ensemble_layer_equals_loop_of_independent_linear_layers(members, batch,
 
 def test_members_are_independent():
     torch.manual_seed(0)
-    model = dynamics.DynamicsEnsemble(4, 2, members=3, elites=2)
+    model = common.DynamicsEnsemble(4, 2, members=3, elites=2)
     obs, act = torch.randn(5, 4), torch.randn(5, 2)
     mean, logvar = model(obs, act)
     assert mean.shape == logvar.shape == (3, 5, 4)
@@ -55,7 +54,7 @@ def test_members_are_independent():
 
 
 def test_log_variance_stays_inside_the_learned_soft_bounds():
-    model = dynamics.DynamicsEnsemble(3, 1, members=2, elites=1)
+    model = common.DynamicsEnsemble(3, 1, members=2, elites=1)
     # the release's initial bounds: std 0.04 to 1.6
     torch.testing.assert_close(model.min_logvar.detach(), torch.full((3,), math.log(0.04**2)))
     torch.testing.assert_close(model.max_logvar.detach(), torch.full((3,), math.log(1.6**2)))
@@ -77,9 +76,9 @@ def test_log_variance_stays_inside_the_learned_soft_bounds():
 
 
 def test_decay_loss_is_the_releases_per_layer_l2_on_the_weights_only():
-    model = dynamics.DynamicsEnsemble(3, 1, members=2, elites=1).double()
+    model = common.DynamicsEnsemble(3, 1, members=2, elites=1).double()
     # the release's, output layer 7.5e-5
-    assert dynamics.DYNAMICS_WEIGHT_DECAYS == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
+    assert common.DYNAMICS_WEIGHT_DECAYS == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
     expected = sum(
         c * float((layer.weight.detach() ** 2).sum()) / 2
         for layer, c in zip(model.layers, (2.5e-5, 5e-5, 7.5e-5, 7.5e-5))
@@ -87,7 +86,7 @@ def test_decay_loss_is_the_releases_per_layer_l2_on_the_weights_only():
     loss = model.decay_loss()
     assert loss.item() == pytest.approx(expected, rel=1e-12)
     loss.backward()
-    for layer, c in zip(model.layers, dynamics.DYNAMICS_WEIGHT_DECAYS):
+    for layer, c in zip(model.layers, common.DYNAMICS_WEIGHT_DECAYS):
         # d/dW c ||W||^2 / 2 = c W
         torch.testing.assert_close(layer.weight.grad, c * layer.weight.detach())
         assert layer.bias.grad is None
@@ -101,7 +100,7 @@ def test_pretraining_minimises_the_member_mean_nll_plus_the_decay(monkeypatch):
     weight, 0 on every bias."""
     obs, act, nxt = linear_system(600, 0)
     reduces, grads = [], []
-    real_nll, real_step = dynamics.dynamics_nll, torch.optim.Adam.step
+    real_nll, real_step = common.dynamics_nll, torch.optim.Adam.step
 
     def zero_nll(mean, logvar, target, max_logvar, min_logvar, reduce="sum", **kw):
         reduces.append(reduce)
@@ -118,17 +117,15 @@ def test_pretraining_minimises_the_member_mean_nll_plus_the_decay(monkeypatch):
         )
         return real_step(self, *a, **k)
 
-    monkeypatch.setattr(dynamics, "dynamics_nll", zero_nll)
+    monkeypatch.setattr(common, "dynamics_nll", zero_nll)
     monkeypatch.setattr(torch.optim.Adam, "step", record)
     torch.manual_seed(0)
-    model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2)
+    model = common.DynamicsEnsemble(3, 2, members=3, elites=2)
     weights = [layer.weight.detach().clone() for layer in model.layers]
-    dynamics.train_dynamics(
-        model, obs, act, nxt, batch_size=128, max_epochs=1, disable_progress=True
-    )
+    common.train_dynamics(model, obs, act, nxt, batch_size=128, max_epochs=1, disable_progress=True)
     assert reduces and set(reduces) == {"mean"}
     first = grads[0]
-    for layer, w, c in zip(model.layers, weights, dynamics.DYNAMICS_WEIGHT_DECAYS):
+    for layer, w, c in zip(model.layers, weights, common.DYNAMICS_WEIGHT_DECAYS):
         torch.testing.assert_close(first[id(layer.weight)], c * w)
         assert first[id(layer.bias)].abs().max() == 0
 
@@ -141,13 +138,13 @@ def test_dynamics_nll_hand_computed():
     logvar = torch.tensor([[[0.0]], [[math.log(2)]]], dtype=torch.float64)
     target = torch.zeros(2, 1, 1, dtype=torch.float64)
     bounds = torch.tensor([0.5], dtype=torch.float64), torch.tensor([-10.0], dtype=torch.float64)
-    assert dynamics.dynamics_nll(mean, logvar, target, *bounds).item() == pytest.approx(
+    assert common.dynamics_nll(mean, logvar, target, *bounds).item() == pytest.approx(
         1 + math.log(2) + 0.0105
     )
     # the adversarial update averages its members (the elites) instead of summing them
-    averaged = dynamics.dynamics_nll(mean, logvar, target, *bounds, reduce="mean").item()
+    averaged = common.dynamics_nll(mean, logvar, target, *bounds, reduce="mean").item()
     assert averaged == pytest.approx((1 + math.log(2)) / 2 + 0.0105, rel=1e-12)
-    assert dynamics.dynamics_nll(
+    assert common.dynamics_nll(
         mean, logvar, target, *bounds, bound_weight=0.01
     ).item() == pytest.approx(1 + math.log(2) + 0.105, rel=1e-12)
 
@@ -167,7 +164,7 @@ def test_elite_mixture_log_likelihood_equals_float64_reference(seed, spread):
     ).sum(-1)
     shift = log_density.max(0)
     reference = np.log(np.exp(log_density - shift).mean(0)) + shift
-    got = dynamics.elite_log_likelihood(
+    got = common.elite_log_likelihood(
         torch.tensor(mean, dtype=torch.float32),
         torch.tensor(logvar, dtype=torch.float32),
         torch.tensor(target, dtype=torch.float32),
@@ -194,7 +191,7 @@ def test_mixture_log_likelihood_survives_where_float32_mean_of_exps_underflows()
         ).mean(0)
     )
     assert torch.isinf(naive).all()  # what this function must not do
-    got = dynamics.elite_log_likelihood(mean, logvar, target, elites)
+    got = common.elite_log_likelihood(mean, logvar, target, elites)
     # identical members: log K cancels
     expected = -0.5 * 11 * (9 * math.exp(4.0) - 4.0 + math.log(2 * math.pi))
     torch.testing.assert_close(got, torch.full((4,), expected), rtol=1e-6, atol=0)
@@ -205,7 +202,7 @@ def test_non_elites_do_not_enter_the_mixture():
     mean[1] = 5.0  # the non-elite member sits right on the target
     logvar = torch.zeros(3, 2, 1)
     target = torch.full((2, 1), 5.0)
-    got = dynamics.elite_log_likelihood(mean, logvar, target, torch.tensor([0, 2]))
+    got = common.elite_log_likelihood(mean, logvar, target, torch.tensor([0, 2]))
     torch.testing.assert_close(got, torch.full((2,), -12.5 - 0.5 * math.log(2 * math.pi)))
 
 
@@ -213,7 +210,7 @@ def test_non_elites_do_not_enter_the_mixture():
 def constant_step_model(obs_dim, act_dim, step, members=3, elites=2):
     """A real ensemble whose weights are set so that every member moves the state by
     `step` with (numerically) no noise: next = obs + step."""
-    model = dynamics.DynamicsEnsemble(obs_dim, act_dim, members=members, elites=elites)
+    model = common.DynamicsEnsemble(obs_dim, act_dim, members=members, elites=elites)
     with torch.no_grad():
         for layer in model.layers:
             layer.weight.zero_()
@@ -226,7 +223,7 @@ def constant_step_model(obs_dim, act_dim, step, members=3, elites=2):
 
 def test_sample_next_sends_each_row_through_one_elite_in_equal_shares():
     torch.manual_seed(1)
-    model = dynamics.DynamicsEnsemble(2, 1, members=4, elites=3)
+    model = common.DynamicsEnsemble(2, 1, members=4, elites=3)
     with torch.no_grad():
         model.min_logvar.fill_(-40.0)
         model.layers[-1].bias[:, 0, 2:] = -60.0  # noise ~ e^-20: each sample is its member's mean
@@ -252,7 +249,7 @@ def test_rollouts_stop_at_the_obs_limit_and_refill():
         starts.append(n)
         return torch.zeros(n, 2)
 
-    out = dynamics.model_rollout(
+    out = common.model_rollout(
         model,
         lambda o: torch.zeros(o.shape[0], 1),
         start_states,
@@ -274,9 +271,9 @@ def test_rollouts_stop_at_the_obs_limit_and_refill():
 def test_rollout_terminal_flags_only_when_asked():
     model = constant_step_model(2, 1, [0.0, 1.0])
     policy = lambda o: torch.zeros(o.shape[0], 1)  # noqa: E731
-    free = dynamics.model_rollout(model, policy, lambda n: torch.zeros(n, 2), 4, 5)
+    free = common.model_rollout(model, policy, lambda n: torch.zeros(n, 2), 4, 5)
     assert free["observations"].shape[0] == 20 and free["mean_length"].item() == 5
-    done = dynamics.model_rollout(
+    done = common.model_rollout(
         model, policy, lambda n: torch.zeros(n, 2), 4, 5, terminal_fn=lambda o: o[:, 1] >= 2
     )
     # steps to 1 and 2 are stored, the second flagged terminal; then the row restarts
@@ -290,14 +287,14 @@ def test_termination_fn_matches_the_real_env(env):
     assert data["terminals"].sum() >= 3
     mean = data["observations"].mean(0)
     std = data["observations"].std(0) + 1e-3
-    fn = dynamics.termination_fn(env, mean, std)
+    fn = common.termination_fn(env, mean, std)
     flags = fn(torch.as_tensor((data["next_observations"] - mean) / std))
     np.testing.assert_array_equal(flags.numpy(), data["terminals"])
-    assert dynamics.termination_fn("halfcheetah", mean, std) is None
+    assert common.termination_fn("halfcheetah", mean, std) is None
 
 
 def test_transition_buffer_keeps_the_latest_rows():
-    buf = dynamics.TransitionBuffer(5, 1, 1, torch.device("cpu"))
+    buf = common.TransitionBuffer(5, 1, 1, torch.device("cpu"))
 
     def batch(lo, hi):
         x = torch.arange(lo, hi, dtype=torch.float32)[:, None]
@@ -308,7 +305,7 @@ def test_transition_buffer_keeps_the_latest_rows():
     assert buf.size == 5 and sorted(buf.data["observations"][:, 0].tolist()) == [2, 3, 4, 5, 6]
     buf.add(batch(7, 20))  # more than the capacity at once: the last 5
     assert sorted(buf.data["observations"][:, 0].tolist()) == [15, 16, 17, 18, 19]
-    other = dynamics.TransitionBuffer(5, 1, 1, torch.device("cpu"))
+    other = common.TransitionBuffer(5, 1, 1, torch.device("cpu"))
     other.load_state_dict(buf.state_dict())
     assert (
         torch.equal(other.data["observations"], buf.data["observations"]) and other.ptr == buf.ptr
@@ -331,8 +328,8 @@ def linear_system(n, seed):
 def test_pretraining_learns_stops_early_and_picks_the_best_members():
     torch.manual_seed(0)
     obs, act, nxt = linear_system(1500, 0)
-    model = dynamics.DynamicsEnsemble(3, 2, members=4, elites=2)
-    info = dynamics.train_dynamics(
+    model = common.DynamicsEnsemble(3, 2, members=4, elites=2)
+    info = common.train_dynamics(
         model,
         obs,
         act,
@@ -355,8 +352,8 @@ def test_pretraining_learns_stops_early_and_picks_the_best_members():
 def test_pretraining_history_time_budget_and_cosine_annealing(monkeypatch):
     obs, act, nxt = linear_system(1500, 0)
     torch.manual_seed(0)
-    info = dynamics.train_dynamics(
-        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128,
+    info = common.train_dynamics(
+        common.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128,
         max_epochs=6, patience=100, disable_progress=True,
     )  # fmt: skip
     assert [h[0] for h in info["history"]] == list(range(1, 7))
@@ -365,8 +362,8 @@ def test_pretraining_history_time_budget_and_cosine_annealing(monkeypatch):
     assert all(b <= a for a, b in zip(errors, errors[1:]))  # the elites keep their best parameters
     # a time budget of ~0 s stops after the first epoch
     torch.manual_seed(0)
-    info = dynamics.train_dynamics(
-        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128,
+    info = common.train_dynamics(
+        common.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=128,
         max_epochs=6, patience=100, disable_progress=True, time_budget=1e-9,
     )  # fmt: skip
     assert info["epochs"] == 1
@@ -379,8 +376,8 @@ def test_pretraining_history_time_budget_and_cosine_annealing(monkeypatch):
         return original(self, *a, **k)
 
     monkeypatch.setattr(torch.optim.Adam, "step", record)
-    dynamics.train_dynamics(
-        dynamics.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=600,
+    common.train_dynamics(
+        common.DynamicsEnsemble(3, 2, members=3, elites=2), obs, act, nxt, batch_size=600,
         max_epochs=4, patience=100, disable_progress=True, lr=1e-2, final_lr=1e-3,
     )  # fmt: skip
     per_epoch = seen[::2]  # 1200 training rows / 600: two steps per epoch
@@ -394,28 +391,26 @@ def test_pretrained_dynamics_cache_roundtrip_and_mismatch(tmp_path, monkeypatch)
     config = {"env": "toy", "members": 3}
     kwargs = {"batch_size": 128, "max_epochs": 2, "disable_progress": True}
     path = str(tmp_path / "dyn.pt")
-    trained = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2)
-    info = dynamics.pretrained_dynamics(path, trained, obs, act, nxt, config, kwargs)
+    trained = common.DynamicsEnsemble(3, 2, members=3, elites=2)
+    info = common.pretrained_dynamics(path, trained, obs, act, nxt, config, kwargs)
     assert info["saved"] == path
 
     def no_training(*a, **k):
         raise AssertionError("a cached model must not be retrained")
 
-    monkeypatch.setattr(dynamics, "train_dynamics", no_training)
-    loaded = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2)
-    assert (
-        dynamics.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)["loaded"] == path
-    )
+    monkeypatch.setattr(common, "train_dynamics", no_training)
+    loaded = common.DynamicsEnsemble(3, 2, members=3, elites=2)
+    assert common.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)["loaded"] == path
     for (k, v), w in zip(trained.state_dict().items(), loaded.state_dict().values()):
         assert torch.equal(v, w), k
     with pytest.raises(common.UserError, match="trained on other data or settings"):
-        dynamics.pretrained_dynamics(path, loaded, obs + 1, act, nxt, config, kwargs)
+        common.pretrained_dynamics(path, loaded, obs + 1, act, nxt, config, kwargs)
     with pytest.raises(common.UserError, match="trained on other data or settings"):
-        dynamics.pretrained_dynamics(path, loaded, obs, act, nxt, {**config, "members": 4}, kwargs)
+        common.pretrained_dynamics(path, loaded, obs, act, nxt, {**config, "members": 4}, kwargs)
     with open(path, "wb") as f:
         f.write(b"not a torch file")
     with pytest.raises(common.UserError, match="cannot read dynamics model"):
-        dynamics.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)
+        common.pretrained_dynamics(path, loaded, obs, act, nxt, config, kwargs)
 
 
 def test_pretraining_draws_from_the_seed_not_from_the_rng_the_script_left(tmp_path):
@@ -434,11 +429,11 @@ def test_pretraining_draws_from_the_seed_not_from_the_rng_the_script_left(tmp_pa
 
     def pretrain(rng_seed, seed, name):
         torch.manual_seed(rng_seed)
-        model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2)
+        model = common.DynamicsEnsemble(3, 2, members=3, elites=2)
         after_init = torch.random.get_rng_state()
         run = SimpleNamespace(**{**vars(args), "seed": seed})
         run.dynamics_path = str(tmp_path / name)
-        dynamics.pretrain_dynamics(run, model, data, torch.device("cpu"))
+        common.pretrain_dynamics(run, model, data, torch.device("cpu"))
         assert torch.equal(torch.random.get_rng_state(), after_init)  # the script's RNG is forked
         return model.state_dict()
 
@@ -451,7 +446,7 @@ def test_pretraining_draws_from_the_seed_not_from_the_rng_the_script_left(tmp_pa
         assert torch.equal(first[key], second[key]), key
     assert not torch.equal(first["layers.0.weight"], other_seed["layers.0.weight"])
     torch.manual_seed(5)  # and a reset ensemble is a fresh one, drawn the same way
-    fresh, reset = (dynamics.DynamicsEnsemble(3, 2, members=3, elites=2) for _ in range(2))
+    fresh, reset = (common.DynamicsEnsemble(3, 2, members=3, elites=2) for _ in range(2))
     torch.manual_seed(5)
     reset.reset_parameters()
     for (key, value), again in zip(fresh.state_dict().items(), reset.state_dict().values()):
@@ -470,19 +465,19 @@ def test_runs_sharing_a_model_path_pretrain_it_once(tmp_path, monkeypatch):
         {"env": "toy", "members": 3},
         {"batch_size": 128, "max_epochs": 1, "disable_progress": True},
     )
-    path, calls, real_train = str(tmp_path / "dyn.pt"), [], dynamics.train_dynamics
+    path, calls, real_train = str(tmp_path / "dyn.pt"), [], common.train_dynamics
 
     def slow_train(*a, **k):
         calls.append(threading.current_thread().name)
         time.sleep(0.5)  # long enough for the other thread to arrive while this one trains
         return real_train(*a, **k)
 
-    monkeypatch.setattr(dynamics, "train_dynamics", slow_train)
-    models = [dynamics.DynamicsEnsemble(3, 2, members=3, elites=2) for _ in range(2)]
+    monkeypatch.setattr(common, "train_dynamics", slow_train)
+    models = [common.DynamicsEnsemble(3, 2, members=3, elites=2) for _ in range(2)]
     infos = [None, None]
 
     def worker(i):
-        infos[i] = dynamics.pretrained_dynamics(path, models[i], obs, act, nxt, config, kwargs)
+        infos[i] = common.pretrained_dynamics(path, models[i], obs, act, nxt, config, kwargs)
 
     threads = [threading.Thread(target=worker, args=(i,), name=f"run{i}") for i in range(2)]
     for t in threads:
@@ -511,12 +506,12 @@ def test_an_epoch_is_a_fixed_number_of_steps_whatever_the_rows(monkeypatch):
     for rows, epoch_steps, expected in ((600, 7, 3 * 7), (3000, 7, 3 * 7), (600, None, 3 * 4)):
         steps.clear()
         obs, act, nxt = linear_system(rows, 0)  # 600 rows: 480 train / 128 -> 4 steps per pass
-        dynamics.train_dynamics(
-            dynamics.DynamicsEnsemble(3, 2, members=2, elites=1), obs, act, nxt, batch_size=128,
+        common.train_dynamics(
+            common.DynamicsEnsemble(3, 2, members=2, elites=1), obs, act, nxt, batch_size=128,
             max_epochs=3, patience=100, disable_progress=True, epoch_steps=epoch_steps,
         )  # fmt: skip
         assert len(steps) == expected, (rows, epoch_steps)
-    batches = dynamics.batches_of_shuffles(torch.arange(10), members=3, batch_size=4)
+    batches = common.batches_of_shuffles(torch.arange(10), members=3, batch_size=4)
     first_pass = torch.cat([next(batches) for _ in range(3)], 1)  # 4 + 4 + 2 rows
     assert all(sorted(row.tolist()) == list(range(10)) for row in first_pass)
     assert not torch.equal(first_pass[0], first_pass[1])  # each member its own order

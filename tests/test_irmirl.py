@@ -21,7 +21,6 @@ from hypothesis import strategies as st
 from test_scripts import argv, assert_same_state, only_run_dir, run
 
 import common
-import dynamics
 import irmirl
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -293,7 +292,7 @@ def test_reinforce_surrogate_passes_no_gradient_into_the_advantage():
 
 def tiny_dynamics(seed=3):
     torch.manual_seed(seed)
-    model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    model = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
     model.elites.copy_(torch.tensor([2, 0]))
     return model
 
@@ -328,7 +327,7 @@ def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(
         raw = 0.8 * (q_next - (0.3 * next_logp if entropy else 0)) - q_now
         expected = (raw - raw.mean()) / (raw.std() + 1e-6)
         mean, logvar = model(obs, act, model.elites)
-        log_m = dynamics.elite_log_likelihood(
+        log_m = common.elite_log_likelihood(
             mean, logvar, model.target(obs, next_obs), torch.arange(2)
         )
     torch.testing.assert_close(seen["adv"], expected, rtol=1e-9, atol=1e-12)
@@ -465,7 +464,7 @@ def reinforce_gradient(baseline, n=400_000, seed=0):
     g = torch.Generator().manual_seed(seed)
     s_next = (mu + sigma * torch.randn(n, 3, generator=g, dtype=f64)).detach()
     logvar = (2 * sigma.log()).expand(1, n, 3)
-    log_m = dynamics.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
+    log_m = common.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
     advantage = irmirl.model_advantage(quadratic(s_next), baseline, GAMMA)
     grad = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, advantage), (mu, sigma))
     score_mu = (s_next - mu) / sigma**2
@@ -749,7 +748,7 @@ def golden_values():
     loss, entropy = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args())
     values.update({"actor/loss": loss.item(), "actor/entropy": entropy.item()})
     torch.manual_seed(3)
-    model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    model = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
     model.elites.copy_(torch.tensor([2, 0]))
     for name, extra in (
         ("model", []),
@@ -764,7 +763,7 @@ def golden_values():
     mean, logvar = model(expert["observations"], expert["actions"])
     target_z = model.target(expert["observations"], expert["next_observations"])
     values["model/elite_log_likelihood"] = (
-        dynamics.elite_log_likelihood(mean, logvar, target_z, model.elites).sum().item()
+        common.elite_log_likelihood(mean, logvar, target_z, model.elites).sum().item()
     )
     return values
 
@@ -874,7 +873,7 @@ def test_dynamics_path_is_loaded_not_retrained(
     def no_training(*a, **k):
         raise AssertionError("retrained a cached dynamics model")
 
-    monkeypatch.setattr(dynamics, "train_dynamics", no_training)
+    monkeypatch.setattr(common, "train_dynamics", no_training)
     irmirl.main(
         smoke_args(
             hopper_files, tmp_path / "b", cache_dir, "--total-steps", "10", "--dynamics-path", path

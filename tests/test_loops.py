@@ -5,7 +5,7 @@ functions train_step calls, and assert, per line: the buffer each batch comes fr
 offline or rollout rows, whole rows), the states the actor is handed, the learning rate each
 optimizer holds when it steps at step t, the gradient norm each optimizer step sees after its
 clip, the periods of the rollout, adversarial and reward phases, and which adversarial rows
-restart, and from where. tests/break_losses.py's "loop" breaks name what each test catches.
+restart, and from where. tools/break_losses.py's "loop" breaks name what each test catches.
 """
 
 import math

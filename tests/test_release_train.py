@@ -1,9 +1,9 @@
 """The bridge to the authors' release (issue 46): its pretrained dynamics model read as ours, and
-bench/release_train.py, which trains the release itself on our data.
+tools/bench/release_train.py, which trains the release itself on our data.
 
 tests/golden/release_dynamics.pt holds a small ensemble of the release's own class and its
-predictions; regenerate it with the release installed (bench/release_train.py's docstring):
-    /tmp/release-venv/bin/python bench/release_train.py \
+predictions; regenerate it with the release installed (tools/bench/release_train.py's docstring):
+    /tmp/release-venv/bin/python tools/bench/release_train.py \
         --write-dynamics-fixture tests/golden/release_dynamics.pt
 The end-to-end test runs when RELEASE_PYTHON names an interpreter that imports the release.
 """
@@ -17,27 +17,27 @@ import sys
 import pytest
 import torch
 
-import dynamics
+import common
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, "tests", "golden", "release_dynamics.pt")
-TOOL = os.path.join(ROOT, "bench", "release_train.py")
+TOOL = os.path.join(ROOT, "tools", "bench", "release_train.py")
 # this run's normalisation, unlike the release's (mean 1, -2, 0.5; std 2, 0.5, 3)
 OUR_MEAN, OUR_STD = torch.tensor([0.8, -1.5, 0.3]), torch.tensor([2.2, 0.6, 2.5])
 
 
 def converted():
     fixture = torch.load(FIXTURE, weights_only=True)
-    model = dynamics.DynamicsEnsemble(3, 2, members=7, elites=5, hidden=8)
-    elites = dynamics.load_release_dynamics(model, fixture["release_file"], OUR_MEAN, OUR_STD)
+    model = common.DynamicsEnsemble(3, 2, members=7, elites=5, hidden=8)
+    elites = common.load_release_dynamics(model, fixture["release_file"], OUR_MEAN, OUR_STD)
     return fixture, model, elites
 
 
 def test_release_file_is_recognised_and_ours_is_not(tmp_path):
     fixture = torch.load(FIXTURE, weights_only=True)
-    assert dynamics.is_release_model(fixture["release_file"])
-    ours = {"format": dynamics.DYNAMICS_FORMAT, "state_dict": {}, "fingerprint": "x"}
-    assert not dynamics.is_release_model(ours)
+    assert common.is_release_model(fixture["release_file"])
+    ours = {"format": common.DYNAMICS_FORMAT, "state_dict": {}, "fingerprint": "x"}
+    assert not common.is_release_model(ours)
 
 
 def test_converted_model_predicts_the_releases_mean_and_variance():
@@ -74,11 +74,9 @@ def test_converted_model_variance_in_raw_units():
 
 def test_release_model_refuses_other_dimensions():
     fixture = torch.load(FIXTURE, weights_only=True)
-    model = dynamics.DynamicsEnsemble(4, 2, members=7, elites=5, hidden=8)
-    with pytest.raises(dynamics.UserError, match="other dimensions"):
-        dynamics.load_release_dynamics(
-            model, fixture["release_file"], torch.zeros(4), torch.ones(4)
-        )
+    model = common.DynamicsEnsemble(4, 2, members=7, elites=5, hidden=8)
+    with pytest.raises(common.UserError, match="other dimensions"):
+        common.load_release_dynamics(model, fixture["release_file"], torch.zeros(4), torch.ones(4))
 
 
 def test_without_the_release_one_line_and_exit_2(tmp_path):
@@ -113,7 +111,7 @@ def test_release_trains_a_few_steps_on_our_data(tmp_path):
     data = tmp_path / "data"
     for dataset in ("expert", "medium-replay"):
         subprocess.run(
-            [sys.executable, os.path.join(ROOT, "collect.py"), "build", "--env", "hopper",
+            [sys.executable, os.path.join(ROOT, "tools/collect.py"), "build", "--env", "hopper",
              "--dataset", dataset, "--size", "20000", "--data-dir", str(data), "--no-progress"],
             check=True, capture_output=True,
         )  # fmt: skip
@@ -136,11 +134,9 @@ def test_release_trains_a_few_steps_on_our_data(tmp_path):
     assert json.load(open(run / "args.json"))["release_commit"]
     assert json.load(open(out / "status.json"))["status"] == "finished"
     saved = torch.load(run / "dynamics" / "model.p", weights_only=True)
-    assert dynamics.is_release_model(saved)
-    import offline_data
-
-    expert = offline_data.read_d4rl_hdf5(str(run / "expert_episodes.hdf5"))
-    assert len(offline_data.split_trajectories(expert)) == 10  # the release's --num-expert-trajs
+    assert common.is_release_model(saved)
+    expert = common.read_d4rl_hdf5(str(run / "expert_episodes.hdf5"))
+    assert len(common.split_trajectories(expert)) == 10  # the release's --num-expert-trajs
 
 
 def fake_run(root, arm, seed, evals, final, total=50_000, **args):
@@ -158,8 +154,8 @@ def fake_run(root, arm, seed, evals, final, total=50_000, **args):
 
 
 def ab_verdict(root):
-    sys.path.insert(0, os.path.join(ROOT, "bench"))
-    import release_ab_report
+    sys.path.insert(0, os.path.join(ROOT, "tools", "bench"))
+    from tools.bench import release_ab_report
 
     release_ab_report.main(release_ab_report.parse_args([str(root), "--no-figures"]))
     return (root / "report" / "ab.md").read_text().split("Verdict: ")[1].splitlines()[0]

@@ -26,10 +26,7 @@ from test_scripts import PRESENT, argv, only_run_dir, script
 
 import bc
 import common
-import offline_data
-import report
-import runlog
-import sweep
+from tools import datasets, report, sweep
 
 HOST = socket.gethostname()
 
@@ -269,7 +266,7 @@ def test_a_flag_added_since_the_checkpoint_counts_as_its_default(walker, tmp_pat
 
 
 def test_two_processes_resuming_one_run_do_not_interleave(walker):
-    held = runlog._lock_run_dir(walker["folder"])
+    held = common._lock_run_dir(walker["folder"])
     try:
         with pytest.raises(common.UserError, match="in use by another process"):
             common.Logger(walker["folder"], SimpleNamespace(), start_step=20)
@@ -279,7 +276,7 @@ def test_two_processes_resuming_one_run_do_not_interleave(walker):
 
 # ---------------------------------------------------------------- 2. a run folder each
 def test_runs_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch):
-    monkeypatch.setattr(runlog.time, "strftime", lambda *a: "20260101-000000")
+    monkeypatch.setattr(common.time, "strftime", lambda *a: "20260101-000000")
     args = SimpleNamespace(
         resume=None, out=str(tmp_path / "runs"), env="hopper", dataset="medium-replay", seed=1
     )
@@ -290,7 +287,7 @@ def test_runs_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch
 
 
 def test_two_runs_in_one_second_keep_their_own_metrics(hopper_files, tmp_path, monkeypatch):
-    monkeypatch.setattr(runlog.time, "strftime", lambda *a: "20260101-000000")
+    monkeypatch.setattr(common.time, "strftime", lambda *a: "20260101-000000")
     for _ in range(2):  # the same command twice, as two jobs of an array started together
         bc.main(bc.parse_args(argv("bc", hopper_files, tmp_path / "out", tmp_path / "cache")))
     folders = sorted(os.listdir(tmp_path / "out"))
@@ -327,7 +324,7 @@ def test_an_unwritable_out_is_refused_before_any_work(
     def loaded(*args, **kwargs):
         pytest.fail("the data were loaded before --out was checked")
 
-    monkeypatch.setattr(offline_data, "load_dataset", loaded)
+    monkeypatch.setattr(common, "load_dataset", loaded)
     monkeypatch.setattr(common, "load_dataset", loaded)
     expected = {
         "a file": "is a file",
@@ -456,7 +453,7 @@ def test_an_unreadable_file_is_permission_denied_not_corrupt(tmp_path, monkeypat
 @pytest.fixture
 def tiny_builds(monkeypatch):
     """Built-in datasets of 300 transitions (`random` builds without snapshots)."""
-    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 300)
+    monkeypatch.setattr(datasets, "DEFAULT_SIZE", 300)
 
 
 def test_a_corrupt_cached_dataset_is_moved_aside_and_rebuilt(tiny_builds, tmp_path, capsys):
@@ -513,14 +510,14 @@ def test_a_cached_datasets_stale_temporary_is_removed_on_load(tiny_builds, tmp_p
 
 
 def test_two_runs_needing_one_dataset_build_it_once(tiny_builds, tmp_path, monkeypatch, capsys):
-    builds, real = [], offline_data.build_dataset
+    builds, real = [], datasets.build_dataset
 
     def slow_build(*args, **kwargs):
         builds.append(args)
         time.sleep(1.0)  # long enough for the second run to arrive while the first builds
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(offline_data, "build_dataset", slow_build)
+    monkeypatch.setattr(datasets, "build_dataset", slow_build)
     with ThreadPoolExecutor(2) as pool:
         a, b = pool.map(lambda _: common.load_dataset("hopper", "random", str(tmp_path)), range(2))
     assert len(builds) == 1
@@ -546,7 +543,7 @@ def test_no_progress_also_silences_a_built_in_dataset_build(
         asked.append(progress)
         raise BuildStarted
 
-    monkeypatch.setattr(offline_data, "build_dataset", build)
+    monkeypatch.setattr(datasets, "build_dataset", build)
     flags = argv(name, hopper_files, tmp_path / "out", tmp_path / "cache")
     flags = [f for f in flags if quiet or f != "--no-progress"] + ["--expert-dataset", "expert"]
     module = script(name)

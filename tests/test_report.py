@@ -1,6 +1,6 @@
-"""report.py: Table 1, Fig. 2, Fig. 3 and the cost table on fabricated run folders, the
-committed reports regenerated from their runs, its statistics, `report.py curves`, and its
-command line (also as `sweep.py report`). The report of real tiny sweeps is in test_sweep.py."""
+"""tools/report.py: Table 1, Fig. 2, Fig. 3 and the cost table on fabricated run folders, the
+committed reports regenerated from their runs, its statistics, `tools/report.py curves`, and its
+command line (also as `tools/sweep.py report`). The report of real tiny sweeps is in test_sweep.py."""
 
 import importlib.util
 import json
@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 import common
-import report
-import sweep
+from tools import report, sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 HAS_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
@@ -282,7 +281,7 @@ def test_runs_md_lists_every_finished_run_with_its_lowest_highest_and_second_hal
         "| 2 of 4 | — | — | — |",
         "| BC | hopper | — | 1 | — | 1k | 89.5 | 89.5 | 85.0 | 89.5 | 0 of 2 | 1k | 500.0 | 0.5 |",
     ]
-    # written beside table1.md by report.py
+    # written beside table1.md by tools/report.py
     report.main(report.parse_args([root, "--no-figures", "--reps", "50", "--curve-reps", "10"]))
     with open(os.path.join(root, "report", "runs.md")) as f:
         assert f.read() == md
@@ -481,10 +480,10 @@ def test_bootstrap_ci_brackets_the_point():
 
 # ---------------------------------------------------------------- the command line
 def test_report_py_and_sweep_py_report_write_the_same_files(fabricated, tmp_path):
-    """`python report.py DIR` is the report's program; `python sweep.py report DIR`, its old
+    """`python tools/report.py DIR` is the report's program; `python tools/sweep.py report DIR`, its old
     name, runs the same program and writes the same files."""
     written = {}
-    for name, program in (("report", ["report.py"]), ("alias", ["sweep.py", "report"])):
+    for name, program in (("report", ["tools/report.py"]), ("alias", ["tools/sweep.py", "report"])):
         out = tmp_path / name
         flags = [
             fabricated,
@@ -507,7 +506,7 @@ def test_report_py_and_sweep_py_report_write_the_same_files(fabricated, tmp_path
         assert "| hopper | medium-expert |" in r.stdout and "wrote " in r.stdout
         written[name] = {f: (out / f).read_bytes() for f in ("table1.md", "report.json")}
     assert written["report"] == written["alias"]
-    r = subprocess.run([sys.executable, "sweep.py", "report", str(tmp_path / "none")], cwd=ROOT,
+    r = subprocess.run([sys.executable, "tools/sweep.py", "report", str(tmp_path / "none")], cwd=ROOT,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
     assert (
         r.returncode == 2
@@ -528,7 +527,7 @@ def curve_run(root, name, points):
 
 
 def test_curves_average_runs_that_share_a_label(tmp_path, capsys):
-    """`report.py curves` (plot.py's curves before): one metric of given run folders, runs that
+    """`tools/report.py curves` (plot.py's curves before): one metric of given run folders, runs that
     share a label averaged over the steps all of them logged; one-line errors otherwise."""
     a = curve_run(tmp_path, "a", [(10, 1.0), (20, 2.0), (30, 3.0)])
     b = curve_run(tmp_path, "b", [(10, 3.0), (20, 4.0)])

@@ -24,7 +24,6 @@ from hypothesis import strategies as st
 from test_scripts import argv
 
 import common
-import dynamics
 import irmirl
 import rmirl
 
@@ -340,7 +339,7 @@ def test_normalised_advantage_is_standardised_and_clipped():
 
 def tiny_dynamics(seed=3):
     torch.manual_seed(seed)
-    model = dynamics.DynamicsEnsemble(OBS, ACT, members=3, elites=2).double()
+    model = common.DynamicsEnsemble(OBS, ACT, members=3, elites=2).double()
     model.elites.copy_(torch.tensor([2, 0]))  # member 1 is not an elite
     return model
 
@@ -400,7 +399,7 @@ def test_adversarial_loss_matches_an_independent_float64_computation(extra):
     y = (data["next_observations"] - data["observations"] - model.delta_mean) / model.delta_std
     per_member = ((m_data - y) ** 2 * torch.exp(-lv_data) + lv_data).mean((1, 2))
     bounds = model.max_logvar.sum() - model.min_logvar.sum()
-    expected_nll = (per_member[2] + per_member[0]) / 2 + dynamics.LOGVAR_BOUND_WEIGHT * bounds
+    expected_nll = (per_member[2] + per_member[0]) / 2 + common.LOGVAR_BOUND_WEIGHT * bounds
     torch.testing.assert_close(terms["adversarial"], expected_adv, rtol=1e-10, atol=1e-14)
     torch.testing.assert_close(terms["model_nll"], expected_nll, rtol=1e-12, atol=1e-14)
     # the release's weight decay, a loss term on every layer's weights: 2.5e-5, 5e-5, 7.5e-5, 7.5e-5
@@ -452,7 +451,7 @@ def reinforce_gradient(reward, baseline, seed=0):
     s_next = (
         mu + sigma * torch.randn(N, 3, generator=torch.Generator().manual_seed(seed), dtype=f64)
     ).detach()
-    log_m = dynamics.elite_log_likelihood(
+    log_m = common.elite_log_likelihood(
         mu.expand(1, N, 3), (2 * sigma.log()).expand(1, N, 3), s_next, torch.tensor([0])
     )
     advantage = rmirl.model_advantage(reward, quadratic(s_next), baseline, GAMMA)
@@ -633,7 +632,7 @@ def test_loads_the_dynamics_model_irmirl_pretrained(hopper_files, tmp_path, monk
     def no_training(*a, **k):
         raise AssertionError("rmirl retrained a dynamics model irmirl had cached")
 
-    monkeypatch.setattr(dynamics, "train_dynamics", no_training)
+    monkeypatch.setattr(common, "train_dynamics", no_training)
     metrics = rmirl.main(smoke_args(hopper_files, tmp_path / "r", cache_dir))
     assert f"loaded {saved}" in capsys.readouterr().out
     for key in METRICS:

@@ -135,7 +135,7 @@ def test_shared_flags_have_one_name_and_default(name):
 
 @pytest.mark.parametrize("name", PRESENT)
 def test_parse_args_is_build_parser_and_parse_flags_leaves_the_disk_alone(name, tmp_path):
-    """parse_args(argv) is build_parser().parse_args(argv); parse_flags (sweep.py's) runs the
+    """parse_args(argv) is build_parser().parse_args(argv); parse_flags (tools/sweep.py's) runs the
     checks across flags and the env's defaults, not what a run checks on its disk."""
     parser = script(name).build_parser()
     argv = ["--env", "walker2d", "--out", str(tmp_path)]
@@ -175,7 +175,7 @@ def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tm
 def test_updates_per_second_leaves_out_evaluation_and_checkpoints(
     name, hopper_files, tmp_path, cache, monkeypatch
 ):
-    """charts/updates_per_second is training throughput (sweep.py prices the full Table 1
+    """charts/updates_per_second is training throughput (tools/sweep.py prices the full Table 1
     with it): the evaluation and the checkpoint at step 20 stay out of the period (20, 40].
     On a clock that moves only while they run (1000 s each), that period took no time at all;
     counted in, its 20 updates would log 20 / 2000 s = 0.01 updates/s. The clock is the test's
@@ -416,10 +416,12 @@ def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name,
 
 
 def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path, monkeypatch):
-    """bench/gpu_bench.py (the GPU check's timing table) on the CPU: every script and i-RMIRL
+    """tools/bench/gpu_bench.py (the GPU check's timing table) on the CPU: every script and i-RMIRL
     under --compile time a few steps and land in its table; without CUDA it refuses 'cuda'."""
-    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
-    import gpu_bench
+    monkeypatch.syspath_prepend(
+        os.path.join(ROOT, "tools", "bench")
+    )  # tools/bench/ is not a package
+    from tools.bench import gpu_bench
 
     out = tmp_path / "table.json"
     rows = gpu_bench.main(
@@ -435,10 +437,12 @@ def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path, monke
 
 
 def test_the_penalty_skip_ab_times_both_sides_and_restores_the_decision(monkeypatch):
-    """bench/penalty_skip_ab.py (docs/irmirl.md's flat-hinge timing) runs both sides of its A/B
+    """tools/bench/penalty_skip_ab.py (docs/irmirl.md's flat-hinge timing) runs both sides of its A/B
     and leaves irmirl.py's own decision in place for whatever runs next."""
-    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
-    import penalty_skip_ab
+    monkeypatch.syspath_prepend(
+        os.path.join(ROOT, "tools", "bench")
+    )  # tools/bench/ is not a package
+    from tools.bench import penalty_skip_ab
 
     decide = script("irmirl").penalty_is_backpropagated
     speeds = penalty_skip_ab.main(["--rounds", "1", "--steps", "3", "--rows", "2000"])
@@ -450,17 +454,18 @@ def test_the_penalty_skip_ab_times_both_sides_and_restores_the_decision(monkeypa
 def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release(
     monkeypatch,
 ):
-    """bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per step
+    """tools/bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per step
     are irmirl.py's and parse together; without the release installed, the driver and the
     worker each stop with one line naming the fix."""
-    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
-    import release_side_by_side as side
-
+    monkeypatch.syspath_prepend(
+        os.path.join(ROOT, "tools", "bench")
+    )  # tools/bench/ is not a package
     import irmirl
+    from tools.bench import release_side_by_side as side
 
     args = irmirl.build_parser().parse_flags(side.RELEASE_WORK)
     assert args.separate_td_batch and args.zero_init_critic and args.adv_steps == 100
-    script = os.path.join(ROOT, "bench", "release_side_by_side.py")
+    script = os.path.join(ROOT, "tools", "bench", "release_side_by_side.py")
     for flags, said in (
         (["--release-python", sys.executable], "cannot import the release"),
         (["--release-python", "/no/such/python"], "cannot import the release"),

@@ -1,4 +1,4 @@
-"""sweep.py: grid expansion and presets, the scheduler's shared preparations, kill and restart,
+"""tools/sweep.py: grid expansion and presets, the scheduler's shared preparations, kill and restart,
 the Ray and Slurm (submitit) launchers, and the report, on tiny runs of the real scripts.
 
 The real runs use the `hopper_files` fixture and each script's TINY_FLAGS (tests/test_<algo>.py):
@@ -27,8 +27,7 @@ import torch
 from test_scripts import assert_same_state
 
 import common
-import report
-import sweep
+from tools import report, sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # two share a dynamics model
@@ -446,7 +445,7 @@ def test_eta_counts_the_overhead_a_running_run_has_still_ahead(tmp_path):
 
 
 def test_the_eta_learns_from_runs_the_folder_finished_before_this_sweep(tmp_path):
-    """One `sweep.py` per core, each with its own seeds: a sweep whose siblings finished in an
+    """One `tools/sweep.py` per core, each with its own seeds: a sweep whose siblings finished in an
     earlier invocation starts from their speed and overhead, not from the benchmark table."""
     speed = sweep.UPDATES_PER_SECOND["rmirl"] * 2
     steps = round(speed * 100)  # 100 s of training at the sibling's speed
@@ -573,7 +572,10 @@ def test_killed_and_restarted_sweep_gives_the_same_results(reference, hopper_fil
     launched = time.time()
     with open(tmp_path / "sweep.log", "w") as log:
         proc = subprocess.Popen(
-            [sys.executable, "sweep.py", *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT
+            [sys.executable, "tools/sweep.py", *argv],
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
         )
     deadline = time.time() + 120
     # kill the sweep (SIGKILL: no cleanup) once the run has a checkpoint

@@ -1,7 +1,7 @@
-"""transfer.py: each learned reward is what its script trains on, the shifted dynamics are
+"""tools/transfer.py: each learned reward is what its script trains on, the shifted dynamics are
 the MuJoCo fields named, bad input is one line, and a seconds-long run end to end.
 
-The reward tests compare transfer.py's reward functions with the training code of irmirl.py,
+The reward tests compare tools/transfer.py's reward functions with the training code of irmirl.py,
 rmirl.py and recoil.py on the same batch and the same a' ~ pi(.|s') samples (the same seed):
 the training code's own diagnostics give the reward of each row of a one-row batch."""
 
@@ -17,10 +17,9 @@ from test_scripts import run as run_script
 
 import common
 import irmirl
-import offline_data
 import recoil
 import rmirl
-import transfer
+from tools import datasets, transfer
 
 f64 = torch.float64
 OBS, ACT = 3, 2
@@ -288,7 +287,7 @@ def test_smoke_run_on_a_learned_reward(script, irl_runs, tmp_path):
     logged = [json.loads(line) for line in open(os.path.join(folder, "metrics.jsonl"))]
     assert [r["step"] for r in logged if "eval/return" in r] == [30, 60]
     # the SAC actor, in the snapshot format
-    _, meta = offline_data.load_snapshot(os.path.join(folder, "model.pt"))
+    _, meta = datasets.load_snapshot(os.path.join(folder, "model.pt"))
     assert meta["env"] == "hopper" and meta["step"] == 60
 
 
@@ -431,7 +430,7 @@ def test_benchmark_prints_updates_per_second_and_writes_nothing(tmp_path, capsys
 
 
 def test_shared_flags_have_the_other_scripts_names_and_defaults():
-    """transfer.py has the shared flags that apply to it (no data flags: it reads no dataset),
+    """tools/transfer.py has the shared flags that apply to it (no data flags: it reads no dataset),
     with the same defaults; --env defaults to the run's, --total-steps to SAC's env steps."""
     args = vars(transfer.parse_args([]))
     not_here = {
@@ -482,9 +481,9 @@ def bad_input_cases(runs):
         (["--seed", "-1"], "--seed must be in [0, 4294967295], got -1"),
         (
             ["--resume", runs["bc"]],
-            "checkpoint.pt is not a transfer.py checkpoint; give one of its run folders",
+            "checkpoint.pt is not a tools/transfer.py checkpoint; give one of its run folders",
         ),
-        (["--resume", runs["bc"] + "/model.pt"], "is not a transfer.py checkpoint"),
+        (["--resume", runs["bc"] + "/model.pt"], "is not a tools/transfer.py checkpoint"),
         (["--reward", "sparse"], "invalid choice: 'sparse'"),
     ]
 
@@ -506,9 +505,9 @@ def test_bad_input_is_one_line_exit_2_nothing_written(irl_runs, tmp_path, capsys
 
 
 def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path, capsys):
-    """`report.py transfer` puts each run's final true-reward scores in the row of the reward SAC
+    """`tools/report.py transfer` puts each run's final true-reward scores in the row of the reward SAC
     maximised, and every zero-shot policy's scores in the second table, as the runs logged them."""
-    import report
+    from tools import report
 
     out = str(tmp_path / "runs")
     finals = {
@@ -565,7 +564,7 @@ def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path,
 def test_transfer_curve_labels_name_the_shift_where_the_runs_differ_in_it():
     """A control run without the shift beside the shifted runs of the same reward gets its own
     label in transfer.png; where every run shares env, shift and seed, the label is the reward."""
-    import report
+    from tools import report
 
     shifted = dict(label="recoil", env="hopper", shift={"torso-mass": 1.5}, seed=1)
     control = dict(shifted, shift={"torso-mass": 1.0})
@@ -584,7 +583,7 @@ def test_transfer_curve_labels_name_the_shift_where_the_runs_differ_in_it():
 def test_the_committed_transfer_report_regenerates_and_is_the_docs():
     """results/transfer-hopper's runs give its committed transfer.md again, and docs/transfer.md
     quotes it verbatim (the README its SAC table): no number there drifts from the runs."""
-    import report
+    from tools import report
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     folder = os.path.join(root, "results", "transfer-hopper")

@@ -1,12 +1,12 @@
 """The report of a sweep, or of any folder of run folders: Table 1, Fig. 2, Fig. 3, the cost table.
 
-    python report.py runs/sweep-table1-b0.01             # table1.md, report.json, fig2.png,
+    python tools/report.py runs/sweep-table1-b0.01             # table1.md, report.json, fig2.png,
                                                          # fig3.png in .../report
-    python report.py results/hopper-b0.05 --no-figures   # the tables alone (no matplotlib needed)
-    python report.py curves runs/irmirl-hopper-* --out curves.png  # any metric of given run folders
-    python report.py curves runs/a runs/b --metric eval/d4rl_normalized_score \\
+    python tools/report.py results/hopper-b0.05 --no-figures   # the tables alone (no matplotlib needed)
+    python tools/report.py curves runs/irmirl-hopper-* --out curves.png  # any metric of given run folders
+    python tools/report.py curves runs/a runs/b --metric eval/d4rl_normalized_score \\
         --label i-RMIRL --label BC
-    python report.py transfer results/transfer-hopper   # transfer.py's runs: transfer.md, .png
+    python tools/report.py transfer results/transfer-hopper   # tools/transfer.py's runs: transfer.md, .png
 
 It reads what the runs wrote: a sweep's sweep.json (its runs, started or not), each run
 folder's args.json (what it was started with) and metrics.jsonl (common.read_metrics), and the
@@ -15,8 +15,8 @@ final IQM, the paper's numbers beside them; the aggregate IQM with a stratified 
 (rliable, else bootstrap_iqm_ci); Fig. 2, i-RMIRL's TD weight x expert ratio grid; Fig. 3, the
 learning curves of Table 1's settings; the cost of the full-length Table 1 at the logged speeds.
 `curves` plots one metric of given run folders against the step, runs sharing a label averaged
-(e.g. seeds), the band their min-max; `transfer` tables transfer.py's runs (what SAC maximised,
-its true-reward scores in the shifted env, the zero-shot policies). `python sweep.py report ...`
+(e.g. seeds), the band their min-max; `transfer` tables tools/transfer.py's runs (what SAC maximised,
+its true-reward scores in the shifted env, the zero-shot policies). `python tools/sweep.py report ...`
 is the same program.
 Figures need matplotlib (pip install -e ".[report]"). Docs: docs/sweep.md.
 """
@@ -30,9 +30,13 @@ from collections import defaultdict
 
 import numpy as np
 
-import common
-from common import UserError, dataset_tag, read_metrics
-from sweep import (
+# a tool of the repository: the scripts and common.py are one folder up
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import common  # noqa: E402
+from common import UserError, dataset_tag, read_metrics  # noqa: E402
+from tools.sweep import (  # noqa: E402
     ALGOS,
     IGNORES_DATASET,
     PRESETS,
@@ -1061,7 +1065,7 @@ def curves_main(args):
     return args.out
 
 
-# ================================================================ reward transfer (transfer.py)
+# ================================================================ reward transfer (tools/transfer.py)
 TRANSFER_REWARDS = {
     "true": "the true reward (the ceiling)",
     "alive": "a constant alive bonus (the floor)",
@@ -1074,7 +1078,7 @@ ZERO_SHOT_POLICIES = {"expert": "the shipped expert", "bc": "BC", "irmirl": "i-R
 
 
 def transfer_runs(folder):
-    """transfer.py's run folders under `folder` (those with shift.json), in TRANSFER_REWARDS'
+    """tools/transfer.py's run folders under `folder` (those with shift.json), in TRANSFER_REWARDS'
     order: what SAC maximised, its shift and seed, its metrics."""
     runs = []
     for name in sorted(os.listdir(folder)):
@@ -1171,12 +1175,14 @@ def _one(metrics, key):
 
 def transfer_main(args):
     """transfer.md (and with matplotlib transfer.png, SAC's true-reward curves) of a folder of
-    transfer.py runs."""
+    tools/transfer.py runs."""
     if not os.path.isdir(args.folder):
-        raise UserError(f"{args.folder}: no such folder; give the --out folder of transfer.py runs")
+        raise UserError(
+            f"{args.folder}: no such folder; give the --out folder of tools/transfer.py runs"
+        )
     runs = transfer_runs(args.folder)
     if not runs:
-        raise UserError(f"{args.folder}: no transfer.py run folders (with shift.json) in it")
+        raise UserError(f"{args.folder}: no tools/transfer.py run folders (with shift.json) in it")
     out = args.out or os.path.join(args.folder, "report")
     if problem := common.folder_problem(out):
         raise UserError(f"{out}: {problem}; give the report an --out folder you can write")
@@ -1222,10 +1228,10 @@ def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["transfer"]:
         p = common.ArgumentParser(
-            prog="report.py transfer",
-            description="The table (and curves) of a folder of transfer.py runs.",
+            prog="tools/report.py transfer",
+            description="The table (and curves) of a folder of tools/transfer.py runs.",
         )
-        p.add_argument("folder", help="the --out folder of transfer.py runs")
+        p.add_argument("folder", help="the --out folder of tools/transfer.py runs")
         p.add_argument("--out", default=None, help="where to write (default FOLDER/report)")
         p.add_argument("--no-figures", action="store_true", help="the table alone")
         args = p.parse_args(argv[1:])
@@ -1233,7 +1239,8 @@ def parse_args(argv=None):
         return args
     if argv[:1] == ["curves"]:
         p = common.ArgumentParser(
-            prog="report.py curves", description="Curves of one metric of run folders, to a PNG."
+            prog="tools/report.py curves",
+            description="Curves of one metric of run folders, to a PNG.",
         )
         p.add_argument("runs", nargs="+", help="run folders (each with metrics.jsonl)")
         p.add_argument(
@@ -1249,8 +1256,8 @@ def parse_args(argv=None):
         return args
     p = common.ArgumentParser(
         description=__doc__.split("\n\n")[0],
-        epilog="`report.py curves RUN...` plots a metric of given run folders; "
-        "`report.py transfer FOLDER` tables transfer.py's runs.",
+        epilog="`tools/report.py curves RUN...` plots a metric of given run folders; "
+        "`tools/report.py transfer FOLDER` tables tools/transfer.py's runs.",
     )
     p.add_argument("sweep_dir", help="a sweep's --sweep-dir, or any folder of run folders")
     p.add_argument("--out", default=None, help="where to write (default SWEEP_DIR/report)")

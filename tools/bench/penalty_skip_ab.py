@@ -2,8 +2,8 @@
 irmirl.py does on a CPU) against always backpropagating it, alternating in one process so
 that both sides see the same load: the ratio is what this measures, not a speed to quote.
 
-    python bench/penalty_skip_ab.py                    # hopper, one thread, 4 rounds x 200 steps
-    python bench/penalty_skip_ab.py --rounds 6 --steps 300 --threads 2
+    python tools/bench/penalty_skip_ab.py                    # hopper, one thread, 4 rounds x 200 steps
+    python tools/bench/penalty_skip_ab.py --rounds 6 --steps 300 --threads 2
 
 The data are random-policy hopper transitions (tests/conftest.py's builder), the model is
 untrained, as in `irmirl.py --benchmark`: hopper's hinge (600) is above every gradient norm
@@ -16,7 +16,7 @@ import sys
 import tempfile
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 
 import torch  # noqa: E402

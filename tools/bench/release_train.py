@@ -23,7 +23,7 @@ The release is never a dependency of this project. Install it in a virtual envir
 
 then, from this checkout (the datasets are built into --data-dir first, as irmirl.py would):
 
-    /tmp/release-venv/bin/python bench/release_train.py --env walker2d --seed 1 \\
+    /tmp/release-venv/bin/python tools/bench/release_train.py --env walker2d --seed 1 \\
         --total-steps 50000 --out results/release-ab/release-irmirl-walker2d-medium-replay-s1
 
 The run folder `<out>/release-irmirl-<env>-<dataset>-s<seed>-<time>/` holds args.json (with the
@@ -32,7 +32,7 @@ dynamics/holdout_mse_elites, ...; every release scalar also as release/<its name
 pretrained dynamics model `dynamics/model.p` and, for irmirl.py's arm B, `expert_episodes.hdf5`:
 the 10 expert trajectories the release chose, in D4RL layout. `--dynamics-from` reuses a
 pretrained model.p instead of pretraining; `--pretrain-only` stops after pretraining. status.json
-sits beside the run folder in <out>, as sweep.py writes it.
+sits beside the run folder in <out>, as tools/sweep.py writes it.
 """
 
 import argparse
@@ -47,12 +47,12 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+ROOT = os.path.dirname(os.path.dirname(HERE))  # the repository
 INSTALL = (
     "the release is not importable: install it in its own venv (pip install torch tensordict "
     "torchrl optree tqdm h5py pyyaml 'gymnasium[mujoco]'; git clone "
     "https://github.com/ran-weii/cleanil; pip install --no-deps -e cleanil) and run this file "
-    "with that venv's python (bench/release_train.py's docstring)"
+    "with that venv's python (tools/bench/release_train.py's docstring)"
 )
 D4RL_NAMES = {"hopper": "hopper", "halfcheetah": "halfcheetah", "walker2d": "walker2d"}
 ALGOS = {"irmirl": ("rmirl_implicit", "train_rmirl_implicit.py")}
@@ -161,11 +161,11 @@ def our_files_behind_its_loader(env, dataset, data_dir, scratch):
     nothing of an earlier run (or of real D4RL) is read back."""
     import torchrl.data.datasets.d4rl as d4rl
 
-    import offline_data
+    import common
 
     name = D4RL_NAMES[env]
     urls = {
-        d4rl.D4RL_DATASETS[f"{name}-{d}-v2"]: offline_data.builtin_path(env, d, data_dir)
+        d4rl.D4RL_DATASETS[f"{name}-{d}-v2"]: common.builtin_path(env, d, data_dir)
         for d in ("expert", dataset)
     }
     original = d4rl._download_dataset_from_url, d4rl._get_root_dir
@@ -312,11 +312,11 @@ def main(args):
     sys.path.insert(0, ROOT)
     import torch
 
-    import offline_data
+    import common
 
     torch.set_num_threads(args.threads)
     for d in ("expert", args.dataset):  # built here on first use, as irmirl.py would
-        offline_data.load_dataset(args.env, d, args.data_dir, progress=False)
+        common.load_dataset(args.env, d, args.data_dir, progress=False)
     algo_name, script_name = ALGOS[args.algo]
     tag = f"release-{args.algo}-{args.env}-{args.dataset}-s{args.seed}"
     os.makedirs(args.out, exist_ok=True)
@@ -363,7 +363,7 @@ def main(args):
                 "torchrl": torchrl.__version__,
                 "tensordict": tensordict.__version__,
                 "data": {
-                    d: offline_data.builtin_path(args.env, d, args.data_dir)
+                    d: common.builtin_path(args.env, d, args.data_dir)
                     for d in ("expert", args.dataset)
                 },
             },
@@ -505,9 +505,10 @@ def write_expert_episodes(trajs, path, args):
     action and written from the file, with its own flags."""
     import numpy as np
 
-    import offline_data
+    import common
+    from tools import datasets
 
-    full = offline_data.load_dataset(args.env, "expert", args.data_dir, progress=False)
+    full = common.load_dataset(args.env, "expert", args.data_dir, progress=False)
     obs = trajs["observation"].numpy()
     act = trajs["action"].numpy()
     key = {
@@ -531,7 +532,7 @@ def write_expert_episodes(trajs, path, args):
             "timeouts",
         )
     }
-    offline_data.write_d4rl_hdf5(
+    datasets.write_d4rl_hdf5(
         path,
         data,
         {
@@ -547,7 +548,7 @@ def write_dynamics_fixture(path):
     """A small random ensemble of the release's own class (3-dim observations, 2-dim actions,
     three hidden layers of 8, 7 members, 5 elites, a reward head), its file as
     train_ensemble.py saves it, and its predictions on fixed inputs, so that a test without the
-    release can check dynamics.load_release_dynamics against the release's forward pass."""
+    release can check common.load_release_dynamics against the release's forward pass."""
     import torch
 
     try:

@@ -1,20 +1,20 @@
 """Sweeps: a grid of runs of the unchanged scripts, on this machine, Ray or Slurm.
 
-    python sweep.py --preset table1 --budget 0.01 --jobs 2  # Table 1 at 1% of the paper's steps
-    python sweep.py --preset fig2 --launcher ray --address auto  # Fig. 2 on an existing Ray cluster
-    python sweep.py --algos irmirl --envs hopper --datasets medium-expert --seeds 1,2,3 \\
+    python tools/sweep.py --preset table1 --budget 0.01 --jobs 2  # Table 1 at 1% of the paper's steps
+    python tools/sweep.py --preset fig2 --launcher ray --address auto  # Fig. 2 on an existing Ray cluster
+    python tools/sweep.py --algos irmirl --envs hopper --datasets medium-expert --seeds 1,2,3 \\
         --set td-weight=0.5,1,2 --set expert-ratio=0,0.5,1 \\
         --launcher slurm --partition cpu --time 600
-    python report.py runs/sweep-table1-b0.01  # Table 1 (markdown, JSON), Fig. 2, Fig. 3
-                                              # (also: sweep.py report)
+    python tools/report.py runs/sweep-table1-b0.01  # Table 1 (markdown, JSON), Fig. 2, Fig. 3
+                                              # (also: tools/sweep.py report)
 
 Every run is `python <algo>.py ...` in its own process with one thread and its own folder
 `<sweep-dir>/<run key>/`; the script writes its usual run folder inside it. Started again
 with the same command, a sweep skips finished runs and resumes the others from their
 checkpoints (bit-identical, as every script resumes). Runs that need the same pretrained
 dynamics model (irmirl.py, rmirl.py) or the same not-yet-built dataset wait for the first
-of them to prepare it instead of racing into the same cache file. report.py reads what a
-sweep wrote (sweep.json, the run folders); `python sweep.py report ...` runs it. Docs:
+of them to prepare it instead of racing into the same cache file. tools/report.py reads what a
+sweep wrote (sweep.json, the run folders); `python tools/sweep.py report ...` runs it. Docs:
 docs/sweep.md.
 """
 
@@ -40,11 +40,13 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-import common
-import dynamics
-from common import UserError, dataset_tag, read_metrics
+# a tool of the repository: the scripts and common.py are one folder up
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
 
-ROOT = os.path.dirname(os.path.abspath(__file__))
+import common  # noqa: E402
+from common import UserError, dataset_tag, read_metrics  # noqa: E402
+
 ALGOS = ("irmirl", "rmirl", "recoil", "ibc", "bc")
 ENVS = tuple(common.ENV_IDS)
 # BC and IBC learn from the expert trajectories alone (their scripts never read --dataset):
@@ -229,12 +231,12 @@ def step_flags(algo, budget, given):
 
 def dynamics_key(ns):
     """The pretrained dynamics model a run loads or pretrains, by what its cache key depends on
-    (dynamics.dynamics_config, and the flags that choose its data and its file), or None for a
+    (common.dynamics_config, and the flags that choose its data and its file), or None for a
     script without one."""
     if not hasattr(ns, "dynamics_patience"):
         return None
-    source = [getattr(ns, n) for n in dynamics.DYNAMICS_SOURCE_FLAGS]
-    return "dynamics:" + json.dumps([dynamics.dynamics_config(ns), source], default=str)
+    source = [getattr(ns, n) for n in common.DYNAMICS_SOURCE_FLAGS]
+    return "dynamics:" + json.dumps([common.dynamics_config(ns), source], default=str)
 
 
 def expand(args):
@@ -555,7 +557,7 @@ class RayLauncher:
         per_run = resources.get("GPU", 0) // gpus if gpus else resources.get("CPU", 1) // cpus
         self.capacity = jobs or max(1, int(per_run))
         # by reference: the workers import sweep, instead of unpickling a copy of __main__
-        import sweep
+        from tools import sweep
 
         self.task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(sweep.execute_run)
 
@@ -611,7 +613,7 @@ class SlurmLauncher:
             params["slurm_partition"] = partition
         self.executor.update_parameters(**params)
         self.capacity = jobs or 10**6  # Slurm queues them
-        import sweep
+        from tools import sweep
 
         self.execute_run = sweep.execute_run
 
@@ -737,7 +739,7 @@ class Progress:
 def finished_in_folder(sweep_dir):
     """(spec, wall seconds over all its attempts) of every finished run sweep.json lists, this
     sweep's or another's sharing the folder: the ETA's speeds and overheads before a run of this
-    sweep has finished. Without them a sweep started beside finished siblings (one `sweep.py`
+    sweep has finished. Without them a sweep started beside finished siblings (one `tools/sweep.py`
     per core, each with its own seeds) guessed from the benchmark table: 2h37m for RMIRL runs
     whose finished sibling had taken 85 min."""
     history = []
@@ -856,7 +858,7 @@ def parse_args(argv=None):
     # fmt: off
     p = common.ArgumentParser(
         description=__doc__.split("\n\n")[0],
-        epilog="`python report.py SWEEP_DIR` writes the tables and figures."
+        epilog="`python tools/report.py SWEEP_DIR` writes the tables and figures."
     )
     g = p.add_argument_group("grid (a preset fills what is not given)")
     g.add_argument("--preset", choices=sorted(PRESETS), default=None,
@@ -1024,11 +1026,16 @@ def main(args):
             f"{len(failed)} of {len(runs)} runs failed "
             f"({', '.join(failed[:5])}); logs: <run>/log.txt"
         )
-    print(f"sweep: all {len(runs)} runs finished; report: python report.py {args.sweep_dir}")
+    print(f"sweep: all {len(runs)} runs finished; report: python tools/report.py {args.sweep_dir}")
     return results
 
 
 if __name__ == "__main__":
-    if sys.argv[1:2] == ["report"]:  # the report's command of old: report.py is that program now
-        os.execv(sys.executable, [sys.executable, os.path.join(ROOT, "report.py"), *sys.argv[2:]])
+    if sys.argv[1:2] == [
+        "report"
+    ]:  # the report's command of old: tools/report.py is that program now
+        os.execv(
+            sys.executable,
+            [sys.executable, os.path.join(ROOT, "tools", "report.py"), *sys.argv[2:]],
+        )
     common.run_cli(main, parse_args)

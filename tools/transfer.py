@@ -8,7 +8,7 @@ Inverse Reinforcement Learning: A Credit Assignment Perspective" has a sharp for
 implicit reward R(s,a,s') = Q(s,a) - gamma V(s') (eq. 10/16) is tied to the dynamics it
 was learned under; does it transfer as well as RMIRL's explicit r(s,a)?
 
-SAC (collect.py's, CleanRL-style) learns in the shifted env (MuJoCo model fields scaled,
+SAC (tools/collect.py's, CleanRL-style) learns in the shifted env (MuJoCo model fields scaled,
 `--shift NAME=FACTOR`) on one of four rewards, and is evaluated on the env's TRUE reward:
 `learned` (the run's reward), `true` (the ceiling), `alive` (a constant bonus per step, the
 floor an uninformative reward reaches on hopper); `none` trains nothing. Every run also
@@ -17,11 +17,11 @@ evaluates, zero-shot in the shifted env, the shipped expert, the IRL run's own p
 
     python irmirl.py --env hopper --total-steps 5000 --eval-episodes 2 \\
         --save-model  # a run to transfer
-    python transfer.py --run runs/irmirl-hopper-medium-replay-s1-DATE --shift torso-mass=1.5
-    python transfer.py --reward true --env hopper --shift torso-mass=1.5  # the ceiling
-    python transfer.py --reward alive --env hopper --shift torso-mass=1.5  # the floor
-    python transfer.py --reward none --env hopper --shift gravity=0.8  # zero-shot evaluations only
-    python transfer.py --reward true --env hopper --benchmark 2000  # SAC updates/s, nothing written
+    python tools/transfer.py --run runs/irmirl-hopper-medium-replay-s1-DATE --shift torso-mass=1.5
+    python tools/transfer.py --reward true --env hopper --shift torso-mass=1.5  # the ceiling
+    python tools/transfer.py --reward alive --env hopper --shift torso-mass=1.5  # the floor
+    python tools/transfer.py --reward none --env hopper --shift gravity=0.8  # zero-shot evaluations only
+    python tools/transfer.py --reward true --env hopper --benchmark 2000  # SAC updates/s, nothing written
 """
 
 import argparse
@@ -30,6 +30,7 @@ import itertools
 import json
 import math
 import os
+import sys
 import time
 from types import SimpleNamespace
 
@@ -38,13 +39,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-import bc
-import collect
-import common
-import irmirl
-import offline_data
-import recoil
-import rmirl
+# a tool of the repository: the scripts and common.py are one folder up
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import bc  # noqa: E402
+import common  # noqa: E402
+import irmirl  # noqa: E402
+import recoil  # noqa: E402
+import rmirl  # noqa: E402
+from tools import collect, datasets  # noqa: E402
 
 IRL_SCRIPTS = ("irmirl", "rmirl", "recoil")
 # the networks each kind's reward reads from its model.pt (`--save-model`)
@@ -57,7 +61,7 @@ REWARD_NETS = {
 
 # ---------------------------------------------------------------- flags
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -111,7 +115,7 @@ def build_parser():
     g.add_argument("--track", action="store_true",
                    help="also log to Weights & Biases (needs `pip install wandb`)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
-    g = p.add_argument_group("SAC (collect.py train's, CleanRL's defaults)")
+    g = p.add_argument_group("SAC (tools/collect.py train's, CleanRL's defaults)")
     g.add_argument("--learning-starts", type=common.NON_NEGATIVE_INT, default=5000,
                    help="uniform-random env steps before updates begin")
     g.add_argument("--buffer-size", type=common.POSITIVE_INT, default=1_000_000,
@@ -354,7 +358,7 @@ def policy_fn(actor, obs_mean, obs_std, device):
 
 
 def snapshot_policy(actor, device):
-    """A collect.py actor (offline_data.Actor, raw observations) -> its deterministic policy."""
+    """A tools/collect.py actor (datasets.Actor, raw observations) -> its deterministic policy."""
     return lambda obs: (
         actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device), True).cpu().numpy()
     )
@@ -364,10 +368,10 @@ def zero_shot_policies(args, irl_run, device):
     """name -> deterministic policy on raw observations: the shipped expert, the IRL run's
     policy and BC's (--bc-run), as far as they exist."""
     policies = {}
-    manifest = offline_data.read_manifest(args.env)
+    manifest = common.read_manifest(args.env)
     if manifest is not None:
-        expert = offline_data.load_snapshot(
-            os.path.join(offline_data.snapshot_dir(args.env), manifest["expert"]["file"])
+        expert = datasets.load_snapshot(
+            os.path.join(common.snapshot_dir(args.env), manifest["expert"]["file"])
         )[0]
         policies["expert"] = snapshot_policy(expert.to(device), device)
     if irl_run is not None:
@@ -432,11 +436,11 @@ def scores(env, returns, prefix):
     }
 
 
-# ---------------------------------------------------------------- SAC (collect.py train's)
+# ---------------------------------------------------------------- SAC (tools/collect.py train's)
 def make_sac(obs_dim, act_dim, low, high, args, device):
-    """collect.py's networks (offline_data.Actor, collect.DoubleQ: 2x256 ReLU), optimisers,
-    temperature and replay buffer, in collect.py train's names."""
-    actor = offline_data.Actor(obs_dim, act_dim, low, high).to(device)
+    """tools/collect.py's networks (datasets.Actor, collect.DoubleQ: 2x256 ReLU), optimisers,
+    temperature and replay buffer, in tools/collect.py train's names."""
+    actor = datasets.Actor(obs_dim, act_dim, low, high).to(device)
     qf, qf_target = (
         collect.DoubleQ(obs_dim, act_dim).to(device),
         collect.DoubleQ(obs_dim, act_dim).to(device),
@@ -467,7 +471,7 @@ def make_sac(obs_dim, act_dim, low, high, args, device):
 
 
 def sac_update(sac, step, update, args):
-    """One SAC update from the replay buffer: collect.py train's lines, copied verbatim
+    """One SAC update from the replay buffer: tools/collect.py train's lines, copied verbatim
     (tests/test_copies.py keeps them identical). Returns the losses as 0-dim tensors."""
     actor, qf, qf_target, log_alpha, buf, cap = (
         sac.actor,
@@ -484,7 +488,7 @@ def sac_update(sac, step, update, args):
         sac.target_entropy,
     )
     q_params, q_target_params = sac.q_params, sac.q_target_params
-    # ---- copied from collect.py train
+    # ---- copied from tools/collect.py train
     idx = torch.randint(0, min(step + 1, cap), (args.batch_size,))
     b_obs, b_next, b_act = buf["obs"][idx], buf["next_obs"][idx], buf["actions"][idx]
     b_rew, b_term = buf["rewards"][idx], buf["terminals"][idx]
@@ -529,7 +533,7 @@ def sac_update(sac, step, update, args):
 
 
 def store(sac, step, obs, action, next_obs, reward, term):
-    """collect.py train's ring buffer, one transition."""
+    """tools/collect.py train's ring buffer, one transition."""
     i = step % sac.cap
     sac.buf["obs"][i] = torch.as_tensor(obs)
     sac.buf["next_obs"][i] = torch.as_tensor(next_obs)
@@ -680,12 +684,12 @@ SAC_MODULES = ("actor", "qf", "qf_target", "q_opt", "actor_opt", "alpha_opt")
 
 def check_resume(args):
     """Refuse, before any work, a --resume that would not continue the run of its checkpoint: a
-    file that is not a transfer.py checkpoint, other settings, a --total-steps it has passed."""
+    file that is not a tools/transfer.py checkpoint, other settings, a --total-steps it has passed."""
     # the arguments only: the tensors stay on disk
     ck = common.load_checkpoint(args.resume, mmap=True)
     if not isinstance(ck, dict) or not {"qf", "buffer", "args"} <= set(ck):
         raise common.UserError(
-            f"--resume {args.resume} is not a transfer.py checkpoint; give one of its run folders"
+            f"--resume {args.resume} is not a tools/transfer.py checkpoint; give one of its run folders"
         )
     # the run's env
     given = vars(args) | ({"env": ck["args"]["env"]} if args.env is None and args.run else {})
@@ -708,7 +712,7 @@ def check_resume(args):
 def save_state(path, run, args, step, zero_shot_metrics):
     """SAC's networks, optimisers, temperature, the filled part of the replay buffer, the random
     states and the zero-shot metrics, atomically. The env's own state is not saved: a resumed
-    run starts a new episode (as collect.py train does)."""
+    run starts a new episode (as tools/collect.py train does)."""
     sac = run.sac
     state = {name: getattr(sac, name).state_dict() for name in SAC_MODULES}
     state |= {

@@ -4,10 +4,10 @@ excluded.
 A golden snapshot detects change, not correctness: every break below must be caught by a test
 that names the math. Run from the repository root (minutes; it works on a copy of the tree):
 
-    python tests/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of
+    python tools/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of
                                                    # docs/<script>.md
-    python tests/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
-    python tests/break_losses.py irmirl-loop       # the loop's breaks, against tests/test_loops.py
+    python tools/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
+    python tools/break_losses.py irmirl-loop       # the loop's breaks, against tests/test_loops.py
 
 tests/test_copies.py checks that every break's source text is still in its script, so the
 table cannot silently stop breaking anything.
@@ -335,7 +335,7 @@ IBC_BREAKS = [
     ),
 ]
 
-# the dynamics ensemble of irmirl.py and rmirl.py, in dynamics.py
+# the dynamics ensemble of irmirl.py and rmirl.py, in common.py
 DYNAMICS_BREAKS = [
     (
         "decay: dropped from pretraining",
@@ -563,7 +563,7 @@ BREAKS = {
 }
 # the file each set of breaks edits (default: <name>.py)
 SOURCE = {
-    "dynamics": "dynamics.py",
+    "dynamics": "common.py",
     **{f"{name}-loop": f"{name}.py" for name in ("irmirl", "rmirl", "recoil", "ibc", "common")},
 }
 # the test files each set runs: the model-based scripts' dynamics ensemble is tested in its own file
@@ -589,7 +589,7 @@ SELECT = (
 def main():
     if len(sys.argv) not in (2, 3) or sys.argv[1] not in BREAKS:
         sys.exit(
-            f"usage: python tests/break_losses.py {{{','.join(BREAKS)}}} [WORD: only "
+            f"usage: python tools/break_losses.py {{{','.join(BREAKS)}}} [WORD: only "
             "the breaks naming it]"
         )
     script, word = sys.argv[1], (sys.argv[2:] or [""])[0]
@@ -598,6 +598,7 @@ def main():
         for path in ROOT.glob("*.py"):
             shutil.copy(path, copy)
         shutil.copytree(ROOT / "tests", copy / "tests")
+        shutil.copytree(ROOT / "tools", copy / "tools")
         shutil.copy(ROOT / "pyproject.toml", copy)
         target = copy / source_file(script)
         source = target.read_text()
@@ -606,7 +607,7 @@ def main():
             if old not in source:
                 sys.exit(
                     f"error: the source of '{name}' is no longer in {target.name}; update "
-                    "tests/break_losses.py"
+                    "tools/break_losses.py"
                 )
             target.write_text(source.replace(old, new, 1))
             cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=no", "-rf",

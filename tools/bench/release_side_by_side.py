@@ -18,7 +18,7 @@ tensordict 0.15, which is how this script was checked):
 
 then, from this checkout with its own environment active:
 
-    python bench/release_side_by_side.py --release-python /tmp/release-venv/bin/python \
+    python tools/bench/release_side_by_side.py --release-python /tmp/release-venv/bin/python \
         --threads 1,2 --rounds 2 --steps 1000
 
 Each timed program runs --steps iterations of its own training loop after a warm-up that
@@ -42,7 +42,7 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+ROOT = os.path.dirname(os.path.dirname(HERE))  # the repository
 
 # Our flags for the release's work per step (docs/irmirl.md, "release flags"): TD terms on their
 # own minibatch, the BC term of the actor loss, zero-initialised critic heads, 100 adversarial
@@ -206,7 +206,7 @@ def run(cmd, pattern, what):
 
 def main(args):
     sys.path.insert(0, ROOT)
-    import offline_data
+    import common
 
     try:
         check = subprocess.run(
@@ -225,14 +225,14 @@ def main(args):
         )
     paths = {}
     for name in ("expert", "medium-replay"):  # built here on first use, as irmirl.py would
-        offline_data.load_dataset("hopper", name, args.data_dir)
-        paths[name] = offline_data.builtin_path("hopper", name, args.data_dir)
+        common.load_dataset("hopper", name, args.data_dir)
+        paths[name] = common.builtin_path("hopper", name, args.data_dir)
     data = ["--dataset", paths["medium-replay"], "--expert-dataset", paths["expert"]]
     results = {}
     for threads in args.threads:
         ours = [sys.executable, "irmirl.py", "--env", "hopper", "--threads", str(threads)]
         ours += ["--benchmark", str(args.steps)] + data
-        release = [args.release_python, os.path.join("bench", os.path.basename(__file__))]
+        release = [args.release_python, os.path.join("tools", "bench", os.path.basename(__file__))]
         release += ["--worker", "--steps", str(args.steps), "--threads", str(threads)] + data
         for r in range(args.rounds):
             for kind, cmd, pattern in (

@@ -1,8 +1,8 @@
 """The report of issue 46's A/B: the authors' release (arm R) against irmirl.py (arms B, D, ...).
 
-    python bench/release_ab_report.py results/release-ab      # -> results/release-ab/report/
+    python tools/bench/release_ab_report.py results/release-ab      # -> results/release-ab/report/
 
-Each arm is a folder of results/release-ab (R: bench/release_train.py's runs; B: irmirl.py with
+Each arm is a folder of results/release-ab (R: tools/bench/release_train.py's runs; B: irmirl.py with
 every release flag from R's pretrained model and expert trajectories; D: irmirl.py at its
 defaults; any other folder: an arm of the bisection, named by its folder), holding run folders
 (args.json + metrics.jsonl) at any depth. Per task (env, dataset): one figure of the arms' curves
@@ -22,7 +22,7 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))  # the repository
 
 from common import ArgumentParser, UserError, dataset_tag, read_metrics, run_cli  # noqa: E402
 

@@ -7,10 +7,10 @@ which offline_data.py builds datasets of the same kind on first use (see README,
 snapshots, `ship` picks expert and medium from a run and writes data/<env>/, and
 `build` runs offline_data's builder from the command line.
 
-    python collect.py train --env hopper            # hours; checkpoints and resumes
-    python collect.py ship --env hopper --run-dir runs/collect/hopper-s1   # -> data/hopper/
-    python collect.py build --env hopper --dataset medium-replay
-    python collect.py build --all                   # all 15 into the cache (~5 min per 1M steps)
+    python tools/collect.py train --env hopper            # hours; checkpoints and resumes
+    python tools/collect.py ship --env hopper --run-dir runs/collect/hopper-s1   # -> data/hopper/
+    python tools/collect.py build --env hopper --dataset medium-replay
+    python tools/collect.py build --all                   # all 15 into the cache (~5 min per 1M steps)
 
 Recipes and choices: docs/data.md.
 
@@ -32,14 +32,19 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import common
-import offline_data
-from offline_data import ENV_IDS, Actor, UserError, make_env
+# a tool of the repository: the scripts and common.py are one folder up
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import common  # noqa: E402
+from common import ENV_IDS, UserError, make_env  # noqa: E402
+from tools import datasets  # noqa: E402
+from tools.datasets import Actor  # noqa: E402
 
 
 def parse_train_args(argv):
     p = common.ArgumentParser(
-        prog="collect.py train", description="Train a SAC expert and save actor snapshots."
+        prog="tools/collect.py train", description="Train a SAC expert and save actor snapshots."
     )
     p.add_argument("--env", choices=sorted(ENV_IDS), required=True, help="environment short name")
     p.add_argument("--seed", type=common.SEED, default=1, help="seed of the SAC run")
@@ -139,7 +144,7 @@ class DoubleQ(nn.Module):
 
 def snapshot_payload(actor, env, step, returns):
     return {
-        "format": offline_data.SNAPSHOT_FORMAT,
+        "format": datasets.SNAPSHOT_FORMAT,
         "env": env,
         "env_id": ENV_IDS[env],
         "step": step,
@@ -365,7 +370,7 @@ def train(args):
                     "eval_return_std": float(np.std(returns)),
                 }
             )
-            with offline_data.atomic_write(manifest_path) as tmp, open(tmp, "w") as f:
+            with common.atomic_write(manifest_path) as tmp, open(tmp, "w") as f:
                 json.dump(
                     {
                         "env": args.env,
@@ -416,13 +421,14 @@ def train(args):
 # ---------------------------------------------------------------- build command
 def parse_build_args(argv):
     p = common.ArgumentParser(
-        prog="collect.py build", description="Build built-in datasets from the shipped snapshots."
+        prog="tools/collect.py build",
+        description="Build built-in datasets from the shipped snapshots.",
     )
     p.add_argument("--env", default=None, help=f"one of {', '.join(ENV_IDS)}")
     p.add_argument(
         "--dataset",
         default="all",
-        help=f"one of {', '.join(offline_data.BUILTIN_DATASETS)}, or all",
+        help=f"one of {', '.join(common.BUILTIN_DATASETS)}, or all",
     )
     p.add_argument(
         "--all",
@@ -432,10 +438,10 @@ def parse_build_args(argv):
     p.add_argument(
         "--data-dir",
         default=None,
-        help=f"cache folder (default ${offline_data.DATA_DIR_ENV} or ~/.cache/offline-irl)",
+        help=f"cache folder (default ${common.DATA_DIR_ENV} or ~/.cache/offline-irl)",
     )
     p.add_argument(
-        "--seed", type=common.SEED, default=offline_data.DEFAULT_SEED, help="seed of the rollouts"
+        "--seed", type=common.SEED, default=datasets.DEFAULT_SEED, help="seed of the rollouts"
     )
     p.add_argument(
         "--size",
@@ -443,9 +449,7 @@ def parse_build_args(argv):
         default=None,
         help="transitions per recipe instead of the recipe's own (quick looks)",
     )
-    p.add_argument(
-        "--num-envs", type=int, default=offline_data.NUM_ENVS, help="envs stepped together"
-    )
+    p.add_argument("--num-envs", type=int, default=datasets.NUM_ENVS, help="envs stepped together")
     p.add_argument("--force", action="store_true", help="rebuild even when the cached file matches")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
     p.add_argument(
@@ -458,14 +462,14 @@ def parse_build_args(argv):
         raise UserError("give either --env NAME (with --dataset) or --all")
     if args.env is not None and args.env not in ENV_IDS:
         raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
-    if args.dataset != "all" and args.dataset not in offline_data.BUILTIN_DATASETS:
+    if args.dataset != "all" and args.dataset not in common.BUILTIN_DATASETS:
         raise UserError(
             f"unknown dataset {args.dataset!r}; choose one of: "
-            f"{', '.join(offline_data.BUILTIN_DATASETS)}, all"
+            f"{', '.join(common.BUILTIN_DATASETS)}, all"
         )
     if args.num_envs <= 0 or (args.size is not None and args.size <= 0):
         raise UserError("--num-envs and --size must be > 0")
-    if args.data_dir is None and (args.seed != offline_data.DEFAULT_SEED or args.size is not None):
+    if args.data_dir is None and (args.seed != datasets.DEFAULT_SEED or args.size is not None):
         # the default cache is what load_dataset reads as *the* built-in dataset
         raise UserError(
             "--seed/--size other than the defaults need an explicit --data-dir, "
@@ -477,10 +481,10 @@ def parse_build_args(argv):
 def build_command(args):
     torch.set_num_threads(1)
     envs = list(ENV_IDS) if args.all else [args.env]
-    datasets = offline_data.BUILTIN_DATASETS if args.dataset == "all" else (args.dataset,)
-    if not args.all and not offline_data.has_snapshots(args.env) and datasets != ("random",):
+    datasets = common.BUILTIN_DATASETS if args.dataset == "all" else (args.dataset,)
+    if not args.all and not common.has_snapshots(args.env) and datasets != ("random",):
         raise UserError(
-            f"no policy snapshots for {args.env} ship in {offline_data.DATA_ROOT}; only "
+            f"no policy snapshots for {args.env} ship in {common.DATA_ROOT}; only "
             "`--dataset random` can be built"
         )
     # medium-expert last: it reads the medium and expert files just built
@@ -488,20 +492,20 @@ def build_command(args):
     rows = []
     for env in envs:
         for dataset in datasets:
-            if dataset != "random" and not offline_data.has_snapshots(env):
+            if dataset != "random" and not common.has_snapshots(env):
                 print(f"{env}-{dataset}: skipped, no policy snapshots ship for {env}", flush=True)
                 continue
-            path = offline_data.builtin_path(env, dataset, args.data_dir)
+            path = common.builtin_path(env, dataset, args.data_dir)
             t0 = time.time()
-            if not args.force and offline_data.cached_matches(
+            if not args.force and datasets.cached_matches(
                 path,
-                offline_data.dataset_metadata(
-                    env, dataset, offline_data.read_manifest(env), args.seed, args.size
+                datasets.dataset_metadata(
+                    env, dataset, common.read_manifest(env), args.seed, args.size
                 ),
             ):
                 how = "cached"
             else:
-                offline_data.build_dataset(
+                datasets.build_dataset(
                     env,
                     dataset,
                     path,
@@ -511,7 +515,7 @@ def build_command(args):
                     num_envs=args.num_envs,
                 )
                 how = f"built in {time.time() - t0:.0f} s"
-            s = offline_data.dataset_summary(env, path)
+            s = datasets.dataset_summary(env, path)
             score = "n/a" if s["normalized"] is None else f"{s['normalized']:.1f}"
             print(
                 f"{env}-{dataset}: {s['transitions']} transitions, {s['episodes']} episodes "
@@ -528,7 +532,7 @@ def build_command(args):
         )
         print("|---|---|---:|---:|---:|---:|---:|---:|---|")
         for env, dataset, s, score in rows:
-            ref = offline_data.shipped_reference_returns(env)
+            ref = common.shipped_reference_returns(env)
             refs = "n/a" if ref is None else f"{ref[0]:.1f} / {ref[1]:.1f}"
             print(
                 f"| {env} | {dataset} | {s['transitions']} | {s['episodes']} | "
@@ -540,7 +544,7 @@ def build_command(args):
 # ---------------------------------------------------------------- ship command
 def parse_ship_args(argv):
     p = common.ArgumentParser(
-        prog="collect.py ship",
+        prog="tools/collect.py ship",
         description="Pick the expert and medium snapshots of a training run, measure the "
         "reference returns and copy what the datasets need into data/<env>/.",
     )
@@ -548,7 +552,7 @@ def parse_ship_args(argv):
     p.add_argument(
         "--run-dir",
         required=True,
-        help="folder of a `collect.py train` run (snapshots.json, snapshots/)",
+        help="folder of a `tools/collect.py train` run (snapshots.json, snapshots/)",
     )
     p.add_argument(
         "--data-root",
@@ -615,7 +619,7 @@ def parse_ship_args(argv):
     p.add_argument(
         "--seed",
         type=common.SEED,
-        default=offline_data.DEFAULT_SEED,
+        default=datasets.DEFAULT_SEED,
         help="seed of the evaluations",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -637,17 +641,19 @@ def parse_ship_args(argv):
 
 
 def _copy_atomic(src, dst):
-    with offline_data.atomic_write(dst) as tmp:
+    with common.atomic_write(dst) as tmp:
         shutil.copyfile(src, tmp)
 
 
 def _read_run(run_dir, flag, env, prefix=""):
-    """A `collect.py train` run folder: its snapshots.json and its snapshots sorted by step,
+    """A `tools/collect.py train` run folder: its snapshots.json and its snapshots sorted by step,
     each with its path; `prefix` renames the files (`replay-` for --replay-run-dir, so that they
     cannot collide with the expert run's snapshot of the same step)."""
     path = os.path.join(run_dir, "snapshots.json")
     if not os.path.isfile(path):
-        raise UserError(f"{path} does not exist; {flag} must be a `collect.py train` run folder")
+        raise UserError(
+            f"{path} does not exist; {flag} must be a `tools/collect.py train` run folder"
+        )
     with open(path) as f:
         run = json.load(f)
     if run["env"] != env:
@@ -678,11 +684,9 @@ def ship(args):
             return measured[key]
         policy = None
         if snap is not None:
-            policy = policies.setdefault(
-                snap["file"], offline_data.load_snapshot(snap_path(snap))[0]
-            )
-        returns = offline_data.evaluate_returns(
-            args.env, policy, episodes, offline_data.seed_stream(args.seed, purpose), deterministic
+            policy = policies.setdefault(snap["file"], datasets.load_snapshot(snap_path(snap))[0])
+        returns = datasets.evaluate_returns(
+            args.env, policy, episodes, datasets.seed_stream(args.seed, purpose), deterministic
         )
         measured[key] = {
             "return_mean": float(returns.mean()),
@@ -781,14 +785,14 @@ def ship(args):
         if s["step"] > random_until
     ]
 
-    out_dir = os.path.join(args.data_root or offline_data.DATA_ROOT, args.env)
+    out_dir = os.path.join(args.data_root or common.DATA_ROOT, args.env)
     os.makedirs(out_dir, exist_ok=True)
     shipped = sorted({expert["file"], medium["file"], *(e["file"] for e in schedule if e["file"])})
     by_file = {s["file"]: s for s in snaps + (replay_snaps if replay_snaps is not snaps else [])}
     for file in shipped:
         _copy_atomic(snap_path(by_file[file]), os.path.join(out_dir, file))
     manifest = {
-        "format": offline_data.MANIFEST_FORMAT,
+        "format": common.MANIFEST_FORMAT,
         "env": args.env,
         "env_id": ENV_IDS[args.env],
         "command": args.command,
@@ -843,14 +847,14 @@ def ship(args):
             {
                 "file": f,
                 "step": by_file[f]["step"],
-                "sha256": offline_data.file_sha256(os.path.join(out_dir, f)),
+                "sha256": datasets.file_sha256(os.path.join(out_dir, f)),
                 "train_eval_return_mean": by_file[f]["eval_return_mean"],
             }
             for f in shipped
         ],
     }
     path = os.path.join(out_dir, "manifest.json")
-    with offline_data.atomic_write(path) as tmp, open(tmp, "w") as f:
+    with common.atomic_write(path) as tmp, open(tmp, "w") as f:
         json.dump(manifest, f, indent=1)
     for stale in os.listdir(out_dir):
         if stale.endswith(".pt") and stale not in shipped:
@@ -868,23 +872,20 @@ def ship(args):
 # ---------------------------------------------------------------- verify command
 def parse_verify_args(argv):
     p = common.ArgumentParser(
-        prog="collect.py verify",
+        prog="tools/collect.py verify",
         description="Rebuild a cached built-in dataset on this machine and tell whether its "
         "arrays come out the same bytes.",
     )
     p.add_argument("--env", required=True, help=f"one of {', '.join(ENV_IDS)}")
-    p.add_argument(
-        "--dataset", required=True, help=f"one of {', '.join(offline_data.BUILTIN_DATASETS)}"
-    )
+    p.add_argument("--dataset", required=True, help=f"one of {', '.join(common.BUILTIN_DATASETS)}")
     p.add_argument("--data-dir", default=None, help="the cache holding the file to compare with")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for log files)")
     args = p.parse_args(argv)
     if args.env not in ENV_IDS:
         raise UserError(f"unknown env {args.env!r}; choose one of: {', '.join(ENV_IDS)}")
-    if args.dataset not in offline_data.BUILTIN_DATASETS:
+    if args.dataset not in common.BUILTIN_DATASETS:
         raise UserError(
-            f"unknown dataset {args.dataset!r}; choose one of: "
-            f"{', '.join(offline_data.BUILTIN_DATASETS)}"
+            f"unknown dataset {args.dataset!r}; choose one of: {', '.join(common.BUILTIN_DATASETS)}"
         )
     return args
 
@@ -897,10 +898,10 @@ def verify_command(args):
 
     import h5py
 
-    path = offline_data.builtin_path(args.env, args.dataset, args.data_dir)
+    path = common.builtin_path(args.env, args.dataset, args.data_dir)
     if not os.path.isfile(path):
         raise UserError(
-            f"no cached {path} to compare with; build it first (python collect.py build --env "
+            f"no cached {path} to compare with; build it first (python tools/collect.py build --env "
             f"{args.env} --dataset {args.dataset}) or copy it from the machine that built it"
         )
     with h5py.File(path, "r") as f:
@@ -909,17 +910,17 @@ def verify_command(args):
         except KeyError:
             raise UserError(f"{path} was not written by this builder; nothing to rebuild")
         theirs = f["metadata/built_with"][()] if "metadata/built_with" in f else None
-    cached = offline_data.read_d4rl_hdf5(path)
+    cached = common.read_d4rl_hdf5(path)
     start = time.time()
     with tempfile.TemporaryDirectory() as tmp:
-        rebuilt_path = offline_data.builtin_path(args.env, args.dataset, tmp)
-        offline_data.build_dataset(
+        rebuilt_path = common.builtin_path(args.env, args.dataset, tmp)
+        datasets.build_dataset(
             args.env, args.dataset, rebuilt_path, seed=seed, size=size or None,
             progress=not args.no_progress,
         )  # fmt: skip
-        rebuilt = offline_data.read_d4rl_hdf5(rebuilt_path)
+        rebuilt = common.read_d4rl_hdf5(rebuilt_path)
     differ = []
-    for key in offline_data.D4RL_KEYS:
+    for key in common.D4RL_KEYS:
         a, b = np.asarray(cached[key]), np.asarray(rebuilt[key])
         if a.shape != b.shape:
             differ.append(f"{key}: shape {a.shape} here {b.shape}")
@@ -929,15 +930,15 @@ def verify_command(args):
             differ.append(f"{key}: {len(rows)} rows differ from row {rows[0]}, largest {gap:.3g}")
     print(
         f"{args.env}-{args.dataset} (seed {seed}): rebuilt in {time.time() - start:.0f} s; "
-        f"sha256 cached {offline_data.array_fingerprint(cached)[:16]}, "
-        f"here {offline_data.array_fingerprint(rebuilt)[:16]}",
+        f"sha256 cached {common.array_fingerprint(cached)[:16]}, "
+        f"here {common.array_fingerprint(rebuilt)[:16]}",
         flush=True,
     )
     if not differ:
         print("same bytes: this machine rebuilds the shipped recipe exactly")
         return 0
     print("different bytes:\n  " + "\n  ".join(differ))
-    here = json.dumps(offline_data.build_environment(), sort_keys=True)
+    here = json.dumps(datasets.build_environment(), sort_keys=True)
     mine = theirs.decode() if isinstance(theirs, bytes) else theirs
     print(f"  the cached file was built with: {mine or 'not recorded (an older build)'}")
     print(f"  this machine: {here}")
@@ -956,14 +957,14 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] not in COMMANDS:
         print(
-            f"usage: python collect.py {{{','.join(COMMANDS)}}} ...  (see --help of each)",
+            f"usage: python tools/collect.py {{{','.join(COMMANDS)}}} ...  (see --help of each)",
             file=sys.stderr,
         )
         return 2
     parse, command = COMMANDS[argv[0]]
     try:
         args = parse(argv[1:])
-        args.command = "python collect.py " + " ".join(argv)
+        args.command = "python tools/collect.py " + " ".join(argv)
         rc = command(args)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -1,0 +1,1 @@
+"""The maintainer tools: dataset builder, expert training, sweeps, reports, benchmarks (docs/)."""
