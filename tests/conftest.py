@@ -11,6 +11,7 @@ import torch
 from hypothesis import settings
 
 import common
+from tools import datasets
 
 settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True)
 settings.register_profile("dev", deadline=None)
@@ -94,7 +95,7 @@ def hopper_files(tmp_path_factory):
         paths[name] = str(root / f"hopper-{name}.hdf5")
         # 12-step episodes: random actions rarely fall that early, so most episodes end in a
         # timeout and count as full-length demonstrations
-        common.write_d4rl_hdf5(
+        datasets.write_d4rl_hdf5(
             paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12)
         )
     return paths

@@ -442,7 +442,8 @@ def test_the_scripts_import_common_alone_and_tools_import_one_way():
     for tool, deps in graph.items():
         if tool.startswith("tools."):
             assert "common" in deps or tool in ("tools.break_losses",), (tool, deps)
-    assert find_cycle({k: v for k, v in graph.items() if k != "common"}) is None
+    # beside common's one lazy import of the builder, imports go one way: tools -> common
+    assert find_cycle(graph | {"common": set()}) is None
 
 
 def test_installing_puts_no_module_on_a_users_path(tmp_path):

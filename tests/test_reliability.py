@@ -70,7 +70,7 @@ def walker_run(tmp_path_factory):
     files = {}
     for env in ("walker2d", "halfcheetah"):
         files[env] = str(root / f"{env}.hdf5")
-        common.write_d4rl_hdf5(files[env], rollout_d4rl(env, 400, 0, max_episode_steps=12))
+        datasets.write_d4rl_hdf5(files[env], rollout_d4rl(env, 400, 0, max_episode_steps=12))
     flags = ["--env", "walker2d", "--expert-dataset", files["walker2d"], "--num-expert-trajs", "10"]
     flags += [
         "--total-steps",
@@ -346,7 +346,7 @@ def test_an_unwritable_out_is_refused_before_any_work(
 def test_out_of_range_actions_are_refused(tmp_path):
     data = rollout_d4rl("hopper", 100, 0)
     path = str(tmp_path / "scaled.hdf5")
-    common.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
+    datasets.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
     with pytest.raises(common.UserError) as e:
         common.load_dataset("hopper", path)
     message = str(e.value)
@@ -357,14 +357,14 @@ def test_out_of_range_actions_are_refused(tmp_path):
     )
     # D4RL's actions sit on the bounds, give or take a float's round-off
     on_bound = np.clip(data["actions"] * 5, -1, 1) * np.float32(1 + 1e-6)
-    common.write_d4rl_hdf5(path, dict(data, actions=on_bound))
+    datasets.write_d4rl_hdf5(path, dict(data, actions=on_bound))
     assert np.abs(common.load_dataset("hopper", path)["actions"]).max() > 1
 
 
 def test_out_of_range_actions_stop_a_run_in_one_line(hopper_files, tmp_path, capsys):
     data = rollout_d4rl("hopper", 300, 0, max_episode_steps=12)
     path = str(tmp_path / "torques.hdf5")
-    common.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
+    datasets.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
     files = {"expert": path, "suboptimal": path}
     refused("bc", argv("bc", files, tmp_path / "out", tmp_path / "cache"), capsys, path, "outside")
     assert not os.path.exists(tmp_path / "out")
@@ -395,7 +395,7 @@ def test_arrays_of_different_lengths_are_refused_before_indexing(cut, tmp_path):
     del data["next_observations"]  # a file that leaves the successors to obs[i + 1]
     data[cut] = data[cut][:60]
     path = str(tmp_path / "ragged.hdf5")
-    common.write_d4rl_hdf5(path, data)
+    datasets.write_d4rl_hdf5(path, data)
     with pytest.raises(common.UserError, match="rows, observations has"):
         common.load_dataset("hopper", path)
 
@@ -403,7 +403,7 @@ def test_arrays_of_different_lengths_are_refused_before_indexing(cut, tmp_path):
 def test_an_empty_file_without_successors_is_refused(tmp_path):
     data = {k: v[:0] for k, v in rollout_d4rl("hopper", 10, 0).items() if k != "next_observations"}
     path = str(tmp_path / "empty.hdf5")
-    common.write_d4rl_hdf5(path, data)
+    datasets.write_d4rl_hdf5(path, data)
     with pytest.raises(common.UserError, match="dataset is empty"):
         common.load_dataset("hopper", path)
 
@@ -412,7 +412,7 @@ def test_arrays_that_are_not_numbers_are_refused(tmp_path):
     path = str(tmp_path / "odd.hdf5")
     data = rollout_d4rl("hopper", 20, 0)
     for odd in (np.float32(3.0), np.array([b"text"] * 20)):
-        common.write_d4rl_hdf5(path, dict(data, rewards=odd))
+        datasets.write_d4rl_hdf5(path, dict(data, rewards=odd))
         with pytest.raises(common.UserError, match="rewards is not an array of numbers"):
             common.load_dataset("hopper", path)
 
@@ -435,7 +435,7 @@ def test_a_device_given_as_a_dataset_is_not_called_missing():
 
 def test_an_unreadable_file_is_permission_denied_not_corrupt(tmp_path, monkeypatch):
     path = str(tmp_path / "d.hdf5")
-    common.write_d4rl_hdf5(path, rollout_d4rl("hopper", 20, 0))
+    datasets.write_d4rl_hdf5(path, rollout_d4rl("hopper", 20, 0))
 
     def denied(*args, **kwargs):  # what h5py raises for a file of mode 000 (root reads it anyway)
         raise PermissionError(
@@ -556,7 +556,7 @@ def test_no_progress_also_silences_a_built_in_dataset_build(
 def test_a_file_built_for_another_env_is_refused(tmp_path):
     """walker2d and halfcheetah data have the same dimensions; our files say which env they are."""
     path = str(tmp_path / "walker.hdf5")
-    common.write_d4rl_hdf5(
+    datasets.write_d4rl_hdf5(
         path, {**rollout_d4rl("walker2d", 30, 0), "metadata": {"env_id": "Walker2d-v5"}}
     )
     with pytest.raises(common.UserError, match="built for Walker2d-v5, not HalfCheetah-v5"):

@@ -19,6 +19,7 @@ import pytest
 import torch
 
 import common
+from tools import datasets
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALGORITHMS = ("bc", "irmirl", "rmirl", "recoil", "ibc")
@@ -272,7 +273,7 @@ def test_a_run_records_its_datas_sha256_and_a_resume_refuses_other_bytes(
     assert recorded == expected
     data = common.read_d4rl_hdf5(files["expert"])
     data["observations"][3, 0] += 0.5
-    common.write_d4rl_hdf5(files["expert"], data)
+    datasets.write_d4rl_hdf5(files["expert"], data)
     before = open(os.path.join(folder, "metrics.jsonl")).read()
     checkpoint = os.path.join(folder, "checkpoint.pt")
     with pytest.raises(common.UserError, match="trained on other data \\(expert sha256"):
@@ -395,7 +396,7 @@ def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name,
     falls = rollout_d4rl("hopper", 1500, 7, max_episode_steps=10_000)
     assert not falls["timeouts"].any()
     path = str(tmp_path / "falls.hdf5")
-    common.write_d4rl_hdf5(path, falls)
+    datasets.write_d4rl_hdf5(path, falls)
     files = {"expert": path, "suboptimal": path}
     module = script(name)
     with pytest.raises(SystemExit):

@@ -23,7 +23,7 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 import torch  # noqa: E402
 from conftest import rollout_d4rl  # noqa: E402
 
-import common  # noqa: E402
+from tools import datasets  # noqa: E402
 
 SCRIPTS = ("irmirl", "rmirl", "recoil", "ibc", "bc")
 
@@ -55,7 +55,7 @@ def small_hopper_data(folder):
     paths = {}
     for name, steps, seed in (("expert", 1500, 0), ("suboptimal", 5000, 100)):
         paths[name] = os.path.join(folder, f"hopper-{name}.hdf5")
-        common.write_d4rl_hdf5(
+        datasets.write_d4rl_hdf5(
             paths[name], rollout_d4rl("hopper", steps, seed, max_episode_steps=12)
         )
     return paths

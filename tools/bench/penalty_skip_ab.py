@@ -24,6 +24,7 @@ from conftest import rollout_d4rl  # noqa: E402
 
 import common  # noqa: E402
 import irmirl  # noqa: E402
+from tools import datasets  # noqa: E402
 
 
 def main(argv=None):
@@ -37,7 +38,7 @@ def main(argv=None):
     paths = {}
     for name, seed in (("suboptimal", 0), ("expert", 1)):
         paths[name] = os.path.join(folder, f"{name}.hdf5")
-        common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", a.rows, seed, 1000))
+        datasets.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", a.rows, seed, 1000))
     args = irmirl.parse_args(
         ["--env", "hopper", "--dataset", paths["suboptimal"], "--expert-dataset", paths["expert"],
          "--threads", str(a.threads), "--benchmark", str(a.steps), "--no-progress",
