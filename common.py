@@ -1019,7 +1019,7 @@ class ArgumentParser(argparse.ArgumentParser):
         # every argparse.Action added, through argument groups too (argparse adds -h first)
         self.actions = []
         super().__init__(*args, **kwargs)
-        self.checks, self.run_checks = [], []
+        self.checks, self.run_checks, self.presets = [], [], {}
 
     def add_argument(self, *args, **kwargs):
         action = super().add_argument(*args, **kwargs)
@@ -1042,19 +1042,29 @@ class ArgumentParser(argparse.ArgumentParser):
         """The argparse.Action of `flag` (say "--td-weight"), or None."""
         return next((a for a in self.actions if flag in a.option_strings), None)
 
-    def parse_args(self, args=None, namespace=None):
-        parsed = super().parse_args(args, namespace)
-        for check in self.run_checks + self.checks:
+    def add_preset(self, group, flag, values, help):
+        """`flag` sets the flags of `values` ({dest: value}) at once; one also given on the
+        command line keeps what it is given there."""
+        self.presets[group.add_argument(flag, action="store_true", help=help).dest] = values
+
+    def _parse(self, args, checks):
+        parsed = super().parse_args(args)
+        preset = {k: v for dest, kv in self.presets.items() if getattr(parsed, dest)
+                  for k, v in kv.items()}  # fmt: skip
+        if preset:  # argparse fills in defaults only where the namespace has no value yet
+            parsed = super().parse_args(args, argparse.Namespace(**preset))
+        for check in checks:
             check(self, parsed)
         return parsed
 
+    def parse_args(self, args=None, namespace=None):
+        return self._parse(args, self.run_checks + self.checks)
+
     def parse_flags(self, args):
-        """parse_args without the run checks: the flags and how they fit together, as tools/sweep.py
-        checks a run it starts later, maybe on another machine, which checks its own disk then."""
-        parsed = super().parse_args(args)
-        for check in self.checks:
-            check(self, parsed)
-        return parsed
+        """parse_args without the run checks: the flags and how they fit together, as
+        tools/sweep.py checks a run it starts later, maybe on another machine, which checks its
+        own disk then."""
+        return self._parse(args, self.checks)
 
     def error(self, message):
         # "argument --x: must be in [0, 1], got 2.0" reads better as

@@ -25,6 +25,15 @@ import torch.nn.functional as F
 
 import common
 
+# --release: the release's value of each switch between the paper's text and the release (the
+# values it trains with, docs/irmirl.md's table; where the paper is silent the default is already
+# the release's), and its adversarial steps per phase (Table 2: 50)
+RELEASE = {
+    "expert_ratio_mode": "release", "adv_dim_scale": True, "model_nll_members": "elites",
+    "adv_q_clip": True, "adv_entropy": True, "bc_weight": 1.0, "separate_td_batch": True,
+    "zero_init_critic": True, "grad_clip": 1000.0, "actor_grad_clip": 0.0, "adv_steps": 100,
+}  # fmt: skip
+
 # gradient-penalty targets of the authors' release, per env (Appendix C: a target that is
 # too small hurts; walker2d needs the tighter one)
 GP_TARGETS = {"hopper": 600.0, "halfcheetah": 600.0, "walker2d": 100.0}
@@ -83,9 +92,6 @@ def build_parser():
     g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
                    help="cap on the rollout buffer (release: 1M, which binds before "
                    "5 epochs of rollouts)")
-    g.add_argument("--expert-ratio-mode", default="paper", choices=["paper", "release"],
-                   help="paper: each start is an expert state w.p. kappa; release: floor(n kappa) "
-                   "expert starts, the rest from expert + suboptimal states")
     g.add_argument("--obs-limit", type=positive, default=30.0,
                    help="stop a rollout once any normalised |obs| > this")
     g.add_argument("--use-terminals", action="store_true",
@@ -101,6 +107,17 @@ def build_parser():
                    help="1/lambda: weight of the adversarial REINFORCE term")
     g.add_argument("--adv-clip", type=positive, default=10.0,
                    help="normalised advantages are clipped to [-adv-clip, adv-clip]")
+    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
+                   help="Adam learning rate of the adversarial update")
+    g = p.add_argument_group(
+        "the paper or the authors' release (docs/irmirl.md's table; --release: all the release's)"
+    )
+    p.add_preset(g, "--release", RELEASE,
+                 help="the authors' release's choice on every switch of this group, and its 100 "
+                 "adversarial steps (a flag given here too keeps its own value)")
+    g.add_argument("--expert-ratio-mode", default="paper", choices=["paper", "release"],
+                   help="paper: each start is an expert state w.p. kappa; release: floor(n kappa) "
+                   "expert starts, the rest from expert + suboptimal states")
     g.add_argument("--no-adv-dim-scale", dest="adv_dim_scale", action="store_false",
                    help="do not divide the REINFORCE term by obs_dim + 1 (the release divides; "
                    "the paper is silent)")
@@ -113,9 +130,6 @@ def build_parser():
     g.add_argument("--adv-entropy", action="store_true",
                    help="advantage gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), as the "
                    "release (eq. 15: none)")
-    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
-                   help="Adam learning rate of the adversarial update")
-    g = p.add_argument_group("authors' release, not in the paper text (see docs/irmirl.md)")
     g.add_argument("--bc-weight", type=non_negative, default=0.0,
                    help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)")
     g.add_argument("--separate-td-batch", action="store_true",

@@ -951,3 +951,29 @@ def test_the_adversarial_step_feeds_the_model_policy_samples_not_the_mean(tiny_r
         noise.mean(),
         noise.std(),
     )
+
+
+def test_release_sets_every_switch_to_the_releases_value_and_a_given_flag_keeps_its_own():
+    """--release (docs/irmirl.md's table): every switch of its group, and the adversarial steps,
+    at the release's value; a flag given beside it wins; without it, every default stands."""
+    parser = irmirl.build_parser()
+    group = next(g for g in parser._action_groups if "--release" in g.title)
+    switches = {a.dest for a in group._group_actions} - {"release"}
+    assert switches == set(irmirl.RELEASE) - {"adv_steps"}
+    assert len(switches) == 10
+    plain = vars(parser.parse_flags([]))
+    released = vars(irmirl.build_parser().parse_flags(["--release"]))
+    assert {k: released[k] for k in irmirl.RELEASE} == irmirl.RELEASE
+    # the release and the paper differ on these: a --release that set none of them would pass
+    # the line above only if RELEASE held the defaults
+    assert {k for k in irmirl.RELEASE if plain[k] != irmirl.RELEASE[k]} == {
+        "expert_ratio_mode", "adv_q_clip", "adv_entropy", "bc_weight", "separate_td_batch",
+        "zero_init_critic", "adv_steps",
+    }  # fmt: skip
+    assert {k: v for k, v in released.items() if k not in irmirl.RELEASE} == {
+        k: v for k, v in plain.items() if k not in irmirl.RELEASE
+    } | {"release": True}
+    given = vars(
+        irmirl.build_parser().parse_flags(["--release", "--bc-weight", "2", "--adv-st", "7"])
+    )
+    assert (given["bc_weight"], given["adv_steps"], given["adv_entropy"]) == (2.0, 7, True)
