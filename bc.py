@@ -13,7 +13,6 @@ Learning: A Credit Assignment Perspective", Appendix C and D: BC is trained for
 
 import math
 import os
-import time
 from types import SimpleNamespace
 
 import torch
@@ -258,20 +257,9 @@ def main(args):
 
 
 def benchmark(args):
-    """--benchmark N: updates/s of N training steps after a warm-up; writes nothing."""
+    """--benchmark N (common.benchmark): updates/s of the training step, as main runs it."""
     run = setup(args)
-    for _ in range(50):  # warm-up: allocator, thread pool
-        update(run, args)
-    start = time.perf_counter()
-    for _ in range(args.benchmark):
-        metrics = update(run, args)
-    metrics["losses/bc_nll"].item()  # wait for queued device work before stopping the clock
-    ups = args.benchmark / (time.perf_counter() - start)
-    print(
-        f"bc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} "
-        f"threads, {run.device}"
-    )
-    return {"charts/updates_per_second": ups}
+    return common.benchmark("bc", run, args, lambda i: update(run, args))
 
 
 if __name__ == "__main__":

@@ -1407,6 +1407,64 @@ def evaluate_policy(act, args, episodes, step, obs_mean, obs_std, device):
     }
 
 
+# ---------------------------------------------------------------- speed: --benchmark, --compile
+def benchmark(script, run, args, step, phases=(), note=""):
+    """--benchmark N of every script: updates/s of N calls of `step(i)`, i = 1..N (the training
+    step main runs, its periodic phases included at their periods), after a 50-step warm-up; then
+    each of `phases`, (name, key, period, fn), run once alone and amortised over its period; the
+    rest of a step is the update. The networks are untrained (throughput does not depend on what
+    they have learnt), so a script skips its pretraining. Nothing is written."""
+
+    def timed(fn):
+        start = time.perf_counter()
+        fn()
+        if run.device.type == "cuda":
+            torch.cuda.synchronize()  # the clock stops when the queued device work is done
+        return time.perf_counter() - start
+
+    def steps(n):
+        for i in range(1, n + 1):
+            step(i)
+
+    timed(lambda: steps(50))  # warm-up: first rollout, allocator, thread pool
+    ups = args.benchmark / timed(lambda: steps(args.benchmark))
+    alone = [(name, key, period, timed(fn)) for name, key, period, fn in phases]
+    update = 1 / ups - sum(t / period for _, _, period, t in alone)
+    every = "".join(f"; {name} every {period}" for name, _, period, _ in alone)
+    print(
+        f"{script} benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
+        f"({args.threads} threads, {run.device}{every}{note})"
+    )
+    if alone:
+        print(
+            f"  update {1000 * update:.1f} ms; "
+            + "; ".join(f"{n} {t:.2f} s = {1000 * t / p:.1f} ms/step" for n, _, p, t in alone)
+        )
+    return (
+        {"charts/updates_per_second": ups}
+        | ({"benchmark/update_ms": 1000 * update} if alone else {})
+        | {f"benchmark/{key}_ms_per_step": 1000 * t / p for _, key, p, t in alone}
+    )
+
+
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
+_COMPILED = {}
+
+
+def compiled(fn, mode="off"):
+    """`fn` itself (mode "off", --compile's default), or its torch.compile'd form in `mode`,
+    built once per function and mode. Looked up at every call, so a test that replaces `fn` sees
+    its replacement run. Static shapes: a training run's batches never change size, and dynamic
+    ones break randn."""
+    if mode == "off":
+        return fn
+    if (fn, mode) not in _COMPILED:
+        _COMPILED[fn, mode] = torch.compile(
+            fn, mode=None if mode == "default" else mode, dynamic=False
+        )
+    return _COMPILED[fn, mode]
+
+
 # ---------------------------------------------------------------- the batched linear layer
 class EnsembleLinear(nn.Module):
     """`members` independent linear layers evaluated as one batched matmul

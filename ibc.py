@@ -14,7 +14,6 @@ No reward, no TD term, no target network, no suboptimal data. Docs: docs/ibc.md.
 
 import math
 import os
-import time
 from types import SimpleNamespace
 
 import torch
@@ -548,23 +547,10 @@ def main(args):
 
 
 def benchmark(args):
-    """--benchmark N: updates/s of N training steps (train_step, as main runs it) after a
-    50-step warm-up; writes nothing."""
+    """--benchmark N (common.benchmark): updates/s of train_step, as main runs it."""
     run = setup(args)
-    means = common.RunningMeans(0)
-    for _ in range(50):  # warm-up: allocator, thread pool
-        train_step(run, args, means)
-    means.flush(50)
-    start = time.perf_counter()
-    for _ in range(args.benchmark):
-        train_step(run, args, means)
-    means.flush(args.benchmark)  # waits for the queued device work before the clock stops
-    ups = args.benchmark / (time.perf_counter() - start)
-    print(
-        f"ibc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} "
-        f"threads, {run.device}"
-    )
-    return {"charts/updates_per_second": ups}
+    means = common.RunningMeans()
+    return common.benchmark("ibc", run, args, lambda i: train_step(run, args, means))
 
 
 if __name__ == "__main__":

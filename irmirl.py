@@ -16,7 +16,6 @@ Docs: docs/irmirl.md. Read `main` top to bottom: its loop is Algorithm 1, line b
 import copy
 import math
 import os
-import time
 
 import numpy as np
 import torch
@@ -144,7 +143,7 @@ def build_parser():
                    help="gradient-norm clip of the actor update (release: none, "
                    "unlike its RMIRL; 0 = off)")
     g = p.add_argument_group("speed")
-    g.add_argument("--compile", default="off", choices=COMPILE_MODES,
+    g.add_argument("--compile", default="off", choices=common.COMPILE_MODES,
                    help="torch.compile the critic and actor losses in this mode "
                    "(docs/irmirl.md: no gain on an idle CPU core, ~40 s to compile; "
                    "reduce-overhead adds CUDA graphs)")
@@ -680,24 +679,6 @@ def evaluate(run, args, episodes, step):
     return metrics | {"diagnostics/reward_correlation": reward_correlation(run, args)}
 
 
-# --compile: torch.compile of the critic and actor losses (docs/irmirl.md)
-COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
-_COMPILED = {}
-
-
-def compiled(fn, mode="off"):
-    """`fn` itself (mode "off"), or its torch.compile'd form in `mode`, built once per function
-    and mode. Looked up at every call, so a test that replaces `fn` sees its replacement run.
-    Static shapes: a training run's batches never change size, and dynamic ones break randn."""
-    if mode == "off":
-        return fn
-    if (fn, mode) not in _COMPILED:
-        _COMPILED[fn, mode] = torch.compile(
-            fn, mode=None if mode == "default" else mode, dynamic=False
-        )
-    return _COMPILED[fn, mode]
-
-
 def train_step(run, args, step, means):
     """One iteration of Algorithm 1, its lines in order; per-step metrics go to `means`
     (common.RunningMeans) without a host sync. main and benchmark both run this."""
@@ -709,14 +690,14 @@ def train_step(run, args, step, means):
     # line 5, critic: one gradient step on eq. 13 (negated), cosine-annealed learning rate
     for group in run.critic_opt.param_groups:
         group["lr"] = critic_lr(step, args)
-    terms, diagnostics = compiled(critic_loss_terms, args.compile)(
+    terms, diagnostics = common.compiled(critic_loss_terms, args.compile)(
         run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch
     )
     optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # line 5, actor: SAC's policy step against the updated critic, on the batch's
     # expert and rollout states
     policy_obs = torch.cat([expert["observations"], rollout["observations"]])
-    loss_actor, entropy = compiled(policy_loss_terms, args.compile)(
+    loss_actor, entropy = common.compiled(policy_loss_terms, args.compile)(
         run.actor, run.critic, policy_obs, args
     )
     # no gradient into the critic
@@ -821,51 +802,19 @@ def main(args):
 
 
 def benchmark(args):
-    """--benchmark N: updates/s of N iterations of Algorithm 1 (train_step: rollout refreshes
-    and adversarial phases included, at their periods) after a 50-step warm-up, then the
-    time of the two periodic phases alone (the rest of a step is the update). The model is
-    untrained: throughput does not depend on what it has learnt, so the one-off pretraining
-    is skipped. Nothing is written."""
+    """--benchmark N (common.benchmark): updates/s of Algorithm 1's iterations, rollout refreshes
+    and adversarial phases included at their periods, then each phase alone. The model is
+    untrained but for the data's delta statistics, so that its rollouts stay in range."""
     run = setup(args)
     delta = run.model_data["next_observations"] - run.model_data["observations"]
     run.dynamics.delta_mean.copy_(delta.mean(0))
     run.dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
-    means = common.RunningMeans(0)
-
-    def timed(fn, *fn_args):
-        start = time.perf_counter()
-        out = fn(*fn_args)
-        if run.device.type == "cuda":
-            torch.cuda.synchronize()
-        return time.perf_counter() - start, out
-
-    def loop(first, last):
-        for step in range(first, last + 1):
-            train_step(run, args, step, means)
-        means.flush(last)  # waits for the queued device work
-
-    timed(loop, 1, 50)  # warm-up: first rollout, allocator, thread pool
-    seconds, _ = timed(loop, 1, args.benchmark)
-    ups = args.benchmark / seconds
-    # where the time goes: each phase alone, amortised over its period
-    per_rollout = timed(refresh_rollouts, run, args)[0]
-    per_adversarial = timed(adversarial_phase, run, args)[0]
-    # the rest of a step
-    per_update = 1 / ups - per_rollout / args.rollout_every - per_adversarial / args.adv_every
-    print(
-        f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; rollouts every {args.rollout_every}, adversarial "
-        f"every {args.adv_every})\n"
-        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = "
-        f"{1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase "
-        f"{per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step"
-    )
-    return {
-        "charts/updates_per_second": ups,
-        "benchmark/update_ms": 1000 * per_update,
-        "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
-        "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every,
-    }
+    means = common.RunningMeans()
+    phases = [
+        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
+        ("adversarial phase", "adversarial", args.adv_every, lambda: adversarial_phase(run, args)),
+    ]
+    return common.benchmark("irmirl", run, args, lambda i: train_step(run, args, i, means), phases)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ Docs: docs/recoil.md. Read `train_step` top to bottom: it is one iteration of th
 import copy
 import math
 import os
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -628,24 +627,16 @@ def main(args):
 
 
 def benchmark(args):
-    """--benchmark N: updates/s of N train_step iterations after a 50-step warm-up (untrained
-    networks: throughput does not depend on what they have learnt). Nothing is written."""
+    """--benchmark N (common.benchmark): updates/s of train_step, as main runs it."""
     run = setup(args)
-    means = common.RunningMeans(0)
-    for _ in range(50):  # warm-up: allocator, thread pool
-        train_step(run, args, means)
-    means.flush(50)
-    start = time.perf_counter()
-    for _ in range(args.benchmark):
-        train_step(run, args, means)
-    means.flush(args.benchmark)  # waits for the queued device work before stopping the clock
-    ups = args.benchmark / (time.perf_counter() - start)
-    print(
-        f"recoil benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; gradient penalty "
-        f"{'on' if args.gp_weight > 0 else 'off'})"
+    means = common.RunningMeans()
+    return common.benchmark(
+        "recoil",
+        run,
+        args,
+        lambda i: train_step(run, args, means),
+        note=f"; gradient penalty {'on' if args.gp_weight > 0 else 'off'}",
     )
-    return {"charts/updates_per_second": ups}
 
 
 if __name__ == "__main__":

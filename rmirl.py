@@ -20,7 +20,6 @@ release where it is silent; release-only choices are flags. Docs: docs/rmirl.md.
 import copy
 import math
 import os
-import time
 
 import numpy as np
 import torch
@@ -778,59 +777,22 @@ def main(args):
 
 
 def benchmark(args):
-    """--benchmark N: updates/s of N iterations of the loop (train_step: rollout refreshes,
-    adversarial phases and reward steps included, at their periods) after a 50-step warm-up,
-    then the time of the periodic phases alone (the rest of a step is the SAC update). The model
-    is untrained: throughput does not depend on what it has learnt, so the one-off pretraining
-    is skipped. Nothing is written."""
+    """--benchmark N (common.benchmark): updates/s of the loop's iterations, rollout refreshes,
+    adversarial phases and reward steps included at their periods, then each phase alone. The
+    model is untrained but for the data's delta statistics, so that its rollouts stay in range."""
     run = setup(args)
     delta = run.model_data["next_observations"] - run.model_data["observations"]
     run.dynamics.delta_mean.copy_(delta.mean(0))
     run.dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
-    means = common.RunningMeans(0)
-
-    def timed(fn, *fn_args):
-        start = time.perf_counter()
-        out = fn(*fn_args)
-        if run.device.type == "cuda":
-            torch.cuda.synchronize()
-        return time.perf_counter() - start, out
-
-    def loop(first, last):
-        for step in range(first, last + 1):
-            train_step(run, args, step, means)
-        flush_metrics(run, means, last)  # waits for the queued device work
-
-    timed(loop, 1, 50)  # warm-up: first rollout, allocator, thread pool
-    seconds, _ = timed(loop, 1, args.benchmark)
-    ups = args.benchmark / seconds
-    # where the time goes: each periodic phase alone, amortised over its period
+    means = common.RunningMeans()
     alpha = run.log_alpha.value.detach().exp()
-    per_rollout = timed(refresh_rollouts, run, args)[0]
-    per_adversarial = timed(adversarial_phase, run, args, alpha)[0]
-    per_reward = timed(reward_phase, run, args)[0]
-    periodic = (
-        per_rollout / args.rollout_every
-        + per_adversarial / args.adv_every
-        + per_reward / args.reward_every
-    )
-    per_update = 1 / ups - periodic  # the rest of a step: critic, actor, alpha, target
-    print(
-        f"rmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; rollouts every {args.rollout_every}, adversarial "
-        f"every {args.adv_every}, reward every {args.reward_every})\n"
-        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = "
-        f"{1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase "
-        f"{per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step; reward "
-        f"step {1000 * per_reward:.1f} ms = {1000 * per_reward / args.reward_every:.1f} ms/step"
-    )
-    return {
-        "charts/updates_per_second": ups,
-        "benchmark/update_ms": 1000 * per_update,
-        "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
-        "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every,
-        "benchmark/reward_ms_per_step": 1000 * per_reward / args.reward_every,
-    }
+    phases = [
+        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
+        ("adversarial phase", "adversarial", args.adv_every,
+         lambda: adversarial_phase(run, args, alpha)),
+        ("reward step", "reward", args.reward_every, lambda: reward_phase(run, args)),
+    ]  # fmt: skip
+    return common.benchmark("rmirl", run, args, lambda i: train_step(run, args, i, means), phases)
 
 
 if __name__ == "__main__":
