@@ -1,5 +1,5 @@
-"""tools/collect.py's SAC training + resume, snapshots and shipping, and offline_data.py's
-built-in dataset builder (snapshot loading, vectorised rollouts, recipes, cache).
+"""tools/collect.py's SAC training + resume, snapshots and shipping, and tools/datasets.py,
+the built-in dataset builder (snapshot loading, vectorised rollouts, recipes, cache).
 
 Everything runs on a tiny SAC run trained here (600 steps), shipped into a temporary
 data root, so the tests do not depend on what data/ currently ships."""

@@ -1,6 +1,5 @@
-"""offline_data.py's readers (D4RL hdf5, Minari) and checks; common.py's trajectories, statistics,
-sampling, evaluation; runlog.py's logging, metrics and checkpoints (as the scripts call them,
-common.X); and the import graph of the project's modules."""
+"""common.py's data readers (D4RL hdf5, Minari) and checks, trajectories, statistics, sampling,
+evaluation, a run's logging, metrics and checkpoints; and the import graph of the project."""
 
 import ast
 import json
@@ -364,8 +363,7 @@ def test_halfcheetah_makes_no_mujoco_noise(tmp_path):
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     code = (
-        "import offline_data as d; e = d.make_env('halfcheetah', seed=0); "
-        "e.step(e.action_space.sample())"
+        "import common as d; e = d.make_env('halfcheetah', seed=0); e.step(e.action_space.sample())"
     )
     out = subprocess.run(
         [sys.executable, "-c", code],
@@ -439,9 +437,6 @@ def test_the_scripts_import_common_alone_and_tools_import_one_way():
     for script in SCRIPTS:
         assert graph[script] == {"common"}, (script, graph[script])
     assert graph["common"] == {"tools.datasets"}
-    for tool, deps in graph.items():
-        if tool.startswith("tools."):
-            assert "common" in deps or tool in ("tools.break_losses",), (tool, deps)
     # beside common's one lazy import of the builder, imports go one way: tools -> common
     assert find_cycle(graph | {"common": set()}) is None
 

@@ -1,4 +1,4 @@
-"""dynamics.py: the batched layer (common.EnsembleLinear), losses, rollouts, pretraining, cache."""
+"""common.py's dynamics ensemble: the batched layer (common.EnsembleLinear), losses, rollouts, pretraining, cache."""
 
 import math
 from types import SimpleNamespace

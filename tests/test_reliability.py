@@ -3,8 +3,8 @@ runs at once, an --out that cannot be written, out-of-range data, bad seeds, fil
 folders, unreadable or corrupt, and the temporaries and races a killed or parallel run leaves.
 Every refusal is one line naming the problem and its fix, exit code 2, and nothing written.
 
-Runs use bc.py, the fastest script; what they test lives in common.py, runlog.py and
-offline_data.py, which every script shares (the per-script contract is tests/test_scripts.py)."""
+Runs use bc.py, the fastest script; what they test lives in common.py, which every
+script shares (the per-script contract is tests/test_scripts.py)."""
 
 import importlib.util
 import json

@@ -2,10 +2,10 @@
 
 D4RL's MuJoCo datasets (and Minari's) are downloaded at run time, which is
 impossible offline. The repository instead ships small policy snapshots from
-which offline_data.py builds datasets of the same kind on first use (see README,
+which tools/datasets.py builds datasets of the same kind on first use (see README,
 "Data"). This script is the maintainers' side: `train` runs SAC and saves actor
 snapshots, `ship` picks expert and medium from a run and writes data/<env>/, and
-`build` runs offline_data's builder from the command line.
+`build` runs tools/datasets.py's builder from the command line.
 
     python tools/collect.py train --env hopper            # hours; checkpoints and resumes
     python tools/collect.py ship --env hopper --run-dir runs/collect/hopper-s1   # -> data/hopper/
@@ -481,17 +481,17 @@ def parse_build_args(argv):
 def build_command(args):
     torch.set_num_threads(1)
     envs = list(ENV_IDS) if args.all else [args.env]
-    datasets = common.BUILTIN_DATASETS if args.dataset == "all" else (args.dataset,)
-    if not args.all and not common.has_snapshots(args.env) and datasets != ("random",):
+    names = common.BUILTIN_DATASETS if args.dataset == "all" else (args.dataset,)
+    if not args.all and not common.has_snapshots(args.env) and names != ("random",):
         raise UserError(
             f"no policy snapshots for {args.env} ship in {common.DATA_ROOT}; only "
             "`--dataset random` can be built"
         )
     # medium-expert last: it reads the medium and expert files just built
-    datasets = sorted(datasets, key=lambda d: d == "medium-expert")
+    names = sorted(names, key=lambda d: d == "medium-expert")
     rows = []
     for env in envs:
-        for dataset in datasets:
+        for dataset in names:
             if dataset != "random" and not common.has_snapshots(env):
                 print(f"{env}-{dataset}: skipped, no policy snapshots ship for {env}", flush=True)
                 continue
