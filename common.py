@@ -992,7 +992,7 @@ def load_training_state(path, modules, generator, args=None):
     return ckpt["step"]
 
 
-# ================================================================ flags, seeds, data on the device, evaluation
+# ======================================== flags, seeds, data on the device, evaluation
 
 
 def run_cli(main, parse_args, argv=None):
@@ -1492,7 +1492,7 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(bias, x, weight)
 
 
-# ================================================================ the dynamics ensemble (irmirl.py, rmirl.py)
+# ======================================== the dynamics ensemble (irmirl.py, rmirl.py)
 
 # penalty on the learned log-variance bounds: the authors' release uses 0.001 (MBPO's code 0.01)
 LOGVAR_BOUND_WEIGHT = 1e-3
@@ -1902,8 +1902,8 @@ def is_release_model(saved):
 @torch.no_grad()
 def load_release_dynamics(model, saved, obs_mean, obs_std):
     """Load the release's pretrained ensemble into `model`, re-expressed in this run's normalised
-    space, so that it predicts the same next-observation distribution (tools/bench/release_train.py's
-    arm B of issue 46 starts from it). The release normalises observations with its own
+    space, so that it predicts the same next-observation distribution (arm B of issue 46,
+    tools/bench/release_train.py, starts from it). The release normalises observations with its own
     statistics (m_r, s_r), scales the network's inputs with a fitted input scaler, and predicts the
     change of its normalised observation (plus a reward, dropped as its i-RMIRL and RMIRL drop it).
     Ours x = (o - m) / s maps to its x_r = x s / s_r + (m - m_r) / s_r: both affine maps fold into
@@ -2072,8 +2072,8 @@ def check_dynamics_args(parser, args):
 
 def dynamics_config(args):
     """The settings a pretrained model depends on beside its training rows: pretrain_dynamics's
-    cache key hashes it with the rows themselves; tools/sweep.py adds DYNAMICS_SOURCE_FLAGS to name the
-    model two runs share (and wait for) without loading the data."""
+    cache key hashes it with the rows themselves; tools/sweep.py adds DYNAMICS_SOURCE_FLAGS to
+    name the model two runs share (and wait for) without loading the data."""
     return {
         "format": DYNAMICS_FORMAT,
         "env": args.env, "dataset": args.dataset, "expert_dataset": args.expert_dataset,

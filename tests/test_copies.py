@@ -108,7 +108,8 @@ def test_every_break_of_the_mutation_tool_still_finds_its_source():
 
 def test_transfer_sac_update_is_collect_trains_line_for_line():
     """tools/transfer.py copies the SAC update of tools/collect.py train (inline there, so not
-    importable) between two marker comments; the copy stays the original, relative indentation included."""
+    importable) between two marker comments; the copy stays the original, relative indentation
+    included."""
     import textwrap
 
     lines = open(os.path.join(ROOT, "tools/transfer.py")).read().splitlines()

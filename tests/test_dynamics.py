@@ -1,4 +1,5 @@
-"""common.py's dynamics ensemble: the batched layer (common.EnsembleLinear), losses, rollouts, pretraining, cache."""
+"""common.py's dynamics ensemble: the batched layer (common.EnsembleLinear), losses, rollouts,
+pretraining, cache."""
 
 import math
 from types import SimpleNamespace

@@ -438,8 +438,8 @@ def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path, monke
 
 
 def test_the_penalty_skip_ab_times_both_sides_and_restores_the_decision(monkeypatch):
-    """tools/bench/penalty_skip_ab.py (docs/irmirl.md's flat-hinge timing) runs both sides of its A/B
-    and leaves irmirl.py's own decision in place for whatever runs next."""
+    """tools/bench/penalty_skip_ab.py (docs/irmirl.md's flat-hinge timing) runs both sides of its
+    A/B and leaves irmirl.py's own decision in place for whatever runs next."""
     monkeypatch.syspath_prepend(
         os.path.join(ROOT, "tools", "bench")
     )  # tools/bench/ is not a package
@@ -455,8 +455,8 @@ def test_the_penalty_skip_ab_times_both_sides_and_restores_the_decision(monkeypa
 def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release(
     monkeypatch,
 ):
-    """tools/bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per step
-    are irmirl.py's and parse together; without the release installed, the driver and the
+    """tools/bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per
+    step are irmirl.py's and parse together; without the release installed, the driver and the
     worker each stop with one line naming the fix."""
     monkeypatch.syspath_prepend(
         os.path.join(ROOT, "tools", "bench")

@@ -1,5 +1,5 @@
-"""tools/sweep.py: grid expansion and presets, the scheduler's shared preparations, kill and restart,
-the Ray and Slurm (submitit) launchers, and the report, on tiny runs of the real scripts.
+"""tools/sweep.py: grid expansion and presets, the scheduler's shared preparations, kill and
+restart, the Ray and Slurm (submitit) launchers, and the report, on tiny runs of the real scripts.
 
 The real runs use the `hopper_files` fixture and each script's TINY_FLAGS (tests/test_<algo>.py):
 40 steps, a few seconds each. One uninterrupted sweep (the `reference` fixture) is the yardstick

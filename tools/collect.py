@@ -10,7 +10,7 @@ snapshots, `ship` picks expert and medium from a run and writes data/<env>/, and
     python tools/collect.py train --env hopper            # hours; checkpoints and resumes
     python tools/collect.py ship --env hopper --run-dir runs/collect/hopper-s1   # -> data/hopper/
     python tools/collect.py build --env hopper --dataset medium-replay
-    python tools/collect.py build --all                   # all 15 into the cache (~5 min per 1M steps)
+    python tools/collect.py build --all             # all 15 into the cache (~5 min per 1M steps)
 
 Recipes and choices: docs/data.md.
 
@@ -901,8 +901,8 @@ def verify_command(args):
     path = common.builtin_path(args.env, args.dataset, args.data_dir)
     if not os.path.isfile(path):
         raise UserError(
-            f"no cached {path} to compare with; build it first (python tools/collect.py build --env "
-            f"{args.env} --dataset {args.dataset}) or copy it from the machine that built it"
+            f"no cached {path} to compare with; build it first (python tools/collect.py build "
+            f"--env {args.env} --dataset {args.dataset}) or copy it from the machine that built it"
         )
     with h5py.File(path, "r") as f:
         try:

@@ -1,4 +1,4 @@
-"""The built-in datasets' builder: D4RL-style datasets rolled out from the policy snapshots in data/.
+"""The built-in datasets' builder: D4RL-style datasets rolled out from the snapshots in data/.
 
 On the first load of `expert`, `medium`, `medium-replay`, `medium-expert` or `random`,
 common.load_dataset imports this module; it loads the SAC actor snapshots shipped in data/<env>/,
@@ -175,7 +175,8 @@ def load_snapshot(path):
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise UserError(
-            f"snapshot {path} does not exist; re-run `tools/collect.py ship` or restore data/ from git"
+            f"snapshot {path} does not exist; re-run `tools/collect.py ship` or restore data/ "
+            "from git"
         )
     except Exception as e:  # a truncated zip raises RuntimeError, a foreign pickle UnpicklingError
         raise UserError(
@@ -342,7 +343,8 @@ def file_sha256(path):
             return hashlib.sha256(f.read()).hexdigest()
     except FileNotFoundError:
         raise UserError(
-            f"snapshot {path} does not exist; re-run `tools/collect.py ship` or restore data/ from git"
+            f"snapshot {path} does not exist; re-run `tools/collect.py ship` or restore data/ "
+            "from git"
         )
 
 
@@ -484,7 +486,8 @@ def build_dataset(
     manifest = read_manifest(env)
     if manifest is None and dataset != "random":
         raise UserError(
-            f"no policy snapshots for {env} ship in {common.DATA_ROOT} (only `random` can be built); "
+            f"no policy snapshots for {env} ship in {common.DATA_ROOT} (only `random` can be "
+            "built); "
             f"ship a trained run with `tools/collect.py ship --env {env} --run-dir ...`"
         )
     threads = torch.get_num_threads()

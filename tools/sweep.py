@@ -1,7 +1,7 @@
 """Sweeps: a grid of runs of the unchanged scripts, on this machine, Ray or Slurm.
 
-    python tools/sweep.py --preset table1 --budget 0.01 --jobs 2  # Table 1 at 1% of the paper's steps
-    python tools/sweep.py --preset fig2 --launcher ray --address auto  # Fig. 2 on an existing Ray cluster
+    python tools/sweep.py --preset table1 --budget 0.01 --jobs 2  # Table 1 at 1% of its steps
+    python tools/sweep.py --preset fig2 --launcher ray --address auto  # Fig. 2 on a Ray cluster
     python tools/sweep.py --algos irmirl --envs hopper --datasets medium-expert --seeds 1,2,3 \\
         --set td-weight=0.5,1,2 --set expert-ratio=0,0.5,1 \\
         --launcher slurm --partition cpu --time 600

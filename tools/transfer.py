@@ -20,8 +20,8 @@ evaluates, zero-shot in the shifted env, the shipped expert, the IRL run's own p
     python tools/transfer.py --run runs/irmirl-hopper-medium-replay-s1-DATE --shift torso-mass=1.5
     python tools/transfer.py --reward true --env hopper --shift torso-mass=1.5  # the ceiling
     python tools/transfer.py --reward alive --env hopper --shift torso-mass=1.5  # the floor
-    python tools/transfer.py --reward none --env hopper --shift gravity=0.8  # zero-shot evaluations only
-    python tools/transfer.py --reward true --env hopper --benchmark 2000  # SAC updates/s, nothing written
+    python tools/transfer.py --reward none --env hopper --shift gravity=0.8  # zero-shot only
+    python tools/transfer.py --reward true --env hopper --benchmark 2000  # SAC updates/s
 """
 
 import argparse
@@ -684,12 +684,14 @@ SAC_MODULES = ("actor", "qf", "qf_target", "q_opt", "actor_opt", "alpha_opt")
 
 def check_resume(args):
     """Refuse, before any work, a --resume that would not continue the run of its checkpoint: a
-    file that is not a tools/transfer.py checkpoint, other settings, a --total-steps it has passed."""
+    file that is not a tools/transfer.py checkpoint, other settings, a --total-steps it has
+    passed."""
     # the arguments only: the tensors stay on disk
     ck = common.load_checkpoint(args.resume, mmap=True)
     if not isinstance(ck, dict) or not {"qf", "buffer", "args"} <= set(ck):
         raise common.UserError(
-            f"--resume {args.resume} is not a tools/transfer.py checkpoint; give one of its run folders"
+            f"--resume {args.resume} is not a tools/transfer.py checkpoint; give one of its run "
+            "folders"
         )
     # the run's env
     given = vars(args) | ({"env": ck["args"]["env"]} if args.env is None and args.run else {})

@@ -1,9 +1,10 @@
 """Updates/s of every script's training loop (--benchmark) on small hopper data, each at its
 defaults and i-RMIRL also under --compile, with CUDA's sync debugging on: what
-`tools/bench/gpu_check.sh` prints on a GPU machine (and, with --device cpu, what its test runs here).
+`tools/bench/gpu_check.sh` prints on a GPU machine (and, with --device cpu, what its test runs
+here).
 
     python tools/bench/gpu_bench.py                          # cuda; ~3 min with the compiles
-    python tools/bench/gpu_bench.py --device cpu --steps 3 --compile-modes default   # the CPU fallback
+    python tools/bench/gpu_bench.py --device cpu --steps 3 --compile-modes default  # CPU fallback
 
 The data are random-policy hopper transitions (tests/conftest.py's builder): throughput does not
 depend on what the data show, and building the D4RL-sized sets would take the GPU check's time."""

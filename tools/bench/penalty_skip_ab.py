@@ -2,7 +2,7 @@
 irmirl.py does on a CPU) against always backpropagating it, alternating in one process so
 that both sides see the same load: the ratio is what this measures, not a speed to quote.
 
-    python tools/bench/penalty_skip_ab.py                    # hopper, one thread, 4 rounds x 200 steps
+    python tools/bench/penalty_skip_ab.py             # hopper, one thread, 4 rounds x 200 steps
     python tools/bench/penalty_skip_ab.py --rounds 6 --steps 300 --threads 2
 
 The data are random-policy hopper transitions (tests/conftest.py's builder), the model is

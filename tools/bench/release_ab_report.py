@@ -2,8 +2,8 @@
 
     python tools/bench/release_ab_report.py results/release-ab      # -> results/release-ab/report/
 
-Each arm is a folder of results/release-ab (R: tools/bench/release_train.py's runs; B: irmirl.py with
-every release flag from R's pretrained model and expert trajectories; D: irmirl.py at its
+Each arm is a folder of results/release-ab (R: tools/bench/release_train.py's runs; B: irmirl.py
+with every release flag from R's pretrained model and expert trajectories; D: irmirl.py at its
 defaults; any other folder: an arm of the bisection, named by its folder), holding run folders
 (args.json + metrics.jsonl) at any depth. Per task (env, dataset): one figure of the arms' curves
 (D4RL-normalised evaluation against the step, one line per seed), and a table per arm and seed of
