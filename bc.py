@@ -12,7 +12,6 @@ Learning: A Credit Assignment Perspective", Appendix C and D: BC is trained for
 """
 
 import math
-import os
 from types import SimpleNamespace
 
 import torch
@@ -172,88 +171,32 @@ def update(run, args):
 
 
 def main(args):
+    """Setup, then the BC update for --total-steps in the run every script shares (common.train:
+    logging, evaluation, checkpoints, resume)."""
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {"actor": run.actor, "actor_opt": run.actor_opt, "metrics": means}
-    start_step = (
-        common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
-    )
-    run_dir = common.run_dir_for(args, "bc", dataset=args.expert_dataset)
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    checkpoint_every = args.checkpoint_every or args.eval_every
 
-    # ---- training loop: losses stay on the device; the host syncs once per log period
-    bar = common.progress(args.total_steps, start_step, f"bc {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        means.add(update(run, args))
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = means.flush(step)
-            if run.heldout is not None:
-                with torch.no_grad():
-                    heldout_nll = bc_loss(
-                        run.actor, run.heldout["observations"], run.heldout["actions"]
-                    )
-                logged["losses/heldout_bc_nll"] = heldout_nll.item()
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = common.evaluate_policy(
-                    run.actor.act,
-                    args,
-                    args.eval_episodes,
-                    step,
-                    run.obs_mean,
-                    run.obs_std,
-                    run.device,
-                )
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"),
-                    step,
-                    modules,
-                    run.generator,
-                    obs_mean=run.obs_mean,
-                    obs_std=run.obs_std,
-                    args=vars(args),
-                )
-        bar.update(1)
-    bar.close()
+    def flush(step):  # the period's means, and the NLL on held-out expert trajectories
+        logged = means.flush(step)
+        if run.heldout is not None:
+            with torch.no_grad():
+                heldout = bc_loss(run.actor, run.heldout["observations"], run.heldout["actions"])
+            logged["losses/heldout_bc_nll"] = heldout.item()
+        return logged
 
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | common.evaluate_policy(
-        run.actor.act,
-        args,
-        args.final_eval_episodes,
-        args.total_steps,
-        run.obs_mean,
-        run.obs_std,
-        run.device,
-    )
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "actor": run.actor.state_dict(),
-                "obs_mean": run.obs_mean,
-                "obs_std": run.obs_std,
-                "args": vars(args),
-            },
+    def evaluate(episodes, step):
+        return common.evaluate_policy(
+            run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device
         )
-    print(
-        f"bc {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final
+
+    return common.train(
+        "bc", args, run, modules, step=lambda step: means.add(update(run, args)),
+        evaluate=evaluate, flush=flush, model=lambda: {"actor": run.actor.state_dict()},
+        dataset=args.expert_dataset,
+    )  # fmt: skip
 
 
 def benchmark(args):

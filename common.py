@@ -1407,6 +1407,74 @@ def evaluate_policy(act, args, episodes, step, obs_mean, obs_std, device):
     }
 
 
+# ---------------------------------------------------------------- the run around the algorithm
+def train(
+    script, args, run, modules, step, evaluate, flush=None, model=None, pretrain=None, dataset=None
+):
+    """Every script's main around its algorithm: a run started, or resumed from --resume (then
+    `modules`, each a state_dict holder by name, RunningMeans "metrics" included, come from the
+    checkpoint), `pretrain()` before a fresh run (its metrics are the first row), the run folder
+    and its log; then for steps 1..--total-steps, `step(i)` (the algorithm's iteration), every
+    --log-every steps `flush(i)` (default: the means' flush, the one host sync of the period),
+    every --eval-every steps `evaluate(episodes, i)`, every --checkpoint-every steps (default:
+    each evaluation) the checkpoint; the final evaluation over --final-eval-episodes, and with
+    --save-model the dict `model()` as model.pt. Evaluation and checkpoints stay out of
+    updates/s. Returns the final row."""
+    means = modules["metrics"]
+    flush = flush or means.flush
+    start_step, first_row = 0, None
+    if args.resume:
+        start_step = load_training_state(args.resume, modules, run.generator, args)
+    elif pretrain is not None:
+        first_row = pretrain()
+    run_dir = run_dir_for(args, script, dataset)  # named after --dataset unless `dataset` is given
+    logger = Logger(run_dir, args, args.track, start_step)
+    if first_row:
+        logger.log(first_row, 0)
+    checkpoint_every = args.checkpoint_every or args.eval_every
+    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
+    bar, logged = (
+        progress(args.total_steps, start_step, f"{script} {args.env}", args.no_progress),
+        {},
+    )
+    means.start(start_step)
+    for i in range(start_step + 1, args.total_steps + 1):
+        step(i)
+        if i % args.log_every == 0 or i == args.total_steps:
+            logged = flush(i)
+            logger.log(logged, i)
+        if i % args.eval_every == 0 and i != args.total_steps:
+            with means.paused():
+                result = evaluate(args.eval_episodes, i)
+                logger.log(result, i)
+                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
+        if i % checkpoint_every == 0 or i == args.total_steps:
+            with means.paused():
+                path = os.path.join(run_dir, "checkpoint.pt")
+                save_training_state(path, i, modules, run.generator, **saved)
+        bar.update(1)
+    bar.close()
+    # the final evaluation: the IQM over --final-eval-episodes (paper: 30)
+    final = logged | evaluate(args.final_eval_episodes, args.total_steps)
+    logger.log(final, args.total_steps)
+    logger.close()
+    if args.save_model and model is not None:
+        save_checkpoint(os.path.join(run_dir, "model.pt"), {**model(), **saved})
+    print(
+        f"{script} {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
+        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
+        f"{final['eval/return']:.1f}, run folder {run_dir}"
+    )
+    return final
+
+
+def pretraining_metrics(info):
+    """The first row of a model-based run: its pretraining's epochs and the elites' held-out
+    error (what pretrain_dynamics returned)."""
+    elites_mse = np.array(info["holdout_mse"])[info["elites"]].mean()
+    return {"dynamics/pretrain_epochs": info["epochs"], "dynamics/holdout_mse_elites": elites_mse}
+
+
 # ---------------------------------------------------------------- speed: --benchmark, --compile
 def benchmark(script, run, args, step, phases=(), note=""):
     """--benchmark N of every script: updates/s of N calls of `step(i)`, i = 1..N (the training

@@ -13,7 +13,6 @@ No reward, no TD term, no target network, no suboptimal data. Docs: docs/ibc.md.
 """
 
 import math
-import os
 from types import SimpleNamespace
 
 import torch
@@ -465,85 +464,26 @@ def heldout_diagnostics(run):
 
 
 def main(args):
+    """Setup, then train_step for --total-steps in the run every script shares (common.train:
+    logging, evaluation, checkpoints, resume)."""
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     run.modules["metrics"] = means
-    start_step = (
-        common.load_training_state(args.resume, run.modules, run.generator, args)
-        if args.resume
-        else 0
-    )
-    run_dir = common.run_dir_for(args, "ibc", dataset=args.expert_dataset)
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    # ---- training loop: losses stay on the device; the host syncs once per log period
-    bar = common.progress(args.total_steps, start_step, f"ibc {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, means)
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = means.flush(step) | heldout_diagnostics(run)
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = common.evaluate_policy(
-                    run.actor.act,
-                    args,
-                    args.eval_episodes,
-                    step,
-                    run.obs_mean,
-                    run.obs_std,
-                    run.device,
-                )
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"),
-                    step,
-                    run.modules,
-                    run.generator,
-                    **saved,
-                )
-        bar.update(1)
-    bar.close()
-
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | common.evaluate_policy(
-        run.actor.act,
-        args,
-        args.final_eval_episodes,
-        args.total_steps,
-        run.obs_mean,
-        run.obs_std,
-        run.device,
-    )
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "actor": run.actor.state_dict(),
-                "energy": run.energy.state_dict(),
-                "obs_mean": run.obs_mean,
-                "obs_std": run.obs_std,
-                "args": vars(args),
-            },
+    def evaluate(episodes, step):
+        return common.evaluate_policy(
+            run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device
         )
-    print(
-        f"ibc {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final
+
+    return common.train(
+        "ibc", args, run, run.modules,
+        step=lambda step: train_step(run, args, means), evaluate=evaluate,
+        flush=lambda step: means.flush(step) | heldout_diagnostics(run),
+        model=lambda: {"actor": run.actor.state_dict(), "energy": run.energy.state_dict()},
+        dataset=args.expert_dataset,
+    )  # fmt: skip
 
 
 def benchmark(args):

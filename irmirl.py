@@ -15,7 +15,6 @@ Docs: docs/irmirl.md. Read `main` top to bottom: its loop is Algorithm 1, line b
 
 import copy
 import math
-import os
 
 import numpy as np
 import torch
@@ -716,89 +715,37 @@ def train_step(run, args, step, means):
 
 # ---------------------------------------------------------------- training
 def main(args):
-    """Setup, dynamics pretraining (Appendix C), then Algorithm 1 (train_step) with
-    logging, evaluation and checkpoints."""
+    """Setup, dynamics pretraining (Appendix C), then Algorithm 1 (train_step) in the run every
+    script shares (common.train: logging, evaluation, checkpoints, resume)."""
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "dynamics": run.dynamics, "actor_opt": run.actor_opt, "critic_opt": run.critic_opt,
-        "dynamics_opt": run.dynamics_opt,
-        "rollout_buffer": run.rollout_buffer, "metrics": means,
+        "dynamics_opt": run.dynamics_opt, "rollout_buffer": run.rollout_buffer, "metrics": means,
     }  # fmt: skip
-    start_step, dynamics_info = 0, None
-    if args.resume:
-        start_step = common.load_training_state(args.resume, modules, run.generator, args)
-    else:
-        dynamics_info = common.pretrain_dynamics(
-            args, run.dynamics, run.model_data, run.device, (run.obs_mean, run.obs_std)
-        )
-    run_dir = common.run_dir_for(args, "irmirl")
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    if dynamics_info:
-        elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
-        logger.log(
-            {
-                "dynamics/pretrain_epochs": dynamics_info["epochs"],
-                "dynamics/holdout_mse_elites": elites_mse,
-            },
-            0,
-        )
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    bar = common.progress(args.total_steps, start_step, f"irmirl {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, step, means)  # Algorithm 1, lines 2-8
-        # one host sync per log period, then evaluation and checkpoint
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = means.flush(step) | {
-                "rollout/buffer_size": run.rollout_buffer.size,
-                "charts/critic_lr": critic_lr(step, args),
-            }
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = evaluate(run, args, args.eval_episodes, step)
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved
-                )
-        bar.update(1)
-    bar.close()
+    def pretrain():
+        obs_stats = (run.obs_mean, run.obs_std)
+        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device, obs_stats)
+        return common.pretraining_metrics(info)
 
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | evaluate(run, args, args.final_eval_episodes, args.total_steps)
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "script": "irmirl",  # tools/transfer.py reads the reward from here
-                "actor": run.actor.state_dict(),
-                "critic": run.critic.state_dict(),
-                "critic_target": run.critic_target.state_dict(),  # V(s') of the reward
-                "dynamics": run.dynamics.state_dict(),
-                "obs_mean": run.obs_mean,
-                "obs_std": run.obs_std,
-                "args": vars(args),
-            },
-        )
-    print(
-        f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final
+    def flush(step):  # one host sync per log period
+        logged = means.flush(step) | {"rollout/buffer_size": run.rollout_buffer.size}
+        return logged | {"charts/critic_lr": critic_lr(step, args)}
+
+    def model():  # tools/transfer.py reads the reward, Q - gamma V(s'), from here
+        names = ("actor", "critic", "critic_target", "dynamics")
+        return {"script": "irmirl"} | {k: modules[k].state_dict() for k in names}
+
+    return common.train(
+        "irmirl", args, run, modules,
+        step=lambda step: train_step(run, args, step, means),  # Algorithm 1, lines 2-8
+        evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
+        flush=flush, model=model, pretrain=pretrain,
+    )  # fmt: skip
 
 
 def benchmark(args):

@@ -19,7 +19,6 @@ Docs: docs/recoil.md. Read `train_step` top to bottom: it is one iteration of th
 
 import copy
 import math
-import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -563,67 +562,27 @@ def evaluate(run, args, episodes, step):
 
 # ---------------------------------------------------------------- training
 def main(args):
-    """Setup, then train_step for --total-steps with logging, evaluation and checkpoints."""
+    """Setup, then train_step for --total-steps in the run every script shares (common.train:
+    logging, evaluation, checkpoints, resume)."""
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "actor_opt": run.actor_opt, "critic_opt": run.critic_opt, "metrics": means,
     }  # fmt: skip
-    start_step = (
-        common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
-    )
-    run_dir = common.run_dir_for(args, "recoil")
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    bar = common.progress(args.total_steps, start_step, f"recoil {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, means)
-        # one host sync per log period, then evaluation and checkpoint
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = means.flush(step)
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = evaluate(run, args, args.eval_episodes, step)
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved
-                )
-        bar.update(1)
-    bar.close()
+    def model():  # tools/transfer.py reads the implicit reward, Q - gamma V(s'), from here
+        names = ("actor", "critic", "critic_target")
+        return {"script": "recoil"} | {k: modules[k].state_dict() for k in names}
 
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | evaluate(run, args, args.final_eval_episodes, args.total_steps)
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "script": "recoil",  # tools/transfer.py reads the implicit reward from here
-                "actor": run.actor.state_dict(),
-                "critic": run.critic.state_dict(),
-                "critic_target": run.critic_target.state_dict(),  # V(s') of the reward
-                **saved,
-            },
-        )
-    print(
-        f"recoil {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final
+    return common.train(
+        "recoil", args, run, modules,
+        step=lambda step: train_step(run, args, means),
+        evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
+        model=model,
+    )  # fmt: skip
 
 
 def benchmark(args):

@@ -19,7 +19,6 @@ release where it is silent; release-only choices are flags. Docs: docs/rmirl.md.
 
 import copy
 import math
-import os
 
 import numpy as np
 import torch
@@ -689,12 +688,12 @@ def flush_metrics(run, means, step):
 # ---------------------------------------------------------------- training
 def main(args):
     """Setup, dynamics pretraining (Appendix C; the same cached model as irmirl.py for the same
-    data and flags), then the loop (train_step) with logging, evaluation and checkpoints."""
+    data and flags), then the loop (train_step) in the run every script shares (common.train:
+    logging, evaluation, checkpoints, resume)."""
     if args.benchmark:
         return benchmark(args)
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "reward": run.reward, "log_alpha": run.log_alpha, "dynamics": run.dynamics,
@@ -703,77 +702,25 @@ def main(args):
         "dynamics_opt": run.dynamics_opt, "rollout_buffer": run.rollout_buffer,
         "metrics": means, "reward_metrics": run.reward_means,
     }  # fmt: skip
-    start_step, dynamics_info = 0, None
-    if args.resume:
-        start_step = common.load_training_state(args.resume, modules, run.generator, args)
-    else:
-        dynamics_info = common.pretrain_dynamics(
-            args, run.dynamics, run.model_data, run.device, (run.obs_mean, run.obs_std)
-        )
-    run_dir = common.run_dir_for(args, "rmirl")
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    if dynamics_info:
-        elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
-        logger.log(
-            {
-                "dynamics/pretrain_epochs": dynamics_info["epochs"],
-                "dynamics/holdout_mse_elites": elites_mse,
-            },
-            0,
-        )
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    bar = common.progress(args.total_steps, start_step, f"rmirl {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, step, means)
-        # one host sync per log period, then evaluation and checkpoint
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = flush_metrics(run, means, step) | {
-                "rollout/buffer_size": run.rollout_buffer.size
-            }
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = evaluate(run, args, args.eval_episodes, step)
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved
-                )
-        bar.update(1)
-    bar.close()
+    def pretrain():
+        obs_stats = (run.obs_mean, run.obs_std)
+        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device, obs_stats)
+        return common.pretraining_metrics(info)
 
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | evaluate(run, args, args.final_eval_episodes, args.total_steps)
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "script": "rmirl",  # tools/transfer.py reads the reward from here
-                "actor": run.actor.state_dict(),
-                "critic": run.critic.state_dict(),
-                # as irmirl.py and recoil.py save it
-                "critic_target": run.critic_target.state_dict(),
-                "reward": run.reward.state_dict(),  # the explicit reward r_psi(s,a)
-                "dynamics": run.dynamics.state_dict(),
-                "obs_mean": run.obs_mean,
-                "obs_std": run.obs_std,
-                "args": vars(args),
-            },
-        )
-    print(
-        f"rmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final  # fmt: skip
+    def flush(step):
+        return flush_metrics(run, means, step) | {"rollout/buffer_size": run.rollout_buffer.size}
+
+    def model():  # tools/transfer.py reads the explicit reward r_psi(s,a) from here
+        names = ("actor", "critic", "critic_target", "reward", "dynamics")
+        return {"script": "rmirl"} | {k: modules[k].state_dict() for k in names}
+
+    return common.train(
+        "rmirl", args, run, modules,
+        step=lambda step: train_step(run, args, step, means),
+        evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
+        flush=flush, model=model, pretrain=pretrain,
+    )  # fmt: skip
 
 
 def benchmark(args):
