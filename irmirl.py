@@ -283,32 +283,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul
-    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
-    Q head)."""
-
-    def __init__(self, members, in_features, out_features):
-        super().__init__()
-        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(
-            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
-        )
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x, members=None):
-        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
-        tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (
-            (self.weight, self.bias)
-            if members is None
-            else (self.weight[members], self.bias[members])
-        )
-        if x.dim() == 2:
-            x = x.expand(weight.shape[0], -1, -1)
-        return torch.baddbmm(bias, x, weight)
-
-
 class Critic(nn.Module):
     """`heads` independent Q(s, a) networks, 3x256 SiLU, evaluated together: one batched
     matmul per layer (EnsembleLinear, one member per head). Output [heads, batch]."""
@@ -317,7 +291,7 @@ class Critic(nn.Module):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
         self.layers = nn.ModuleList(
-            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+            common.EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
         )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)

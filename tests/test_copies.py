@@ -13,7 +13,6 @@ SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
 SHARED = [
     "Actor",
     "Critic",
-    "EnsembleLinear",
     "LOG_STD_MIN",
     "LOG_STD_MAX",
     "ACTION_EPS",
@@ -77,14 +76,18 @@ def test_every_script_has_an_actor():
 
 
 def test_the_critics_batched_layer_is_the_dynamics_ensembles_layer():
-    """A script's EnsembleLinear (its critic's layer) is common.py's, copied
-    so the script is whole."""
-    reference = blocks("common")["EnsembleLinear"]
+    """The critics' batched layer is common.EnsembleLinear itself (a script and common.py are
+    what a copy takes), defined there once: no script holds a copy that could drift."""
+    import importlib
+
+    import common
+
     for s in PRESENT:
-        if "EnsembleLinear" in blocks(s):
-            assert blocks(s)["EnsembleLinear"] == reference, (
-                f"EnsembleLinear in {s}.py differs from common.py's"
-            )
+        assert "EnsembleLinear" not in blocks(s), f"{s}.py defines its own EnsembleLinear"
+        module = importlib.import_module(s)
+        if hasattr(module, "Critic"):
+            critic = module.Critic(3, 2)
+            assert all(isinstance(layer, common.EnsembleLinear) for layer in critic.layers), s
 
 
 def test_every_break_of_the_mutation_tool_still_finds_its_source():
