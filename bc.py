@@ -112,18 +112,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-# ---------------------------------------------------------------- training
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def setup(args):
     """Data, policy and optimiser of a run; shared by main and benchmark."""
     torch.set_num_threads(args.threads)
@@ -166,7 +154,7 @@ def update(run, args):
         run.expert, args.batch_size, run.generator, keys=("observations", "actions")
     )
     loss = bc_loss(run.actor, batch["observations"], batch["actions"])
-    optimizer_step(run.actor_opt, loss, run.actor_params, args.grad_clip)
+    common.optimizer_step(run.actor_opt, loss, run.actor_params, args.grad_clip)
     return {"losses/bc_nll": loss.detach()}
 
 

@@ -1515,6 +1515,50 @@ def benchmark(script, run, args, step, phases=(), note=""):
     )
 
 
+def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
+    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
+    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
+    with the clip off (max norm inf) it scales by exactly 1."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward(inputs=params)
+    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
+    optimizer.step()
+    return norm
+
+
+def critic_with_input_grad(critic, obs, act, rows):
+    """(Q [heads, batch], dQ/d(s,a) [heads, rows, obs+act dims] of each head at the first
+    `rows` rows): backpropagation written forward through the critic's SiLU layers, with
+    silu'(h) = s (1 + h (1 - s)), s = sigmoid(h). It equals autograd.grad(create_graph=True)
+    (tests), but its graph is first-order, which torch.compile can trace and fuse (--compile);
+    a double backward it refuses."""
+    x = torch.cat([obs, act], -1)
+    slopes = []
+    for layer in critic.layers[:-1]:
+        h = layer(x)
+        x = F.silu(h)
+        s = torch.sigmoid(h[..., :rows, :])
+        slopes.append(s * (1 + h[..., :rows, :] * (1 - s)))
+    last = critic.layers[-1]
+    grad = last.weight.transpose(1, 2) * slopes[-1]  # dQ/dh of the last hidden layer
+    for layer, slope in zip(critic.layers[-2:0:-1], slopes[-2::-1]):
+        grad = torch.bmm(grad, layer.weight.transpose(1, 2)) * slope
+    return last(x).squeeze(-1), torch.bmm(grad, critic.layers[0].weight.transpose(1, 2))
+
+
+def penalty_is_backpropagated(norm, target, compiling):
+    """Whether the hinge penalty's double backward runs this step. The hinge and its gradient
+    are exactly zero until some row's ||dQ/d(s,a)||_inf passes the target (the gradient norms
+    stay below it in most steps of the hopper, halfcheetah and walker2d runs of results/), so
+    leaving it out of the loss then changes no parameter gradient by a single bit, and saves
+    the double backward (~40% of the critic step's matmul work, docs/irmirl.md). Deciding needs
+    the norm on the host: free on a CPU, a stall of the queue on an accelerator and a graph break
+    under torch.compile, which therefore always backpropagate it."""
+    if compiling or norm.device.type != "cpu":
+        return True
+    return bool((norm.detach() > target).any())
+
+
 COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
 _COMPILED = {}
 

@@ -379,17 +379,6 @@ def setup(args):
     return run
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def train_step(run, args, means):
     """One iteration, in the release's order: the actor step on expert states, then the energy
     step on a fresh expert batch with negatives from the updated policy. Per-step metrics go
@@ -400,7 +389,7 @@ def train_step(run, args, means):
         "observations"
     ]
     loss_actor, logp = policy_loss_terms(run.actor, run.energy, obs, alpha, args, run.generator)
-    actor_norm = optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
+    actor_norm = common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     metrics = {"losses/actor": loss_actor, "charts/entropy": -logp.mean(), "charts/alpha": alpha}
     if args.auto_alpha:
         loss_alpha = alpha_loss(run.log_alpha.value, logp, run.target_entropy)
@@ -415,7 +404,7 @@ def train_step(run, args, means):
     terms, diagnostics = energy_loss_terms(
         run.energy, run.actor, batch, run.bounds, args, run.generator
     )
-    energy_norm = optimizer_step(
+    energy_norm = common.optimizer_step(
         run.energy_opt, terms["energy_total"], run.energy_params, args.grad_clip
     )
     losses = {f"losses/{k}": v for k, v in terms.items()}

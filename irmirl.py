@@ -306,39 +306,6 @@ class Critic(nn.Module):
 
 
 # ---------------------------------------------------------------- objectives on batches
-def critic_with_input_grad(critic, obs, act, rows):
-    """(Q [heads, batch], dQ/d(s,a) [heads, rows, obs+act dims] of each head at the first
-    `rows` rows): backpropagation written forward through the critic's SiLU layers, with
-    silu'(h) = s (1 + h (1 - s)), s = sigmoid(h). It equals autograd.grad(create_graph=True)
-    (tests), but its graph is first-order, which torch.compile can trace and fuse (--compile);
-    a double backward it refuses."""
-    x = torch.cat([obs, act], -1)
-    slopes = []
-    for layer in critic.layers[:-1]:
-        h = layer(x)
-        x = F.silu(h)
-        s = torch.sigmoid(h[..., :rows, :])
-        slopes.append(s * (1 + h[..., :rows, :] * (1 - s)))
-    last = critic.layers[-1]
-    grad = last.weight.transpose(1, 2) * slopes[-1]  # dQ/dh of the last hidden layer
-    for layer, slope in zip(critic.layers[-2:0:-1], slopes[-2::-1]):
-        grad = torch.bmm(grad, layer.weight.transpose(1, 2)) * slope
-    return last(x).squeeze(-1), torch.bmm(grad, critic.layers[0].weight.transpose(1, 2))
-
-
-def penalty_is_backpropagated(norm, target, compiling):
-    """Whether the hinge penalty's double backward runs this step. The hinge and its gradient
-    are exactly zero until some row's ||dQ/d(s,a)||_inf passes the target (the gradient norms
-    stay below it in most steps of the hopper, halfcheetah and walker2d runs of results/), so
-    leaving it out of the loss then changes no parameter gradient by a single bit, and saves
-    the double backward (~40% of the critic step's matmul work, docs/irmirl.md). Deciding needs
-    the norm on the host: free on a CPU, a stall of the queue on an accelerator and a graph break
-    under torch.compile, which therefore always backpropagate it."""
-    if compiling or norm.device.type != "cpu":
-        return True
-    return bool((norm.detach() > target).any())
-
-
 def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_batch=None):
     """Eq. 13 (negated), every term separately, from ONE critic forward over the rows
     [expert | rollout | the release's separate TD rows | expert states with policy actions]
@@ -387,7 +354,7 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
         heads = critic.layers[0].weight.shape[0]
         obs, act = (x.expand(heads, -1, -1).clone().requires_grad_(True) for x in (obs, act))
     if explicit_grad:
-        q, grad_input = critic_with_input_grad(critic, obs, act, n)
+        q, grad_input = common.critic_with_input_grad(critic, obs, act, n)
     else:
         q = critic(obs, act)
     sizes = [n_expert, n_rollout, td_next.shape[0] if separate else 0, bc_obs.shape[0]]
@@ -411,7 +378,7 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
             grad_obs, grad_act = torch.autograd.grad(q[:, :n].sum(), (obs, act), create_graph=True)
             norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
-        if penalty_is_backpropagated(norm, args.gp_target, explicit_grad):
+        if common.penalty_is_backpropagated(norm, args.gp_target, explicit_grad):
             total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()
     terms["critic_total"] = total
@@ -585,17 +552,6 @@ def sample_batches(run, args):
     return expert, rollout, td_batch
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def adversarial_phase(run, args):
     """Algorithm 1 lines 6-8: --adv-steps model steps on eq. 14 along branched rollouts that
     restart (from D^ES_kappa) on the obs limit, on termination, or after --rollout-length steps.
@@ -612,7 +568,7 @@ def adversarial_phase(run, args):
         # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the
         # release's weight decay)
         model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
-        optimizer_step(run.dynamics_opt, model_loss, params, args.grad_clip)
+        common.optimizer_step(run.dynamics_opt, model_loss, params, args.grad_clip)
         sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach()])
         age += 1
         restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)
@@ -666,7 +622,7 @@ def train_step(run, args, step, means):
     terms, diagnostics = common.compiled(critic_loss_terms, args.compile)(
         run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch
     )
-    optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
+    common.optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # line 5, actor: SAC's policy step against the updated critic, on the batch's
     # expert and rollout states
     policy_obs = torch.cat([expert["observations"], rollout["observations"]])
@@ -674,7 +630,7 @@ def train_step(run, args, step, means):
         run.actor, run.critic, policy_obs, args
     )
     # no gradient into the critic
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)
+    common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)
     # line 5, target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)

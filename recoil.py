@@ -464,17 +464,6 @@ def setup(args):
     return run
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def train_step(run, args, means):
     """One iteration: a shared batch, one critic step, one AWR step against the updated
     critic, the Polyak update. Per-step metrics go to `means` without a host sync."""
@@ -485,13 +474,13 @@ def train_step(run, args, means):
     terms, diagnostics = critic_loss_terms(
         run.critic, run.critic_target, run.actor, expert, offline, args
     )
-    optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
+    common.optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # actor: AWR on the same rows, with the critic just updated (eq. 17)
     loss_actor, awr_stats = policy_loss_terms(
         run.actor, run.critic, expert, offline, args, run.generator
     )
     # no gradient into the critic
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
+    common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     # target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)

@@ -532,24 +532,13 @@ def sample_batches(run, args):
     return batch
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def reward_phase(run, args):
     """One reward step (Appendix C: every 10 policy steps, from the policy's buffer) on
     --reward-batch-size expert pairs and as many rollout pairs; metrics to run.reward_means."""
     expert = common.sample_batch(run.expert, args.reward_batch_size, run.generator)
     rollout = run.rollout_buffer.sample(args.reward_batch_size, run.generator)
     terms, diagnostics = reward_loss_terms(run.reward, expert, rollout, args)
-    optimizer_step(run.reward_opt, terms["reward_total"], run.reward_params, args.grad_clip)
+    common.optimizer_step(run.reward_opt, terms["reward_total"], run.reward_params, args.grad_clip)
     run.reward_means.add({f"losses/{k}": v for k, v in terms.items()} | diagnostics)
 
 
@@ -569,7 +558,7 @@ def adversarial_phase(run, args, alpha):
         # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the
         # release's weight decay)
         model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
-        optimizer_step(run.dynamics_opt, model_loss, run.dynamics_params, args.grad_clip)
+        common.optimizer_step(run.dynamics_opt, model_loss, run.dynamics_params, args.grad_clip)
         restart = (next_obs.abs() > args.obs_limit).any(-1)
         if run.terminal_fn is not None:
             restart |= run.terminal_fn(next_obs)
@@ -617,14 +606,14 @@ def train_step(run, args, step, means):
     terms, diagnostics = critic_loss_terms(
         run.critic, run.critic_target, run.actor, run.reward, batch, args, alpha
     )
-    optimizer_step(run.critic_opt, terms["critic"], run.critic_params, args.grad_clip)
+    common.optimizer_step(run.critic_opt, terms["critic"], run.critic_params, args.grad_clip)
     # 4. actor: SAC's policy step against the updated critic, on the same states
     loss_actor, logp = policy_loss_terms(run.actor, run.critic, batch["observations"], alpha)
     # no gradient into the critic
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
+    common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     # 5. temperature: towards the target entropy (-|A|), with the actor step's log pi
     loss_alpha = alpha_loss(run.log_alpha.value, logp, run.target_entropy)
-    optimizer_step(run.alpha_opt, loss_alpha, [run.log_alpha.value], args.grad_clip)
+    common.optimizer_step(run.alpha_opt, loss_alpha, [run.log_alpha.value], args.grad_clip)
     # 6. target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)

@@ -105,7 +105,7 @@ def spy_adversarial_phase(script, run, args, monkeypatch, *phase_args):
     """Run one adversarial phase of `script` (irmirl or rmirl), recording each model step: the
     critic adversarial_loss_terms was handed, its terms, and the loss and parameters given to
     the optimizer of the model (as d loss / d term, for each of its three terms)."""
-    steps, loss_terms, step = [], script.adversarial_loss_terms, script.optimizer_step
+    steps, loss_terms, step = [], script.adversarial_loss_terms, common.optimizer_step
 
     def terms_spy(dynamics, actor, critic, *a, **k):
         terms, next_obs = loss_terms(dynamics, actor, critic, *a, **k)
@@ -123,7 +123,7 @@ def spy_adversarial_phase(script, run, args, monkeypatch, *phase_args):
         return step(optimizer, loss, params, *a, **k)
 
     monkeypatch.setattr(script, "adversarial_loss_terms", terms_spy)
-    monkeypatch.setattr(script, "optimizer_step", step_spy)
+    monkeypatch.setattr(common, "optimizer_step", step_spy)
     script.adversarial_phase(run, args, *phase_args)
     monkeypatch.undo()
     assert len(steps) == args.adv_steps

@@ -20,7 +20,6 @@ SHARED = [
 ]
 # and the small pure helpers more than one script defines: their math is the same everywhere
 SHARED += [
-    "optimizer_step",
     "soft_value",
     "actor_loss",
     "alpha_loss",

@@ -242,18 +242,18 @@ def test_a_flat_hinge_leaves_the_backward_with_every_gradient_bit_for_bit_the_sa
         return terms, grads
 
     terms, grads = step()
-    monkeypatch.setattr(irmirl, "penalty_is_backpropagated", lambda *a: True)
+    monkeypatch.setattr(common, "penalty_is_backpropagated", lambda *a: True)
     kept_terms, kept_grads = step()
     assert torch.equal(terms["critic_total"], kept_terms["critic_total"])
     for g, k in zip(grads, kept_grads):
         assert (g is None and k is None) or torch.equal(g, k)
     flat = level == "above every row"
     monkeypatch.undo()
-    assert irmirl.penalty_is_backpropagated(norms, hinge, False) is not flat
+    assert common.penalty_is_backpropagated(norms, hinge, False) is not flat
     assert (terms["gradient_penalty"].item() == 0.0) is flat
     # an accelerator (a host sync would stall it) and torch.compile (a graph break) always keep it
-    assert irmirl.penalty_is_backpropagated(torch.zeros(3, device="meta"), 1.0, False)
-    assert irmirl.penalty_is_backpropagated(torch.zeros(3), 1.0, True)
+    assert common.penalty_is_backpropagated(torch.zeros(3, device="meta"), 1.0, False)
+    assert common.penalty_is_backpropagated(torch.zeros(3), 1.0, True)
 
 
 def test_leaving_out_a_flat_hinge_changes_no_bit_of_a_training_run(
@@ -262,7 +262,7 @@ def test_leaving_out_a_flat_hinge_changes_no_bit_of_a_training_run(
     """Hopper's hinge (600) is above every row's gradient norm of a young critic: 20 steps of
     irmirl.py skip the penalty's double backward at every step, and end in the very state (all
     networks, optimisers, buffers, generator) of the same run that always backpropagates it."""
-    real, decided = irmirl.penalty_is_backpropagated, []
+    real, decided = common.penalty_is_backpropagated, []
     monkeypatch.setattr(
         irmirl, "penalty_is_backpropagated", lambda *a: decided.append(real(*a)) or decided[-1]
     )
@@ -270,7 +270,7 @@ def test_leaving_out_a_flat_hinge_changes_no_bit_of_a_training_run(
     cache = tmp_path / "cache"
     run("irmirl", hopper_files, tmp_path / "skipped", cache, *flags)
     assert decided and not any(decided)
-    monkeypatch.setattr(irmirl, "penalty_is_backpropagated", lambda *a: True)
+    monkeypatch.setattr(common, "penalty_is_backpropagated", lambda *a: True)
     run("irmirl", hopper_files, tmp_path / "kept", cache, *flags)
     skipped, kept = (
         torch.load(os.path.join(only_run_dir(tmp_path / o), "checkpoint.pt"), weights_only=False)
@@ -565,7 +565,7 @@ def test_the_written_out_input_gradient_equals_autograds(seed, rows, shared):
             obs.expand(2, -1, -1) + 0.1 * torch.randn(2, *obs.shape, dtype=f64),
             act.expand(2, -1, -1),
         )
-    q, grad = irmirl.critic_with_input_grad(critic, obs, act, rows)
+    q, grad = common.critic_with_input_grad(critic, obs, act, rows)
     heads = [o.clone().requires_grad_() for o in (obs.expand(2, -1, -1), act.expand(2, -1, -1))]
     q_ref = critic(*heads)
     reference = torch.cat(torch.autograd.grad(q_ref[:, :rows].sum(), heads, create_graph=True), -1)[

@@ -43,7 +43,7 @@ class Steps:
 
     def __init__(self, script, monkeypatch):
         self.calls, self.step = [], 0
-        original = script.optimizer_step
+        original = common.optimizer_step
 
         def spy(optimizer, loss, params, max_grad_norm=0.0):
             lr = optimizer.param_groups[0]["lr"]
@@ -58,7 +58,7 @@ class Steps:
             })  # fmt: skip
             return before
 
-        monkeypatch.setattr(script, "optimizer_step", spy)
+        monkeypatch.setattr(common, "optimizer_step", spy)
 
     def of(self, optimizer):
         return [c for c in self.calls if c["optimizer"] is optimizer]

@@ -514,11 +514,11 @@ def test_train_step_draws_the_expert_batch_from_e_and_the_offline_batch_from_d(
 def test_optimizer_step_clips_the_gradient_norm():
     w = torch.nn.Parameter(torch.zeros(4))
     opt = torch.optim.SGD([w], lr=1.0)
-    recoil.optimizer_step(
+    common.optimizer_step(
         opt, (torch.tensor([300.0, 400.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=5.0
     )
     torch.testing.assert_close(w.detach(), torch.tensor([-3.0, -4.0, 0.0, 0.0]))  # norm 500 -> 5
-    recoil.optimizer_step(
+    common.optimizer_step(
         opt, (torch.tensor([3.0, 0.0, 0.0, 0.0]) * w).sum(), [w], max_grad_norm=0.0
     )
     torch.testing.assert_close(w.detach(), torch.tensor([-6.0, -4.0, 0.0, 0.0]))  # 0 = off

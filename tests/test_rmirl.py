@@ -314,7 +314,7 @@ def test_alpha_loss_drives_the_entropy_toward_its_target(entropy_vs_target):
     # one Adam step of the script's temperature module moves alpha the same way
     module = rmirl.LogAlpha(0.1).double()
     opt = torch.optim.Adam(module.parameters(), lr=1e-2)
-    rmirl.optimizer_step(
+    common.optimizer_step(
         opt, rmirl.alpha_loss(module.value, logp.detach(), target), [module.value], 1000.0
     )
     moved = module.value.exp().item() - 0.1

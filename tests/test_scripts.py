@@ -445,11 +445,11 @@ def test_the_penalty_skip_ab_times_both_sides_and_restores_the_decision(monkeypa
     )  # tools/bench/ is not a package
     from tools.bench import penalty_skip_ab
 
-    decide = script("irmirl").penalty_is_backpropagated
+    decide = common.penalty_is_backpropagated
     speeds = penalty_skip_ab.main(["--rounds", "1", "--steps", "3", "--rows", "2000"])
     assert set(speeds) == {"always backpropagated", "left out while flat"}
     assert all(len(v) == 1 and v[0] > 0 for v in speeds.values())
-    assert script("irmirl").penalty_is_backpropagated is decide
+    assert common.penalty_is_backpropagated is decide
 
 
 def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release(

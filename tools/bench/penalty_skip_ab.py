@@ -46,7 +46,7 @@ def main(argv=None):
     )  # fmt: skip
     run = irmirl.setup(args)
     means, step = common.RunningMeans(0), 0
-    skip = irmirl.penalty_is_backpropagated
+    skip = common.penalty_is_backpropagated
 
     def updates_per_second(n):
         nonlocal step
@@ -63,11 +63,11 @@ def main(argv=None):
     try:
         for i in range(a.rounds):
             for name, decide in sides.items():
-                irmirl.penalty_is_backpropagated = decide
+                common.penalty_is_backpropagated = decide
                 speeds[name].append(updates_per_second(a.steps))
             print(f"round {i + 1}: " + ", ".join(f"{n} {v[-1]:.1f}" for n, v in speeds.items()))
     finally:
-        irmirl.penalty_is_backpropagated = skip
+        common.penalty_is_backpropagated = skip
     ratios = [s / k for s, k in zip(*reversed(speeds.values()))]
     print(
         f"updates/s, {a.threads} thread(s), {torch.get_num_threads()} torch threads: "
