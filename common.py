@@ -1681,6 +1681,13 @@ class DynamicsEnsemble(nn.Module):
             for layer, c in zip(self.layers, DYNAMICS_WEIGHT_DECAYS)
         )
 
+    @torch.no_grad()
+    def fit_delta(self, delta):
+        """delta_mean and delta_std, the standardisation of the model's targets, from the
+        observed changes `delta` [rows, obs_dim]."""
+        self.delta_mean.copy_(delta.mean(0))
+        self.delta_std.copy_(delta.std(0).clamp_min(1e-6))
+
     def target(self, obs, next_obs):
         return (next_obs - obs - self.delta_mean) / self.delta_std
 
@@ -1784,9 +1791,7 @@ def train_dynamics(
         )
     perm = torch.randperm(n, device=obs.device)
     hold, train = perm[:n_hold], perm[n_hold:]
-    delta = next_obs - obs
-    model.delta_mean.copy_(delta[train].mean(0))
-    model.delta_std.copy_(delta[train].std(0).clamp_min(1e-6))
+    model.fit_delta((next_obs - obs)[train])
     target = model.target(obs, next_obs)
     members = model.layers[0].weight.shape[0]
     opt = torch.optim.Adam(model.parameters(), lr=lr, **adam_kwargs(obs.device))
@@ -2113,6 +2118,39 @@ def add_dynamics_args(parser):
     return g
 
 
+def add_model_args(parser, rollout_length, adv_steps):
+    """The flags of model rollouts and of the adversarial model update that irmirl.py and
+    rmirl.py share (one vocabulary; the two scripts' defaults differ in `rollout_length` and
+    `adv_steps`). Returns the two groups, for each script's own flags."""
+    # fmt: off
+    rollouts = parser.add_argument_group("model rollouts (Table 2, Appendix C)")
+    rollouts.add_argument("--rollout-batch-size", type=POSITIVE_INT, default=5000,
+                          help="start states per rollout refresh")
+    rollouts.add_argument("--rollout-length", type=POSITIVE_INT, default=rollout_length,
+                          help="model steps per rollout")
+    rollouts.add_argument("--rollout-every", type=POSITIVE_INT, default=250,
+                          help="refresh the rollout buffer every N steps")
+    rollouts.add_argument("--rollout-buffer-size", type=POSITIVE_INT, default=1_000_000,
+                          help="rollout transitions kept, first in first out (release: 1M)")
+    rollouts.add_argument("--obs-limit", type=POSITIVE_FLOAT, default=30.0,
+                          help="stop a rollout once any normalised |obs| > this, restart the row")
+    adversarial = parser.add_argument_group("dynamics ensemble: adversarial training (eq. 14-15)")
+    adversarial.add_argument("--adv-every", type=POSITIVE_INT, default=1000,
+                             help="adversarial model update every N steps")
+    adversarial.add_argument("--adv-steps", type=NON_NEGATIVE_INT, default=adv_steps,
+                             help="gradient steps per adversarial update")
+    adversarial.add_argument("--adv-batch-size", type=POSITIVE_INT, default=256,
+                             help="adversarial rollout rows and model-NLL rows per step")
+    adversarial.add_argument("--adv-weight", type=NON_NEGATIVE_FLOAT, default=0.05,
+                             help="1/lambda: weight of the adversarial REINFORCE term")
+    adversarial.add_argument("--adv-clip", type=POSITIVE_FLOAT, default=10.0,
+                             help="normalised advantages are clipped to [-adv-clip, adv-clip]")
+    adversarial.add_argument("--dynamics-lr", type=POSITIVE_FLOAT, default=1e-4,
+                             help="Adam learning rate of the adversarial update")
+    # fmt: on
+    return rollouts, adversarial
+
+
 def load_irl_data(args, device):
     """The data of a model-based IRL run, on `device`: --num-expert-trajs random full expert
     trajectories D^E (+ held-out ones), the suboptimal data D^S (at most --max-suboptimal rows,
@@ -2150,6 +2188,20 @@ def load_irl_data(args, device):
         for k in ("observations", "actions", "next_observations")
     }
     return data
+
+
+def model_based_run(args):
+    """The start of irmirl.py's and rmirl.py's setup: threads, device and seed, then
+    load_irl_data's data on the device, and with --use-terminals the env's termination rule."""
+    torch.set_num_threads(args.threads)
+    device = get_device(args.device)
+    set_seed(args.seed)
+    run = load_irl_data(args, device)
+    run.device = device
+    run.terminal_fn = (
+        termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
+    )
+    return run
 
 
 def check_dynamics_cache(parser, args):

@@ -78,35 +78,11 @@ def build_parser():
     g.add_argument("--gp-target", type=non_negative, default=None,
                    help="hinge target of ||grad_(s,a) Q||_inf (default: 600 "
                    "hopper/halfcheetah, 100 walker2d)")
-    g = p.add_argument_group("model rollouts (Table 2)")
-    g.add_argument("--rollout-batch-size", type=positive_int, default=5000,
-                   help="start states per rollout refresh")
-    g.add_argument("--rollout-length", type=positive_int, default=20,
-                   help="model steps per rollout")
-    g.add_argument("--rollout-every", type=positive_int, default=250,
-                   help="refresh the rollout buffer every N steps")
+    g, _ = common.add_model_args(p, rollout_length=20, adv_steps=50)  # Table 2
     g.add_argument("--model-retain-epochs", type=positive_int, default=5,
-                   help="epochs of rollouts the buffer keeps")
-    g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
-                   help="cap on the rollout buffer (release: 1M, which binds before "
-                   "5 epochs of rollouts)")
-    g.add_argument("--obs-limit", type=positive, default=30.0,
-                   help="stop a rollout once any normalised |obs| > this")
+                   help="epochs of rollouts the buffer keeps (--rollout-buffer-size binds first)")
     g.add_argument("--use-terminals", action="store_true",
                    help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
-    g = p.add_argument_group("dynamics ensemble: adversarial training (Table 2, eq. 14-15)")
-    g.add_argument("--adv-every", type=positive_int, default=1000,
-                   help="adversarial model update every N steps")
-    g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=50,
-                   help="gradient steps per adversarial update (release: 100)")
-    g.add_argument("--adv-batch-size", type=positive_int, default=256,
-                   help="adversarial rollout batch (and model-NLL batch)")
-    g.add_argument("--adv-weight", type=non_negative, default=0.05,
-                   help="1/lambda: weight of the adversarial REINFORCE term")
-    g.add_argument("--adv-clip", type=positive, default=10.0,
-                   help="normalised advantages are clipped to [-adv-clip, adv-clip]")
-    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
-                   help="Adam learning rate of the adversarial update")
     g = p.add_argument_group(
         "the paper or the authors' release (docs/irmirl.md's table; --release: all the release's)"
     )
@@ -479,16 +455,10 @@ BATCH_KEYS = ("observations", "actions", "next_observations", "terminals")
 def setup(args):
     """Data, networks, optimisers and the rollout buffer of a run (shared by main and benchmark).
     The dynamics ensemble is created here untrained; main pretrains or loads it."""
-    torch.set_num_threads(args.threads)
-    device = common.get_device(args.device)
-    common.set_seed(args.seed)
-    # D^E (10 random full trajectories), D^S, D^ES, obs statistics
-    run = common.load_irl_data(args, device)
-    run.device = device
+    # D^E (10 random full trajectories), D^S, D^ES, obs statistics, on the device
+    run = common.model_based_run(args)
+    device = run.device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = (
-        common.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
-    )
 
     run.actor = Actor(obs_dim, act_dim).to(device)
     run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(
@@ -683,9 +653,7 @@ def benchmark(args):
     and adversarial phases included at their periods, then each phase alone. The model is
     untrained but for the data's delta statistics, so that its rollouts stay in range."""
     run = setup(args)
-    delta = run.model_data["next_observations"] - run.model_data["observations"]
-    run.dynamics.delta_mean.copy_(delta.mean(0))
-    run.dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
+    run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
     means = common.RunningMeans()
     phases = [
         ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),

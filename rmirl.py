@@ -85,37 +85,11 @@ def build_parser():
                    help="hinge target of ||grad_(s,a) r||_inf at expert-rollout interpolations")
     g.add_argument("--reward-l2", type=non_negative, default=1e-5,
                    help="weight of sum ||psi||^2 / 2")
-    g = p.add_argument_group("model rollouts (Appendix C; the authors' release where it is silent)")
-    g.add_argument("--rollout-batch-size", type=positive_int, default=5000,
-                   help="start states per rollout refresh")
-    g.add_argument("--rollout-length", type=positive_int, default=40,
-                   help="model steps per rollout (the paper gives none for RMIRL; release: 40)")
-    g.add_argument("--rollout-every", type=positive_int, default=250,
-                   help="refresh the rollout buffer every N steps")
-    g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
-                   help="rollout transitions kept, first in first out (release: 1M, about "
-                   "the last 5 refreshes)")
-    g.add_argument("--obs-limit", type=positive, default=30.0,
-                   help="stop a rollout once any normalised |obs| > this, restart "
-                   "the row (Appendix C)")
-    g = p.add_argument_group("dynamics ensemble: adversarial training (eq. 14-15; values of "
-                             "the authors' release)")
-    g.add_argument("--adv-every", type=positive_int, default=1000,
-                   help="adversarial model update every N steps")
-    g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=100,
-                   help="gradient steps per adversarial update")
-    g.add_argument("--adv-batch-size", type=positive_int, default=256,
-                   help="adversarial rollout rows (half from expert states) and "
-                   "model-NLL rows per step")
+    # the paper gives no rollout length for RMIRL: the release's 40; its 100 adversarial steps
+    _, g = common.add_model_args(p, rollout_length=40, adv_steps=100)
     g.add_argument("--adv-rollout-length", type=positive_int, default=40,
                    help="model steps of the branched adversarial rollout before a "
                    "fresh batch of starts")
-    g.add_argument("--adv-weight", type=non_negative, default=0.05,
-                   help="1/lambda: weight of the adversarial REINFORCE term")
-    g.add_argument("--adv-clip", type=positive, default=10.0,
-                   help="normalised advantages are clipped to [-adv-clip, adv-clip]")
-    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
-                   help="Adam learning rate of the adversarial update")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/rmirl.md)")
     g.add_argument("--default-init-critic", dest="zero_init_critic", action="store_false",
                    help="PyTorch's default init for the last critic layer (release: "
@@ -456,16 +430,10 @@ BATCH_KEYS = ("observations", "actions", "next_observations", "terminals")
 def setup(args):
     """Data, networks, optimisers and the rollout buffer of a run (shared by main and benchmark).
     The dynamics ensemble is created here untrained; main pretrains or loads it."""
-    torch.set_num_threads(args.threads)
-    device = common.get_device(args.device)
-    common.set_seed(args.seed)
-    # D^E (10 random full trajectories), D^S, D^ES, obs statistics
-    run = common.load_irl_data(args, device)
-    run.device = device
+    # D^E (10 random full trajectories), D^S, D^ES, obs statistics, on the device
+    run = common.model_based_run(args)
+    device = run.device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = (
-        common.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
-    )
     run.target_entropy = -float(act_dim) if args.target_entropy is None else args.target_entropy
     # the data half of each policy batch: D^S (default) or D^ES with its terminal
     # flags (the release's T)
@@ -691,9 +659,7 @@ def benchmark(args):
     adversarial phases and reward steps included at their periods, then each phase alone. The
     model is untrained but for the data's delta statistics, so that its rollouts stay in range."""
     run = setup(args)
-    delta = run.model_data["next_observations"] - run.model_data["observations"]
-    run.dynamics.delta_mean.copy_(delta.mean(0))
-    run.dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
+    run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
     means = common.RunningMeans()
     alpha = run.log_alpha.value.detach().exp()
     phases = [
