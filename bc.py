@@ -161,8 +161,6 @@ def update(run, args):
 def main(args):
     """Setup, then the BC update for --total-steps in the run every script shares (common.train:
     logging, evaluation, checkpoints, resume)."""
-    if args.benchmark:
-        return benchmark(args)
     run = setup(args)
     means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {"actor": run.actor, "actor_opt": run.actor_opt, "metrics": means}
@@ -185,12 +183,6 @@ def main(args):
         evaluate=evaluate, flush=flush, model=lambda: {"actor": run.actor.state_dict()},
         dataset=args.expert_dataset,
     )  # fmt: skip
-
-
-def benchmark(args):
-    """--benchmark N (common.benchmark): updates/s of the training step, as main runs it."""
-    run = setup(args)
-    return common.benchmark("bc", run, args, lambda i: update(run, args))
 
 
 if __name__ == "__main__":

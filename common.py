@@ -1409,8 +1409,9 @@ def evaluate_policy(act, args, episodes, step, obs_mean, obs_std, device):
 
 # ---------------------------------------------------------------- the run around the algorithm
 def train(
-    script, args, run, modules, step, evaluate, flush=None, model=None, pretrain=None, dataset=None
-):
+    script, args, run, modules, step, evaluate, flush=None, model=None, pretrain=None, dataset=None,
+    phases=(),
+):  # fmt: skip
     """Every script's main around its algorithm: a run started, or resumed from --resume (then
     `modules`, each a state_dict holder by name, RunningMeans "metrics" included, come from the
     checkpoint), `pretrain()` before a fresh run (its metrics are the first row), the run folder
@@ -1419,7 +1420,10 @@ def train(
     every --eval-every steps `evaluate(episodes, i)`, every --checkpoint-every steps (default:
     each evaluation) the checkpoint; the final evaluation over --final-eval-episodes, and with
     --save-model the dict `model()` as model.pt. Evaluation and checkpoints stay out of
-    updates/s. Returns the final row."""
+    updates/s. Returns the final row. With --benchmark N: updates/s of `step` and `phases`
+    (benchmark), nothing written."""
+    if args.benchmark:
+        return benchmark(script, run, args, step, phases)
     means = modules["metrics"]
     flush = flush or means.flush
     start_step, first_row = 0, None
@@ -1476,7 +1480,7 @@ def pretraining_metrics(info):
 
 
 # ---------------------------------------------------------------- speed: --benchmark, --compile
-def benchmark(script, run, args, step, phases=(), note=""):
+def benchmark(script, run, args, step, phases=()):
     """--benchmark N of every script: updates/s of N calls of `step(i)`, i = 1..N (the training
     step main runs, its periodic phases included at their periods), after a 50-step warm-up; then
     each of `phases`, (name, key, period, fn), run once alone and amortised over its period; the
@@ -1501,7 +1505,7 @@ def benchmark(script, run, args, step, phases=(), note=""):
     every = "".join(f"; {name} every {period}" for name, _, period, _ in alone)
     print(
         f"{script} benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}{every}{note})"
+        f"({args.threads} threads, {run.device}{every})"
     )
     if alone:
         print(
@@ -1908,6 +1912,22 @@ def model_rollout(
     out = {k: torch.cat(v) for k, v in parts.items()}
     out["mean_length"] = out["observations"].shape[0] / trajectories
     return out
+
+
+def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio, mode="paper"):
+    """n draws from D^ES_kappa (Appendix B.3). Paper: each one an expert state with
+    probability kappa (--expert-ratio), otherwise a suboptimal state. Release: floor(n kappa)
+    expert states, the rest uniform over D^E U D^S, so that even kappa = 0 starts a share
+    |D^E| / (|D^E| + |D^S|) of the rollouts from expert states. Uniform within each set."""
+    device, n_e, n_s = expert_obs.device, expert_obs.shape[0], subopt_obs.shape[0]
+    if mode == "paper":
+        from_expert = torch.rand(n, device=device) < expert_ratio
+    else:
+        forced = torch.arange(n, device=device) < int(n * expert_ratio)
+        from_expert = forced | (torch.randint(0, n_e + n_s, (n,), device=device) < n_e)
+    e = expert_obs[torch.randint(0, n_e, (n,), device=device)]
+    s = subopt_obs[torch.randint(0, n_s, (n,), device=device)]
+    return torch.where(from_expert[:, None], e, s)
 
 
 class TransitionBuffer:

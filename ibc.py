@@ -429,8 +429,6 @@ def heldout_diagnostics(run):
 def main(args):
     """Setup, then train_step for --total-steps in the run every script shares (common.train:
     logging, evaluation, checkpoints, resume)."""
-    if args.benchmark:
-        return benchmark(args)
     run = setup(args)
     means = common.RunningMeans()  # the open log period travels with the checkpoint
     run.modules["metrics"] = means
@@ -447,13 +445,6 @@ def main(args):
         model=lambda: {"actor": run.actor.state_dict(), "energy": run.energy.state_dict()},
         dataset=args.expert_dataset,
     )  # fmt: skip
-
-
-def benchmark(args):
-    """--benchmark N (common.benchmark): updates/s of train_step, as main runs it."""
-    run = setup(args)
-    means = common.RunningMeans()
-    return common.benchmark("ibc", run, args, lambda i: train_step(run, args, means))
 
 
 if __name__ == "__main__":

@@ -432,28 +432,12 @@ def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=No
     return terms, next_obs
 
 
-def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio, mode="paper"):
-    """n draws from D^ES_kappa (Appendix B.3). Paper: each one an expert state with
-    probability kappa (--expert-ratio), otherwise a suboptimal state. Release: floor(n kappa)
-    expert states, the rest uniform over D^E U D^S, so that even kappa = 0 starts a share
-    |D^E| / (|D^E| + |D^S|) of the rollouts from expert states. Uniform within each set."""
-    device, n_e, n_s = expert_obs.device, expert_obs.shape[0], subopt_obs.shape[0]
-    if mode == "paper":
-        from_expert = torch.rand(n, device=device) < expert_ratio
-    else:
-        forced = torch.arange(n, device=device) < int(n * expert_ratio)
-        from_expert = forced | (torch.randint(0, n_e + n_s, (n,), device=device) < n_e)
-    e = expert_obs[torch.randint(0, n_e, (n,), device=device)]
-    s = subopt_obs[torch.randint(0, n_s, (n,), device=device)]
-    return torch.where(from_expert[:, None], e, s)
-
-
 # ---------------------------------------------------------------- the phases of Algorithm 1
 BATCH_KEYS = ("observations", "actions", "next_observations", "terminals")
 
 
 def setup(args):
-    """Data, networks, optimisers and the rollout buffer of a run (shared by main and benchmark).
+    """Data, networks, optimisers and the rollout buffer of a run (main runs it, --benchmark too).
     The dynamics ensemble is created here untrained; main pretrains or loads it."""
     # D^E (10 random full trajectories), D^S, D^ES, obs statistics, on the device
     run = common.model_based_run(args)
@@ -493,7 +477,7 @@ def setup(args):
 
 def start_states(run, args, n):
     expert, subopt = run.expert["observations"], run.subopt["observations"]
-    return mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)
+    return common.mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)
 
 
 def refresh_rollouts(run, args):
@@ -580,7 +564,7 @@ def evaluate(run, args, episodes, step):
 
 def train_step(run, args, step, means):
     """One iteration of Algorithm 1, its lines in order; per-step metrics go to `means`
-    (common.RunningMeans) without a host sync. main and benchmark both run this."""
+    (common.RunningMeans) without a host sync; --benchmark times it too."""
     # line 2: roll out pi in the model from D^ES_kappa into the rollout buffer
     if (step - 1) % args.rollout_every == 0 or run.rollout_buffer.size == 0:
         means.latest["rollout/mean_length"] = refresh_rollouts(run, args)
@@ -617,8 +601,6 @@ def train_step(run, args, step, means):
 def main(args):
     """Setup, dynamics pretraining (Appendix C), then Algorithm 1 (train_step) in the run every
     script shares (common.train: logging, evaluation, checkpoints, resume)."""
-    if args.benchmark:
-        return benchmark(args)
     run = setup(args)
     means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
@@ -640,26 +622,18 @@ def main(args):
         names = ("actor", "critic", "critic_target", "dynamics")
         return {"script": "irmirl"} | {k: modules[k].state_dict() for k in names}
 
+    if args.benchmark:  # an untrained model but for the data's delta statistics, to stay in range
+        run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
+    phases = [  # timed alone by --benchmark
+        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
+        ("adversarial phase", "adversarial", args.adv_every, lambda: adversarial_phase(run, args)),
+    ]
     return common.train(
         "irmirl", args, run, modules,
         step=lambda step: train_step(run, args, step, means),  # Algorithm 1, lines 2-8
         evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
-        flush=flush, model=model, pretrain=pretrain,
+        flush=flush, model=model, pretrain=pretrain, phases=phases,
     )  # fmt: skip
-
-
-def benchmark(args):
-    """--benchmark N (common.benchmark): updates/s of Algorithm 1's iterations, rollout refreshes
-    and adversarial phases included at their periods, then each phase alone. The model is
-    untrained but for the data's delta statistics, so that its rollouts stay in range."""
-    run = setup(args)
-    run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
-    means = common.RunningMeans()
-    phases = [
-        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
-        ("adversarial phase", "adversarial", args.adv_every, lambda: adversarial_phase(run, args)),
-    ]
-    return common.benchmark("irmirl", run, args, lambda i: train_step(run, args, i, means), phases)
 
 
 if __name__ == "__main__":

@@ -527,8 +527,6 @@ def evaluate(run, args, episodes, step):
 def main(args):
     """Setup, then train_step for --total-steps in the run every script shares (common.train:
     logging, evaluation, checkpoints, resume)."""
-    if args.benchmark:
-        return benchmark(args)
     run = setup(args)
     means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
@@ -546,19 +544,6 @@ def main(args):
         evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
         model=model,
     )  # fmt: skip
-
-
-def benchmark(args):
-    """--benchmark N (common.benchmark): updates/s of train_step, as main runs it."""
-    run = setup(args)
-    means = common.RunningMeans()
-    return common.benchmark(
-        "recoil",
-        run,
-        args,
-        lambda i: train_step(run, args, means),
-        note=f"; gradient penalty {'on' if args.gp_weight > 0 else 'off'}",
-    )
 
 
 if __name__ == "__main__":

@@ -414,21 +414,12 @@ def adversarial_loss_terms(
     return terms, next_obs
 
 
-def mixed_start_states(expert_obs, other_obs, n, expert_ratio):
-    """n start states: each an expert state with probability `expert_ratio`, otherwise one of
-    `other_obs` (the suboptimal states); uniform within each set."""
-    from_expert = torch.rand(n, device=expert_obs.device) < expert_ratio
-    e = expert_obs[torch.randint(0, expert_obs.shape[0], (n,), device=expert_obs.device)]
-    s = other_obs[torch.randint(0, other_obs.shape[0], (n,), device=other_obs.device)]
-    return torch.where(from_expert[:, None], e, s)
-
-
 # ---------------------------------------------------------------- the phases of the loop
 BATCH_KEYS = ("observations", "actions", "next_observations", "terminals")
 
 
 def setup(args):
-    """Data, networks, optimisers and the rollout buffer of a run (shared by main and benchmark).
+    """Data, networks, optimisers and the rollout buffer of a run (main runs it, --benchmark too).
     The dynamics ensemble is created here untrained; main pretrains or loads it."""
     # D^E (10 random full trajectories), D^S, D^ES, obs statistics, on the device
     run = common.model_based_run(args)
@@ -473,7 +464,7 @@ def setup(args):
 
 
 def start_states(run, args, n):
-    return mixed_start_states(
+    return common.mixed_start_states(
         run.expert["observations"], run.subopt["observations"], n, args.expert_ratio
     )
 
@@ -562,7 +553,7 @@ def evaluate(run, args, episodes, step):
 
 def train_step(run, args, step, means):
     """One iteration of the loop, its phases in the release's order; per-step metrics go to
-    `means` (common.RunningMeans) without a host sync. main and benchmark both run this."""
+    `means` (common.RunningMeans) without a host sync; --benchmark times it too."""
     # 1. every --rollout-every steps: roll the policy out in the model into the rollout buffer
     if (step - 1) % args.rollout_every == 0 or run.rollout_buffer.size == 0:
         means.latest["rollout/mean_length"] = refresh_rollouts(run, args)
@@ -621,8 +612,6 @@ def main(args):
     """Setup, dynamics pretraining (Appendix C; the same cached model as irmirl.py for the same
     data and flags), then the loop (train_step) in the run every script shares (common.train:
     logging, evaluation, checkpoints, resume)."""
-    if args.benchmark:
-        return benchmark(args)
     run = setup(args)
     means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
@@ -646,29 +635,25 @@ def main(args):
         names = ("actor", "critic", "critic_target", "reward", "dynamics")
         return {"script": "rmirl"} | {k: modules[k].state_dict() for k in names}
 
+    if args.benchmark:  # an untrained model but for the data's delta statistics, to stay in range
+        run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
+    alpha = run.log_alpha.value.detach().exp()
+    phases = [  # timed alone by --benchmark
+        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
+        (
+            "adversarial phase",
+            "adversarial",
+            args.adv_every,
+            lambda: adversarial_phase(run, args, alpha),
+        ),
+        ("reward step", "reward", args.reward_every, lambda: reward_phase(run, args)),
+    ]
     return common.train(
         "rmirl", args, run, modules,
         step=lambda step: train_step(run, args, step, means),
         evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
-        flush=flush, model=model, pretrain=pretrain,
+        flush=flush, model=model, pretrain=pretrain, phases=phases,
     )  # fmt: skip
-
-
-def benchmark(args):
-    """--benchmark N (common.benchmark): updates/s of the loop's iterations, rollout refreshes,
-    adversarial phases and reward steps included at their periods, then each phase alone. The
-    model is untrained but for the data's delta statistics, so that its rollouts stay in range."""
-    run = setup(args)
-    run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
-    means = common.RunningMeans()
-    alpha = run.log_alpha.value.detach().exp()
-    phases = [
-        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
-        ("adversarial phase", "adversarial", args.adv_every,
-         lambda: adversarial_phase(run, args, alpha)),
-        ("reward step", "reward", args.reward_every, lambda: reward_phase(run, args)),
-    ]  # fmt: skip
-    return common.benchmark("rmirl", run, args, lambda i: train_step(run, args, i, means), phases)
 
 
 if __name__ == "__main__":

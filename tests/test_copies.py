@@ -100,11 +100,10 @@ def test_every_break_of_the_mutation_tool_still_finds_its_source():
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     for script, breaks in tool.BREAKS.items():
-        source = open(os.path.join(ROOT, tool.source_file(script))).read()
-        for name, old, new in breaks:
-            assert old in source, (
-                f"break '{name}': its source is no longer in {tool.source_file(script)}"
-            )
+        for name, old, new, *file in breaks:
+            path = file[0] if file else tool.source_file(script)
+            source = open(os.path.join(ROOT, path)).read()
+            assert old in source, f"break '{name}': its source is no longer in {path}"
             assert old != new, f"break '{name}' changes nothing"
 
 

@@ -626,7 +626,7 @@ def test_critic_lr_cosine_schedule():
 def test_rollout_start_states_follow_the_expert_ratio(ratio):
     torch.manual_seed(0)
     expert, subopt = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
-    starts = irmirl.mixed_start_states(expert, subopt, 20_000, ratio)
+    starts = common.mixed_start_states(expert, subopt, 20_000, ratio)
     frac = (starts[:, 0] > 0).double().mean().item()
     assert frac == pytest.approx(ratio, abs=0.015)
 
@@ -637,7 +637,7 @@ def test_release_expert_ratio_forces_floor_n_kappa_expert_starts_and_draws_the_r
 ):
     torch.manual_seed(0)
     expert, subopt = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
-    starts = irmirl.mixed_start_states(expert, subopt, 20_000, ratio, mode="release")
+    starts = common.mixed_start_states(expert, subopt, 20_000, ratio, mode="release")
     assert (starts[: int(20_000 * ratio), 0] > 0).all()
     assert (starts[:, 0] > 0).double().mean().item() == pytest.approx(expected, abs=0.015)
 

@@ -517,7 +517,7 @@ def test_start_states_follow_the_expert_ratio(seed):
     expert, other = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
     for ratio in (0.0, 0.5, 1.0):
         frac = (
-            (rmirl.mixed_start_states(expert, other, 20_000, ratio)[:, 0] > 0)
+            (common.mixed_start_states(expert, other, 20_000, ratio)[:, 0] > 0)
             .double()
             .mean()
             .item()

@@ -88,11 +88,13 @@ IRMIRL_BREAKS = [
         "penalty, written-out gradient (--compile): a layer's SiLU slope dropped",
         "grad = torch.bmm(grad, layer.weight.transpose(1, 2)) * slope",
         "grad = torch.bmm(grad, layer.weight.transpose(1, 2))",
+        "common.py",
     ),
     (
         "penalty, written-out gradient (--compile): silu' taken as sigmoid",
         "slopes.append(s * (1 + h[..., :rows, :] * (1 - s)))",
         "slopes.append(s)",
+        "common.py",
     ),
     (
         "V(s') from the online critic",
@@ -146,11 +148,12 @@ IRMIRL_BREAKS = [
         "penalty left out while one row is past the hinge (any taken as all)",
         "return bool((norm.detach() > target).any())",
         "return bool((norm.detach() > target).all())",
+        "common.py",
     ),
     (
         "penalty left out against the wrong hinge",
-        "if penalty_is_backpropagated(norm, args.gp_target, explicit_grad):",
-        "if penalty_is_backpropagated(norm, 1000 * args.gp_target, explicit_grad):",
+        "if common.penalty_is_backpropagated(norm, args.gp_target, explicit_grad):",
+        "if common.penalty_is_backpropagated(norm, 1000 * args.gp_target, explicit_grad):",
     ),
     (
         "penalty: heads share one input (their gradients summed)",
@@ -161,11 +164,13 @@ IRMIRL_BREAKS = [
         "kappa: inverted",
         "from_expert = torch.rand(n, device=device) < expert_ratio",
         "from_expert = torch.rand(n, device=device) > expert_ratio",
+        "common.py",
     ),
     (
         "kappa: flag not wired",
-        "return mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)",
-        "return mixed_start_states(expert, subopt, n, 0.5, args.expert_ratio_mode)",
+        "return common.mixed_start_states(expert, subopt, n, args.expert_ratio, "
+        "args.expert_ratio_mode)",
+        "return common.mixed_start_states(expert, subopt, n, 0.5, args.expert_ratio_mode)",
     ),
     (
         "REINFORCE: no 1/(obs_dim+1)",
@@ -285,8 +290,9 @@ RMIRL_BREAKS = [
     ),
     (
         "kappa: inverted",
-        "from_expert = torch.rand(n, device=expert_obs.device) < expert_ratio",
-        "from_expert = torch.rand(n, device=expert_obs.device) > expert_ratio",
+        "from_expert = torch.rand(n, device=device) < expert_ratio",
+        "from_expert = torch.rand(n, device=device) > expert_ratio",
+        "common.py",
     ),
 ]
 
@@ -600,10 +606,11 @@ def main():
         shutil.copytree(ROOT / "tests", copy / "tests")
         shutil.copytree(ROOT / "tools", copy / "tools")
         shutil.copy(ROOT / "pyproject.toml", copy)
-        target = copy / source_file(script)
-        source = target.read_text()
         print("| break | tests that fail |\n|---|---|")
-        for name, old, new in [b for b in BREAKS[script] if word in b[0]]:
+        for name, old, new, *file in [b for b in BREAKS[script] if word in b[0]]:
+            # a break names its file where its code lives in common.py (the script calls it)
+            target = copy / (file[0] if file else source_file(script))
+            source = target.read_text()
             if old not in source:
                 sys.exit(
                     f"error: the source of '{name}' is no longer in {target.name}; update "
@@ -613,6 +620,7 @@ def main():
             cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=no", "-rf",
                    *TESTS.get(script, [f"tests/test_{script}.py"]), "-k", SELECT]  # fmt: skip
             out = subprocess.run(cmd, cwd=copy, capture_output=True, text=True).stdout
+            target.write_text(source)
             failed = sorted(
                 {
                     line.split("::")[1].split(" ")[0].split("[")[0]
