@@ -1,16 +1,14 @@
-"""RMIRL: robust model-based offline IRL with an explicit reward (Wei et al. 2023), the paper's
-baseline.
+"""RMIRL: robust model-based offline IRL with an explicit reward, the paper's baseline.
 
-Wei, Zeng, Hong, Xu, Liu & Hong (2023), "A Bayesian Approach to Robust Inverse Reinforcement
-Learning", as re-implemented by "Implicit vs. Explicit Offline Inverse Reinforcement Learning:
+Wei et al. (2023), "A Bayesian Approach to Robust Inverse Reinforcement Learning", as
+re-implemented by "Implicit vs. Explicit Offline Inverse Reinforcement Learning:
 A Credit Assignment Perspective" (eq. 2 and 9, eq. 14-15, Appendix C "RMIRL", Table 1). The
 explicit-reward twin of i-RMIRL (irmirl.py): a reward network r(s,a) is pushed up on 10 expert
 trajectories and down on rollouts of the policy in a learned dynamics ensemble (preference
 learning), SAC with automatic entropy tuning maximises that reward in the model (credit
 assignment), and the ensemble is trained adversarially against the policy's value with the
 reward in the REINFORCE advantage. Defaults: the paper's text where it speaks, the authors'
-release where it is silent; release-only choices are flags. Docs: docs/rmirl.md. Read
-`train_step` top to bottom: it is one iteration of the loop, its phases in order.
+release where it is silent. Docs: docs/rmirl.md. `train_step` is one iteration, in order.
 
     python rmirl.py --env hopper
     python rmirl.py --env hopper --total-steps 5000 --eval-episodes 2
@@ -426,8 +424,7 @@ def setup(args):
     device = run.device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
     run.target_entropy = -float(act_dim) if args.target_entropy is None else args.target_entropy
-    # the data half of each policy batch: D^S (default) or D^ES with its terminal
-    # flags (the release's T)
+    # the data half of each policy batch: D^S, or D^ES with its terminal flags (the release's T)
     data_sources = (run.expert, run.subopt) if args.policy_data_with_expert else (run.subopt,)
     run.policy_data = {k: torch.cat([s[k] for s in data_sources]) for k in BATCH_KEYS}
 
@@ -596,17 +593,6 @@ def train_step(run, args, step, means):
     means.add(losses | {"charts/entropy": -logp.mean(), "charts/alpha": alpha} | diagnostics)
 
 
-def flush_metrics(run, means, step):
-    """The log period's metrics in one host transfer per RunningMeans: the per-step ones and,
-    when the period held reward steps, the reward step's (averaged over those steps)."""
-    logged = means.flush(step)
-    if run.reward_means.count:
-        reward = run.reward_means.flush(step)
-        reward.pop("charts/updates_per_second")
-        logged |= reward
-    return logged
-
-
 # ---------------------------------------------------------------- training
 def main(args):
     """Setup, dynamics pretraining (Appendix C; the same cached model as irmirl.py for the same
@@ -628,8 +614,12 @@ def main(args):
         info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device, obs_stats)
         return common.pretraining_metrics(info)
 
-    def flush(step):
-        return flush_metrics(run, means, step) | {"rollout/buffer_size": run.rollout_buffer.size}
+    def flush(step):  # one host transfer per RunningMeans; the reward steps' if the period had any
+        logged = means.flush(step)
+        if run.reward_means.count:
+            reward = run.reward_means.flush(step)
+            logged |= {k: v for k, v in reward.items() if "per_second" not in k}
+        return logged | {"rollout/buffer_size": run.rollout_buffer.size}
 
     def model():  # tools/transfer.py reads the explicit reward r_psi(s,a) from here
         names = ("actor", "critic", "critic_target", "reward", "dynamics")
