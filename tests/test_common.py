@@ -441,6 +441,18 @@ def test_the_scripts_import_common_alone_and_tools_import_one_way():
     assert find_cycle(graph | {"common": set()}) is None
 
 
+def test_the_scripts_carry_the_algorithm_not_the_workshop():
+    """The brief's size (issue 45): irmirl.py and rmirl.py at most 650 lines, every script's
+    main at most 50 (the run around the algorithm is common.train)."""
+    for script in SCRIPTS:
+        with open(os.path.join(ROOT, f"{script}.py")) as f:
+            source = f.read()
+        if script in ("irmirl", "rmirl"):
+            assert len(source.splitlines()) <= 650, script
+        (main,) = [n for n in ast.parse(source).body if getattr(n, "name", None) == "main"]
+        assert main.end_lineno - main.lineno + 1 <= 50, script
+
+
 def test_installing_puts_no_module_on_a_users_path(tmp_path):
     """`pip install -e .` installs the dependencies and no module (pyproject: py-modules and
     packages empty): a generic top-level name (common, report, sweep) would shadow, or be
