@@ -1,6 +1,7 @@
 """tools/report.py: Table 1, Fig. 2, Fig. 3 and the cost table on fabricated run folders, the
 committed reports regenerated from their runs, its statistics, `tools/report.py curves`, and its
-command line (also as `tools/sweep.py report`). The report of real tiny sweeps is in test_sweep.py."""
+command line (also as `tools/sweep.py report`). The report of real tiny sweeps is in
+test_sweep.py."""
 
 import importlib.util
 import json
@@ -91,6 +92,96 @@ def fabricated(tmp_path):
                               50.0 * ratio + 10 / td if done else None, td_weight=td,
                               expert_ratio=ratio)  # fmt: skip
     return root
+
+
+def fabricate_swept(root, algo, env, dataset, seed, final, argv=(), saved=None, drop=()):
+    """A finished run of a sweep (sweep.json: its flags `argv`) whose args.json is what its
+    script writes, every flag at today's default but `argv`, then `saved` on top (values that
+    differ from today's defaults without the sweep naming them: a default changed since) and
+    without the flags in `drop` (added to the script after the run started)."""
+    fabricate(root, algo, env, dataset, seed, final)
+    key = f"{algo}-{env}-{dataset}-s{seed}"
+    argv = ["--env", env, "--dataset", dataset, "--seed", str(seed), *argv]
+    values = vars(sweep.parse_script_args(algo, argv)) | {"total_steps": 1000} | (saved or {})
+    (folder,) = (root / key).iterdir()
+    with open(folder / "args.json", "w") as f:
+        json.dump({k: v for k, v in values.items() if k not in drop}, f)
+    manifest = root / "sweep.json"
+    runs = json.loads(manifest.read_text())["runs"] if manifest.exists() else {}
+    runs[key] = {"algo": algo, "argv": argv}
+    manifest.write_text(json.dumps({"runs": runs, "commands": []}))
+
+
+FLAGS_LINE = (
+    "Non-default flags (each run's args.json against today's defaults, run control such as "
+    "--total-steps and --eval-every aside): "
+)
+
+
+def test_the_flags_line_lists_every_args_json_value_off_todays_defaults(tmp_path):
+    # two i-RMIRL seeds of one cell (the sweep gave both --critic-lr-anneal-epochs 15): seed 1's
+    # args.json also holds values the sweep did not set (a float, an int, a string, a switch and
+    # a store_false switch), run control and the --release preset, none of which is a setting
+    # of its own; BC, RMIRL and seed 2 lack flags added since (run control and the preset aside)
+    root = tmp_path / "runs"
+    anneal = ["--critic-lr-anneal-epochs", "15"]
+    saved = {"dynamics_pretrain_lr": 0.003, "bc_weight": 1.0, "adv_steps": 100,
+             "expert_ratio_mode": "release", "adv_entropy": True, "adv_dim_scale": False,
+             "eval_every": 123, "threads": 2, "release": True}  # fmt: skip
+    fabricate_swept(root, "irmirl", "hopper", "medium-replay", 1, 90.0, anneal, saved)
+    fabricate_swept(root, "irmirl", "hopper", "medium-replay", 2, 95.0, anneal,
+                    drop=("actor_grad_clip", "release", "no_progress"))  # fmt: skip
+    fabricate_swept(root, "bc", "hopper", "expert", 1, 99.0, drop=("grad_clip",))
+    fabricate_swept(root, "rmirl", "hopper", "medium-replay", 1, 80.0,
+                    drop=("dynamics_epoch_steps",))  # fmt: skip
+    result = report.build_report(str(root), reps=50, curve_reps=10)
+    (row,) = result["table1"]
+    cell = row["cells"]["irmirl"]
+    assert (cell["finished"], cell["config"]) == (2, {"critic_lr_anneal_epochs": 15})
+    lines = result["markdown"].splitlines()
+    assert [line for line in lines if line.startswith("Non-default flags")] == [
+        FLAGS_LINE + "i-RMIRL: --adv-entropy --adv-steps 100 --bc-weight 1 "
+        "--critic-lr-anneal-epochs 15 --dynamics-pretrain-lr 0.003 --expert-ratio-mode release "
+        "--no-adv-dim-scale; i-RMIRL: --critic-lr-anneal-epochs 15"
+    ]
+    assert [line for line in lines if line.startswith("Flags newer")] == [
+        "Flags newer than these runs (not in their args.json): BC: --grad-clip; RMIRL: "
+        "--dynamics-epoch-steps; i-RMIRL: --actor-grad-clip"
+    ]
+    assert result["flags"] == {"irmirl": [
+        "--adv-entropy --adv-steps 100 --bc-weight 1 --critic-lr-anneal-epochs 15 "
+        "--dynamics-pretrain-lr 0.003 --expert-ratio-mode release --no-adv-dim-scale",
+        "--critic-lr-anneal-epochs 15",
+    ]}  # fmt: skip
+
+
+def test_the_flags_line_says_none_and_names_no_newer_flags_where_runs_are_at_the_defaults(
+    tmp_path,
+):
+    root = tmp_path / "runs"
+    fabricate_swept(root, "recoil", "hopper", "medium-replay", 1, 90.0)
+    # a cell at today's defaults beside one that differs: each is named, "none" included
+    fabricate_swept(root, "irmirl", "hopper", "medium-replay", 1, 90.0)
+    md = report.build_report(str(root), reps=50, curve_reps=10)["markdown"]
+    assert FLAGS_LINE + "none\n" in md and "Flags newer" not in md
+    fabricate_swept(root, "irmirl", "hopper", "medium-replay", 2, 90.0,
+                    saved={"dynamics_pretrain_lr": 0.003})  # fmt: skip
+    md = report.build_report(str(root), reps=50, curve_reps=10)["markdown"]
+    assert FLAGS_LINE + "i-RMIRL: none; i-RMIRL: --dynamics-pretrain-lr 0.003\n" in md
+
+
+def test_flags_are_written_as_typed():
+    assert report.flag_text("irmirl", "adv_entropy", True) == "--adv-entropy"
+    assert report.flag_text("irmirl", "adv_dim_scale", False) == "--no-adv-dim-scale"
+    assert report.flag_text("irmirl", "td_weight", 2.0) == "--td-weight 2"
+    assert (
+        report.flag_text("irmirl", "dynamics_pretrain_lr", 3e-4) == "--dynamics-pretrain-lr 0.0003"
+    )
+    # an int as it is: :g would write 1e+06, which an int flag rejects
+    assert report.flag_text("irmirl", "adv_steps", 1000000) == "--adv-steps 1000000"
+    assert report.flags_text("irmirl", {"td_weight": 1.0, "adv_entropy": True}) == (
+        "--adv-entropy --td-weight 1"
+    )
 
 
 def test_a_run_whose_attempt_was_interrupted_is_reported_so_not_as_in_progress(tmp_path):
@@ -248,7 +339,8 @@ def test_fig2_lists_every_finished_run_with_its_falls_and_first_evaluation_near_
     assert "| 0.5 | 0.5 | 1 | 99.0 | 98.0 | 1 of 4 | 500 | 2.0 |" in per_run
     assert "| 0.5 | 0.5 | 2 | 89.0 | 69.0 | 2 of 4 | 1k | — |" in per_run
     assert "| 0.5 | 0 | 2 |" not in per_run  # not finished
-    # after the grids and their claims, which the README quotes (it does not quote this table)
+    # after the grids and their claims, which docs/results.md quotes from the caption to the
+    # flags line (this table comes after that line)
     assert md.index("Fig. 2's runs") > md.rindex("The paper's claims on this grid")
 
 
@@ -298,18 +390,34 @@ def test_report_tables_fig2_and_says_which_of_the_papers_claims_hold(fabricated)
     assert "| TD weight ↓, expert ratio → | 0 | 0.5 | 1 |" in md
     assert "| 0.5 | 20.0 | 95.0 | 70.0 |" in md and "| 2 | 5.0 †2/3 | 30.0 | 55.0 |" in md
     assert (
-        "- higher TD weight hurts (TD weight 0.5 → 2, per expert ratio): **holds** "
-        "(0: 20.0 → 5.0, 0.5: 95.0 → 30.0, 1: 70.0 → 55.0)" in md
+        "The paper's claims on this grid, each with the rule that decides it (**holds**: at every "
+        "expert ratio or TD weight it is read at; **holds at k of n**; **does not hold**: at "
+        "none):" in md
     )
     assert (
-        "- higher expert ratio helps (expert ratio 0 → 1, per TD weight): **holds** "
-        "(0.5: 20.0 → 70.0, 1: 10.0 → 60.0, 2: 5.0 → 55.0)" in md
+        "- higher TD weight hurts: at each expert ratio, the cell at TD weight 0.5 scores above "
+        "the cell at TD weight 2; **holds** (0: 20.0 → 5.0, 0.5: 95.0 → 30.0, 1: 70.0 → 55.0)" in md
+    )
+    assert (
+        "- higher expert ratio helps: at each TD weight, the cell at expert ratio 1 scores above "
+        "the cell at expert ratio 0; **holds** (0.5: 20.0 → 70.0, 1: 10.0 → 60.0, 2: 5.0 → 55.0)"
+        in md
     )
     # both ends drop by 15: the lowest ratio does not suffer more
     assert (
-        "- the lowest expert ratio suffers most from a high TD weight: **does not hold** "
-        "(drop from TD weight 0.5 to 2: 15.0 at ratio 0, 15.0 at ratio 1)" in md
+        "- the lowest expert ratio suffers most from a high TD weight: the drop from TD weight 0.5 "
+        "to 2 (the cell at 0.5 minus the cell at 2) at expert ratio 0 is above zero and above the "
+        "same drop at expert ratio 1 (the ratios between are not read); **does not hold** (drops: "
+        "15.0 at ratio 0, 15.0 at ratio 1; a negative drop is a gain)" in md
     )
+    # (2, 0) holds 2 seeds, every other cell 3: the caption says so, and that with fewer than
+    # 4 seeds a cell's IQM is their mean; the second reading says the final evaluation is in it
+    assert (
+        "Fig. 2, i-RMIRL on hopper medium-expert: D4RL-normalised IQM across seeds (2-3 per cell; "
+        "with fewer than 4 the IQM is their mean) of each run's final score (the IQM of its 30 "
+        "final evaluation episodes); † seeds finished / runs." in md
+    )
+    assert "over the second half of training (the final one included; IQM across seeds)" in md
 
 
 def grid(scores):
@@ -342,6 +450,13 @@ def test_fig2_trends_count_each_claim_where_it_holds_and_skip_missing_cells():
     # both drop, ratio 1 by more
     most = report.fig2_trends(grid([[60, 80, 95], [30, 70, 92], [50, 60, 40]]))[2]
     assert most["drops"] == {0.0: 10, 1.0: 55} and most["holds"] == 0
+    # both drop by as much: not more
+    most = report.fig2_trends(grid([[60, 80, 95], [30, 70, 92], [40, 60, 75]]))[2]
+    assert most["drops"] == {0.0: 20, 1.0: 20} and most["holds"] == 0
+    # the rule reads the lowest and highest TD weight at the lowest and highest ratio alone: the
+    # middle ratio's larger drop (80) and the middle TD weight's peak at ratio 0 change nothing
+    most = report.fig2_trends(grid([[60, 80, 95], [100, 70, 92], [50, 0, 90]]))[2]
+    assert most["drops"] == {0.0: 10, 1.0: 5} and most["holds"] == 1
     # a mixed grid, and a missing corner: the claims count only the pairs they can read
     hurts, helps = report.fig2_trends(grid([[None, 80, 95], [30, 70, 92], [5, 85, 99]]))
     assert (hurts["holds"], hurts["of"]) == (0, 2) and hurts["pairs"] == [
@@ -386,8 +501,7 @@ COMMITTED_SWEEPS = sorted(
 )
 # the reproductions, quoted whole; a one-off check (walker2d-anneal300-b0.05) only its table
 FULLY_QUOTED = {"fig2-hopper-b0.05", "hopper-b0.05", "table1-b0.01", "table1-b0.05", "table1-b0.1"}
-# docs/results.md quotes its runs.md (one row per finished run) as well, and the README its
-# score table
+# docs/results.md quotes its runs.md (one row per finished run) as well
 RUNS_QUOTED = {"table1-b0.1"}
 
 
@@ -399,8 +513,8 @@ def test_the_reproductions_are_committed_with_their_reports():
 def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     """The run folders committed under results/ give the committed table again, and
     docs/results.md quotes that table verbatim (a one-off check: its score table; for the
-    hopper sweep, the README its headline table and flags): no number there drifts from the
-    code or the runs."""
+    hopper sweep, the README its headline table and its flags): no number there drifts from
+    the code or the runs."""
     pytest.importorskip("rliable", reason='rliable is not installed (pip install -e ".[result]")')
     folder = os.path.join(ROOT, "results", sweep_name)
     with open(os.path.join(folder, "report", "table1.md")) as f:
@@ -416,20 +530,17 @@ def test_committed_reports_regenerate_and_are_the_readmes(sweep_name):
     assert quoted.count("|\n") >= 3 and quoted in docs
     if sweep_name in RUNS_QUOTED:
         assert runs.count("|\n") >= 3 and runs.strip() in docs
-        with open(os.path.join(ROOT, "README.md")) as f:
-            assert committed.split("\n\nAggregate:")[0] in f.read()
-    if "\nFig. 2, i-RMIRL on " in committed:  # a Fig. 2 sweep: both quote its grids and claims
+    if "\nFig. 2, i-RMIRL on " in committed:  # a Fig. 2 sweep: its grids and claims
         fig2 = committed[committed.index("Fig. 2, i-RMIRL") : committed.index("\n\nNon-default")]
-        for path in ("README.md", os.path.join("docs", "results.md")):
-            with open(os.path.join(ROOT, path)) as f:
-                assert fig2.count("|\n") >= 4 and fig2 in f.read(), path
+        assert fig2.count("|\n") >= 4 and fig2 in docs
     if sweep_name == "hopper-b0.05":  # the README quotes the headline table and its flags
         with open(os.path.join(ROOT, "README.md")) as f:
             readme = f.read()
         headline = committed.split("\n\nThe same runs on our normalisation")[0]
         assert headline.count("|\n") > 3 and headline in readme
-        flags = [line for line in committed.splitlines() if line.startswith("Non-default flags")]
-        assert len(flags) == 1 and flags[0] in readme
+        flags = [line for line in committed.splitlines()
+                 if line.startswith(("Non-default flags", "Flags newer"))]  # fmt: skip
+        assert len(flags) == 2 and all(line in readme for line in flags)
 
 
 def test_report_cost_scales_measured_speed_to_the_papers_steps(tmp_path):
@@ -480,8 +591,8 @@ def test_bootstrap_ci_brackets_the_point():
 
 # ---------------------------------------------------------------- the command line
 def test_report_py_and_sweep_py_report_write_the_same_files(fabricated, tmp_path):
-    """`python tools/report.py DIR` is the report's program; `python tools/sweep.py report DIR`, its old
-    name, runs the same program and writes the same files."""
+    """`python tools/report.py DIR` is the report's program; `python tools/sweep.py report DIR`,
+    its old name, runs the same program and writes the same files."""
     written = {}
     for name, program in (("report", ["tools/report.py"]), ("alias", ["tools/sweep.py", "report"])):
         out = tmp_path / name
@@ -506,8 +617,8 @@ def test_report_py_and_sweep_py_report_write_the_same_files(fabricated, tmp_path
         assert "| hopper | medium-expert |" in r.stdout and "wrote " in r.stdout
         written[name] = {f: (out / f).read_bytes() for f in ("table1.md", "report.json")}
     assert written["report"] == written["alias"]
-    r = subprocess.run([sys.executable, "tools/sweep.py", "report", str(tmp_path / "none")], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    r = subprocess.run([sys.executable, "tools/sweep.py", "report", str(tmp_path / "none")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert (
         r.returncode == 2
         and r.stderr.strip().startswith("error: ")
@@ -527,8 +638,8 @@ def curve_run(root, name, points):
 
 
 def test_curves_average_runs_that_share_a_label(tmp_path, capsys):
-    """`tools/report.py curves` (plot.py's curves before): one metric of given run folders, runs that
-    share a label averaged over the steps all of them logged; one-line errors otherwise."""
+    """`tools/report.py curves` (plot.py's curves before): one metric of given run folders, runs
+    that share a label averaged over the steps all of them logged; one-line errors otherwise."""
     a = curve_run(tmp_path, "a", [(10, 1.0), (20, 2.0), (30, 3.0)])
     b = curve_run(tmp_path, "b", [(10, 3.0), (20, 4.0)])
     out = tmp_path / "curves.png"

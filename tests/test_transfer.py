@@ -505,8 +505,9 @@ def test_bad_input_is_one_line_exit_2_nothing_written(irl_runs, tmp_path, capsys
 
 
 def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path, capsys):
-    """`tools/report.py transfer` puts each run's final true-reward scores in the row of the reward SAC
-    maximised, and every zero-shot policy's scores in the second table, as the runs logged them."""
+    """`tools/report.py transfer` puts each run's final true-reward scores in the row of the reward
+    SAC maximised, beside the IRL run a learned reward came from, and every zero-shot policy's
+    scores in the second table, beside the run of that policy, as the runs logged them."""
     from tools import report
 
     out = str(tmp_path / "runs")
@@ -534,27 +535,33 @@ def test_report_tables_each_reward_and_each_zero_shot_policy(irl_runs, tmp_path,
     table = {}
     for line in markdown.splitlines():
         cells = [c.strip() for c in line.strip("|").split("|")]
-        if len(cells) == 11 and cells[0] == "hopper":
+        if len(cells) == 12 and cells[0] == "hopper":
             table[cells[2]] = cells
     for label, final in finals.items():
         cells = table[label]
-        assert cells[1] == "torso-mass=1.5" and cells[4] == "60"
-        assert cells[5:8] == [f"{final[f'eval/{k}']:.1f}" for k in
+        assert cells[1] == "torso-mass=1.5" and cells[5] == "60"
+        assert cells[6:9] == [f"{final[f'eval/{k}']:.1f}" for k in
                               ("return", "normalized_score", "d4rl_normalized_score")]  # fmt: skip
     learned = finals["i-RMIRL's implicit reward"]
-    assert table["i-RMIRL's implicit reward"][9] == f"{learned['eval/reward_return']:.1f}"
-    assert table["the true reward (the ceiling)"][9] == "-"  # SAC maximised the true return
-    assert table["the true reward (the ceiling)"][3] == "2"
+    irl_run, bc_run = (os.path.basename(irl_runs[k]) for k in ("irmirl", "bc"))
+    assert table["i-RMIRL's implicit reward"][3] == irl_run
+    assert table["i-RMIRL's implicit reward"][10] == f"{learned['eval/reward_return']:.1f}"
+    assert table["the true reward (the ceiling)"][3] == "-"  # no IRL run's reward
+    assert table["the true reward (the ceiling)"][10] == "-"  # SAC maximised the true return
+    assert table["the true reward (the ceiling)"][4] == "2"
     alive = table["a constant alive bonus (the floor)"]
-    assert alive[4] == "60 (at 30)" and alive[5:8] == ["-", "-", "-"]
-    assert alive[8] == f"{unfinished_at_30:.1f} (30)"  # its periodic evaluation stays
+    assert alive[5] == "60 (at 30)" and alive[6:9] == ["-", "-", "-"]
+    assert alive[9] == f"{unfinished_at_30:.1f} (30)"  # its periodic evaluation stays
     zero = {}
     for line in markdown.splitlines():
         cells = [c.strip() for c in line.strip("|").split("|")]
-        if len(cells) == 7 and cells[0] == "hopper":
-            zero[(cells[2], cells[3])] = cells[4:]
-    for policy, name in (("the shipped expert", "expert"), ("i-RMIRL", "irmirl"), ("BC", "bc")):
-        assert zero[(policy, "1")] == [
+        if len(cells) == 8 and cells[0] == "hopper":
+            zero[(cells[2], cells[4])] = cells[3:4] + cells[5:]
+    for policy, name, run in (
+        ("the shipped expert", "expert", "data/hopper"), ("i-RMIRL", "irmirl", irl_run),
+        ("BC", "bc", bc_run),
+    ):  # fmt: skip
+        assert zero[(policy, "1")] == [run] + [
             f"{learned[f'zero_shot/{name}/{k}']:.1f}"
             for k in ("return", "normalized_score", "d4rl_normalized_score")
         ]
@@ -582,7 +589,7 @@ def test_transfer_curve_labels_name_the_shift_where_the_runs_differ_in_it():
 
 def test_the_committed_transfer_report_regenerates_and_is_the_docs():
     """results/transfer-hopper's runs give its committed transfer.md again, and docs/transfer.md
-    quotes it verbatim (the README its SAC table): no number there drifts from the runs."""
+    quotes it verbatim (docs/results.md its SAC table): no number there drifts from the runs."""
     from tools import report
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -592,6 +599,6 @@ def test_the_committed_transfer_report_regenerates_and_is_the_docs():
     assert report.transfer_markdown(report.transfer_runs(folder)).strip() == committed
     with open(os.path.join(root, "docs", "transfer.md")) as f:
         assert committed in f.read()
-    sac_table = committed.split("\n\n")[0]  # the README quotes the SAC rows
-    with open(os.path.join(root, "README.md")) as f:
+    sac_table = committed.split("\n\n")[0]  # docs/results.md quotes the SAC rows
+    with open(os.path.join(root, "docs", "results.md")) as f:
         assert sac_table.count("| hopper |") >= 4 and sac_table in f.read()

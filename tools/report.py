@@ -1,23 +1,25 @@
 """The report of a sweep, or of any folder of run folders: Table 1, Fig. 2, Fig. 3, the cost table.
 
-    python tools/report.py runs/sweep-table1-b0.01             # table1.md, report.json, fig2.png,
-                                                         # fig3.png in .../report
-    python tools/report.py results/hopper-b0.05 --no-figures   # the tables alone (no matplotlib needed)
-    python tools/report.py curves runs/irmirl-hopper-* --out curves.png  # any metric of given run folders
+    python tools/report.py runs/sweep-table1-b0.01   # table1.md, report.json, fig2.png,
+                                                     # fig3.png in .../report
+    python tools/report.py results/hopper-b0.05 --no-figures   # the tables alone (no matplotlib)
+    python tools/report.py curves runs/irmirl-hopper-* --out curves.png  # a metric of run folders
     python tools/report.py curves runs/a runs/b --metric eval/d4rl_normalized_score \\
         --label i-RMIRL --label BC
-    python tools/report.py transfer results/transfer-hopper   # tools/transfer.py's runs: transfer.md, .png
+    python tools/report.py transfer results/transfer-hopper   # tools/transfer.py's runs
 
 It reads what the runs wrote: a sweep's sweep.json (its runs, started or not), each run
 folder's args.json (what it was started with) and metrics.jsonl (common.read_metrics), and the
-sweep's status.json (wall times). Table 1: per cell the mean and std over seeds of each run's
-final IQM, the paper's numbers beside them; the aggregate IQM with a stratified bootstrap CI
-(rliable, else bootstrap_iqm_ci); Fig. 2, i-RMIRL's TD weight x expert ratio grid; Fig. 3, the
-learning curves of Table 1's settings; the cost of the full-length Table 1 at the logged speeds.
-`curves` plots one metric of given run folders against the step, runs sharing a label averaged
-(e.g. seeds), the band their min-max; `transfer` tables tools/transfer.py's runs (what SAC maximised,
-its true-reward scores in the shifted env, the zero-shot policies). `python tools/sweep.py report ...`
-is the same program.
+sweep's status.json (wall times). Table 1: per cell the mean and population std over seeds of
+each run's final IQM, the paper's numbers beside them, and every flag of its runs' args.json that
+differs from today's defaults; the aggregate IQM with a stratified bootstrap CI (rliable, else
+bootstrap_iqm_ci); Fig. 2, i-RMIRL's TD weight x expert ratio grid and the rule deciding each of
+the paper's claims on it; Fig. 3, the learning curves of Table 1's settings; the cost of the
+full-length Table 1 at the logged speeds. `curves` plots one metric of given run folders against
+the step, runs sharing a label averaged (e.g. seeds), the band their min-max; `transfer` tables
+tools/transfer.py's runs (transfer.md, transfer.png: what SAC maximised and the IRL run its
+learned reward came from, its true-reward scores in the shifted env, the zero-shot policies and
+their runs). `python tools/sweep.py report ...` is the same program.
 Figures need matplotlib (pip install -e ".[report]"). Docs: docs/sweep.md.
 """
 
@@ -113,20 +115,67 @@ RUN_CONTROL = {
 _defaults = {}
 
 
+def script_defaults(algo, env):
+    """Today's value of each flag of `algo`.py for `env` (some defaults depend on the env)."""
+    if (algo, env) not in _defaults:
+        _defaults[(algo, env)] = vars(parse_script_args(algo, ["--env", env]))
+    return _defaults[(algo, env)]
+
+
+def presets(algo):
+    # a preset (irmirl.py --release) is recorded as the flags it set, each on its own: naming it
+    # beside them would claim flags that a run overrode back to their defaults
+    return set(script_parser(algo).presets)
+
+
 def run_config(algo, values, named=None):
     """The flags of a run that differ from its script's defaults (for its env), run control aside;
-    with `named`, only those (the flags its sweep gave it)."""
-    if (algo, values["env"]) not in _defaults:
-        _defaults[(algo, values["env"])] = vars(parse_script_args(algo, ["--env", values["env"]]))
-    defaults = _defaults[(algo, values["env"])]
+    with `named`, only those (the flags its sweep gave it: its cell), else all but presets."""
+    defaults = script_defaults(algo, values["env"])
     return {
         k: v
         for k, v in sorted(values.items())
         if k not in RUN_CONTROL
+        and (named is not None or k not in presets(algo))
         and k in defaults
         and v != defaults[k]
         and (named is None or k in named)
     }
+
+
+def newer_flags(algo, values):
+    """The flags of `algo`.py today that a run's args.json lacks (added since it started): what
+    it ran is their behaviour before they existed, which their default need not be."""
+    defaults = script_defaults(algo, values["env"])
+    return sorted(k for k in defaults if k not in values and k not in RUN_CONTROL | presets(algo))
+
+
+def option(algo, dest, value=None):
+    """The command-line flag of `dest`: the switch that sets `value` where one does (a
+    store_false switch is --no-...), else the flag that takes it."""
+    actions = [a for a in script_parser(algo).actions if a.dest == dest and a.option_strings]
+    switch = [a for a in actions if a.nargs == 0 and type(value) is bool and a.const is value]
+    chosen = (switch or [a for a in actions if a.nargs != 0] or actions or [None])[0]
+    if chosen is None:
+        return "--" + dest.replace("_", "-")
+    return next((o for o in chosen.option_strings if o.startswith("--")), chosen.option_strings[0])
+
+
+def flag_text(algo, dest, value):
+    """One flag as it is typed: a switch bare, a float with :g, an int as it is (:g would write
+    1000000 as 1e+06, which an int flag rejects), a list's items after the flag."""
+    flag = option(algo, dest, value)
+    actions = [a for a in script_parser(algo).actions if a.dest == dest]
+    if type(value) is bool and any(a.nargs == 0 and a.const is value for a in actions):
+        return flag
+    items = value if isinstance(value, (list, tuple)) else [value]
+    return " ".join([flag] + [f"{v:g}" if type(v) is float else str(v) for v in items])
+
+
+def flags_text(algo, config):
+    """{dest: value} as a command line of `algo`.py, flags sorted by name."""
+    ordered = sorted(config.items(), key=lambda kv: option(algo, kv[0], kv[1]))
+    return " ".join(flag_text(algo, k, v) for k, v in ordered)
 
 
 def saved_args(folder):
@@ -150,7 +199,7 @@ def collect_runs(sweep_dir):
     expected = read_manifest(sweep_dir)["runs"]
     runs, seen = [], set()
 
-    def add(key, algo, folder, values, out=None, named=None):
+    def add(key, algo, folder, values, out=None, named=None, saved=True):
         rows = read_metrics(folder)
         final = rows.get(values["total_steps"], {})
         status = (
@@ -174,7 +223,9 @@ def collect_runs(sweep_dir):
         runs.append({
             "key": key, "algo": algo, "env": values["env"], "seed": values["seed"],
             "dataset": None if algo in IGNORES_DATASET else dataset_tag(values["dataset"]),
-            "config": run_config(algo, values, named), "total_steps": values["total_steps"],
+            "config": run_config(algo, values, named), "flags": run_config(algo, values),
+            "newer_flags": newer_flags(algo, values) if saved else [],
+            "total_steps": values["total_steps"],
             "final_eval_episodes": values["final_eval_episodes"],
             "status": status, "folder": folder,
             "final": final.get(SCORE) if status == "finished" else None,
@@ -190,9 +241,18 @@ def collect_runs(sweep_dir):
         folder = run_folder(os.path.join(sweep_dir, key))
         # what the run was started with; a run not started yet, what it will be. Its setting: the
         # flags its sweep gave it (a default may have changed since, which its args.json shows)
-        values = saved_args(folder) or vars(parse_script_args(spec["algo"], spec["argv"]))
+        saved = saved_args(folder)
+        values = saved or vars(parse_script_args(spec["algo"], spec["argv"]))
         named = named_flags(spec["algo"], spec["argv"])
-        add(key, spec["algo"], folder, values, os.path.join(sweep_dir, key), named)
+        add(
+            key,
+            spec["algo"],
+            folder,
+            values,
+            os.path.join(sweep_dir, key),
+            named,
+            saved is not None,
+        )
     for parent, dirs, files in os.walk(sweep_dir):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
         name = os.path.basename(parent)
@@ -393,10 +453,53 @@ def build_report(sweep_dir, reps=2000, curve_reps=500, workers=(1, 8, 24, 72)):
         "fig3": fig3_data(used, curve_reps),
         "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
     }  # fmt: skip
+    report |= run_flags(used, algos)
     report["cost"] = cost_data(runs, workers)
     report["markdown"] = table_markdown(report, algos)
     report["runs_markdown"] = runs_markdown(runs)
     return report
+
+
+def run_flags(used, algos):
+    """Per algorithm of the table, what its runs' args.json hold beyond today's defaults (each
+    distinct set once, in flag syntax; "" for runs at the defaults) and the flags newer than any
+    of its runs. A cell is grouped on the flags its sweep gave it, so a default that changed
+    since the runs shows here alone."""
+    flags, newer = {}, {}
+    for algo in algos:
+        runs = [r for key, group in used.items() if key[0] == algo for r in group]
+        texts = sorted({flags_text(algo, r["flags"]) for r in runs})
+        if any(texts):
+            flags[algo] = texts
+        dests = {d for r in runs for d in r["newer_flags"]}
+        if dests:
+            newer[algo] = sorted(option(algo, d) for d in dests)
+    return {"flags": flags, "newer_flags": newer}
+
+
+def flags_markdown(report, algos):
+    listed = "; ".join(
+        f"{ALGO_NAMES[a]}: {text or 'none'}" for a in algos for text in report["flags"].get(a, [])
+    )
+    lines = [
+        "",
+        "Non-default flags (each run's args.json against today's defaults, run control such as "
+        f"--total-steps and --eval-every aside): {listed or 'none'}",
+    ]
+    if report["newer_flags"]:
+        newer = "; ".join(
+            f"{ALGO_NAMES[a]}: {' '.join(report['newer_flags'][a])}"
+            for a in algos
+            if a in report["newer_flags"]
+        )
+        lines += ["", f"Flags newer than these runs (not in their args.json): {newer}"]
+    return lines
+
+
+def seeds_per_cell(counts):
+    """'3', or '1-2' where cells differ: how many finished seeds each mean is over."""
+    counts = sorted(counts) or [0]
+    return str(counts[0]) if counts[0] == counts[-1] else f"{counts[0]}-{counts[-1]}"
 
 
 def cost_data(runs, workers):
@@ -499,10 +602,14 @@ def table_markdown(report, algos):
         }
     )
     episodes = sorted({r["final_eval_episodes"] for r in report["runs"]})
+    seeds = seeds_per_cell(
+        c["finished"] for row in report["table1"] for c in row["cells"].values() if c["runs"]
+    )
     lines = [
-        "D4RL-normalised score: mean ± std over seeds of each run's IQM over its "
-        f"{'/'.join(map(str, episodes))} final evaluation episodes; the paper's Table 1 in "
-        f"parentheses. Training steps: {', '.join(map(str, steps))}.",
+        f"D4RL-normalised score: mean ± population std (ddof 0) over seeds ({seeds} per cell) of "
+        f"each run's IQM over its {'/'.join(map(str, episodes))} final evaluation episodes; in "
+        "parentheses the paper's Table 1 (mean ± std over 3 seeds). Training steps: "
+        f"{', '.join(map(str, steps))}.",
         "",
         "| Environment | Dataset | " + " | ".join(ALGO_NAMES[a] for a in algos) + " |",
         "|---|---|" + "---:|" * len(algos),
@@ -541,17 +648,7 @@ def table_markdown(report, algos):
                 f"- `{r['key']}`: {r['status']}"
                 + (f" (step {r['last_step']})" if r["last_step"] else "")
             )
-    configs = {
-        (ALGO_NAMES[a], json.dumps(c["config"]))
-        for row in report["table1"]
-        for a, c in row["cells"].items()
-        if c["config"]
-    }
-    if configs:
-        lines += [
-            "",
-            "Non-default flags in the table: " + "; ".join(f"{a}: {c}" for a, c in sorted(configs)),
-        ]
+    lines += flags_markdown(report, algos)
     lines += fig2_per_run_markdown(report)
     lines += cost_markdown(report["cost"])
     return "\n".join(lines) + "\n"
@@ -564,7 +661,8 @@ def ours_markdown(report, algos):
     names = " | ".join(ALGO_NAMES[a] for a in algos)
     lines = ["",
              "The same runs on our normalisation (100 = our expert's deterministic return, 0 = "
-             "random actions), and our expert on D4RL's scale:", "",
+             "random actions; mean ± population std over seeds as above), and our expert on "
+             "D4RL's scale:", "",
              f"| Environment | Dataset | our expert, D4RL-normalised | {names} |",
              "|---|---|---:|" + "---:|" * len(algos)]  # fmt: skip
     for row in report["table1"]:
@@ -713,6 +811,7 @@ def fig2_data(groups):
             "iqm": common.iqm(scores) if scores else None,
             "late": common.iqm(late) if late else None,
             "finished": len(scores), "runs": len(group), "per_run": per_run,
+            "final_eval_episodes": sorted({r["final_eval_episodes"] for r in group}),
         }  # fmt: skip
     best = {}
     for (env, dataset, base), grid in grids.items():
@@ -782,18 +881,26 @@ def fig2_markdown(report):
     claims on it: which hold, with the numbers they rest on."""
     lines = []
     for g in report["fig2"]:
-        flags = f" (other non-default flags: {g['other_flags']})" if g["other_flags"] else ""
+        other = flags_text("irmirl", g["other_flags"])
+        flags = f" (other non-default flags: {other})" if other else ""
+        finished = [c["finished"] for c in g["cells"]]
+        # common.iqm trims int(n / 4) seeds from each end: none of fewer than 4
+        mean = "; with fewer than 4 the IQM is their mean" if min(finished) < 4 else ""
+        episodes = sorted({e for c in g["cells"] for e in c["final_eval_episodes"]})
         lines += [
             "",
             f"Fig. 2, i-RMIRL on {g['env']} {g['dataset']}{flags}: D4RL-normalised IQM across "
-            "seeds of each run's final score (IQM of its final episodes); † seeds finished / runs.",
+            f"seeds ({seeds_per_cell(finished)} per cell{mean}) of each run's final score (the "
+            f"IQM of its {'/'.join(map(str, episodes))} final evaluation episodes); † seeds "
+            "finished / runs.",
         ]
         lines += fig2_runs_per_cell(g)
         lines += fig2_grid_markdown(g, "iqm")
         lines += [
             "",
             "The same grid by each run's mean evaluation score over the second half of training "
-            "(IQM across seeds), which one dip at the final evaluation does not decide:",
+            "(the final one included; IQM across seeds), which one dip at the final evaluation "
+            "does not decide:",
         ]
         lines += fig2_grid_markdown(g, "late")
     return lines
@@ -864,7 +971,13 @@ def fig2_grid_markdown(g, value):
                 mark = "" if c["finished"] == c["runs"] else f" †{c['finished']}/{c['runs']}"
                 row.append(f"{c[value]:.1f}{mark}")
         lines.append(f"| {t:g} | " + " | ".join(row) + " |")
-    lines += ["", "The paper's claims on this grid:"]
+    lines += [
+        "",
+        "The paper's claims on this grid, each with the rule that decides it (**holds**: at every "
+        "expert ratio or TD weight it is read at; **holds at k of n**; **does not hold**: at "
+        "none):",
+    ]
+    lo_td, hi_td = g["td_weight"][0], g["td_weight"][-1]
     for tr in fig2_trends(g):
         verdict = (
             "holds"
@@ -874,17 +987,23 @@ def fig2_grid_markdown(g, value):
         if "drops" in tr:
             (lo, d_lo), (hi, d_hi) = tr["drops"].items()
             lines.append(
-                f"- {tr['claim']}: **{verdict}** (drop from TD weight {g['td_weight'][0]:g} "
-                f"to {g['td_weight'][-1]:g}: {d_lo:.1f} at ratio {lo:g}, {d_hi:.1f} at "
-                f"ratio {hi:g})"
+                f"- {tr['claim']}: the drop from TD weight {lo_td:g} to {hi_td:g} (the cell at "
+                f"{lo_td:g} minus the cell at {hi_td:g}) at expert ratio {lo:g} is above zero and "
+                f"above the same drop at expert ratio {hi:g} (the ratios between are not read); "
+                f"**{verdict}** (drops: {d_lo:.1f} at ratio {lo:g}, {d_hi:.1f} at ratio {hi:g}; "
+                "a negative drop is a gain)"
             )
         else:
             names = {"td_weight": "TD weight", "expert_ratio": "expert ratio"}
-            per = names[tr["per"]]
+            moved, per = names[tr["moved"]], names[tr["per"]]
+            # the rule names the end of the moved flag the claim expects to score higher first
+            better, worse = (
+                (tr["from"], tr["to"]) if tr["moved"] == "td_weight" else (tr["to"], tr["from"])
+            )
             numbers = ", ".join(f"{f:g}: {a:.1f} → {b:.1f}" for f, a, b in tr["pairs"])
             lines.append(
-                f"- {tr['claim']} ({names[tr['moved']]} {tr['from']:g} → "
-                f"{tr['to']:g}, per {per}): **{verdict}** ({numbers})"
+                f"- {tr['claim']}: at each {per}, the cell at {moved} {better:g} scores above the "
+                f"cell at {moved} {worse:g}; **{verdict}** ({numbers})"
             )
     return lines
 
@@ -1065,7 +1184,7 @@ def curves_main(args):
     return args.out
 
 
-# ================================================================ reward transfer (tools/transfer.py)
+# ========================================================= reward transfer (tools/transfer.py)
 TRANSFER_REWARDS = {
     "true": "the true reward (the ceiling)",
     "alive": "a constant alive bonus (the floor)",
@@ -1075,6 +1194,12 @@ TRANSFER_REWARDS = {
 }
 ZERO_SHOT_POLICIES = {"expert": "the shipped expert", "bc": "BC", "irmirl": "i-RMIRL",
                       "rmirl": "RMIRL", "recoil": "RECOIL"}  # fmt: skip
+IRL_POLICIES = ("irmirl", "rmirl", "recoil")
+
+
+def run_name(path):
+    """A run folder's name (the last part of its path), or None."""
+    return os.path.basename(os.path.normpath(path)) if path else None
 
 
 def transfer_runs(folder):
@@ -1092,10 +1217,20 @@ def transfer_runs(folder):
         # a learned reward is named by the script of its run (its zero-shot policy)
         label = shift["reward"]
         if label == "learned":
-            label = next(iter(zero & {"irmirl", "rmirl", "recoil"}), "learned")
+            label = next(iter(zero & set(IRL_POLICIES)), "learned")
+        irl_run, bc_run = (run_name(args.get(k)) for k in ("run", "bc_run"))
+        # each zero-shot policy's run: the shipped snapshot, --bc-run's, the IRL run's own
+        policy_runs = {p: irl_run for p in zero & set(IRL_POLICIES)} | {
+            "expert": f"data/{shift['env']}"
+        }
+        if bc_run:
+            policy_runs["bc"] = bc_run
         runs.append(
             dict(name=name, label=label, env=shift["env"], shift=shift["shift"], seed=args["seed"],
-                 total_steps=args["total_steps"], rows=rows)
+                 total_steps=args["total_steps"], rows=rows, policy_runs=policy_runs,
+                 # a --reward true or alive run given --run evaluates that run's policy zero-shot
+                 # but maximises no reward of it
+                 reward_run=irl_run if shift["reward"] == "learned" else None)
         )  # fmt: skip
     order = list(TRANSFER_REWARDS) + ["none", "learned"]
     return sorted(runs, key=lambda r: (r["env"], str(r["shift"]), _index(order, r["label"])))
@@ -1119,9 +1254,10 @@ def transfer_markdown(runs):
     scores of every policy the runs evaluated there."""
     shift = shift_text
     lines = [
-        "| env | shift | SAC maximises | seed | env steps | true return | normalised | D4RL "
-        "| best periodic normalised (step) | return under its reward | updates/s |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| env | shift | SAC maximises | the reward's IRL run | seed | env steps | true return "
+        "| normalised | D4RL | best periodic normalised (step) | return under its reward "
+        "| updates/s |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     zero_shot = {}
     for run in runs:
@@ -1129,7 +1265,10 @@ def transfer_markdown(runs):
         for k, v in rows.get(0, {}).items():
             if k.startswith("zero_shot/"):
                 _, policy, metric = k.split("/")
-                zero_shot.setdefault((run["env"], shift(run), run["seed"], policy), {})[metric] = v
+                # the policy's run in the key: two IRL runs' policies are two rows, not one
+                where = run["policy_runs"].get(policy, "-")
+                row_key = (run["env"], shift(run), run["seed"], policy, where)
+                zero_shot.setdefault(row_key, {})[metric] = v
         if run["label"] == "none":
             continue
         last = max(rows) if rows else 0
@@ -1142,7 +1281,8 @@ def transfer_markdown(runs):
         steps = _steps(run["total_steps"]) + ("" if final else f" (at {_steps(last)})")
         lines.append(
             f"| {run['env']} | {shift(run)} | {TRANSFER_REWARDS.get(run['label'], run['label'])} "
-            f"| {run['seed']} | {steps} | {_one(final, 'eval/return')} "
+            f"| {run['reward_run'] or '-'} | {run['seed']} | {steps} "
+            f"| {_one(final, 'eval/return')} "
             f"| {_one(final, 'eval/normalized_score')} "
             f"| {_one(final, 'eval/d4rl_normalized_score')} "
             f"| {f'{best[0]:.1f} ({_steps(best[1])})' if best else '-'} "
@@ -1151,14 +1291,16 @@ def transfer_markdown(runs):
         )
     lines += [
         "",
-        "| env | shift | zero-shot policy | seed | true return | normalised | D4RL |",
-        "|---|---|---|---:|---:|---:|---:|",
+        "| env | shift | zero-shot policy | the policy's run | seed | true return | normalised "
+        "| D4RL |",
+        "|---|---|---|---|---:|---:|---:|---:|",
     ]
-    for (env, shifted, seed, policy), m in sorted(
-        zero_shot.items(), key=lambda kv: (kv[0][:3], _index(list(ZERO_SHOT_POLICIES), kv[0][3]))
+    for (env, shifted, seed, policy, where), m in sorted(
+        zero_shot.items(),
+        key=lambda kv: (kv[0][:3], _index(list(ZERO_SHOT_POLICIES), kv[0][3]), kv[0][4]),
     ):
         lines.append(
-            f"| {env} | {shifted} | {ZERO_SHOT_POLICIES.get(policy, policy)} | {seed} "
+            f"| {env} | {shifted} | {ZERO_SHOT_POLICIES.get(policy, policy)} | {where} | {seed} "
             f"| {m['return']:.1f} "
             f"| {m['normalized_score']:.1f} | {m['d4rl_normalized_score']:.1f} |"
         )
