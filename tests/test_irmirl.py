@@ -587,7 +587,7 @@ def test_compiled_losses_equal_the_eager_ones():
     args = tiny_args("--gp-target", "0.005")
     params = list(critic.parameters())
     results = []
-    for fn in (irmirl.critic_loss_terms, irmirl.compiled(irmirl.critic_loss_terms, "default")):
+    for fn in (irmirl.critic_loss_terms, common.compiled(irmirl.critic_loss_terms, "default")):
         torch.manual_seed(5)
         with torch._inductor.config.patch(fallback_random=True):  # eager's random numbers
             terms, diagnostics = fn(critic, target, actor, expert, rollout, args)
@@ -601,7 +601,7 @@ def test_compiled_losses_equal_the_eager_ones():
         torch.testing.assert_close(g, r, rtol=1e-9, atol=1e-12)
     obs = expert["observations"]
     actor_losses = []
-    for fn in (irmirl.policy_loss_terms, irmirl.compiled(irmirl.policy_loss_terms, "default")):
+    for fn in (irmirl.policy_loss_terms, common.compiled(irmirl.policy_loss_terms, "default")):
         torch.manual_seed(6)
         with torch._inductor.config.patch(fallback_random=True):
             actor_losses.append(fn(actor, critic, obs, args)[0])
