@@ -1357,17 +1357,19 @@ def sample_batch(
 # ---------------------------------------------------------------- evaluation
 @torch.no_grad()
 def evaluate(policy, env, episodes, seed, obs_mean, obs_std, device):
-    """Run `episodes` episodes at once (one batched policy call per step).
+    """The one evaluation engine: `episodes` episodes at once (one batched policy call per step),
+    env i reset with seed + i.
 
-    `policy(obs_tensor) -> action tensor` gets normalised observations and must
-    act deterministically. Returns a dict with per-episode `returns`,
-    `normalized` (our reference) and `d4rl_normalized` (D4RL's reference)."""
+    `policy(obs_tensor) -> action tensor` gets observations normalised with (obs_mean, obs_std),
+    or raw ones when they are None. The scripts' evaluations act deterministically; the measured
+    returns of a shipped snapshot (tools/datasets.py) sample, as the datasets do. Returns a dict
+    with per-episode `returns`, `normalized` (our reference) and `d4rl_normalized` (D4RL's)."""
     envs = [make_env(env) for _ in range(episodes)]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
     alive = np.ones(episodes, bool)
     returns = np.zeros(episodes)
-    mean = torch.as_tensor(obs_mean, device=device)
-    std = torch.as_tensor(obs_std, device=device)
+    mean = torch.as_tensor(0.0 if obs_mean is None else obs_mean, device=device)
+    std = torch.as_tensor(1.0 if obs_std is None else obs_std, device=device)
     while alive.any():
         idx = np.flatnonzero(alive)
         o = (torch.as_tensor(obs[idx], dtype=torch.float32, device=device) - mean) / std

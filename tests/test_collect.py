@@ -564,14 +564,19 @@ def test_rollout_switches_policy_at_the_schedules_env_step():
     assert (actions[:150] == 0.5).all() and (actions[150:] == -0.5).all()
 
 
-def test_rollout_episode_mode_runs_exactly_that_many_episodes():
-    returns = datasets.evaluate_returns(
-        "hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3
-    )
-    again = datasets.evaluate_returns(
-        "hopper", None, episodes=5, seed=np.random.SeedSequence(1), num_envs=3
-    )
+def test_a_snapshots_returns_are_common_evaluates_episodes_the_same_twice(monkeypatch):
+    """The builder measures a snapshot's returns with the scripts' evaluation engine
+    (common.evaluate, on raw observations): exactly `episodes` of them, the same for the same
+    seed, other ones for another."""
+    calls = []
+    real = common.evaluate
+    monkeypatch.setattr(common, "evaluate", lambda *a: calls.append(a) or real(*a))
+    returns = datasets.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1))
+    again = datasets.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(1))
+    other = datasets.evaluate_returns("hopper", None, episodes=5, seed=np.random.SeedSequence(2))
     assert returns.shape == (5,) and np.array_equal(returns, again)
+    assert not np.array_equal(returns, other)
+    assert len(calls) == 3 and calls[0][4] is None and calls[0][5] is None
 
 
 def test_medium_replay_follows_the_shipped_schedule(shipped, tmp_path):

@@ -321,12 +321,27 @@ def rollout(
             e.close()
 
 
-def evaluate_returns(env, policy, episodes, seed, deterministic=False, num_envs=NUM_ENVS):
-    """Returns of `episodes` episodes of `policy` (None = uniform random), vectorised."""
-    eps = rollout(
-        env, [(0, policy)], seed, episodes=episodes, num_envs=num_envs, deterministic=deterministic
+def evaluate_returns(env, policy, episodes, seed, deterministic=False):
+    """Returns of `episodes` episodes of a snapshot `policy` (None = uniform random actions) on
+    raw observations, by common.evaluate (the scripts' engine too). Env seeds, uniform actions
+    and the actor's noise come from `seed`."""
+    rng = np.random.default_rng(seed)
+    noise = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    probe = make_env(env)
+    low, high = (
+        probe.action_space.low.astype(np.float32),
+        probe.action_space.high.astype(np.float32),
     )
-    return np.array([ep["rewards"].sum(dtype=np.float64) for ep in eps])
+    probe.close()
+
+    def act(obs):
+        if policy is None:
+            return torch.as_tensor(rng.uniform(low, high, size=(obs.shape[0], low.size)))
+        return policy.act(obs, True) if deterministic else policy.sample(obs, generator=noise)[0]
+
+    first_seed = int(rng.integers(2**31))
+    cpu = torch.device("cpu")
+    return common.evaluate(act, env, episodes, first_seed, None, None, cpu)["returns"]
 
 
 def _concat(episodes, rows):
