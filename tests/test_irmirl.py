@@ -264,7 +264,7 @@ def test_leaving_out_a_flat_hinge_changes_no_bit_of_a_training_run(
     networks, optimisers, buffers, generator) of the same run that always backpropagates it."""
     real, decided = common.penalty_is_backpropagated, []
     monkeypatch.setattr(
-        irmirl, "penalty_is_backpropagated", lambda *a: decided.append(real(*a)) or decided[-1]
+        common, "penalty_is_backpropagated", lambda *a: decided.append(real(*a)) or decided[-1]
     )
     flags = ("--gp-target", "600", "--total-steps", "20", "--checkpoint-every", "20")
     cache = tmp_path / "cache"
