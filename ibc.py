@@ -13,8 +13,6 @@ No reward, no TD term, no target network, no suboptimal data. Docs: docs/ibc.md.
 """
 
 import math
-import os
-import time
 from types import SimpleNamespace
 
 import torch
@@ -25,7 +23,7 @@ import common
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -208,32 +206,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul
-    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
-    Q head)."""
-
-    def __init__(self, members, in_features, out_features):
-        super().__init__()
-        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(
-            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
-        )
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x, members=None):
-        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
-        tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (
-            (self.weight, self.bias)
-            if members is None
-            else (self.weight[members], self.bias[members])
-        )
-        if x.dim() == 2:
-            x = x.expand(weight.shape[0], -1, -1)
-        return torch.baddbmm(bias, x, weight)
-
-
 class Critic(nn.Module):
     """`heads` independent Q(s, a) networks, 3x256 SiLU, evaluated together: one batched
     matmul per layer (EnsembleLinear, one member per head). Output [heads, batch]."""
@@ -242,7 +214,7 @@ class Critic(nn.Module):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
         self.layers = nn.ModuleList(
-            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+            common.EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
         )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
@@ -407,17 +379,6 @@ def setup(args):
     return run
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def train_step(run, args, means):
     """One iteration, in the release's order: the actor step on expert states, then the energy
     step on a fresh expert batch with negatives from the updated policy. Per-step metrics go
@@ -428,7 +389,7 @@ def train_step(run, args, means):
         "observations"
     ]
     loss_actor, logp = policy_loss_terms(run.actor, run.energy, obs, alpha, args, run.generator)
-    actor_norm = optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
+    actor_norm = common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     metrics = {"losses/actor": loss_actor, "charts/entropy": -logp.mean(), "charts/alpha": alpha}
     if args.auto_alpha:
         loss_alpha = alpha_loss(run.log_alpha.value, logp, run.target_entropy)
@@ -443,7 +404,7 @@ def train_step(run, args, means):
     terms, diagnostics = energy_loss_terms(
         run.energy, run.actor, batch, run.bounds, args, run.generator
     )
-    energy_norm = optimizer_step(
+    energy_norm = common.optimizer_step(
         run.energy_opt, terms["energy_total"], run.energy_params, args.grad_clip
     )
     losses = {f"losses/{k}": v for k, v in terms.items()}
@@ -466,105 +427,24 @@ def heldout_diagnostics(run):
 
 
 def main(args):
-    if args.benchmark:
-        return benchmark(args)
+    """Setup, then train_step for --total-steps in the run every script shares (common.train:
+    logging, evaluation, checkpoints, resume)."""
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     run.modules["metrics"] = means
-    start_step = (
-        common.load_training_state(args.resume, run.modules, run.generator, args)
-        if args.resume
-        else 0
-    )
-    run_dir = common.run_dir_for(args, "ibc", dataset=args.expert_dataset)
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    # ---- training loop: losses stay on the device; the host syncs once per log period
-    bar = common.progress(args.total_steps, start_step, f"ibc {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, means)
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = means.flush(step) | heldout_diagnostics(run)
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = common.evaluate_policy(
-                    run.actor.act,
-                    args,
-                    args.eval_episodes,
-                    step,
-                    run.obs_mean,
-                    run.obs_std,
-                    run.device,
-                )
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"),
-                    step,
-                    run.modules,
-                    run.generator,
-                    **saved,
-                )
-        bar.update(1)
-    bar.close()
-
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | common.evaluate_policy(
-        run.actor.act,
-        args,
-        args.final_eval_episodes,
-        args.total_steps,
-        run.obs_mean,
-        run.obs_std,
-        run.device,
-    )
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "actor": run.actor.state_dict(),
-                "energy": run.energy.state_dict(),
-                "obs_mean": run.obs_mean,
-                "obs_std": run.obs_std,
-                "args": vars(args),
-            },
+    def evaluate(episodes, step):
+        return common.evaluate_policy(
+            run.actor.act, args, episodes, step, run.obs_mean, run.obs_std, run.device
         )
-    print(
-        f"ibc {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final
 
-
-def benchmark(args):
-    """--benchmark N: updates/s of N training steps (train_step, as main runs it) after a
-    50-step warm-up; writes nothing."""
-    run = setup(args)
-    means = common.RunningMeans(0)
-    for _ in range(50):  # warm-up: allocator, thread pool
-        train_step(run, args, means)
-    means.flush(50)
-    start = time.perf_counter()
-    for _ in range(args.benchmark):
-        train_step(run, args, means)
-    means.flush(args.benchmark)  # waits for the queued device work before the clock stops
-    ups = args.benchmark / (time.perf_counter() - start)
-    print(
-        f"ibc benchmark {args.env}: {ups:.1f} updates/s, {args.benchmark} steps, {args.threads} "
-        f"threads, {run.device}"
-    )
-    return {"charts/updates_per_second": ups}
+    return common.train(
+        "ibc", args, run, run.modules,
+        step=lambda step: train_step(run, args, means), evaluate=evaluate,
+        flush=lambda step: means.flush(step) | heldout_diagnostics(run),
+        model=lambda: {"actor": run.actor.state_dict(), "energy": run.energy.state_dict()},
+        dataset=args.expert_dataset,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

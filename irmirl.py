@@ -15,8 +15,6 @@ Docs: docs/irmirl.md. Read `main` top to bottom: its loop is Algorithm 1, line b
 
 import copy
 import math
-import os
-import time
 
 import numpy as np
 import torch
@@ -24,7 +22,15 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import dynamics
+
+# --release: the release's value of each switch between the paper's text and the release (the
+# values it trains with, docs/irmirl.md's table; where the paper is silent the default is already
+# the release's), and its adversarial steps per phase (Table 2: 50)
+RELEASE = {
+    "expert_ratio_mode": "release", "adv_dim_scale": True, "model_nll_members": "elites",
+    "adv_q_clip": True, "adv_entropy": True, "bc_weight": 1.0, "separate_td_batch": True,
+    "zero_init_critic": True, "grad_clip": 1000.0, "actor_grad_clip": 0.0, "adv_steps": 100,
+}  # fmt: skip
 
 # gradient-penalty targets of the authors' release, per env (Appendix C: a target that is
 # too small hurts; walker2d needs the tighter one)
@@ -32,7 +38,7 @@ GP_TARGETS = {"hopper": 600.0, "halfcheetah": 600.0, "walker2d": 100.0}
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -72,36 +78,20 @@ def build_parser():
     g.add_argument("--gp-target", type=non_negative, default=None,
                    help="hinge target of ||grad_(s,a) Q||_inf (default: 600 "
                    "hopper/halfcheetah, 100 walker2d)")
-    g = p.add_argument_group("model rollouts (Table 2)")
-    g.add_argument("--rollout-batch-size", type=positive_int, default=5000,
-                   help="start states per rollout refresh")
-    g.add_argument("--rollout-length", type=positive_int, default=20,
-                   help="model steps per rollout")
-    g.add_argument("--rollout-every", type=positive_int, default=250,
-                   help="refresh the rollout buffer every N steps")
+    g, _ = common.add_model_args(p, rollout_length=20, adv_steps=50)  # Table 2
     g.add_argument("--model-retain-epochs", type=positive_int, default=5,
-                   help="epochs of rollouts the buffer keeps")
-    g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
-                   help="cap on the rollout buffer (release: 1M, which binds before "
-                   "5 epochs of rollouts)")
+                   help="epochs of rollouts the buffer keeps (--rollout-buffer-size binds first)")
+    g.add_argument("--use-terminals", action="store_true",
+                   help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
+    g = p.add_argument_group(
+        "the paper or the authors' release (docs/irmirl.md's table; --release: all the release's)"
+    )
+    p.add_preset(g, "--release", RELEASE,
+                 help="the authors' release's choice on every switch of this group, and its 100 "
+                 "adversarial steps (a flag given here too keeps its own value)")
     g.add_argument("--expert-ratio-mode", default="paper", choices=["paper", "release"],
                    help="paper: each start is an expert state w.p. kappa; release: floor(n kappa) "
                    "expert starts, the rest from expert + suboptimal states")
-    g.add_argument("--obs-limit", type=positive, default=30.0,
-                   help="stop a rollout once any normalised |obs| > this")
-    g.add_argument("--use-terminals", action="store_true",
-                   help="stop rollouts and cut V(s') at env terminations (paper: off, it hurts)")
-    g = p.add_argument_group("dynamics ensemble: adversarial training (Table 2, eq. 14-15)")
-    g.add_argument("--adv-every", type=positive_int, default=1000,
-                   help="adversarial model update every N steps")
-    g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=50,
-                   help="gradient steps per adversarial update (release: 100)")
-    g.add_argument("--adv-batch-size", type=positive_int, default=256,
-                   help="adversarial rollout batch (and model-NLL batch)")
-    g.add_argument("--adv-weight", type=non_negative, default=0.05,
-                   help="1/lambda: weight of the adversarial REINFORCE term")
-    g.add_argument("--adv-clip", type=positive, default=10.0,
-                   help="normalised advantages are clipped to [-adv-clip, adv-clip]")
     g.add_argument("--no-adv-dim-scale", dest="adv_dim_scale", action="store_false",
                    help="do not divide the REINFORCE term by obs_dim + 1 (the release divides; "
                    "the paper is silent)")
@@ -114,9 +104,6 @@ def build_parser():
     g.add_argument("--adv-entropy", action="store_true",
                    help="advantage gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), as the "
                    "release (eq. 15: none)")
-    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
-                   help="Adam learning rate of the adversarial update")
-    g = p.add_argument_group("authors' release, not in the paper text (see docs/irmirl.md)")
     g.add_argument("--bc-weight", type=non_negative, default=0.0,
                    help="extra implicit-BC term -(E_E[Q(s,a_E)] - E_E[Q(s,pi(s))]) (release: 1)")
     g.add_argument("--separate-td-batch", action="store_true",
@@ -131,12 +118,12 @@ def build_parser():
                    help="gradient-norm clip of the actor update (release: none, "
                    "unlike its RMIRL; 0 = off)")
     g = p.add_argument_group("speed")
-    g.add_argument("--compile", default="off", choices=COMPILE_MODES,
+    g.add_argument("--compile", default="off", choices=common.COMPILE_MODES,
                    help="torch.compile the critic and actor losses in this mode "
                    "(docs/irmirl.md: no gain on an idle CPU core, ~40 s to compile; "
                    "reduce-overhead adds CUDA graphs)")
     # fmt: on
-    dynamics.add_dynamics_args(p)
+    common.add_dynamics_args(p)
     p.checks.append(default_gp_target)
     return p
 
@@ -272,32 +259,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul
-    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
-    Q head)."""
-
-    def __init__(self, members, in_features, out_features):
-        super().__init__()
-        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(
-            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
-        )
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x, members=None):
-        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
-        tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (
-            (self.weight, self.bias)
-            if members is None
-            else (self.weight[members], self.bias[members])
-        )
-        if x.dim() == 2:
-            x = x.expand(weight.shape[0], -1, -1)
-        return torch.baddbmm(bias, x, weight)
-
-
 class Critic(nn.Module):
     """`heads` independent Q(s, a) networks, 3x256 SiLU, evaluated together: one batched
     matmul per layer (EnsembleLinear, one member per head). Output [heads, batch]."""
@@ -306,7 +267,7 @@ class Critic(nn.Module):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
         self.layers = nn.ModuleList(
-            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+            common.EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
         )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
@@ -321,39 +282,6 @@ class Critic(nn.Module):
 
 
 # ---------------------------------------------------------------- objectives on batches
-def critic_with_input_grad(critic, obs, act, rows):
-    """(Q [heads, batch], dQ/d(s,a) [heads, rows, obs+act dims] of each head at the first
-    `rows` rows): backpropagation written forward through the critic's SiLU layers, with
-    silu'(h) = s (1 + h (1 - s)), s = sigmoid(h). It equals autograd.grad(create_graph=True)
-    (tests), but its graph is first-order, which torch.compile can trace and fuse (--compile);
-    a double backward it refuses."""
-    x = torch.cat([obs, act], -1)
-    slopes = []
-    for layer in critic.layers[:-1]:
-        h = layer(x)
-        x = F.silu(h)
-        s = torch.sigmoid(h[..., :rows, :])
-        slopes.append(s * (1 + h[..., :rows, :] * (1 - s)))
-    last = critic.layers[-1]
-    grad = last.weight.transpose(1, 2) * slopes[-1]  # dQ/dh of the last hidden layer
-    for layer, slope in zip(critic.layers[-2:0:-1], slopes[-2::-1]):
-        grad = torch.bmm(grad, layer.weight.transpose(1, 2)) * slope
-    return last(x).squeeze(-1), torch.bmm(grad, critic.layers[0].weight.transpose(1, 2))
-
-
-def penalty_is_backpropagated(norm, target, compiling):
-    """Whether the hinge penalty's double backward runs this step. The hinge and its gradient
-    are exactly zero until some row's ||dQ/d(s,a)||_inf passes the target (the gradient norms
-    stay below it in most steps of the hopper, halfcheetah and walker2d runs of results/), so
-    leaving it out of the loss then changes no parameter gradient by a single bit, and saves
-    the double backward (~40% of the critic step's matmul work, docs/irmirl.md). Deciding needs
-    the norm on the host: free on a CPU, a stall of the queue on an accelerator and a graph break
-    under torch.compile, which therefore always backpropagate it."""
-    if compiling or norm.device.type != "cpu":
-        return True
-    return bool((norm.detach() > target).any())
-
-
 def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_batch=None):
     """Eq. 13 (negated), every term separately, from ONE critic forward over the rows
     [expert | rollout | the release's separate TD rows | expert states with policy actions]
@@ -402,7 +330,7 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
         heads = critic.layers[0].weight.shape[0]
         obs, act = (x.expand(heads, -1, -1).clone().requires_grad_(True) for x in (obs, act))
     if explicit_grad:
-        q, grad_input = critic_with_input_grad(critic, obs, act, n)
+        q, grad_input = common.critic_with_input_grad(critic, obs, act, n)
     else:
         q = critic(obs, act)
     sizes = [n_expert, n_rollout, td_next.shape[0] if separate else 0, bc_obs.shape[0]]
@@ -426,7 +354,7 @@ def critic_loss_terms(critic, critic_target, actor, expert, rollout, args, td_ba
             grad_obs, grad_act = torch.autograd.grad(q[:, :n].sum(), (obs, act), create_graph=True)
             norm = torch.maximum(grad_obs[:, :n].abs().amax(-1), grad_act[:, :n].abs().amax(-1))
         terms["gradient_penalty"] = hinge_gradient_penalty(norm, args.gp_target)
-        if penalty_is_backpropagated(norm, args.gp_target, explicit_grad):
+        if common.penalty_is_backpropagated(norm, args.gp_target, explicit_grad):
             total = total + args.gp_weight * terms["gradient_penalty"]
         diagnostics["values/grad_inf_norm"] = norm.detach().mean()
     terms["critic_total"] = total
@@ -484,11 +412,11 @@ def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=No
         if terminal_fn is not None:
             q_next = q_next * (~terminal_fn(next_obs)).float()
         advantage = normalise_advantage(model_advantage(q_next, q_now, args.gamma), args.adv_clip)
-    log_m = dynamics.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, elites)
+    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, elites)
     # the release divides the surrogate by the model's output size (obs_dim + its reward head)
     scale = args.adv_weight / (obs_dim + 1) if args.adv_dim_scale else args.adv_weight
     target = model.target(data["observations"], data["next_observations"])
-    nll = dynamics.dynamics_nll(
+    nll = common.dynamics_nll(
         mean[:, n:],
         logvar[:, n:],
         target,
@@ -504,48 +432,26 @@ def adversarial_loss_terms(model, actor, critic, obs, data, args, terminal_fn=No
     return terms, next_obs
 
 
-def mixed_start_states(expert_obs, subopt_obs, n, expert_ratio, mode="paper"):
-    """n draws from D^ES_kappa (Appendix B.3). Paper: each one an expert state with
-    probability kappa (--expert-ratio), otherwise a suboptimal state. Release: floor(n kappa)
-    expert states, the rest uniform over D^E U D^S, so that even kappa = 0 starts a share
-    |D^E| / (|D^E| + |D^S|) of the rollouts from expert states. Uniform within each set."""
-    device, n_e, n_s = expert_obs.device, expert_obs.shape[0], subopt_obs.shape[0]
-    if mode == "paper":
-        from_expert = torch.rand(n, device=device) < expert_ratio
-    else:
-        forced = torch.arange(n, device=device) < int(n * expert_ratio)
-        from_expert = forced | (torch.randint(0, n_e + n_s, (n,), device=device) < n_e)
-    e = expert_obs[torch.randint(0, n_e, (n,), device=device)]
-    s = subopt_obs[torch.randint(0, n_s, (n,), device=device)]
-    return torch.where(from_expert[:, None], e, s)
-
-
 # ---------------------------------------------------------------- the phases of Algorithm 1
 BATCH_KEYS = ("observations", "actions", "next_observations", "terminals")
 
 
 def setup(args):
-    """Data, networks, optimisers and the rollout buffer of a run (shared by main and benchmark).
+    """Data, networks, optimisers and the rollout buffer of a run (main runs it, --benchmark too).
     The dynamics ensemble is created here untrained; main pretrains or loads it."""
-    torch.set_num_threads(args.threads)
-    device = common.get_device(args.device)
-    common.set_seed(args.seed)
-    # D^E (10 random full trajectories), D^S, D^ES, obs statistics
-    run = dynamics.load_irl_data(args, device)
-    run.device = device
+    # D^E (10 random full trajectories), D^S, D^ES, obs statistics, on the device
+    run = common.model_based_run(args)
+    device = run.device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = (
-        dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
-    )
 
     run.actor = Actor(obs_dim, act_dim).to(device)
     run.critic = Critic(obs_dim, act_dim, args.num_q, zero_init_last=args.zero_init_critic).to(
         device
     )
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
-    run.dynamics = dynamics.DynamicsEnsemble(
-        obs_dim, act_dim, args.num_members, args.num_elites
-    ).to(device)
+    run.dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(
+        device
+    )
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
@@ -565,19 +471,19 @@ def setup(args):
         * args.rollout_length
     )
     capacity = min(retained, args.rollout_buffer_size)
-    run.rollout_buffer = dynamics.TransitionBuffer(capacity, obs_dim, act_dim, device)
+    run.rollout_buffer = common.TransitionBuffer(capacity, obs_dim, act_dim, device)
     return run
 
 
 def start_states(run, args, n):
     expert, subopt = run.expert["observations"], run.subopt["observations"]
-    return mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)
+    return common.mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)
 
 
 def refresh_rollouts(run, args):
     """Algorithm 1 line 2: --rollout-batch-size model rollouts of pi from
     D^ES_kappa, added to the buffer."""
-    rollout = dynamics.model_rollout(
+    rollout = common.model_rollout(
         run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
         args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
     )  # fmt: skip
@@ -600,17 +506,6 @@ def sample_batches(run, args):
     return expert, rollout, td_batch
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def adversarial_phase(run, args):
     """Algorithm 1 lines 6-8: --adv-steps model steps on eq. 14 along branched rollouts that
     restart (from D^ES_kappa) on the obs limit, on termination, or after --rollout-length steps.
@@ -627,7 +522,7 @@ def adversarial_phase(run, args):
         # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the
         # release's weight decay)
         model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
-        optimizer_step(run.dynamics_opt, model_loss, params, args.grad_clip)
+        common.optimizer_step(run.dynamics_opt, model_loss, params, args.grad_clip)
         sums += torch.stack([terms["adversarial"].detach(), terms["model_nll"].detach()])
         age += 1
         restart = (next_obs.abs() > args.obs_limit).any(-1) | (age >= args.rollout_length)
@@ -667,27 +562,9 @@ def evaluate(run, args, episodes, step):
     return metrics | {"diagnostics/reward_correlation": reward_correlation(run, args)}
 
 
-# --compile: torch.compile of the critic and actor losses (docs/irmirl.md)
-COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
-_COMPILED = {}
-
-
-def compiled(fn, mode="off"):
-    """`fn` itself (mode "off"), or its torch.compile'd form in `mode`, built once per function
-    and mode. Looked up at every call, so a test that replaces `fn` sees its replacement run.
-    Static shapes: a training run's batches never change size, and dynamic ones break randn."""
-    if mode == "off":
-        return fn
-    if (fn, mode) not in _COMPILED:
-        _COMPILED[fn, mode] = torch.compile(
-            fn, mode=None if mode == "default" else mode, dynamic=False
-        )
-    return _COMPILED[fn, mode]
-
-
 def train_step(run, args, step, means):
     """One iteration of Algorithm 1, its lines in order; per-step metrics go to `means`
-    (common.RunningMeans) without a host sync. main and benchmark both run this."""
+    (common.RunningMeans) without a host sync; --benchmark times it too."""
     # line 2: roll out pi in the model from D^ES_kappa into the rollout buffer
     if (step - 1) % args.rollout_every == 0 or run.rollout_buffer.size == 0:
         means.latest["rollout/mean_length"] = refresh_rollouts(run, args)
@@ -696,18 +573,18 @@ def train_step(run, args, step, means):
     # line 5, critic: one gradient step on eq. 13 (negated), cosine-annealed learning rate
     for group in run.critic_opt.param_groups:
         group["lr"] = critic_lr(step, args)
-    terms, diagnostics = compiled(critic_loss_terms, args.compile)(
+    terms, diagnostics = common.compiled(critic_loss_terms, args.compile)(
         run.critic, run.critic_target, run.actor, expert, rollout, args, td_batch
     )
-    optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
+    common.optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # line 5, actor: SAC's policy step against the updated critic, on the batch's
     # expert and rollout states
     policy_obs = torch.cat([expert["observations"], rollout["observations"]])
-    loss_actor, entropy = compiled(policy_loss_terms, args.compile)(
+    loss_actor, entropy = common.compiled(policy_loss_terms, args.compile)(
         run.actor, run.critic, policy_obs, args
     )
     # no gradient into the critic
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)
+    common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.actor_grad_clip)
     # line 5, target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)
@@ -722,137 +599,41 @@ def train_step(run, args, step, means):
 
 # ---------------------------------------------------------------- training
 def main(args):
-    """Setup, dynamics pretraining (Appendix C), then Algorithm 1 (train_step) with
-    logging, evaluation and checkpoints."""
-    if args.benchmark:
-        return benchmark(args)
+    """Setup, dynamics pretraining (Appendix C), then Algorithm 1 (train_step) in the run every
+    script shares (common.train: logging, evaluation, checkpoints, resume)."""
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "dynamics": run.dynamics, "actor_opt": run.actor_opt, "critic_opt": run.critic_opt,
-        "dynamics_opt": run.dynamics_opt,
-        "rollout_buffer": run.rollout_buffer, "metrics": means,
+        "dynamics_opt": run.dynamics_opt, "rollout_buffer": run.rollout_buffer, "metrics": means,
     }  # fmt: skip
-    start_step, dynamics_info = 0, None
-    if args.resume:
-        start_step = common.load_training_state(args.resume, modules, run.generator, args)
-    else:
-        dynamics_info = dynamics.pretrain_dynamics(
-            args, run.dynamics, run.model_data, run.device, (run.obs_mean, run.obs_std)
-        )
-    run_dir = common.run_dir_for(args, "irmirl")
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    if dynamics_info:
-        elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
-        logger.log(
-            {
-                "dynamics/pretrain_epochs": dynamics_info["epochs"],
-                "dynamics/holdout_mse_elites": elites_mse,
-            },
-            0,
-        )
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    bar = common.progress(args.total_steps, start_step, f"irmirl {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, step, means)  # Algorithm 1, lines 2-8
-        # one host sync per log period, then evaluation and checkpoint
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = means.flush(step) | {
-                "rollout/buffer_size": run.rollout_buffer.size,
-                "charts/critic_lr": critic_lr(step, args),
-            }
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = evaluate(run, args, args.eval_episodes, step)
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved
-                )
-        bar.update(1)
-    bar.close()
+    def pretrain():
+        obs_stats = (run.obs_mean, run.obs_std)
+        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device, obs_stats)
+        return common.pretraining_metrics(info)
 
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | evaluate(run, args, args.final_eval_episodes, args.total_steps)
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "script": "irmirl",  # transfer.py reads the reward from here
-                "actor": run.actor.state_dict(),
-                "critic": run.critic.state_dict(),
-                "critic_target": run.critic_target.state_dict(),  # V(s') of the reward
-                "dynamics": run.dynamics.state_dict(),
-                "obs_mean": run.obs_mean,
-                "obs_std": run.obs_std,
-                "args": vars(args),
-            },
-        )
-    print(
-        f"irmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final
+    def flush(step):  # one host sync per log period
+        logged = means.flush(step) | {"rollout/buffer_size": run.rollout_buffer.size}
+        return logged | {"charts/critic_lr": critic_lr(step, args)}
 
+    def model():  # tools/transfer.py reads the reward, Q - gamma V(s'), from here
+        names = ("actor", "critic", "critic_target", "dynamics")
+        return {"script": "irmirl"} | {k: modules[k].state_dict() for k in names}
 
-def benchmark(args):
-    """--benchmark N: updates/s of N iterations of Algorithm 1 (train_step: rollout refreshes
-    and adversarial phases included, at their periods) after a 50-step warm-up, then the
-    time of the two periodic phases alone (the rest of a step is the update). The model is
-    untrained: throughput does not depend on what it has learnt, so the one-off pretraining
-    is skipped. Nothing is written."""
-    run = setup(args)
-    delta = run.model_data["next_observations"] - run.model_data["observations"]
-    run.dynamics.delta_mean.copy_(delta.mean(0))
-    run.dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
-    means = common.RunningMeans(0)
-
-    def timed(fn, *fn_args):
-        start = time.perf_counter()
-        out = fn(*fn_args)
-        if run.device.type == "cuda":
-            torch.cuda.synchronize()
-        return time.perf_counter() - start, out
-
-    def loop(first, last):
-        for step in range(first, last + 1):
-            train_step(run, args, step, means)
-        means.flush(last)  # waits for the queued device work
-
-    timed(loop, 1, 50)  # warm-up: first rollout, allocator, thread pool
-    seconds, _ = timed(loop, 1, args.benchmark)
-    ups = args.benchmark / seconds
-    # where the time goes: each phase alone, amortised over its period
-    per_rollout = timed(refresh_rollouts, run, args)[0]
-    per_adversarial = timed(adversarial_phase, run, args)[0]
-    # the rest of a step
-    per_update = 1 / ups - per_rollout / args.rollout_every - per_adversarial / args.adv_every
-    print(
-        f"irmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; rollouts every {args.rollout_every}, adversarial "
-        f"every {args.adv_every})\n"
-        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = "
-        f"{1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase "
-        f"{per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step"
-    )
-    return {
-        "charts/updates_per_second": ups,
-        "benchmark/update_ms": 1000 * per_update,
-        "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
-        "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every,
-    }
+    if args.benchmark:  # an untrained model but for the data's delta statistics, to stay in range
+        run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
+    phases = [  # timed alone by --benchmark
+        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
+        ("adversarial phase", "adversarial", args.adv_every, lambda: adversarial_phase(run, args)),
+    ]
+    return common.train(
+        "irmirl", args, run, modules,
+        step=lambda step: train_step(run, args, step, means),  # Algorithm 1, lines 2-8
+        evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
+        flush=flush, model=model, pretrain=pretrain, phases=phases,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

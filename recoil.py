@@ -19,8 +19,6 @@ Docs: docs/recoil.md. Read `train_step` top to bottom: it is one iteration of th
 
 import copy
 import math
-import os
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -36,7 +34,7 @@ GP_WEIGHTS = {"hopper": 0.0, "halfcheetah": 10.0, "walker2d": 0.0}
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -244,32 +242,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul
-    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
-    Q head)."""
-
-    def __init__(self, members, in_features, out_features):
-        super().__init__()
-        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(
-            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
-        )
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x, members=None):
-        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
-        tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (
-            (self.weight, self.bias)
-            if members is None
-            else (self.weight[members], self.bias[members])
-        )
-        if x.dim() == 2:
-            x = x.expand(weight.shape[0], -1, -1)
-        return torch.baddbmm(bias, x, weight)
-
-
 class Critic(nn.Module):
     """`heads` independent Q(s, a) networks, 3x256 SiLU, evaluated together: one batched
     matmul per layer (EnsembleLinear, one member per head). Output [heads, batch]."""
@@ -278,7 +250,7 @@ class Critic(nn.Module):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
         self.layers = nn.ModuleList(
-            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+            common.EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
         )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
@@ -492,17 +464,6 @@ def setup(args):
     return run
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def train_step(run, args, means):
     """One iteration: a shared batch, one critic step, one AWR step against the updated
     critic, the Polyak update. Per-step metrics go to `means` without a host sync."""
@@ -513,13 +474,13 @@ def train_step(run, args, means):
     terms, diagnostics = critic_loss_terms(
         run.critic, run.critic_target, run.actor, expert, offline, args
     )
-    optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
+    common.optimizer_step(run.critic_opt, terms["critic_total"], run.critic_params, args.grad_clip)
     # actor: AWR on the same rows, with the critic just updated (eq. 17)
     loss_actor, awr_stats = policy_loss_terms(
         run.actor, run.critic, expert, offline, args, run.generator
     )
     # no gradient into the critic
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
+    common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     # target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)
@@ -564,88 +525,25 @@ def evaluate(run, args, episodes, step):
 
 # ---------------------------------------------------------------- training
 def main(args):
-    """Setup, then train_step for --total-steps with logging, evaluation and checkpoints."""
-    if args.benchmark:
-        return benchmark(args)
+    """Setup, then train_step for --total-steps in the run every script shares (common.train:
+    logging, evaluation, checkpoints, resume)."""
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "actor_opt": run.actor_opt, "critic_opt": run.critic_opt, "metrics": means,
     }  # fmt: skip
-    start_step = (
-        common.load_training_state(args.resume, modules, run.generator, args) if args.resume else 0
-    )
-    run_dir = common.run_dir_for(args, "recoil")
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    bar = common.progress(args.total_steps, start_step, f"recoil {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, means)
-        # one host sync per log period, then evaluation and checkpoint
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = means.flush(step)
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = evaluate(run, args, args.eval_episodes, step)
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved
-                )
-        bar.update(1)
-    bar.close()
+    def model():  # tools/transfer.py reads the implicit reward, Q - gamma V(s'), from here
+        names = ("actor", "critic", "critic_target")
+        return {"script": "recoil"} | {k: modules[k].state_dict() for k in names}
 
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | evaluate(run, args, args.final_eval_episodes, args.total_steps)
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "script": "recoil",  # transfer.py reads the implicit reward from here
-                "actor": run.actor.state_dict(),
-                "critic": run.critic.state_dict(),
-                "critic_target": run.critic_target.state_dict(),  # V(s') of the reward
-                **saved,
-            },
-        )
-    print(
-        f"recoil {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final
-
-
-def benchmark(args):
-    """--benchmark N: updates/s of N train_step iterations after a 50-step warm-up (untrained
-    networks: throughput does not depend on what they have learnt). Nothing is written."""
-    run = setup(args)
-    means = common.RunningMeans(0)
-    for _ in range(50):  # warm-up: allocator, thread pool
-        train_step(run, args, means)
-    means.flush(50)
-    start = time.perf_counter()
-    for _ in range(args.benchmark):
-        train_step(run, args, means)
-    means.flush(args.benchmark)  # waits for the queued device work before stopping the clock
-    ups = args.benchmark / (time.perf_counter() - start)
-    print(
-        f"recoil benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; gradient penalty "
-        f"{'on' if args.gp_weight > 0 else 'off'})"
-    )
-    return {"charts/updates_per_second": ups}
+    return common.train(
+        "recoil", args, run, modules,
+        step=lambda step: train_step(run, args, means),
+        evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
+        model=model,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -1,16 +1,14 @@
-"""RMIRL: robust model-based offline IRL with an explicit reward (Wei et al. 2023), the paper's
-baseline.
+"""RMIRL: robust model-based offline IRL with an explicit reward, the paper's baseline.
 
-Wei, Zeng, Hong, Xu, Liu & Hong (2023), "A Bayesian Approach to Robust Inverse Reinforcement
-Learning", as re-implemented by "Implicit vs. Explicit Offline Inverse Reinforcement Learning:
+Wei et al. (2023), "A Bayesian Approach to Robust Inverse Reinforcement Learning", as
+re-implemented by "Implicit vs. Explicit Offline Inverse Reinforcement Learning:
 A Credit Assignment Perspective" (eq. 2 and 9, eq. 14-15, Appendix C "RMIRL", Table 1). The
 explicit-reward twin of i-RMIRL (irmirl.py): a reward network r(s,a) is pushed up on 10 expert
 trajectories and down on rollouts of the policy in a learned dynamics ensemble (preference
 learning), SAC with automatic entropy tuning maximises that reward in the model (credit
 assignment), and the ensemble is trained adversarially against the policy's value with the
 reward in the REINFORCE advantage. Defaults: the paper's text where it speaks, the authors'
-release where it is silent; release-only choices are flags. Docs: docs/rmirl.md. Read
-`train_step` top to bottom: it is one iteration of the loop, its phases in order.
+release where it is silent. Docs: docs/rmirl.md. `train_step` is one iteration, in order.
 
     python rmirl.py --env hopper
     python rmirl.py --env hopper --total-steps 5000 --eval-episodes 2
@@ -19,8 +17,6 @@ release where it is silent; release-only choices are flags. Docs: docs/rmirl.md.
 
 import copy
 import math
-import os
-import time
 
 import numpy as np
 import torch
@@ -28,11 +24,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import dynamics
 
 
 def build_parser():
-    """The command line, flags and checks; parse_args runs it (sweep.py reads
+    """The command line, flags and checks; parse_args runs it (tools/sweep.py reads
     its flags and defaults)."""
     # fmt: off
     p = common.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -88,37 +83,11 @@ def build_parser():
                    help="hinge target of ||grad_(s,a) r||_inf at expert-rollout interpolations")
     g.add_argument("--reward-l2", type=non_negative, default=1e-5,
                    help="weight of sum ||psi||^2 / 2")
-    g = p.add_argument_group("model rollouts (Appendix C; the authors' release where it is silent)")
-    g.add_argument("--rollout-batch-size", type=positive_int, default=5000,
-                   help="start states per rollout refresh")
-    g.add_argument("--rollout-length", type=positive_int, default=40,
-                   help="model steps per rollout (the paper gives none for RMIRL; release: 40)")
-    g.add_argument("--rollout-every", type=positive_int, default=250,
-                   help="refresh the rollout buffer every N steps")
-    g.add_argument("--rollout-buffer-size", type=positive_int, default=1_000_000,
-                   help="rollout transitions kept, first in first out (release: 1M, about "
-                   "the last 5 refreshes)")
-    g.add_argument("--obs-limit", type=positive, default=30.0,
-                   help="stop a rollout once any normalised |obs| > this, restart "
-                   "the row (Appendix C)")
-    g = p.add_argument_group("dynamics ensemble: adversarial training (eq. 14-15; values of "
-                             "the authors' release)")
-    g.add_argument("--adv-every", type=positive_int, default=1000,
-                   help="adversarial model update every N steps")
-    g.add_argument("--adv-steps", type=common.NON_NEGATIVE_INT, default=100,
-                   help="gradient steps per adversarial update")
-    g.add_argument("--adv-batch-size", type=positive_int, default=256,
-                   help="adversarial rollout rows (half from expert states) and "
-                   "model-NLL rows per step")
+    # the paper gives no rollout length for RMIRL: the release's 40; its 100 adversarial steps
+    _, g = common.add_model_args(p, rollout_length=40, adv_steps=100)
     g.add_argument("--adv-rollout-length", type=positive_int, default=40,
                    help="model steps of the branched adversarial rollout before a "
                    "fresh batch of starts")
-    g.add_argument("--adv-weight", type=non_negative, default=0.05,
-                   help="1/lambda: weight of the adversarial REINFORCE term")
-    g.add_argument("--adv-clip", type=positive, default=10.0,
-                   help="normalised advantages are clipped to [-adv-clip, adv-clip]")
-    g.add_argument("--dynamics-lr", type=positive, default=1e-4,
-                   help="Adam learning rate of the adversarial update")
     g = p.add_argument_group("authors' release, not in the paper text (see docs/rmirl.md)")
     g.add_argument("--default-init-critic", dest="zero_init_critic", action="store_false",
                    help="PyTorch's default init for the last critic layer (release: "
@@ -132,7 +101,7 @@ def build_parser():
                    help="draw the data half of each policy batch from D^ES, suboptimal + "
                    "expert rows (release)")
     # fmt: on
-    dynamics.add_dynamics_args(p)
+    common.add_dynamics_args(p)
     return p
 
 
@@ -275,32 +244,6 @@ class Actor(nn.Module):
         return torch.tanh(self(obs)[0])
 
 
-class EnsembleLinear(nn.Module):
-    """`members` independent linear layers evaluated as one batched matmul
-    (weights [members, in, out]). Used by the dynamics ensemble and by the critics (one member per
-    Q head)."""
-
-    def __init__(self, members, in_features, out_features):
-        super().__init__()
-        bound = 1 / math.sqrt(in_features)  # nn.Linear's default init, per member
-        self.weight = nn.Parameter(
-            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
-        )
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x, members=None):
-        """x: [members, batch, in], or [batch, in] fed to every member. `members` (an index
-        tensor) evaluates only those members, x then being [len(members), batch, in]."""
-        weight, bias = (
-            (self.weight, self.bias)
-            if members is None
-            else (self.weight[members], self.bias[members])
-        )
-        if x.dim() == 2:
-            x = x.expand(weight.shape[0], -1, -1)
-        return torch.baddbmm(bias, x, weight)
-
-
 class Critic(nn.Module):
     """`heads` independent Q(s, a) networks, 3x256 SiLU, evaluated together: one batched
     matmul per layer (EnsembleLinear, one member per head). Output [heads, batch]."""
@@ -309,7 +252,7 @@ class Critic(nn.Module):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden] * layers + [1]
         self.layers = nn.ModuleList(
-            EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
+            common.EnsembleLinear(heads, i, o) for i, o in zip(dims[:-1], dims[1:])
         )
         if zero_init_last:  # every head starts at Q = 0 exactly
             nn.init.zeros_(self.layers[-1].weight)
@@ -453,11 +396,9 @@ def adversarial_loss_terms(
         advantage = normalise_advantage(
             model_advantage(reward, v_next, q_now, args.gamma), args.adv_clip
         )
-    log_m = dynamics.elite_log_likelihood(
-        mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel())
-    )
+    log_m = common.elite_log_likelihood(mean[:, :n], logvar[:, :n], z, torch.arange(elites.numel()))
     target = model.target(data["observations"], data["next_observations"])
-    nll = dynamics.dynamics_nll(
+    nll = common.dynamics_nll(
         mean[:, n:], logvar[:, n:], target, model.max_logvar, model.min_logvar, "mean"
     )
     # the release divides by its model's output size, obs_dim + 1 (it also predicted the reward):
@@ -471,35 +412,19 @@ def adversarial_loss_terms(
     return terms, next_obs
 
 
-def mixed_start_states(expert_obs, other_obs, n, expert_ratio):
-    """n start states: each an expert state with probability `expert_ratio`, otherwise one of
-    `other_obs` (the suboptimal states); uniform within each set."""
-    from_expert = torch.rand(n, device=expert_obs.device) < expert_ratio
-    e = expert_obs[torch.randint(0, expert_obs.shape[0], (n,), device=expert_obs.device)]
-    s = other_obs[torch.randint(0, other_obs.shape[0], (n,), device=other_obs.device)]
-    return torch.where(from_expert[:, None], e, s)
-
-
 # ---------------------------------------------------------------- the phases of the loop
 BATCH_KEYS = ("observations", "actions", "next_observations", "terminals")
 
 
 def setup(args):
-    """Data, networks, optimisers and the rollout buffer of a run (shared by main and benchmark).
+    """Data, networks, optimisers and the rollout buffer of a run (main runs it, --benchmark too).
     The dynamics ensemble is created here untrained; main pretrains or loads it."""
-    torch.set_num_threads(args.threads)
-    device = common.get_device(args.device)
-    common.set_seed(args.seed)
-    # D^E (10 random full trajectories), D^S, D^ES, obs statistics
-    run = dynamics.load_irl_data(args, device)
-    run.device = device
+    # D^E (10 random full trajectories), D^S, D^ES, obs statistics, on the device
+    run = common.model_based_run(args)
+    device = run.device
     obs_dim, act_dim = run.expert["observations"].shape[1], run.expert["actions"].shape[1]
-    run.terminal_fn = (
-        dynamics.termination_fn(args.env, run.obs_mean, run.obs_std) if args.use_terminals else None
-    )
     run.target_entropy = -float(act_dim) if args.target_entropy is None else args.target_entropy
-    # the data half of each policy batch: D^S (default) or D^ES with its terminal
-    # flags (the release's T)
+    # the data half of each policy batch: D^S, or D^ES with its terminal flags (the release's T)
     data_sources = (run.expert, run.subopt) if args.policy_data_with_expert else (run.subopt,)
     run.policy_data = {k: torch.cat([s[k] for s in data_sources]) for k in BATCH_KEYS}
 
@@ -510,9 +435,9 @@ def setup(args):
     run.critic_target = copy.deepcopy(run.critic).requires_grad_(False)
     run.reward = Critic(obs_dim, act_dim, heads=1).to(device)
     run.log_alpha = LogAlpha(args.alpha).to(device)
-    run.dynamics = dynamics.DynamicsEnsemble(
-        obs_dim, act_dim, args.num_members, args.num_elites
-    ).to(device)
+    run.dynamics = common.DynamicsEnsemble(obs_dim, act_dim, args.num_members, args.num_elites).to(
+        device
+    )
     adam = common.adam_kwargs(device)
     run.actor_opt = torch.optim.Adam(run.actor.parameters(), lr=args.actor_lr, **adam)
     run.critic_opt = torch.optim.Adam(run.critic.parameters(), lr=args.critic_lr, **adam)
@@ -529,16 +454,14 @@ def setup(args):
     )
     run.dynamics_params = [p for group in run.dynamics_opt.param_groups for p in group["params"]]
     run.generator = torch.Generator(device=device).manual_seed(args.seed)
-    run.rollout_buffer = dynamics.TransitionBuffer(
-        args.rollout_buffer_size, obs_dim, act_dim, device
-    )
+    run.rollout_buffer = common.TransitionBuffer(args.rollout_buffer_size, obs_dim, act_dim, device)
     # the reward step's metrics, averaged over its own steps
     run.reward_means = common.RunningMeans(0)
     return run
 
 
 def start_states(run, args, n):
-    return mixed_start_states(
+    return common.mixed_start_states(
         run.expert["observations"], run.subopt["observations"], n, args.expert_ratio
     )
 
@@ -546,7 +469,7 @@ def start_states(run, args, n):
 def refresh_rollouts(run, args):
     """--rollout-batch-size model rollouts of the stochastic policy, half from expert states
     (Appendix C), --rollout-length steps, restarted at the obs limit; added to the buffer."""
-    rollout = dynamics.model_rollout(
+    rollout = common.model_rollout(
         run.dynamics, lambda o: run.actor.sample(o)[0], lambda n: start_states(run, args, n),
         args.rollout_batch_size, args.rollout_length, args.obs_limit, run.terminal_fn,
     )  # fmt: skip
@@ -565,24 +488,13 @@ def sample_batches(run, args):
     return batch
 
 
-def optimizer_step(optimizer, loss, params, max_grad_norm=0.0):
-    """zero_grad, backward into `params` only, gradient-norm clip (0 = off), step. Returns the
-    norm before the clip, for logging: clip_grad_norm_ computes it in one foreach pass, and
-    with the clip off (max norm inf) it scales by exactly 1."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm or math.inf, foreach=True)
-    optimizer.step()
-    return norm
-
-
 def reward_phase(run, args):
     """One reward step (Appendix C: every 10 policy steps, from the policy's buffer) on
     --reward-batch-size expert pairs and as many rollout pairs; metrics to run.reward_means."""
     expert = common.sample_batch(run.expert, args.reward_batch_size, run.generator)
     rollout = run.rollout_buffer.sample(args.reward_batch_size, run.generator)
     terms, diagnostics = reward_loss_terms(run.reward, expert, rollout, args)
-    optimizer_step(run.reward_opt, terms["reward_total"], run.reward_params, args.grad_clip)
+    common.optimizer_step(run.reward_opt, terms["reward_total"], run.reward_params, args.grad_clip)
     run.reward_means.add({f"losses/{k}": v for k, v in terms.items()} | diagnostics)
 
 
@@ -602,7 +514,7 @@ def adversarial_phase(run, args, alpha):
         # eq. 14: the adversarial term + the supervised loss on D^ES (NLL and the
         # release's weight decay)
         model_loss = terms["adversarial"] + terms["model_nll"] + terms["model_decay"]
-        optimizer_step(run.dynamics_opt, model_loss, run.dynamics_params, args.grad_clip)
+        common.optimizer_step(run.dynamics_opt, model_loss, run.dynamics_params, args.grad_clip)
         restart = (next_obs.abs() > args.obs_limit).any(-1)
         if run.terminal_fn is not None:
             restart |= run.terminal_fn(next_obs)
@@ -638,7 +550,7 @@ def evaluate(run, args, episodes, step):
 
 def train_step(run, args, step, means):
     """One iteration of the loop, its phases in the release's order; per-step metrics go to
-    `means` (common.RunningMeans) without a host sync. main and benchmark both run this."""
+    `means` (common.RunningMeans) without a host sync; --benchmark times it too."""
     # 1. every --rollout-every steps: roll the policy out in the model into the rollout buffer
     if (step - 1) % args.rollout_every == 0 or run.rollout_buffer.size == 0:
         means.latest["rollout/mean_length"] = refresh_rollouts(run, args)
@@ -650,14 +562,14 @@ def train_step(run, args, step, means):
     terms, diagnostics = critic_loss_terms(
         run.critic, run.critic_target, run.actor, run.reward, batch, args, alpha
     )
-    optimizer_step(run.critic_opt, terms["critic"], run.critic_params, args.grad_clip)
+    common.optimizer_step(run.critic_opt, terms["critic"], run.critic_params, args.grad_clip)
     # 4. actor: SAC's policy step against the updated critic, on the same states
     loss_actor, logp = policy_loss_terms(run.actor, run.critic, batch["observations"], alpha)
     # no gradient into the critic
-    optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
+    common.optimizer_step(run.actor_opt, loss_actor, run.actor_params, args.grad_clip)
     # 5. temperature: towards the target entropy (-|A|), with the actor step's log pi
     loss_alpha = alpha_loss(run.log_alpha.value, logp, run.target_entropy)
-    optimizer_step(run.alpha_opt, loss_alpha, [run.log_alpha.value], args.grad_clip)
+    common.optimizer_step(run.alpha_opt, loss_alpha, [run.log_alpha.value], args.grad_clip)
     # 6. target critic: Polyak averaging with rate tau
     with torch.no_grad():
         torch._foreach_lerp_(run.target_params, run.critic_params, args.tau)
@@ -681,26 +593,13 @@ def train_step(run, args, step, means):
     means.add(losses | {"charts/entropy": -logp.mean(), "charts/alpha": alpha} | diagnostics)
 
 
-def flush_metrics(run, means, step):
-    """The log period's metrics in one host transfer per RunningMeans: the per-step ones and,
-    when the period held reward steps, the reward step's (averaged over those steps)."""
-    logged = means.flush(step)
-    if run.reward_means.count:
-        reward = run.reward_means.flush(step)
-        reward.pop("charts/updates_per_second")
-        logged |= reward
-    return logged
-
-
 # ---------------------------------------------------------------- training
 def main(args):
     """Setup, dynamics pretraining (Appendix C; the same cached model as irmirl.py for the same
-    data and flags), then the loop (train_step) with logging, evaluation and checkpoints."""
-    if args.benchmark:
-        return benchmark(args)
+    data and flags), then the loop (train_step) in the run every script shares (common.train:
+    logging, evaluation, checkpoints, resume)."""
     run = setup(args)
-    # the open log period travels with the checkpoint, so a resume logs the same rows
-    means, logged = common.RunningMeans(), {}
+    means = common.RunningMeans()  # the open log period travels with the checkpoint
     modules = {
         "actor": run.actor, "critic": run.critic, "critic_target": run.critic_target,
         "reward": run.reward, "log_alpha": run.log_alpha, "dynamics": run.dynamics,
@@ -709,133 +608,42 @@ def main(args):
         "dynamics_opt": run.dynamics_opt, "rollout_buffer": run.rollout_buffer,
         "metrics": means, "reward_metrics": run.reward_means,
     }  # fmt: skip
-    start_step, dynamics_info = 0, None
-    if args.resume:
-        start_step = common.load_training_state(args.resume, modules, run.generator, args)
-    else:
-        dynamics_info = dynamics.pretrain_dynamics(
-            args, run.dynamics, run.model_data, run.device, (run.obs_mean, run.obs_std)
-        )
-    run_dir = common.run_dir_for(args, "rmirl")
-    logger = common.Logger(run_dir, args, args.track, start_step)
-    if dynamics_info:
-        elites_mse = np.array(dynamics_info["holdout_mse"])[dynamics_info["elites"]].mean()
-        logger.log(
-            {
-                "dynamics/pretrain_epochs": dynamics_info["epochs"],
-                "dynamics/holdout_mse_elites": elites_mse,
-            },
-            0,
-        )
-    checkpoint_every = args.checkpoint_every or args.eval_every
-    # travels with every checkpoint
-    saved = {"obs_mean": run.obs_mean, "obs_std": run.obs_std, "args": vars(args)}
 
-    bar = common.progress(args.total_steps, start_step, f"rmirl {args.env}", args.no_progress)
-    means.start(start_step)
-    for step in range(start_step + 1, args.total_steps + 1):
-        train_step(run, args, step, means)
-        # one host sync per log period, then evaluation and checkpoint
-        if step % args.log_every == 0 or step == args.total_steps:
-            logged = flush_metrics(run, means, step) | {
-                "rollout/buffer_size": run.rollout_buffer.size
-            }
-            logger.log(logged, step)
-        if step % args.eval_every == 0 and step != args.total_steps:
-            with means.paused():  # evaluation stays out of updates/s
-                result = evaluate(run, args, args.eval_episodes, step)
-                logger.log(result, step)
-                bar.set_postfix(score=f"{result['eval/normalized_score']:.1f}", refresh=False)
-        if step % checkpoint_every == 0 or step == args.total_steps:
-            with means.paused():  # so does the checkpoint write
-                common.save_training_state(
-                    os.path.join(run_dir, "checkpoint.pt"), step, modules, run.generator, **saved
-                )
-        bar.update(1)
-    bar.close()
+    def pretrain():
+        obs_stats = (run.obs_mean, run.obs_std)
+        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device, obs_stats)
+        return common.pretraining_metrics(info)
 
-    # ---- final evaluation: IQM over --final-eval-episodes (paper: 30)
-    final = logged | evaluate(run, args, args.final_eval_episodes, args.total_steps)
-    logger.log(final, args.total_steps)
-    logger.close()
-    if args.save_model:
-        common.save_checkpoint(
-            os.path.join(run_dir, "model.pt"),
-            {
-                "script": "rmirl",  # transfer.py reads the reward from here
-                "actor": run.actor.state_dict(),
-                "critic": run.critic.state_dict(),
-                # as irmirl.py and recoil.py save it
-                "critic_target": run.critic_target.state_dict(),
-                "reward": run.reward.state_dict(),  # the explicit reward r_psi(s,a)
-                "dynamics": run.dynamics.state_dict(),
-                "obs_mean": run.obs_mean,
-                "obs_std": run.obs_std,
-                "args": vars(args),
-            },
-        )
-    print(
-        f"rmirl {args.env}: final normalized score (IQM of {args.final_eval_episodes} "
-        f"episodes) {final['eval/normalized_score']:.1f}, mean return "
-        f"{final['eval/return']:.1f}, run folder {run_dir}"
-    )
-    return final  # fmt: skip
+    def flush(step):  # one host transfer per RunningMeans; the reward steps' if the period had any
+        logged = means.flush(step)
+        if run.reward_means.count:
+            reward = run.reward_means.flush(step)
+            logged |= {k: v for k, v in reward.items() if "per_second" not in k}
+        return logged | {"rollout/buffer_size": run.rollout_buffer.size}
 
+    def model():  # tools/transfer.py reads the explicit reward r_psi(s,a) from here
+        names = ("actor", "critic", "critic_target", "reward", "dynamics")
+        return {"script": "rmirl"} | {k: modules[k].state_dict() for k in names}
 
-def benchmark(args):
-    """--benchmark N: updates/s of N iterations of the loop (train_step: rollout refreshes,
-    adversarial phases and reward steps included, at their periods) after a 50-step warm-up,
-    then the time of the periodic phases alone (the rest of a step is the SAC update). The model
-    is untrained: throughput does not depend on what it has learnt, so the one-off pretraining
-    is skipped. Nothing is written."""
-    run = setup(args)
-    delta = run.model_data["next_observations"] - run.model_data["observations"]
-    run.dynamics.delta_mean.copy_(delta.mean(0))
-    run.dynamics.delta_std.copy_(delta.std(0).clamp_min(1e-6))
-    means = common.RunningMeans(0)
-
-    def timed(fn, *fn_args):
-        start = time.perf_counter()
-        out = fn(*fn_args)
-        if run.device.type == "cuda":
-            torch.cuda.synchronize()
-        return time.perf_counter() - start, out
-
-    def loop(first, last):
-        for step in range(first, last + 1):
-            train_step(run, args, step, means)
-        flush_metrics(run, means, last)  # waits for the queued device work
-
-    timed(loop, 1, 50)  # warm-up: first rollout, allocator, thread pool
-    seconds, _ = timed(loop, 1, args.benchmark)
-    ups = args.benchmark / seconds
-    # where the time goes: each periodic phase alone, amortised over its period
+    if args.benchmark:  # an untrained model but for the data's delta statistics, to stay in range
+        run.dynamics.fit_delta(run.model_data["next_observations"] - run.model_data["observations"])
     alpha = run.log_alpha.value.detach().exp()
-    per_rollout = timed(refresh_rollouts, run, args)[0]
-    per_adversarial = timed(adversarial_phase, run, args, alpha)[0]
-    per_reward = timed(reward_phase, run, args)[0]
-    periodic = (
-        per_rollout / args.rollout_every
-        + per_adversarial / args.adv_every
-        + per_reward / args.reward_every
-    )
-    per_update = 1 / ups - periodic  # the rest of a step: critic, actor, alpha, target
-    print(
-        f"rmirl benchmark {args.env}: {ups:.1f} updates/s over {args.benchmark} steps "
-        f"({args.threads} threads, {run.device}; rollouts every {args.rollout_every}, adversarial "
-        f"every {args.adv_every}, reward every {args.reward_every})\n"
-        f"  update {1000 * per_update:.1f} ms; rollout refresh {per_rollout:.2f} s = "
-        f"{1000 * per_rollout / args.rollout_every:.1f} ms/step; adversarial phase "
-        f"{per_adversarial:.2f} s = {1000 * per_adversarial / args.adv_every:.1f} ms/step; reward "
-        f"step {1000 * per_reward:.1f} ms = {1000 * per_reward / args.reward_every:.1f} ms/step"
-    )
-    return {
-        "charts/updates_per_second": ups,
-        "benchmark/update_ms": 1000 * per_update,
-        "benchmark/rollout_ms_per_step": 1000 * per_rollout / args.rollout_every,
-        "benchmark/adversarial_ms_per_step": 1000 * per_adversarial / args.adv_every,
-        "benchmark/reward_ms_per_step": 1000 * per_reward / args.reward_every,
-    }
+    phases = [  # timed alone by --benchmark
+        ("rollout refresh", "rollout", args.rollout_every, lambda: refresh_rollouts(run, args)),
+        (
+            "adversarial phase",
+            "adversarial",
+            args.adv_every,
+            lambda: adversarial_phase(run, args, alpha),
+        ),
+        ("reward step", "reward", args.reward_every, lambda: reward_phase(run, args)),
+    ]
+    return common.train(
+        "rmirl", args, run, modules,
+        step=lambda step: train_step(run, args, step, means),
+        evaluate=lambda episodes, step: evaluate(run, args, episodes, step),
+        flush=flush, model=model, pretrain=pretrain, phases=phases,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

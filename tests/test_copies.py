@@ -13,7 +13,6 @@ SCRIPTS = ["bc", "irmirl", "rmirl", "recoil", "ibc"]
 SHARED = [
     "Actor",
     "Critic",
-    "EnsembleLinear",
     "LOG_STD_MIN",
     "LOG_STD_MAX",
     "ACTION_EPS",
@@ -21,7 +20,6 @@ SHARED = [
 ]
 # and the small pure helpers more than one script defines: their math is the same everywhere
 SHARED += [
-    "optimizer_step",
     "soft_value",
     "actor_loss",
     "alpha_loss",
@@ -77,51 +75,55 @@ def test_every_script_has_an_actor():
 
 
 def test_the_critics_batched_layer_is_the_dynamics_ensembles_layer():
-    """A script's EnsembleLinear (its critic's layer) is common.py's, copied
-    so the script is whole."""
-    reference = blocks("common")["EnsembleLinear"]
+    """The critics' batched layer is common.EnsembleLinear itself (a script and common.py are
+    what a copy takes), defined there once: no script holds a copy that could drift."""
+    import importlib
+
+    import common
+
     for s in PRESENT:
-        if "EnsembleLinear" in blocks(s):
-            assert blocks(s)["EnsembleLinear"] == reference, (
-                f"EnsembleLinear in {s}.py differs from common.py's"
-            )
+        assert "EnsembleLinear" not in blocks(s), f"{s}.py defines its own EnsembleLinear"
+        module = importlib.import_module(s)
+        if hasattr(module, "Critic"):
+            critic = module.Critic(3, 2)
+            assert all(isinstance(layer, common.EnsembleLinear) for layer in critic.layers), s
 
 
 def test_every_break_of_the_mutation_tool_still_finds_its_source():
-    """tests/break_losses.py breaks each loss term by replacing its exact source text; a term that
+    """tools/break_losses.py breaks each loss term by replacing its exact source text; a term that
     was rewritten would silently stop being broken, and its row in the docs would lie."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
-        "break_losses", os.path.join(ROOT, "tests", "break_losses.py")
+        "break_losses", os.path.join(ROOT, "tools", "break_losses.py")
     )
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     for script, breaks in tool.BREAKS.items():
-        source = open(os.path.join(ROOT, tool.source_file(script))).read()
-        for name, old, new in breaks:
-            assert old in source, (
-                f"break '{name}': its source is no longer in {tool.source_file(script)}"
-            )
+        for name, old, new, *file in breaks:
+            path = file[0] if file else tool.source_file(script)
+            source = open(os.path.join(ROOT, path)).read()
+            assert old in source, f"break '{name}': its source is no longer in {path}"
             assert old != new, f"break '{name}' changes nothing"
 
 
 def test_transfer_sac_update_is_collect_trains_line_for_line():
-    """transfer.py copies the SAC update of collect.py train (inline there, so not importable)
-    between two marker comments; the copy stays the original, relative indentation included."""
+    """tools/transfer.py copies the SAC update of tools/collect.py train (inline there, so not
+    importable) between two marker comments; the copy stays the original, relative indentation
+    included."""
     import textwrap
 
-    lines = open(os.path.join(ROOT, "transfer.py")).read().splitlines()
+    lines = open(os.path.join(ROOT, "tools/transfer.py")).read().splitlines()
     start, end = (
-        lines.index("    # ---- copied from collect.py train"),
+        lines.index("    # ---- copied from tools/collect.py train"),
         lines.index("    # ---- end of the copy"),
     )
     copy = textwrap.dedent("\n".join(lines[start + 1 : end])).splitlines()
     assert len(copy) > 20
-    original = open(os.path.join(ROOT, "collect.py")).read().splitlines()
+    original = open(os.path.join(ROOT, "tools/collect.py")).read().splitlines()
     first = [i for i, line in enumerate(original) if line.strip() == copy[0].strip()]
-    assert len(first) == 1, f"the copy's first line {copy[0]!r} is not once in collect.py"
+    assert len(first) == 1, f"the copy's first line {copy[0]!r} is not once in tools/collect.py"
     block = textwrap.dedent("\n".join(original[first[0] : first[0] + len(copy)])).splitlines()
     assert copy == block, (
-        "transfer.py's SAC update differs from collect.py train's; copy it verbatim"
+        "tools/transfer.py's SAC update differs from tools/collect.py train's; copy it verbatim"
     )

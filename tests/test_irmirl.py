@@ -21,7 +21,6 @@ from hypothesis import strategies as st
 from test_scripts import argv, assert_same_state, only_run_dir, run
 
 import common
-import dynamics
 import irmirl
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -243,18 +242,18 @@ def test_a_flat_hinge_leaves_the_backward_with_every_gradient_bit_for_bit_the_sa
         return terms, grads
 
     terms, grads = step()
-    monkeypatch.setattr(irmirl, "penalty_is_backpropagated", lambda *a: True)
+    monkeypatch.setattr(common, "penalty_is_backpropagated", lambda *a: True)
     kept_terms, kept_grads = step()
     assert torch.equal(terms["critic_total"], kept_terms["critic_total"])
     for g, k in zip(grads, kept_grads):
         assert (g is None and k is None) or torch.equal(g, k)
     flat = level == "above every row"
     monkeypatch.undo()
-    assert irmirl.penalty_is_backpropagated(norms, hinge, False) is not flat
+    assert common.penalty_is_backpropagated(norms, hinge, False) is not flat
     assert (terms["gradient_penalty"].item() == 0.0) is flat
     # an accelerator (a host sync would stall it) and torch.compile (a graph break) always keep it
-    assert irmirl.penalty_is_backpropagated(torch.zeros(3, device="meta"), 1.0, False)
-    assert irmirl.penalty_is_backpropagated(torch.zeros(3), 1.0, True)
+    assert common.penalty_is_backpropagated(torch.zeros(3, device="meta"), 1.0, False)
+    assert common.penalty_is_backpropagated(torch.zeros(3), 1.0, True)
 
 
 def test_leaving_out_a_flat_hinge_changes_no_bit_of_a_training_run(
@@ -263,15 +262,15 @@ def test_leaving_out_a_flat_hinge_changes_no_bit_of_a_training_run(
     """Hopper's hinge (600) is above every row's gradient norm of a young critic: 20 steps of
     irmirl.py skip the penalty's double backward at every step, and end in the very state (all
     networks, optimisers, buffers, generator) of the same run that always backpropagates it."""
-    real, decided = irmirl.penalty_is_backpropagated, []
+    real, decided = common.penalty_is_backpropagated, []
     monkeypatch.setattr(
-        irmirl, "penalty_is_backpropagated", lambda *a: decided.append(real(*a)) or decided[-1]
+        common, "penalty_is_backpropagated", lambda *a: decided.append(real(*a)) or decided[-1]
     )
     flags = ("--gp-target", "600", "--total-steps", "20", "--checkpoint-every", "20")
     cache = tmp_path / "cache"
     run("irmirl", hopper_files, tmp_path / "skipped", cache, *flags)
     assert decided and not any(decided)
-    monkeypatch.setattr(irmirl, "penalty_is_backpropagated", lambda *a: True)
+    monkeypatch.setattr(common, "penalty_is_backpropagated", lambda *a: True)
     run("irmirl", hopper_files, tmp_path / "kept", cache, *flags)
     skipped, kept = (
         torch.load(os.path.join(only_run_dir(tmp_path / o), "checkpoint.pt"), weights_only=False)
@@ -293,7 +292,7 @@ def test_reinforce_surrogate_passes_no_gradient_into_the_advantage():
 
 def tiny_dynamics(seed=3):
     torch.manual_seed(seed)
-    model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    model = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
     model.elites.copy_(torch.tensor([2, 0]))
     return model
 
@@ -328,7 +327,7 @@ def test_adversarial_advantage_is_gamma_q_next_minus_the_baseline_q_now(
         raw = 0.8 * (q_next - (0.3 * next_logp if entropy else 0)) - q_now
         expected = (raw - raw.mean()) / (raw.std() + 1e-6)
         mean, logvar = model(obs, act, model.elites)
-        log_m = dynamics.elite_log_likelihood(
+        log_m = common.elite_log_likelihood(
             mean, logvar, model.target(obs, next_obs), torch.arange(2)
         )
     torch.testing.assert_close(seen["adv"], expected, rtol=1e-9, atol=1e-12)
@@ -465,7 +464,7 @@ def reinforce_gradient(baseline, n=400_000, seed=0):
     g = torch.Generator().manual_seed(seed)
     s_next = (mu + sigma * torch.randn(n, 3, generator=g, dtype=f64)).detach()
     logvar = (2 * sigma.log()).expand(1, n, 3)
-    log_m = dynamics.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
+    log_m = common.elite_log_likelihood(mu.expand(1, n, 3), logvar, s_next, torch.tensor([0]))
     advantage = irmirl.model_advantage(quadratic(s_next), baseline, GAMMA)
     grad = torch.autograd.grad(irmirl.reinforce_surrogate(log_m, advantage), (mu, sigma))
     score_mu = (s_next - mu) / sigma**2
@@ -566,7 +565,7 @@ def test_the_written_out_input_gradient_equals_autograds(seed, rows, shared):
             obs.expand(2, -1, -1) + 0.1 * torch.randn(2, *obs.shape, dtype=f64),
             act.expand(2, -1, -1),
         )
-    q, grad = irmirl.critic_with_input_grad(critic, obs, act, rows)
+    q, grad = common.critic_with_input_grad(critic, obs, act, rows)
     heads = [o.clone().requires_grad_() for o in (obs.expand(2, -1, -1), act.expand(2, -1, -1))]
     q_ref = critic(*heads)
     reference = torch.cat(torch.autograd.grad(q_ref[:, :rows].sum(), heads, create_graph=True), -1)[
@@ -588,7 +587,7 @@ def test_compiled_losses_equal_the_eager_ones():
     args = tiny_args("--gp-target", "0.005")
     params = list(critic.parameters())
     results = []
-    for fn in (irmirl.critic_loss_terms, irmirl.compiled(irmirl.critic_loss_terms, "default")):
+    for fn in (irmirl.critic_loss_terms, common.compiled(irmirl.critic_loss_terms, "default")):
         torch.manual_seed(5)
         with torch._inductor.config.patch(fallback_random=True):  # eager's random numbers
             terms, diagnostics = fn(critic, target, actor, expert, rollout, args)
@@ -602,7 +601,7 @@ def test_compiled_losses_equal_the_eager_ones():
         torch.testing.assert_close(g, r, rtol=1e-9, atol=1e-12)
     obs = expert["observations"]
     actor_losses = []
-    for fn in (irmirl.policy_loss_terms, irmirl.compiled(irmirl.policy_loss_terms, "default")):
+    for fn in (irmirl.policy_loss_terms, common.compiled(irmirl.policy_loss_terms, "default")):
         torch.manual_seed(6)
         with torch._inductor.config.patch(fallback_random=True):
             actor_losses.append(fn(actor, critic, obs, args)[0])
@@ -627,7 +626,7 @@ def test_critic_lr_cosine_schedule():
 def test_rollout_start_states_follow_the_expert_ratio(ratio):
     torch.manual_seed(0)
     expert, subopt = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
-    starts = irmirl.mixed_start_states(expert, subopt, 20_000, ratio)
+    starts = common.mixed_start_states(expert, subopt, 20_000, ratio)
     frac = (starts[:, 0] > 0).double().mean().item()
     assert frac == pytest.approx(ratio, abs=0.015)
 
@@ -638,7 +637,7 @@ def test_release_expert_ratio_forces_floor_n_kappa_expert_starts_and_draws_the_r
 ):
     torch.manual_seed(0)
     expert, subopt = torch.full((10, 2), 1.0), torch.full((30, 2), -1.0)
-    starts = irmirl.mixed_start_states(expert, subopt, 20_000, ratio, mode="release")
+    starts = common.mixed_start_states(expert, subopt, 20_000, ratio, mode="release")
     assert (starts[: int(20_000 * ratio), 0] > 0).all()
     assert (starts[:, 0] > 0).double().mean().item() == pytest.approx(expected, abs=0.015)
 
@@ -749,7 +748,7 @@ def golden_values():
     loss, entropy = irmirl.policy_loss_terms(actor, critic, expert["observations"], tiny_args())
     values.update({"actor/loss": loss.item(), "actor/entropy": entropy.item()})
     torch.manual_seed(3)
-    model = dynamics.DynamicsEnsemble(3, 2, members=3, elites=2).double()
+    model = common.DynamicsEnsemble(3, 2, members=3, elites=2).double()
     model.elites.copy_(torch.tensor([2, 0]))
     for name, extra in (
         ("model", []),
@@ -764,7 +763,7 @@ def golden_values():
     mean, logvar = model(expert["observations"], expert["actions"])
     target_z = model.target(expert["observations"], expert["next_observations"])
     values["model/elite_log_likelihood"] = (
-        dynamics.elite_log_likelihood(mean, logvar, target_z, model.elites).sum().item()
+        common.elite_log_likelihood(mean, logvar, target_z, model.elites).sum().item()
     )
     return values
 
@@ -874,7 +873,7 @@ def test_dynamics_path_is_loaded_not_retrained(
     def no_training(*a, **k):
         raise AssertionError("retrained a cached dynamics model")
 
-    monkeypatch.setattr(dynamics, "train_dynamics", no_training)
+    monkeypatch.setattr(common, "train_dynamics", no_training)
     irmirl.main(
         smoke_args(
             hopper_files, tmp_path / "b", cache_dir, "--total-steps", "10", "--dynamics-path", path
@@ -952,3 +951,29 @@ def test_the_adversarial_step_feeds_the_model_policy_samples_not_the_mean(tiny_r
         noise.mean(),
         noise.std(),
     )
+
+
+def test_release_sets_every_switch_to_the_releases_value_and_a_given_flag_keeps_its_own():
+    """--release (docs/irmirl.md's table): every switch of its group, and the adversarial steps,
+    at the release's value; a flag given beside it wins; without it, every default stands."""
+    parser = irmirl.build_parser()
+    group = next(g for g in parser._action_groups if "--release" in g.title)
+    switches = {a.dest for a in group._group_actions} - {"release"}
+    assert switches == set(irmirl.RELEASE) - {"adv_steps"}
+    assert len(switches) == 10
+    plain = vars(parser.parse_flags([]))
+    released = vars(irmirl.build_parser().parse_flags(["--release"]))
+    assert {k: released[k] for k in irmirl.RELEASE} == irmirl.RELEASE
+    # the release and the paper differ on these: a --release that set none of them would pass
+    # the line above only if RELEASE held the defaults
+    assert {k for k in irmirl.RELEASE if plain[k] != irmirl.RELEASE[k]} == {
+        "expert_ratio_mode", "adv_q_clip", "adv_entropy", "bc_weight", "separate_td_batch",
+        "zero_init_critic", "adv_steps",
+    }  # fmt: skip
+    assert {k: v for k, v in released.items() if k not in irmirl.RELEASE} == {
+        k: v for k, v in plain.items() if k not in irmirl.RELEASE
+    } | {"release": True}
+    given = vars(
+        irmirl.build_parser().parse_flags(["--release", "--bc-weight", "2", "--adv-st", "7"])
+    )
+    assert (given["bc_weight"], given["adv_steps"], given["adv_entropy"]) == (2.0, 7, True)

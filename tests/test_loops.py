@@ -5,7 +5,7 @@ functions train_step calls, and assert, per line: the buffer each batch comes fr
 offline or rollout rows, whole rows), the states the actor is handed, the learning rate each
 optimizer holds when it steps at step t, the gradient norm each optimizer step sees after its
 clip, the periods of the rollout, adversarial and reward phases, and which adversarial rows
-restart, and from where. tests/break_losses.py's "loop" breaks name what each test catches.
+restart, and from where. tools/break_losses.py's "loop" breaks name what each test catches.
 """
 
 import math
@@ -43,7 +43,7 @@ class Steps:
 
     def __init__(self, script, monkeypatch):
         self.calls, self.step = [], 0
-        original = script.optimizer_step
+        original = common.optimizer_step
 
         def spy(optimizer, loss, params, max_grad_norm=0.0):
             lr = optimizer.param_groups[0]["lr"]
@@ -58,7 +58,7 @@ class Steps:
             })  # fmt: skip
             return before
 
-        monkeypatch.setattr(script, "optimizer_step", spy)
+        monkeypatch.setattr(common, "optimizer_step", spy)
 
     def of(self, optimizer):
         return [c for c in self.calls if c["optimizer"] is optimizer]

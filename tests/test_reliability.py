@@ -3,8 +3,8 @@ runs at once, an --out that cannot be written, out-of-range data, bad seeds, fil
 folders, unreadable or corrupt, and the temporaries and races a killed or parallel run leaves.
 Every refusal is one line naming the problem and its fix, exit code 2, and nothing written.
 
-Runs use bc.py, the fastest script; what they test lives in common.py, runlog.py and
-offline_data.py, which every script shares (the per-script contract is tests/test_scripts.py)."""
+Runs use bc.py, the fastest script; what they test lives in common.py, which every
+script shares (the per-script contract is tests/test_scripts.py)."""
 
 import importlib.util
 import json
@@ -26,10 +26,7 @@ from test_scripts import PRESENT, argv, only_run_dir, script
 
 import bc
 import common
-import offline_data
-import report
-import runlog
-import sweep
+from tools import datasets, report, sweep
 
 HOST = socket.gethostname()
 
@@ -73,7 +70,7 @@ def walker_run(tmp_path_factory):
     files = {}
     for env in ("walker2d", "halfcheetah"):
         files[env] = str(root / f"{env}.hdf5")
-        common.write_d4rl_hdf5(files[env], rollout_d4rl(env, 400, 0, max_episode_steps=12))
+        datasets.write_d4rl_hdf5(files[env], rollout_d4rl(env, 400, 0, max_episode_steps=12))
     flags = ["--env", "walker2d", "--expert-dataset", files["walker2d"], "--num-expert-trajs", "10"]
     flags += [
         "--total-steps",
@@ -269,7 +266,7 @@ def test_a_flag_added_since_the_checkpoint_counts_as_its_default(walker, tmp_pat
 
 
 def test_two_processes_resuming_one_run_do_not_interleave(walker):
-    held = runlog._lock_run_dir(walker["folder"])
+    held = common._lock_run_dir(walker["folder"])
     try:
         with pytest.raises(common.UserError, match="in use by another process"):
             common.Logger(walker["folder"], SimpleNamespace(), start_step=20)
@@ -279,7 +276,7 @@ def test_two_processes_resuming_one_run_do_not_interleave(walker):
 
 # ---------------------------------------------------------------- 2. a run folder each
 def test_runs_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch):
-    monkeypatch.setattr(runlog.time, "strftime", lambda *a: "20260101-000000")
+    monkeypatch.setattr(common.time, "strftime", lambda *a: "20260101-000000")
     args = SimpleNamespace(
         resume=None, out=str(tmp_path / "runs"), env="hopper", dataset="medium-replay", seed=1
     )
@@ -290,7 +287,7 @@ def test_runs_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch
 
 
 def test_two_runs_in_one_second_keep_their_own_metrics(hopper_files, tmp_path, monkeypatch):
-    monkeypatch.setattr(runlog.time, "strftime", lambda *a: "20260101-000000")
+    monkeypatch.setattr(common.time, "strftime", lambda *a: "20260101-000000")
     for _ in range(2):  # the same command twice, as two jobs of an array started together
         bc.main(bc.parse_args(argv("bc", hopper_files, tmp_path / "out", tmp_path / "cache")))
     folders = sorted(os.listdir(tmp_path / "out"))
@@ -327,7 +324,7 @@ def test_an_unwritable_out_is_refused_before_any_work(
     def loaded(*args, **kwargs):
         pytest.fail("the data were loaded before --out was checked")
 
-    monkeypatch.setattr(offline_data, "load_dataset", loaded)
+    monkeypatch.setattr(common, "load_dataset", loaded)
     monkeypatch.setattr(common, "load_dataset", loaded)
     expected = {
         "a file": "is a file",
@@ -349,7 +346,7 @@ def test_an_unwritable_out_is_refused_before_any_work(
 def test_out_of_range_actions_are_refused(tmp_path):
     data = rollout_d4rl("hopper", 100, 0)
     path = str(tmp_path / "scaled.hdf5")
-    common.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
+    datasets.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
     with pytest.raises(common.UserError) as e:
         common.load_dataset("hopper", path)
     message = str(e.value)
@@ -360,14 +357,14 @@ def test_out_of_range_actions_are_refused(tmp_path):
     )
     # D4RL's actions sit on the bounds, give or take a float's round-off
     on_bound = np.clip(data["actions"] * 5, -1, 1) * np.float32(1 + 1e-6)
-    common.write_d4rl_hdf5(path, dict(data, actions=on_bound))
+    datasets.write_d4rl_hdf5(path, dict(data, actions=on_bound))
     assert np.abs(common.load_dataset("hopper", path)["actions"]).max() > 1
 
 
 def test_out_of_range_actions_stop_a_run_in_one_line(hopper_files, tmp_path, capsys):
     data = rollout_d4rl("hopper", 300, 0, max_episode_steps=12)
     path = str(tmp_path / "torques.hdf5")
-    common.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
+    datasets.write_d4rl_hdf5(path, dict(data, actions=data["actions"] * 5))
     files = {"expert": path, "suboptimal": path}
     refused("bc", argv("bc", files, tmp_path / "out", tmp_path / "cache"), capsys, path, "outside")
     assert not os.path.exists(tmp_path / "out")
@@ -398,7 +395,7 @@ def test_arrays_of_different_lengths_are_refused_before_indexing(cut, tmp_path):
     del data["next_observations"]  # a file that leaves the successors to obs[i + 1]
     data[cut] = data[cut][:60]
     path = str(tmp_path / "ragged.hdf5")
-    common.write_d4rl_hdf5(path, data)
+    datasets.write_d4rl_hdf5(path, data)
     with pytest.raises(common.UserError, match="rows, observations has"):
         common.load_dataset("hopper", path)
 
@@ -406,7 +403,7 @@ def test_arrays_of_different_lengths_are_refused_before_indexing(cut, tmp_path):
 def test_an_empty_file_without_successors_is_refused(tmp_path):
     data = {k: v[:0] for k, v in rollout_d4rl("hopper", 10, 0).items() if k != "next_observations"}
     path = str(tmp_path / "empty.hdf5")
-    common.write_d4rl_hdf5(path, data)
+    datasets.write_d4rl_hdf5(path, data)
     with pytest.raises(common.UserError, match="dataset is empty"):
         common.load_dataset("hopper", path)
 
@@ -415,7 +412,7 @@ def test_arrays_that_are_not_numbers_are_refused(tmp_path):
     path = str(tmp_path / "odd.hdf5")
     data = rollout_d4rl("hopper", 20, 0)
     for odd in (np.float32(3.0), np.array([b"text"] * 20)):
-        common.write_d4rl_hdf5(path, dict(data, rewards=odd))
+        datasets.write_d4rl_hdf5(path, dict(data, rewards=odd))
         with pytest.raises(common.UserError, match="rewards is not an array of numbers"):
             common.load_dataset("hopper", path)
 
@@ -438,7 +435,7 @@ def test_a_device_given_as_a_dataset_is_not_called_missing():
 
 def test_an_unreadable_file_is_permission_denied_not_corrupt(tmp_path, monkeypatch):
     path = str(tmp_path / "d.hdf5")
-    common.write_d4rl_hdf5(path, rollout_d4rl("hopper", 20, 0))
+    datasets.write_d4rl_hdf5(path, rollout_d4rl("hopper", 20, 0))
 
     def denied(*args, **kwargs):  # what h5py raises for a file of mode 000 (root reads it anyway)
         raise PermissionError(
@@ -456,7 +453,7 @@ def test_an_unreadable_file_is_permission_denied_not_corrupt(tmp_path, monkeypat
 @pytest.fixture
 def tiny_builds(monkeypatch):
     """Built-in datasets of 300 transitions (`random` builds without snapshots)."""
-    monkeypatch.setattr(offline_data, "DEFAULT_SIZE", 300)
+    monkeypatch.setattr(datasets, "DEFAULT_SIZE", 300)
 
 
 def test_a_corrupt_cached_dataset_is_moved_aside_and_rebuilt(tiny_builds, tmp_path, capsys):
@@ -513,14 +510,14 @@ def test_a_cached_datasets_stale_temporary_is_removed_on_load(tiny_builds, tmp_p
 
 
 def test_two_runs_needing_one_dataset_build_it_once(tiny_builds, tmp_path, monkeypatch, capsys):
-    builds, real = [], offline_data.build_dataset
+    builds, real = [], datasets.build_dataset
 
     def slow_build(*args, **kwargs):
         builds.append(args)
         time.sleep(1.0)  # long enough for the second run to arrive while the first builds
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(offline_data, "build_dataset", slow_build)
+    monkeypatch.setattr(datasets, "build_dataset", slow_build)
     with ThreadPoolExecutor(2) as pool:
         a, b = pool.map(lambda _: common.load_dataset("hopper", "random", str(tmp_path)), range(2))
     assert len(builds) == 1
@@ -546,7 +543,7 @@ def test_no_progress_also_silences_a_built_in_dataset_build(
         asked.append(progress)
         raise BuildStarted
 
-    monkeypatch.setattr(offline_data, "build_dataset", build)
+    monkeypatch.setattr(datasets, "build_dataset", build)
     flags = argv(name, hopper_files, tmp_path / "out", tmp_path / "cache")
     flags = [f for f in flags if quiet or f != "--no-progress"] + ["--expert-dataset", "expert"]
     module = script(name)
@@ -559,7 +556,7 @@ def test_no_progress_also_silences_a_built_in_dataset_build(
 def test_a_file_built_for_another_env_is_refused(tmp_path):
     """walker2d and halfcheetah data have the same dimensions; our files say which env they are."""
     path = str(tmp_path / "walker.hdf5")
-    common.write_d4rl_hdf5(
+    datasets.write_d4rl_hdf5(
         path, {**rollout_d4rl("walker2d", 30, 0), "metadata": {"env_id": "Walker2d-v5"}}
     )
     with pytest.raises(common.UserError, match="built for Walker2d-v5, not HalfCheetah-v5"):

@@ -19,6 +19,7 @@ import pytest
 import torch
 
 import common
+from tools import datasets
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALGORITHMS = ("bc", "irmirl", "rmirl", "recoil", "ibc")
@@ -135,7 +136,7 @@ def test_shared_flags_have_one_name_and_default(name):
 
 @pytest.mark.parametrize("name", PRESENT)
 def test_parse_args_is_build_parser_and_parse_flags_leaves_the_disk_alone(name, tmp_path):
-    """parse_args(argv) is build_parser().parse_args(argv); parse_flags (sweep.py's) runs the
+    """parse_args(argv) is build_parser().parse_args(argv); parse_flags (tools/sweep.py's) runs the
     checks across flags and the env's defaults, not what a run checks on its disk."""
     parser = script(name).build_parser()
     argv = ["--env", "walker2d", "--out", str(tmp_path)]
@@ -175,7 +176,7 @@ def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tm
 def test_updates_per_second_leaves_out_evaluation_and_checkpoints(
     name, hopper_files, tmp_path, cache, monkeypatch
 ):
-    """charts/updates_per_second is training throughput (sweep.py prices the full Table 1
+    """charts/updates_per_second is training throughput (tools/sweep.py prices the full Table 1
     with it): the evaluation and the checkpoint at step 20 stay out of the period (20, 40].
     On a clock that moves only while they run (1000 s each), that period took no time at all;
     counted in, its 20 updates would log 20 / 2000 s = 0.01 updates/s. The clock is the test's
@@ -272,7 +273,7 @@ def test_a_run_records_its_datas_sha256_and_a_resume_refuses_other_bytes(
     assert recorded == expected
     data = common.read_d4rl_hdf5(files["expert"])
     data["observations"][3, 0] += 0.5
-    common.write_d4rl_hdf5(files["expert"], data)
+    datasets.write_d4rl_hdf5(files["expert"], data)
     before = open(os.path.join(folder, "metrics.jsonl")).read()
     checkpoint = os.path.join(folder, "checkpoint.pt")
     with pytest.raises(common.UserError, match="trained on other data \\(expert sha256"):
@@ -395,7 +396,7 @@ def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name,
     falls = rollout_d4rl("hopper", 1500, 7, max_episode_steps=10_000)
     assert not falls["timeouts"].any()
     path = str(tmp_path / "falls.hdf5")
-    common.write_d4rl_hdf5(path, falls)
+    datasets.write_d4rl_hdf5(path, falls)
     files = {"expert": path, "suboptimal": path}
     module = script(name)
     with pytest.raises(SystemExit):
@@ -416,10 +417,12 @@ def test_demonstrations_are_full_length_unless_terminated_ones_are_allowed(name,
 
 
 def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path, monkeypatch):
-    """bench/gpu_bench.py (the GPU check's timing table) on the CPU: every script and i-RMIRL
+    """tools/bench/gpu_bench.py (the GPU check's timing table) on the CPU: every script and i-RMIRL
     under --compile time a few steps and land in its table; without CUDA it refuses 'cuda'."""
-    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
-    import gpu_bench
+    monkeypatch.syspath_prepend(
+        os.path.join(ROOT, "tools", "bench")
+    )  # tools/bench/ is not a package
+    from tools.bench import gpu_bench
 
     out = tmp_path / "table.json"
     rows = gpu_bench.main(
@@ -435,32 +438,35 @@ def test_the_gpu_benchmark_runs_every_script_on_the_cpu_fallback(tmp_path, monke
 
 
 def test_the_penalty_skip_ab_times_both_sides_and_restores_the_decision(monkeypatch):
-    """bench/penalty_skip_ab.py (docs/irmirl.md's flat-hinge timing) runs both sides of its A/B
-    and leaves irmirl.py's own decision in place for whatever runs next."""
-    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
-    import penalty_skip_ab
+    """tools/bench/penalty_skip_ab.py (docs/irmirl.md's flat-hinge timing) runs both sides of its
+    A/B and leaves irmirl.py's own decision in place for whatever runs next."""
+    monkeypatch.syspath_prepend(
+        os.path.join(ROOT, "tools", "bench")
+    )  # tools/bench/ is not a package
+    from tools.bench import penalty_skip_ab
 
-    decide = script("irmirl").penalty_is_backpropagated
+    decide = common.penalty_is_backpropagated
     speeds = penalty_skip_ab.main(["--rounds", "1", "--steps", "3", "--rows", "2000"])
     assert set(speeds) == {"always backpropagated", "left out while flat"}
     assert all(len(v) == 1 and v[0] > 0 for v in speeds.values())
-    assert script("irmirl").penalty_is_backpropagated is decide
+    assert common.penalty_is_backpropagated is decide
 
 
 def test_the_release_side_by_side_script_uses_real_flags_and_refuses_without_the_release(
     monkeypatch,
 ):
-    """bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per step
-    are irmirl.py's and parse together; without the release installed, the driver and the
+    """tools/bench/release_side_by_side.py: the flags it gives irmirl.py for the release's work per
+    step are irmirl.py's and parse together; without the release installed, the driver and the
     worker each stop with one line naming the fix."""
-    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # bench/ is not a package
-    import release_side_by_side as side
-
+    monkeypatch.syspath_prepend(
+        os.path.join(ROOT, "tools", "bench")
+    )  # tools/bench/ is not a package
     import irmirl
+    from tools.bench import release_side_by_side as side
 
     args = irmirl.build_parser().parse_flags(side.RELEASE_WORK)
     assert args.separate_td_batch and args.zero_init_critic and args.adv_steps == 100
-    script = os.path.join(ROOT, "bench", "release_side_by_side.py")
+    script = os.path.join(ROOT, "tools", "bench", "release_side_by_side.py")
     for flags, said in (
         (["--release-python", sys.executable], "cannot import the release"),
         (["--release-python", "/no/such/python"], "cannot import the release"),

@@ -2,8 +2,8 @@
 irmirl.py does on a CPU) against always backpropagating it, alternating in one process so
 that both sides see the same load: the ratio is what this measures, not a speed to quote.
 
-    python bench/penalty_skip_ab.py                    # hopper, one thread, 4 rounds x 200 steps
-    python bench/penalty_skip_ab.py --rounds 6 --steps 300 --threads 2
+    python tools/bench/penalty_skip_ab.py             # hopper, one thread, 4 rounds x 200 steps
+    python tools/bench/penalty_skip_ab.py --rounds 6 --steps 300 --threads 2
 
 The data are random-policy hopper transitions (tests/conftest.py's builder), the model is
 untrained, as in `irmirl.py --benchmark`: hopper's hinge (600) is above every gradient norm
@@ -16,7 +16,7 @@ import sys
 import tempfile
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 
 import torch  # noqa: E402
@@ -24,6 +24,7 @@ from conftest import rollout_d4rl  # noqa: E402
 
 import common  # noqa: E402
 import irmirl  # noqa: E402
+from tools import datasets  # noqa: E402
 
 
 def main(argv=None):
@@ -37,7 +38,7 @@ def main(argv=None):
     paths = {}
     for name, seed in (("suboptimal", 0), ("expert", 1)):
         paths[name] = os.path.join(folder, f"{name}.hdf5")
-        common.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", a.rows, seed, 1000))
+        datasets.write_d4rl_hdf5(paths[name], rollout_d4rl("hopper", a.rows, seed, 1000))
     args = irmirl.parse_args(
         ["--env", "hopper", "--dataset", paths["suboptimal"], "--expert-dataset", paths["expert"],
          "--threads", str(a.threads), "--benchmark", str(a.steps), "--no-progress",
@@ -45,7 +46,7 @@ def main(argv=None):
     )  # fmt: skip
     run = irmirl.setup(args)
     means, step = common.RunningMeans(0), 0
-    skip = irmirl.penalty_is_backpropagated
+    skip = common.penalty_is_backpropagated
 
     def updates_per_second(n):
         nonlocal step
@@ -62,11 +63,11 @@ def main(argv=None):
     try:
         for i in range(a.rounds):
             for name, decide in sides.items():
-                irmirl.penalty_is_backpropagated = decide
+                common.penalty_is_backpropagated = decide
                 speeds[name].append(updates_per_second(a.steps))
             print(f"round {i + 1}: " + ", ".join(f"{n} {v[-1]:.1f}" for n, v in speeds.items()))
     finally:
-        irmirl.penalty_is_backpropagated = skip
+        common.penalty_is_backpropagated = skip
     ratios = [s / k for s, k in zip(*reversed(speeds.values()))]
     print(
         f"updates/s, {a.threads} thread(s), {torch.get_num_threads()} torch threads: "

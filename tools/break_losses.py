@@ -4,10 +4,10 @@ excluded.
 A golden snapshot detects change, not correctness: every break below must be caught by a test
 that names the math. Run from the repository root (minutes; it works on a copy of the tree):
 
-    python tests/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of
+    python tools/break_losses.py irmirl            # or rmirl, recoil, ibc; prints the table of
                                                    # docs/<script>.md
-    python tests/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
-    python tests/break_losses.py irmirl-loop       # the loop's breaks, against tests/test_loops.py
+    python tools/break_losses.py irmirl penalty    # only the breaks whose name contains "penalty"
+    python tools/break_losses.py irmirl-loop       # the loop's breaks, against tests/test_loops.py
 
 tests/test_copies.py checks that every break's source text is still in its script, so the
 table cannot silently stop breaking anything.
@@ -88,11 +88,13 @@ IRMIRL_BREAKS = [
         "penalty, written-out gradient (--compile): a layer's SiLU slope dropped",
         "grad = torch.bmm(grad, layer.weight.transpose(1, 2)) * slope",
         "grad = torch.bmm(grad, layer.weight.transpose(1, 2))",
+        "common.py",
     ),
     (
         "penalty, written-out gradient (--compile): silu' taken as sigmoid",
         "slopes.append(s * (1 + h[..., :rows, :] * (1 - s)))",
         "slopes.append(s)",
+        "common.py",
     ),
     (
         "V(s') from the online critic",
@@ -146,11 +148,12 @@ IRMIRL_BREAKS = [
         "penalty left out while one row is past the hinge (any taken as all)",
         "return bool((norm.detach() > target).any())",
         "return bool((norm.detach() > target).all())",
+        "common.py",
     ),
     (
         "penalty left out against the wrong hinge",
-        "if penalty_is_backpropagated(norm, args.gp_target, explicit_grad):",
-        "if penalty_is_backpropagated(norm, 1000 * args.gp_target, explicit_grad):",
+        "if common.penalty_is_backpropagated(norm, args.gp_target, explicit_grad):",
+        "if common.penalty_is_backpropagated(norm, 1000 * args.gp_target, explicit_grad):",
     ),
     (
         "penalty: heads share one input (their gradients summed)",
@@ -161,11 +164,13 @@ IRMIRL_BREAKS = [
         "kappa: inverted",
         "from_expert = torch.rand(n, device=device) < expert_ratio",
         "from_expert = torch.rand(n, device=device) > expert_ratio",
+        "common.py",
     ),
     (
         "kappa: flag not wired",
-        "return mixed_start_states(expert, subopt, n, args.expert_ratio, args.expert_ratio_mode)",
-        "return mixed_start_states(expert, subopt, n, 0.5, args.expert_ratio_mode)",
+        "return common.mixed_start_states(expert, subopt, n, args.expert_ratio, "
+        "args.expert_ratio_mode)",
+        "return common.mixed_start_states(expert, subopt, n, 0.5, args.expert_ratio_mode)",
     ),
     (
         "REINFORCE: no 1/(obs_dim+1)",
@@ -285,8 +290,9 @@ RMIRL_BREAKS = [
     ),
     (
         "kappa: inverted",
-        "from_expert = torch.rand(n, device=expert_obs.device) < expert_ratio",
-        "from_expert = torch.rand(n, device=expert_obs.device) > expert_ratio",
+        "from_expert = torch.rand(n, device=device) < expert_ratio",
+        "from_expert = torch.rand(n, device=device) > expert_ratio",
+        "common.py",
     ),
 ]
 
@@ -335,7 +341,7 @@ IBC_BREAKS = [
     ),
 ]
 
-# the dynamics ensemble of irmirl.py and rmirl.py, in dynamics.py
+# the dynamics ensemble of irmirl.py and rmirl.py, in common.py
 DYNAMICS_BREAKS = [
     (
         "decay: dropped from pretraining",
@@ -563,7 +569,7 @@ BREAKS = {
 }
 # the file each set of breaks edits (default: <name>.py)
 SOURCE = {
-    "dynamics": "dynamics.py",
+    "dynamics": "common.py",
     **{f"{name}-loop": f"{name}.py" for name in ("irmirl", "rmirl", "recoil", "ibc", "common")},
 }
 # the test files each set runs: the model-based scripts' dynamics ensemble is tested in its own file
@@ -589,7 +595,7 @@ SELECT = (
 def main():
     if len(sys.argv) not in (2, 3) or sys.argv[1] not in BREAKS:
         sys.exit(
-            f"usage: python tests/break_losses.py {{{','.join(BREAKS)}}} [WORD: only "
+            f"usage: python tools/break_losses.py {{{','.join(BREAKS)}}} [WORD: only "
             "the breaks naming it]"
         )
     script, word = sys.argv[1], (sys.argv[2:] or [""])[0]
@@ -598,20 +604,23 @@ def main():
         for path in ROOT.glob("*.py"):
             shutil.copy(path, copy)
         shutil.copytree(ROOT / "tests", copy / "tests")
+        shutil.copytree(ROOT / "tools", copy / "tools")
         shutil.copy(ROOT / "pyproject.toml", copy)
-        target = copy / source_file(script)
-        source = target.read_text()
         print("| break | tests that fail |\n|---|---|")
-        for name, old, new in [b for b in BREAKS[script] if word in b[0]]:
+        for name, old, new, *file in [b for b in BREAKS[script] if word in b[0]]:
+            # a break names its file where its code lives in common.py (the script calls it)
+            target = copy / (file[0] if file else source_file(script))
+            source = target.read_text()
             if old not in source:
                 sys.exit(
                     f"error: the source of '{name}' is no longer in {target.name}; update "
-                    "tests/break_losses.py"
+                    "tools/break_losses.py"
                 )
             target.write_text(source.replace(old, new, 1))
             cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=no", "-rf",
                    *TESTS.get(script, [f"tests/test_{script}.py"]), "-k", SELECT]  # fmt: skip
             out = subprocess.run(cmd, cwd=copy, capture_output=True, text=True).stdout
+            target.write_text(source)
             failed = sorted(
                 {
                     line.split("::")[1].split(" ")[0].split("[")[0]
