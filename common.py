@@ -36,6 +36,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+# ======================================== data: envs, files, D4RL / Minari / built-in datasets
 ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 
 BUILTIN_DATASETS = ("expert", "medium", "medium-replay", "medium-expert", "random")
@@ -648,7 +649,7 @@ def shipped_reference_returns(env):
     return ref["random_return_mean"], ref["expert_return_mean"]
 
 
-# ================================================================ a run's files
+# ======================================== a run's files
 
 
 # -------------------------------------------------------------- the run folder, its log and metrics
