@@ -2010,6 +2010,13 @@ def _load_or_pretrain(path, model, obs, act, next_obs, config, train_kwargs, fin
                 f"--dynamics-path {path}: cannot read dynamics model ({str(e).splitlines()[0]}); "
                 "delete it to retrain"
             )
+        if not isinstance(saved, dict) or saved.get("format") != DYNAMICS_FORMAT:
+            theirs = saved.get("format") if isinstance(saved, dict) else type(saved).__name__
+            raise UserError(
+                f"--dynamics-path {path} is no dynamics model of this format ({theirs!r}, not "
+                f"{DYNAMICS_FORMAT}); delete it to retrain (the release's model.p: convert it "
+                "with tools/bench/release_model.py)"
+            )
         if saved.get("fingerprint") != fingerprint:
             raise UserError(
                 f"{path} holds a dynamics model trained on other data or settings "
@@ -2018,82 +2025,16 @@ def _load_or_pretrain(path, model, obs, act, next_obs, config, train_kwargs, fin
         model.load_state_dict(saved["state_dict"])
         return {"loaded": path, **saved["info"]}
     info = train_dynamics(model, obs, act, next_obs, **train_kwargs)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    save_checkpoint(
-        path,
-        {
-            "format": DYNAMICS_FORMAT,
-            "fingerprint": fingerprint,
-            "config": config,
-            "state_dict": model.state_dict(),
-            "info": info,
-        },
-    )
+    save_dynamics(path, model, config, fingerprint, info)
     return {"saved": path, **info}
 
 
-def is_release_model(saved):
-    """Whether a loaded file is the authors' release's pretrained ensemble: the model.p its
-    scripts/dynamics/train_ensemble.py saves (weights, input scaler, reward head, and the
-    observation statistics it normalised with)."""
-    return isinstance(saved, dict) and {"dynamics", "obs_mean", "obs_std"} <= saved.keys()
-
-
-@torch.no_grad()
-def load_release_dynamics(model, saved, obs_mean, obs_std):
-    """Load the release's pretrained ensemble into `model`, re-expressed in this run's normalised
-    space, so that it predicts the same next-observation distribution (arm B of issue 46,
-    tools/bench/release_train.py, starts from it). The release normalises observations with its own
-    statistics (m_r, s_r), scales the network's inputs with a fitted input scaler, and predicts the
-    change of its normalised observation (plus a reward, dropped as its i-RMIRL and RMIRL drop it).
-    Ours x = (o - m) / s maps to its x_r = x s / s_r + (m - m_r) / s_r: both affine maps fold into
-    the first layer. Its change d_r is ours times s / s_r, so delta_std = s_r / s and
-    delta_mean = 0 make our z exactly its prediction, mean and log-variance alike. The members
-    whose selection weight is positive are the elites. Returns the elites."""
-    state = saved["dynamics"]
-    m_r, s_r = saved["obs_mean"].double(), saved["obs_std"].double()
-    m, s = torch.as_tensor(obs_mean).double(), torch.as_tensor(obs_std).double()
-    obs_dim = m.numel()
-    linear = sorted({int(k.split(".")[2]) for k in state if k.startswith("mlp.layers.")})
-    if len(linear) != len(model.layers):
-        raise UserError(
-            f"the release's model has {len(linear)} layers, this one {len(model.layers)}; "
-            "give --dynamics-path a model.p of the release's ensemble"
-        )
-    weights = [state[f"mlp.layers.{i}.weight"].double() for i in linear]
-    biases = [state[f"mlp.layers.{i}.bias"].double() for i in linear]
-    if weights[0].shape[:2] != model.layers[0].weight.shape[:2]:
-        raise UserError(
-            f"the release's model is for other dimensions or members "
-            f"({tuple(weights[0].shape)}); give --dynamics-path a model.p of this env"
-        )
-    act_dim = weights[0].shape[1] - obs_dim
-    scale_in = torch.cat([s / s_r, torch.ones(act_dim, dtype=s.dtype)])
-    shift_in = torch.cat([(m - m_r) / s_r, torch.zeros(act_dim, dtype=s.dtype)])
-    mu_in = state["input_scaler.mean"].double()
-    sd_in = state["input_scaler.variance"].double().sqrt()
-    # the release's first layer sees u = (x_r - mu_in) / sd_in = x a + c, with x our input
-    a, c = scale_in / sd_in, (shift_in - mu_in) / sd_in
-    weights[0], biases[0] = a[None, :, None] * weights[0], biases[0] + c @ weights[0]
-    # its head: [mean of obs_dim + 1, log-variance of obs_dim + 1]; the reward's column goes
-    out = weights[-1].shape[-1] // 2
-    keep = torch.cat([torch.arange(obs_dim), out + torch.arange(obs_dim)])
-    weights[-1], biases[-1] = weights[-1][..., keep], biases[-1][..., keep]
-    for layer, w, b in zip(model.layers, weights, biases):
-        layer.weight.copy_(w)
-        layer.bias.copy_(b.unsqueeze(1))
-    model.min_logvar.copy_(state["min_lv"][:obs_dim])
-    model.max_logvar.copy_(state["max_lv"][:obs_dim])
-    model.delta_mean.zero_()
-    model.delta_std.copy_(s_r / s)
-    elites = torch.where(state["topk_dist"] > 0)[0]
-    if elites.numel() != model.elites.numel():
-        raise UserError(
-            f"the release's model keeps {elites.numel()} elites, --num-elites is "
-            f"{model.elites.numel()}"
-        )
-    model.elites.copy_(elites)
-    return elites.tolist()
+def save_dynamics(path, model, config, fingerprint, info):
+    """The cache file of a pretrained model (atomic): what _load_or_pretrain loads for a run whose
+    key is `fingerprint`, and `info`, its pretraining's diagnostics."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    save_checkpoint(path, {"format": DYNAMICS_FORMAT, "fingerprint": fingerprint, "config": config,
+                           "state_dict": model.state_dict(), "info": info})  # fmt: skip
 
 
 def add_dynamics_args(parser):
@@ -2287,47 +2228,25 @@ def pretraining_seed(seed):
     return int(np.random.SeedSequence([seed, 0xD1A]).generate_state(1)[0])
 
 
-def release_model(path, device):
-    """The release's model.p at --dynamics-path, loaded, or None for anything else."""
-    if not os.path.isfile(path):
-        return None
-    try:
-        saved = torch.load(path, map_location=device, weights_only=True)
-    except Exception:
-        return None  # _load_or_pretrain names the problem
-    return saved if is_release_model(saved) else None
-
-
-def release_model_info(model, saved, path, obs_stats_of_run):
-    """Load the release's model (load_release_dynamics) and its pretraining's diagnostics: the
-    pretraining.json tools/bench/release_train.py writes beside it (held-out error in the release's
-    units), else NaN errors."""
-    if obs_stats_of_run is None:
-        raise UserError(f"{path} is the release's model; this script cannot read it")
-    elites = load_release_dynamics(model, saved, *obs_stats_of_run)
-    members = model.layers[0].weight.shape[0]
-    info = {"epochs": 0, "holdout_mse": [float("nan")] * members}
-    beside = os.path.join(os.path.dirname(os.path.abspath(path)), "pretraining.json")
-    if os.path.isfile(beside):
-        with open(beside) as f:
-            info |= {k: v for k, v in json.load(f).items() if k in ("epochs", "holdout_mse")}
-    return info | {"loaded": path, "elites": elites, "release": True}
-
-
-def pretrain_dynamics(args, model, data, device, obs_stats_of_run=None):
-    """Supervised MBPO pretraining of `model` on D^ES (`data`: normalised observations,
-    actions, next observations), cached per (env, dataset, seed, exact data, settings) under
-    the data dir or at --dynamics-path: a second run with the same data and flags, of
-    irmirl.py or rmirl.py, loads the model at once. A --dynamics-path that holds the authors'
-    release's model.p is loaded as that (load_release_dynamics), re-expressed in the run's
-    normalised space `obs_stats_of_run` (mean, std). Returns the training diagnostics."""
-    # the key: the settings, the fingerprints of the dataset files (load_irl_data's record_data)
-    # and the exact rows the model is fitted to
+def dynamics_cache(args, data):
+    """(path, config, fingerprint) of the model a run loads or pretrains: its cache key is the
+    settings (dynamics_config), the fingerprints of the dataset files (load_irl_data's
+    record_data) and the exact rows `data` the model is fitted to; its file is --dynamics-path or
+    one per key under the data dir."""
     config = dynamics_config(args) | {"data_sha256": getattr(args, "data_sha256", None)}
     obs, act, next_obs = data["observations"], data["actions"], data["next_observations"]
     fingerprint = dynamics_fingerprint(config, obs, act, next_obs)
     name = f"{args.env}-{dataset_tag(args.dataset)}-s{args.seed}-{fingerprint}.pt"
     path = args.dynamics_path or os.path.join(data_dir(args.data_dir), "dynamics", name)
+    return path, config, fingerprint
+
+
+def pretrain_dynamics(args, model, data, device):
+    """Supervised MBPO pretraining of `model` on D^ES (`data`: normalised observations,
+    actions, next observations), cached per (env, dataset, seed, exact data, settings) under
+    the data dir or at --dynamics-path: a second run with the same data and flags, of
+    irmirl.py or rmirl.py, loads the model at once. Returns the training diagnostics."""
+    path, config, fingerprint = dynamics_cache(args, data)
     train_kwargs = {
         "batch_size": args.dynamics_batch_size, "lr": args.dynamics_pretrain_lr,
         "patience": args.dynamics_patience, "max_epochs": args.dynamics_max_epochs,
@@ -2343,13 +2262,10 @@ def pretrain_dynamics(args, model, data, device, obs_stats_of_run=None):
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(pretraining_seed(args.seed))
         model.reset_parameters()
-        release = release_model(path, device)
-        if release is not None:
-            info = release_model_info(model, release, path, obs_stats_of_run)
-        else:
-            info = pretrained_dynamics(
-                path, model, obs, act, next_obs, config, train_kwargs, fingerprint
-            )
+        info = pretrained_dynamics(
+            path, model, data["observations"], data["actions"], data["next_observations"],
+            config, train_kwargs, fingerprint,
+        )  # fmt: skip
     how = (
         f"loaded {info['loaded']}" if "loaded" in info else f"pretrained, saved to {info['saved']}"
     )

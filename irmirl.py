@@ -610,8 +610,7 @@ def main(args):
     }  # fmt: skip
 
     def pretrain():
-        obs_stats = (run.obs_mean, run.obs_std)
-        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device, obs_stats)
+        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
         return common.pretraining_metrics(info)
 
     def flush(step):  # one host sync per log period

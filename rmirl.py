@@ -610,8 +610,7 @@ def main(args):
     }  # fmt: skip
 
     def pretrain():
-        obs_stats = (run.obs_mean, run.obs_std)
-        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device, obs_stats)
+        info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
         return common.pretraining_metrics(info)
 
     def flush(step):  # one host transfer per RunningMeans; the reward steps' if the period had any

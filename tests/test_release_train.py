@@ -1,5 +1,6 @@
-"""The bridge to the authors' release (issue 46): its pretrained dynamics model read as ours, and
-tools/bench/release_train.py, which trains the release itself on our data.
+"""The bridge to the authors' release (issue 46): its pretrained dynamics model converted into ours
+(tools/bench/release_model.py), and tools/bench/release_train.py, which trains the release itself
+on our data.
 
 tests/golden/release_dynamics.pt holds a small ensemble of the release's own class and its
 predictions; regenerate it with the release installed (tools/bench/release_train.py's docstring):
@@ -16,8 +17,11 @@ import sys
 
 import pytest
 import torch
+from test_scripts import argv
 
 import common
+import irmirl
+from tools.bench import release_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, "tests", "golden", "release_dynamics.pt")
@@ -29,15 +33,15 @@ OUR_MEAN, OUR_STD = torch.tensor([0.8, -1.5, 0.3]), torch.tensor([2.2, 0.6, 2.5]
 def converted():
     fixture = torch.load(FIXTURE, weights_only=True)
     model = common.DynamicsEnsemble(3, 2, members=7, elites=5, hidden=8)
-    elites = common.load_release_dynamics(model, fixture["release_file"], OUR_MEAN, OUR_STD)
+    elites = release_model.load_release_dynamics(model, fixture["release_file"], OUR_MEAN, OUR_STD)
     return fixture, model, elites
 
 
 def test_release_file_is_recognised_and_ours_is_not(tmp_path):
     fixture = torch.load(FIXTURE, weights_only=True)
-    assert common.is_release_model(fixture["release_file"])
+    assert release_model.is_release_model(fixture["release_file"])
     ours = {"format": common.DYNAMICS_FORMAT, "state_dict": {}, "fingerprint": "x"}
-    assert not common.is_release_model(ours)
+    assert not release_model.is_release_model(ours)
 
 
 def test_converted_model_predicts_the_releases_mean_and_variance():
@@ -76,7 +80,72 @@ def test_release_model_refuses_other_dimensions():
     fixture = torch.load(FIXTURE, weights_only=True)
     model = common.DynamicsEnsemble(4, 2, members=7, elites=5, hidden=8)
     with pytest.raises(common.UserError, match="other dimensions"):
-        common.load_release_dynamics(model, fixture["release_file"], torch.zeros(4), torch.ones(4))
+        release_model.load_release_dynamics(model, fixture["release_file"], torch.zeros(4), torch.ones(4))
+
+
+def release_file(obs_dim, act_dim, hidden, seed=0):
+    """A release model.p of random weights for other dimensions, with the fixture's keys, shapes
+    by role and file layout (the release's own class made the fixture)."""
+    fixture = torch.load(FIXTURE, weights_only=True)["release_file"]
+    g = torch.Generator().manual_seed(seed)
+    members, inputs, out = 7, obs_dim + act_dim, 2 * (obs_dim + 1)
+    linear = sorted({int(k.split(".")[2]) for k in fixture["dynamics"] if k.startswith("mlp.")})
+    dims = [inputs] + [hidden] * (len(linear) - 1) + [out]
+    state = {"topk_dist": torch.tensor([0.2, 0.2, 0, 0.2, 0.2, 0, 0.2]),
+             "min_lv": -4 + 0.1 * torch.randn(obs_dim + 1, generator=g),
+             "max_lv": 0.5 + 0.1 * torch.randn(obs_dim + 1, generator=g),
+             "input_scaler.mean": 0.3 * torch.randn(inputs, generator=g),
+             "input_scaler.variance": 0.5 + torch.rand(inputs, generator=g)}  # fmt: skip
+    for i, n_in, n_out in zip(linear, dims[:-1], dims[1:]):
+        state[f"mlp.layers.{i}.weight"] = torch.randn(members, n_in, n_out, generator=g) / n_in**0.5
+        state[f"mlp.layers.{i}.bias"] = 0.1 * torch.randn(members, n_out, generator=g)
+    assert state.keys() == fixture["dynamics"].keys()
+    return {"dynamics": state, "obs_mean": torch.randn(obs_dim, generator=g),
+            "obs_std": 0.5 + torch.rand(obs_dim, generator=g)}  # fmt: skip
+
+
+def test_converted_file_is_the_release_model_in_the_run_it_was_made_for(
+    hopper_files, tmp_path, capsys
+):
+    """release_model.py writes the release's model for one run's flags: that run loads it (no
+    pretraining) as exactly load_release_dynamics in its normalisation gives it, with the
+    release's held-out errors; a run with other data refuses it with one line."""
+    path, out = tmp_path / "dynamics" / "model.p", tmp_path / "b-model.pt"
+    path.parent.mkdir()
+    torch.save(release_file(11, 3, 200), path)
+    mse = [0.01 * (i + 1) for i in range(7)]
+    (path.parent / "pretraining.json").write_text(json.dumps({"epochs": 33, "holdout_mse": mse}))
+    flags = argv("irmirl", hopper_files, tmp_path / "runs", tmp_path / "cache", "--total-steps",
+                 "10", "--dynamics-path", str(out))  # fmt: skip
+    release_model.main(release_model.parse_args([str(path), str(out), "--", "irmirl.py", *flags]))
+    args = irmirl.parse_args(flags)
+    run = irmirl.setup(args)
+    info = common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
+    assert info["loaded"] == str(out) and info["epochs"] == 33 and info["holdout_mse"] == mse
+    direct = common.DynamicsEnsemble(11, 3)
+    elites = release_model.load_release_dynamics(
+        direct, torch.load(path, weights_only=True), run.obs_mean, run.obs_std
+    )
+    assert info["elites"] == elites == [0, 1, 3, 4, 6]
+    for key, value in direct.state_dict().items():
+        assert torch.equal(run.dynamics.state_dict()[key], value), key
+    assert common.pretraining_metrics(info)["dynamics/holdout_mse_elites"] == pytest.approx(
+        sum(mse[i] for i in elites) / 5
+    )
+    other = irmirl.parse_args(flags + ["--num-expert-trajs", "9"])
+    run = irmirl.setup(other)
+    with pytest.raises(common.UserError, match="other data or settings"):
+        common.pretrain_dynamics(other, run.dynamics, run.model_data, run.device)
+
+
+def test_a_release_model_p_given_to_a_script_names_the_converter(hopper_files, tmp_path):
+    path = tmp_path / "model.p"
+    torch.save(release_file(11, 3, 200), path)
+    args = irmirl.parse_args(argv("irmirl", hopper_files, tmp_path / "runs", tmp_path / "cache",
+                                  "--dynamics-path", str(path)))  # fmt: skip
+    run = irmirl.setup(args)
+    with pytest.raises(common.UserError, match="tools/bench/release_model.py"):
+        common.pretrain_dynamics(args, run.dynamics, run.model_data, run.device)
 
 
 def test_without_the_release_one_line_and_exit_2(tmp_path):
@@ -134,7 +203,7 @@ def test_release_trains_a_few_steps_on_our_data(tmp_path):
     assert json.load(open(run / "args.json"))["release_commit"]
     assert json.load(open(out / "status.json"))["status"] == "finished"
     saved = torch.load(run / "dynamics" / "model.p", weights_only=True)
-    assert common.is_release_model(saved)
+    assert release_model.is_release_model(saved)
     expert = common.read_d4rl_hdf5(str(run / "expert_episodes.hdf5"))
     assert len(common.split_trajectories(expert)) == 10  # the release's --num-expert-trajs
 

@@ -173,6 +173,25 @@ def test_smoke_run_finite_losses_common_metrics_and_files(name, hopper_files, tm
 
 
 @pytest.mark.parametrize("name", PRESENT)
+def test_the_last_steps_are_logged_when_total_steps_is_no_multiple_of_log_every(
+    name, hopper_files, tmp_path, cache
+):
+    """--total-steps 30 with --log-every 20: steps 21-30 are a log period of their own (their
+    means, not step 20's again, in the final row), evaluated and checkpointed at 30."""
+    run(name, hopper_files, tmp_path, cache, "--total-steps", "30")
+    folder = only_run_dir(tmp_path)
+    rows = [json.loads(line) for line in open(os.path.join(folder, "metrics.jsonl"))]
+    losses = {}
+    for r in rows:
+        losses.setdefault(r["step"], []).append({k: v for k, v in r.items() if "losses/" in k})
+    (at_20,) = [x for x in losses[20] if x]  # the eval row has none
+    assert all(x.keys() == at_20.keys() and x != at_20 for x in losses[30])
+    assert [r["step"] for r in rows if "eval/return" in r] == [20, 30]
+    ckpt = torch.load(os.path.join(folder, "checkpoint.pt"), weights_only=False)
+    assert ckpt["step"] == 30
+
+
+@pytest.mark.parametrize("name", PRESENT)
 def test_updates_per_second_leaves_out_evaluation_and_checkpoints(
     name, hopper_files, tmp_path, cache, monkeypatch
 ):

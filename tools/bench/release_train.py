@@ -29,7 +29,8 @@ then, from this checkout (the datasets are built into --data-dir first, as irmir
 The run folder `<out>/release-irmirl-<env>-<dataset>-s<seed>-<time>/` holds args.json (with the
 release's commit), metrics.jsonl (our names: eval/*, losses/td, values/q_expert, values/q_rollout,
 dynamics/holdout_mse_elites, ...; every release scalar also as release/<its name>), the release's
-pretrained dynamics model `dynamics/model.p` and, for irmirl.py's arm B, `expert_episodes.hdf5`:
+pretrained dynamics model `dynamics/model.p` (tools/bench/release_model.py converts it for arm
+B's --dynamics-path) and, for irmirl.py's arm B, `expert_episodes.hdf5`:
 the 10 expert trajectories the release chose, in D4RL layout. `--dynamics-from` reuses a
 pretrained model.p instead of pretraining; `--pretrain-only` stops after pretraining. status.json
 sits beside the run folder in <out>, as tools/sweep.py writes it.
@@ -548,7 +549,7 @@ def write_dynamics_fixture(path):
     """A small random ensemble of the release's own class (3-dim observations, 2-dim actions,
     three hidden layers of 8, 7 members, 5 elites, a reward head), its file as
     train_ensemble.py saves it, and its predictions on fixed inputs, so that a test without the
-    release can check common.load_release_dynamics against the release's forward pass."""
+    release can check tools/bench/release_model.load_release_dynamics against the release's forward pass."""
     import torch
 
     try:
