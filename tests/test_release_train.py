@@ -169,12 +169,22 @@ def release_python():
     python = os.environ.get("RELEASE_PYTHON")
     if not python:
         return None
-    probe = subprocess.run([python, "-c", "import cleanil.il.rmirl_implicit"], capture_output=True)
+    probe = subprocess.run(
+        [python, "-c", "import cleanil.il.rmirl_implicit, cleanil.il.rmirl"], capture_output=True
+    )
     return python if probe.returncode == 0 else None
 
 
+WATCHED = {  # what each trainer's run logs under our names
+    "irmirl": ("losses/td", "values/q_expert", "values/q_rollout"),
+    "rmirl": ("values/q_abs_max", "values/q_data", "values/q_rollout", "values/reward_expert",
+              "values/reward_rollout_max", "losses/actor"),
+}  # fmt: skip
+
+
 @pytest.mark.skipif(release_python() is None, reason="RELEASE_PYTHON does not import the release")
-def test_release_trains_a_few_steps_on_our_data(tmp_path):
+@pytest.mark.parametrize("algo", sorted(WATCHED))
+def test_release_trains_a_few_steps_on_our_data(tmp_path, algo):
     """The release's own pretraining and Trainer on small built datasets: a run folder in our
     layout, our metric names, its model beside it, the expert trajectories it chose."""
     data = tmp_path / "data"
@@ -188,18 +198,17 @@ def test_release_trains_a_few_steps_on_our_data(tmp_path):
     subprocess.run(
         [release_python(), TOOL, "--env", "hopper", "--total-steps", "1000", "--eval-every",
          "1000", "--eval-episodes", "1", "--final-eval-episodes", "2", "--pretrain-epochs", "1",
-         "--data-dir", str(data), "--out", str(out)],
+         "--data-dir", str(data), "--out", str(out), "--algo", algo],
         check=True, capture_output=True, env=os.environ | {"TQDM_DISABLE": "1"},
     )  # fmt: skip
     (run,) = [p for p in out.iterdir() if p.is_dir()]
-    assert run.name.startswith("release-irmirl-hopper-medium-replay-s1-")
+    assert run.name.startswith(f"release-{algo}-hopper-medium-replay-s1-")
     rows = [json.loads(line) for line in open(run / "metrics.jsonl")]
     assert rows[0]["step"] == 0 and "dynamics/holdout_mse_elites" in rows[0]
     last = rows[-1]
     assert last["step"] == 1000
-    for key in ("eval/d4rl_normalized_score", "eval/normalized_score", "losses/td",
-                "values/q_expert", "values/q_rollout"):  # fmt: skip
-        assert key in last
+    for key in ("eval/d4rl_normalized_score", "eval/normalized_score", *WATCHED[algo]):
+        assert key in last, key
     assert json.load(open(run / "args.json"))["release_commit"]
     assert json.load(open(out / "status.json"))["status"] == "finished"
     saved = torch.load(run / "dynamics" / "model.p", weights_only=True)

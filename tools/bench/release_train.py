@@ -4,7 +4,9 @@ Issue 46 asks whether i-RMIRL's failure on walker2d and halfcheetah medium-repla
 tool answers the release's half: it runs the release's own scripts, imported unchanged from its
 checkout, never copied: `scripts/dynamics/train_ensemble.py` (dynamics pretraining, its ensemble
 trainer with the env's released YAML) and `scripts/il/train_rmirl_implicit.py` (its i-RMIRL
-`Trainer` with the env's released YAML). What it changes is only what a run on another machine
+`Trainer` with the env's released YAML), or with `--algo rmirl` `scripts/il/train_rmirl.py` (its
+RMIRL `Trainer`; the release ships that YAML for medium-replay only, so other datasets name one
+with `--config-dataset`). What it changes is only what a run on another machine
 must: where the data come from (the D4RL-layout files our builder writes, read by the release's
 own torchrl loader, which believes it downloaded them), where files go (the run folder), the
 logger (ours, under our metric names), the run length (`--total-steps`), and the evaluation (every
@@ -26,9 +28,10 @@ then, from this checkout (the datasets are built into --data-dir first, as irmir
     /tmp/release-venv/bin/python tools/bench/release_train.py --env walker2d --seed 1 \\
         --total-steps 50000 --out results/release-ab/release-irmirl-walker2d-medium-replay-s1
 
-The run folder `<out>/release-irmirl-<env>-<dataset>-s<seed>-<time>/` holds args.json (with the
+The run folder `<out>/release-<algo>-<env>-<dataset>-s<seed>-<time>/` holds args.json (with the
 release's commit), metrics.jsonl (our names: eval/*, losses/td, values/q_expert, values/q_rollout,
-dynamics/holdout_mse_elites, ...; every release scalar also as release/<its name>), the release's
+dynamics/holdout_mse_elites, ...; for RMIRL also Q and the learned reward of its batches, as
+rmirl.py logs them; every release scalar also as release/<its name>), the release's
 pretrained dynamics model `dynamics/model.p` (tools/bench/release_model.py converts it for arm
 B's --dynamics-path) and, for irmirl.py's arm B, `expert_episodes.hdf5`:
 the 10 expert trajectories the release chose, in D4RL layout. `--dynamics-from` reuses a
@@ -56,7 +59,11 @@ INSTALL = (
     "with that venv's python (tools/bench/release_train.py's docstring)"
 )
 D4RL_NAMES = {"hopper": "hopper", "halfcheetah": "halfcheetah", "walker2d": "walker2d"}
-ALGOS = {"irmirl": ("rmirl_implicit", "train_rmirl_implicit.py")}
+# our script -> the release's trainer module and training script
+ALGOS = {
+    "irmirl": ("rmirl_implicit", "train_rmirl_implicit.py"),
+    "rmirl": ("rmirl", "train_rmirl.py"),
+}
 
 
 def fail(message):
@@ -74,6 +81,12 @@ def parse_args(argv=None):
     p.add_argument("--env", default="walker2d", choices=sorted(D4RL_NAMES))
     p.add_argument("--dataset", default="medium-replay", help="the suboptimal dataset")
     p.add_argument("--algo", default="irmirl", choices=sorted(ALGOS))
+    p.add_argument(
+        "--config-dataset",
+        default=None,
+        help="take the trainer's YAML released for this dataset (default: --dataset); the data "
+        "are still --dataset's. The release ships RMIRL's only for medium-replay",
+    )
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--total-steps", type=int, default=50_000, help="a multiple of 1000")
     p.add_argument("--eval-every", type=int, default=2000, help="a multiple of 1000")
@@ -184,6 +197,9 @@ def our_files_behind_its_loader(env, dataset, data_dir, scratch):
         d4rl._download_dataset_from_url, d4rl._get_root_dir = original
 
 
+MEASURED = "values/"  # the prefix of what watch_rmirl logs under our own names
+
+
 class MetricsLog:
     """The release's `logger.log_scalar(name, value, step)` calls, averaged per row and written as
     our metrics.jsonl rows (our names where both sides log the same quantity)."""
@@ -198,6 +214,8 @@ class MetricsLog:
         "critic/critic_transition_value": ("values/q_rollout", None),
         "critic/critic_grad_norm": ("values/grad_inf_norm", None),
         "actor/actor_loss": ("losses/actor", None),
+        "policy/actor_loss": ("losses/actor", None),  # RMIRL's trainer
+        "policy/alpha": ("charts/alpha", None),
         "dynamics/model_buffer_size": ("rollout/buffer_size", None),
     }
 
@@ -215,6 +233,9 @@ class MetricsLog:
         row = {}
         for name, total in self.sums.items():
             mean = total / self.counts[name]
+            if name.startswith(MEASURED):  # ours, measured on the release's batches
+                row[name] = mean
+                continue
             row[f"release/{name}"] = mean
             if name in self.OURS:
                 ours, scale = self.OURS[name]
@@ -346,9 +367,16 @@ def main(args):
 
     config = read_yaml(
         os.path.join(
-            root, "configs", "il", algo_name, f"{D4RL_NAMES[args.env]}-{args.dataset}-v2.yaml"
+            root,
+            "configs",
+            "il",
+            algo_name,
+            f"{D4RL_NAMES[args.env]}-{args.config_dataset or args.dataset}-v2.yaml",
         )
     )
+    # the data are ours whichever YAML configures the trainer
+    config["algo"]["expert_dataset"] = f"{D4RL_NAMES[args.env]}-expert-v2"
+    config["algo"]["transition_dataset"] = f"{D4RL_NAMES[args.env]}-{args.dataset}-v2"
     import tensordict
     import torchrl
 
@@ -453,10 +481,11 @@ def train(root, args, config, run_dir, scratch, model_path, log):
             super().eval_action_likelihood(global_step, *a, **k)
             step = global_step + 1
             extra = {
-                "charts/critic_lr": self.schedulers["critic"].get_last_lr()[0],
                 # the release's seconds per epoch (its own hook included), our evaluation not
                 "charts/updates_per_second": 1000 / max(time.time() - self.clock, 1e-9),
             }
+            if "critic" in getattr(self, "schedulers", {}):  # i-RMIRL's cosine; RMIRL has none
+                extra["charts/critic_lr"] = self.schedulers["critic"].get_last_lr()[0]
             if step == args.total_steps:
                 extra |= evaluate(self, args.final_eval_episodes, step)
             elif step % args.eval_every == 0:
@@ -490,14 +519,61 @@ def train(root, args, config, run_dir, scratch, model_path, log):
 
     module.Trainer = Instrumented
     saved = torch.load(model_path, map_location="cpu")
+    restore = watch_rmirl(module, log) if args.algo == "rmirl" else {}
     try:
-        # the Trainer normalises with the model file's statistics (train_rmirl_implicit.py)
+        # the Trainer normalises with the model file's statistics (train_<algo>.py)
         Instrumented.obs_mean_std = (saved["obs_mean"].float(), saved["obs_std"].float())
         script.main()
     finally:
         module.Trainer = Trainer
+        for name, original in restore.items():
+            setattr(module, name, original)
     rows = common.read_metrics(run_dir)
     return rows.get(args.total_steps)
+
+
+def watch_rmirl(module, log):
+    """Log what rmirl.py logs of its critic and reward and the release's RMIRL does not, measured
+    on the release's own batches by wrapping the functions its Trainer calls: Q of the policy batch
+    (|Q| max; mean on its data rows and on its rollout rows, which come first) and the batch's
+    learned reward before the critic step; the reward of the expert and rollout batches before the
+    reward step. Forward passes without gradient and without random draws, so the run trains as
+    released. Returns the wrapped functions, to restore."""
+    import torch
+
+    originals = {n: getattr(module, n) for n in
+                 ("update_critic", "update_reward", "concat_tensordict_on_shared_keys")}  # fmt: skip
+    rollout_rows = [0]
+
+    def concat(fake_batch, batch):  # train_policy_epoch: the rollout rows, then the data rows
+        rollout_rows[0] = len(fake_batch)
+        return originals["concat_tensordict_on_shared_keys"](fake_batch, batch)
+
+    def update_critic(batch, critic, *rest, **kwargs):
+        with torch.no_grad():
+            q = torch.stack(critic(batch["observation"], batch["action"])).squeeze(-1)
+            n = rollout_rows[0]
+            log.log_scalar("values/q_abs_max", q.abs().max())
+            log.log_scalar("values/reward_policy_batch", batch["reward"].mean())
+            if n < q.shape[1]:
+                log.log_scalar("values/q_data", q[:, n:].mean())
+            if n > 0:
+                log.log_scalar("values/q_rollout", q[:, :n].mean())
+        rollout_rows[0] = 0
+        return originals["update_critic"](batch, critic, *rest, **kwargs)
+
+    def update_reward(real_batch, fake_batch, reward, *rest, **kwargs):
+        with torch.no_grad():
+            for name, b in (("expert", real_batch), ("rollout", fake_batch)):
+                r = reward(b["observation"], b["action"], b["terminated"].float())
+                log.log_scalar(f"values/reward_{name}", r.mean())
+                log.log_scalar(f"values/reward_{name}_min", r.min())
+                log.log_scalar(f"values/reward_{name}_max", r.max())
+        return originals["update_reward"](real_batch, fake_batch, reward, *rest, **kwargs)
+
+    module.concat_tensordict_on_shared_keys = concat
+    module.update_critic, module.update_reward = update_critic, update_reward
+    return originals
 
 
 def write_expert_episodes(trajs, path, args):
