@@ -217,10 +217,13 @@ def test_release_trains_a_few_steps_on_our_data(tmp_path, algo):
     assert len(common.split_trajectories(expert)) == 10  # the release's --num-expert-trajs
 
 
-def fake_run(root, arm, seed, evals, final, total=50_000, **args):
-    """A run folder of `arm` (args.json + metrics.jsonl): 10-episode evaluations `evals` (step ->
-    score) and the final one at `total`."""
-    folder = root / arm / f"run-s{seed}" / "folder"
+def fake_run(root, arm, seed, evals, final, total=50_000, algo="irmirl", **args):
+    """A run folder of `arm` (args.json + metrics.jsonl) named as `algo`'s runs are (arm R: the
+    release's): 10-episode evaluations `evals` (step -> score) and the final one at `total`."""
+    name = f"{algo}-walker2d-medium-replay-s{seed}-20261225-000000"
+    if arm.startswith("R"):
+        name, args = "release-" + name, args | {"script": "release", "algo": algo}
+    folder = root / arm / f"{algo}-s{seed}" / name
     folder.mkdir(parents=True)
     values = {"env": "walker2d", "dataset": "medium-replay", "seed": seed, "total_steps": total}
     (folder / "args.json").write_text(json.dumps(values | args))
@@ -252,10 +255,26 @@ def test_ab_verdict_follows_the_rule_fixed_in_issue_46(tmp_path):
     # R 85, B 71: gap -14 beyond max(10, spread 10)
     assert "not cleared" in ab_verdict(tmp_path)
     for seed, v in ((1, 60.0), (2, 90.0)):  # B 75 with a spread of 30
-        shutil.rmtree(tmp_path / "B" / f"run-s{seed}")
+        shutil.rmtree(tmp_path / "B" / f"irmirl-s{seed}")
         fake_run(tmp_path, "B", seed, late(v), final=0.0)
     verdict = ab_verdict(tmp_path)
     assert "**cleared**" in verdict and "tolerance 30.0" in verdict
     fake_run(tmp_path, "R-models", 1, {}, final=0.0, pretrain_only=True)  # no arm
     assert ab_verdict(tmp_path) == verdict
     assert "R-models" not in (tmp_path / "report" / "ab.md").read_text()
+
+
+def test_ab_report_keeps_rmirl_apart_with_its_own_columns(tmp_path):
+    """RMIRL's arms (item 4) are a task of their own beside i-RMIRL's on the same data, their
+    verdict by the same rule from their own runs, their table with Q and the learned reward."""
+    late = lambda v: {s: v for s in range(26_000, 50_000, 2000)}  # noqa: E731
+    fake_run(tmp_path, "R", 1, late(80.0), final=0.0)
+    fake_run(tmp_path, "B", 1, late(75.0), final=0.0)
+    fake_run(tmp_path, "R", 1, late(60.0), final=0.0, algo="rmirl")
+    fake_run(tmp_path, "B", 1, late(10.0), final=0.0, algo="rmirl")
+    ab_verdict(tmp_path)
+    report = (tmp_path / "report" / "ab.md").read_text()
+    irmirl_part, rmirl_part = report.split("### rmirl: walker2d medium-replay")
+    assert "**cleared**" in irmirl_part.split("Verdict: ")[1] and "TD 10k" in irmirl_part
+    assert "**not cleared**" in rmirl_part and "B 10.0 vs R 60.0" in rmirl_part
+    assert "r expert 10k / 30k / 50k" in rmirl_part and "TD 10k" not in rmirl_part

@@ -1,16 +1,19 @@
-"""The report of issue 46's A/B: the authors' release (arm R) against irmirl.py (arms B, D, ...).
+"""The report of issue 46's A/B: the authors' release (arm R) against our script (arms B, D, ...).
 
     python tools/bench/release_ab_report.py results/release-ab      # -> results/release-ab/report/
+    python tools/bench/release_ab_report.py results/release-ab-rmirl    # item 4: RMIRL
 
 Each arm is a folder of results/release-ab (R: tools/bench/release_train.py's runs; B: irmirl.py
 with every release flag from R's pretrained model and expert trajectories; D: irmirl.py at its
 defaults; any other folder: an arm of the bisection, named by its folder), holding run folders
-(args.json + metrics.jsonl) at any depth. Per task (env, dataset): one figure of the arms' curves
+(args.json + metrics.jsonl) at any depth, of i-RMIRL (irmirl.py, the release's rmirl_implicit) or
+RMIRL (rmirl.py, the release's rmirl). Per task (algorithm, env, dataset): one figure of the arms' curves
 (D4RL-normalised evaluation against the step, one line per seed), and a table per arm and seed of
 the mean evaluation over the second half of the run (25k-50k at 50k steps, the 10-episode
 evaluations, the final one excluded), the final 30-episode IQM (D4RL's normalisation and ours),
-the elites' held-out MSE after pretraining, and Q on expert / rollout rows and the TD term at
-10k / 30k / 50k steps. Then the verdict by issue 46's rule, fixed before the runs: on a task,
+the elites' held-out MSE after pretraining, and at 10k / 30k / 50k steps, i-RMIRL: Q on expert /
+rollout rows and the TD term; RMIRL: max |Q|, Q on data / rollout rows of the policy batch, and
+the learned reward of the reward step's expert and rollout rows. Then the verdict by issue 46's rule, fixed before the runs: on a task,
 arm B's late mean (over its seeds) within max(10 points, the spread of the two seeds) of arm R's
 clears our loop there; the spread is the larger of R's and B's max-min over their seeds.
 """
@@ -29,10 +32,28 @@ from common import ArgumentParser, UserError, dataset_tag, read_metrics, run_cli
 SCORE, OURS = "eval/d4rl_normalized_score", "eval/normalized_score"
 ARM_NAMES = {
     "R": "R: the release, end to end",
-    "B": "B: irmirl.py, release flags, R's model and expert trajectories",
-    "D": "D: irmirl.py defaults, its own pretraining",
+    "B": "B: {script}.py, release flags, R's model and expert trajectories",
+    "D": "D: {script}.py defaults, its own pretraining",
 }
-PROBES = ("values/q_expert", "values/q_rollout", "losses/td")
+# what each algorithm's table reads at 10k / 30k / 50k: (metric, column)
+PROBES = {
+    "irmirl": (("values/q_expert", "Q expert"), ("values/q_rollout", "Q rollout"),
+               ("losses/td", "TD")),
+    "rmirl": (("values/q_abs_max", "max abs Q"), ("values/q_data", "Q data"),
+              ("values/q_rollout", "Q rollout"), ("values/reward_expert", "r expert"),
+              ("values/reward_rollout", "r rollout")),
+}  # fmt: skip
+
+
+def arm_name(arm, script):
+    return ARM_NAMES.get(arm, arm).format(script=script)
+
+
+def algorithm(folder, args):
+    """irmirl or rmirl: the release's run says it (--algo); ours by its folder, <script>-<env>-..."""
+    if args.get("script") == "release":
+        return args.get("algo", "irmirl")
+    return os.path.basename(folder).split("-")[0]
 
 
 def find_runs(root):
@@ -55,6 +76,7 @@ def find_runs(root):
 def summarise(arm, folder, args):
     rows = read_metrics(folder)
     total = int(args["total_steps"])
+    algo = algorithm(folder, args)
     curve = {s: r[SCORE] for s, r in sorted(rows.items()) if SCORE in r}
     late = [v for s, v in curve.items() if total / 2 <= s < total]
     final = rows.get(total, {})
@@ -62,11 +84,11 @@ def summarise(arm, folder, args):
     speeds = [r["charts/updates_per_second"] for r in rows.values()
               if "charts/updates_per_second" in r]  # fmt: skip
     probes = {
-        (k, s): rows[s][k] for k in PROBES for s in (total // 5, 3 * total // 5, total)
+        (k, s): rows[s][k] for k, _ in PROBES[algo] for s in (total // 5, 3 * total // 5, total)
         if s in rows and k in rows[s]
     }  # fmt: skip
     return {
-        "arm": arm, "folder": folder, "env": args["env"], "dataset": dataset_tag(args["dataset"]),
+        "arm": arm, "folder": folder, "algo": algo, "env": args["env"], "dataset": dataset_tag(args["dataset"]),
         "seed": args["seed"], "total_steps": total, "finished": finished, "curve": curve,
         "last_step": max(rows, default=0),
         "late_mean": float(np.mean(late)) if late and finished else None,
@@ -106,17 +128,20 @@ def verdict(runs):
 
 
 def task_markdown(task, runs):
-    env, dataset = task
+    algo, env, dataset = task
     total = runs[0]["total_steps"]
     marks = (total // 5, 3 * total // 5, total)
     head = " / ".join(f"{m // 1000}k" for m in marks)
+    probes = PROBES[algo]
+    title = f"{env} {dataset}" if algo == "irmirl" else f"{algo}: {env} {dataset}"
     lines = [
-        f"### {env} {dataset}",
+        f"### {title}",
         "",
         f"| arm | seed | steps | late mean ({total // 2000}k-{total // 1000}k) | final IQM "
-        f"(D4RL / ours) | elites' held-out MSE | Q expert {head} | Q rollout {head} | "
-        f"TD {head} | updates/s |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"(D4RL / ours) | elites' held-out MSE | "
+        + "".join(f"{label} {head} | " for _, label in probes)
+        + "updates/s |",
+        "|---|---:|---:|---:|---:|---:|" + "---:|" * len(probes) + "---:|",
     ]
 
     def probe(r, k):
@@ -126,11 +151,16 @@ def task_markdown(task, runs):
         lines.append(
             f"| {r['arm']} | {r['seed']} | {r['last_step']} | {fmt(r['late_mean'])} | "
             f"{fmt(r['final'])} / {fmt(r['final_ours'])} | {fmt(r['holdout_mse'], 4)} | "
-            + " | ".join(probe(r, k) for k in PROBES)
+            + " | ".join(probe(r, k) for k, _ in probes)
             + f" | {fmt(r['updates_per_second'])} |"
         )
-    lines += ["", f"Verdict: {verdict(runs)}", "", f"![{env} {dataset}]({env}-{dataset}.png)", ""]
+    lines += ["", f"Verdict: {verdict(runs)}", "", f"![{title}]({figure_name(task)})", ""]
     return lines
+
+
+def figure_name(task):
+    algo, env, dataset = task
+    return f"{env}-{dataset}.png" if algo == "irmirl" else f"{algo}-{env}-{dataset}.png"
 
 
 def plot(task, runs, path):
@@ -145,11 +175,11 @@ def plot(task, runs, path):
         colour = colours.setdefault(r["arm"], f"C{len(colours)}")
         steps = np.array(list(r["curve"])) / 1000
         style = "-" if r["seed"] == min(x["seed"] for x in runs) else "--"
-        label = f"{ARM_NAMES.get(r['arm'], r['arm'])}, seed {r['seed']}"
+        label = f"{arm_name(r['arm'], task[0])}, seed {r['seed']}"
         ax.plot(steps, list(r["curve"].values()), style, color=colour, label=label)
     ax.set_xlabel("policy updates (thousands)")
     ax.set_ylabel("D4RL-normalised score (10 episodes; last: 30)")
-    ax.set_title(f"{task[0]} {task[1]}: the release (R) and irmirl.py")
+    ax.set_title(f"{task[1]} {task[2]}: the release (R) and {task[0]}.py")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -172,11 +202,15 @@ def main(args):
     os.makedirs(out, exist_ok=True)
     tasks = {}
     for r in runs:
-        tasks.setdefault((r["env"], r["dataset"]), []).append(r)
+        tasks.setdefault((r["algo"], r["env"], r["dataset"]), []).append(r)
+    scripts = " and ".join(f"{a}.py" for a in sorted({r["algo"] for r in runs}))
     lines = [
-        "# The authors' release against irmirl.py on our data (issue 46)",
+        f"# The authors' release against {scripts} on our data (issue 46)",
         "",
-        "Arms: " + "; ".join(ARM_NAMES.get(a, a) for a in sorted({r["arm"] for r in runs})) + ".",
+        "Arms: "
+        + "; ".join(arm_name(a, "/".join(sorted({r["algo"] for r in runs})))
+                    for a in sorted({r["arm"] for r in runs}))  # fmt: skip
+        + ".",
         "Scores are D4RL-normalised; 'ours' is normalised by our expert. Late mean: the mean of "
         "the 10-episode evaluations over the second half of the run. Q and TD: the logged means "
         "of the 1000 steps before each mark (TD with its weight 0.5, as irmirl.py logs it).",
@@ -185,7 +219,7 @@ def main(args):
     for task in sorted(tasks):
         lines += task_markdown(task, tasks[task])
         if not args.no_figures:
-            plot(task, tasks[task], os.path.join(out, f"{task[0]}-{task[1]}.png"))
+            plot(task, tasks[task], os.path.join(out, figure_name(task)))
     with open(os.path.join(out, "ab.md"), "w") as f:
         f.write("\n".join(lines))
     print(f"wrote {os.path.join(out, 'ab.md')} ({len(runs)} runs, {len(tasks)} tasks)")
