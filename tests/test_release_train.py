@@ -80,7 +80,9 @@ def test_release_model_refuses_other_dimensions():
     fixture = torch.load(FIXTURE, weights_only=True)
     model = common.DynamicsEnsemble(4, 2, members=7, elites=5, hidden=8)
     with pytest.raises(common.UserError, match="other dimensions"):
-        release_model.load_release_dynamics(model, fixture["release_file"], torch.zeros(4), torch.ones(4))
+        release_model.load_release_dynamics(
+            model, fixture["release_file"], torch.zeros(4), torch.ones(4)
+        )
 
 
 def release_file(obs_dim, act_dim, hidden, seed=0):

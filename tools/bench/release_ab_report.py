@@ -7,15 +7,16 @@ Each arm is a folder of results/release-ab (R: tools/bench/release_train.py's ru
 with every release flag from R's pretrained model and expert trajectories; D: irmirl.py at its
 defaults; any other folder: an arm of the bisection, named by its folder), holding run folders
 (args.json + metrics.jsonl) at any depth, of i-RMIRL (irmirl.py, the release's rmirl_implicit) or
-RMIRL (rmirl.py, the release's rmirl). Per task (algorithm, env, dataset): one figure of the arms' curves
-(D4RL-normalised evaluation against the step, one line per seed), and a table per arm and seed of
-the mean evaluation over the second half of the run (25k-50k at 50k steps, the 10-episode
+RMIRL (rmirl.py, the release's rmirl). Per task (algorithm, env, dataset): one figure of the arms'
+curves (D4RL-normalised evaluation against the step, one line per seed), and a table per arm and
+seed of the mean evaluation over the second half of the run (25k-50k at 50k steps, the 10-episode
 evaluations, the final one excluded), the final 30-episode IQM (D4RL's normalisation and ours),
 the elites' held-out MSE after pretraining, and at 10k / 30k / 50k steps, i-RMIRL: Q on expert /
 rollout rows and the TD term; RMIRL: max |Q|, Q on data / rollout rows of the policy batch, and
-the learned reward of the reward step's expert and rollout rows. Then the verdict by issue 46's rule, fixed before the runs: on a task,
-arm B's late mean (over its seeds) within max(10 points, the spread of the two seeds) of arm R's
-clears our loop there; the spread is the larger of R's and B's max-min over their seeds.
+the learned reward of the reward step's expert and rollout rows. Then the verdict by issue 46's
+rule, fixed before the runs: on a task, arm B's late mean (over its seeds) within max(10 points,
+the spread of the two seeds) of arm R's clears our loop there; the spread is the larger of R's
+and B's max-min over their seeds.
 """
 
 import json
@@ -50,7 +51,7 @@ def arm_name(arm, script):
 
 
 def algorithm(folder, args):
-    """irmirl or rmirl: the release's run says it (--algo); ours by its folder, <script>-<env>-..."""
+    """irmirl or rmirl: the release's run says so (--algo), ours its folder's name (<script>-...)"""
     if args.get("script") == "release":
         return args.get("algo", "irmirl")
     return os.path.basename(folder).split("-")[0]
@@ -88,7 +89,8 @@ def summarise(arm, folder, args):
         if s in rows and k in rows[s]
     }  # fmt: skip
     return {
-        "arm": arm, "folder": folder, "algo": algo, "env": args["env"], "dataset": dataset_tag(args["dataset"]),
+        "arm": arm, "folder": folder, "algo": algo,
+        "env": args["env"], "dataset": dataset_tag(args["dataset"]),
         "seed": args["seed"], "total_steps": total, "finished": finished, "curve": curve,
         "last_step": max(rows, default=0),
         "late_mean": float(np.mean(late)) if late and finished else None,
@@ -208,8 +210,10 @@ def main(args):
         f"# The authors' release against {scripts} on our data (issue 46)",
         "",
         "Arms: "
-        + "; ".join(arm_name(a, "/".join(sorted({r["algo"] for r in runs})))
-                    for a in sorted({r["arm"] for r in runs}))  # fmt: skip
+        + "; ".join(
+            arm_name(a, "/".join(sorted({r["algo"] for r in runs})))
+            for a in sorted({r["arm"] for r in runs})
+        )  # fmt: skip
         + ".",
         "Scores are D4RL-normalised; 'ours' is normalised by our expert. Late mean: the mean of "
         "the 10-episode evaluations over the second half of the run. Q and TD: the logged means "

@@ -541,8 +541,8 @@ def watch_rmirl(module, log):
     released. Returns the wrapped functions, to restore."""
     import torch
 
-    originals = {n: getattr(module, n) for n in
-                 ("update_critic", "update_reward", "concat_tensordict_on_shared_keys")}  # fmt: skip
+    names = ("update_critic", "update_reward", "concat_tensordict_on_shared_keys")
+    originals = {n: getattr(module, n) for n in names}
     rollout_rows = [0]
 
     def concat(fake_batch, batch):  # train_policy_epoch: the rollout rows, then the data rows
@@ -625,7 +625,8 @@ def write_dynamics_fixture(path):
     """A small random ensemble of the release's own class (3-dim observations, 2-dim actions,
     three hidden layers of 8, 7 members, 5 elites, a reward head), its file as
     train_ensemble.py saves it, and its predictions on fixed inputs, so that a test without the
-    release can check tools/bench/release_model.load_release_dynamics against the release's forward pass."""
+    release can check tools/bench/release_model.load_release_dynamics against the release's
+    forward pass."""
     import torch
 
     try:
