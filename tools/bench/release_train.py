@@ -106,7 +106,7 @@ def parse_args(argv=None):
         "--pretrain-epochs",
         type=int,
         default=None,
-        help="cap on pretraining passes in place of the YAML's (500); for tests",
+        help="cap on pretraining passes in place of the YAML's 500 (a session cannot hold 500)",
     )
     p.add_argument(
         "--write-dynamics-fixture",
