@@ -119,8 +119,8 @@ def verdict(runs):
     gap = means["B"] - means["R"]
     cleared = abs(gap) <= tolerance
     return (
-        f"B {means['B']:.1f} vs R {means['R']:.1f} (late means over {len(arms['R'])} and "
-        f"{len(arms['B'])} seeds): gap {gap:+.1f}, tolerance {tolerance:.1f} -> "
+        f"B {means['B']:.1f} vs R {means['R']:.1f} (late means over {len(arms['B'])} and "
+        f"{len(arms['R'])} seeds): gap {gap:+.1f}, tolerance {tolerance:.1f} -> "
         + (
             "**cleared**: our loop does what the release's does here"
             if cleared
