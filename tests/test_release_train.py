@@ -231,17 +231,18 @@ def fake_run(root, arm, seed, evals, final, total=50_000, algo="irmirl", **args)
     (folder / "args.json").write_text(json.dumps(values | args))
     rows = [{"step": 0, "dynamics/holdout_mse_elites": 0.07}]
     rows += [{"step": s, "eval/d4rl_normalized_score": v} for s, v in sorted(evals.items())]
-    rows += [{"step": total, "eval/d4rl_normalized_score": final, "eval/normalized_score": final,
-              "values/q_expert": 1.0, "losses/td": 2.0}]  # fmt: skip
+    if final is not None:  # None: a run still going
+        scores = {"eval/d4rl_normalized_score": final, "eval/normalized_score": final}
+        rows += [{"step": total, **scores, "values/q_expert": 1.0, "losses/td": 2.0}]
     (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
-def ab_verdict(root):
+def ab_verdict(root, line="Verdict"):
     sys.path.insert(0, os.path.join(ROOT, "tools", "bench"))
     from tools.bench import release_ab_report
 
     release_ab_report.main(release_ab_report.parse_args([str(root), "--no-figures"]))
-    return (root / "report" / "ab.md").read_text().split("Verdict: ")[1].splitlines()[0]
+    return (root / "report" / "ab.md").read_text().split(f"{line}: ")[1].splitlines()[0]
 
 
 def test_ab_verdict_follows_the_rule_fixed_in_issue_46(tmp_path):
@@ -264,6 +265,33 @@ def test_ab_verdict_follows_the_rule_fixed_in_issue_46(tmp_path):
     fake_run(tmp_path, "R-models", 1, {}, final=0.0, pretrain_only=True)  # no arm
     assert ab_verdict(tmp_path) == verdict
     assert "R-models" not in (tmp_path / "report" / "ab.md").read_text()
+    fake_run(tmp_path, "B", 3, late(0.0), final=None)  # still going: left out, and said
+    assert ab_verdict(tmp_path) == verdict.replace("seeds)", "seeds; 1 unfinished left out)")
+
+
+def test_ab_defaults_reading_follows_the_rules_second_part(tmp_path):
+    """D against B on the seeds both finished, by the same tolerance, says what our defaults
+    cost or gain; where they cost, arm F splits the gap into the flags' part (D - F) and the
+    model's (F - B), on the seeds all three finished."""
+    late = lambda v: {s: v for s in range(26_000, 50_000, 2000)}  # noqa: E731
+    defaults = lambda: ab_verdict(tmp_path, "Defaults")  # noqa: E731
+    fake_run(tmp_path, "B", 1, late(70.0), final=0.0)
+    fake_run(tmp_path, "D", 2, late(10.0), final=0.0)  # no seed in common with B
+    assert defaults().startswith("pending")
+    fake_run(tmp_path, "D", 1, late(50.0), final=0.0)
+    fake_run(tmp_path, "B", 2, late(20.0), final=None)  # unfinished: seed 2 is not compared
+    text = defaults()
+    assert text.startswith("D 50.0 vs B 70.0 (seed 1): gap -20.0, tolerance 10.0 -> our "
+                           "defaults cost; run arm F")  # fmt: skip
+    fake_run(tmp_path, "F", 1, late(65.0), final=0.0)
+    assert defaults().endswith("F 65.0 (seed 1): the flags account for -15.0 (D - F), the "
+                               "model and expert split for -5.0 (F - B)")  # fmt: skip
+    shutil.rmtree(tmp_path / "D" / "irmirl-s1")
+    fake_run(tmp_path, "D", 1, late(85.0), final=0.0)
+    assert "-> our defaults gain;" in defaults()
+    shutil.rmtree(tmp_path / "D" / "irmirl-s1")
+    fake_run(tmp_path, "D", 1, late(75.0), final=0.0)
+    assert "gap +5.0, tolerance 10.0 -> no measurable cost" in defaults()
 
 
 def test_ab_report_keeps_rmirl_apart_with_its_own_columns(tmp_path):

@@ -16,7 +16,10 @@ rollout rows and the TD term; RMIRL: max |Q|, Q on data / rollout rows of the po
 the learned reward of the reward step's expert and rollout rows. Then the verdict by issue 46's
 rule, fixed before the runs: on a task, arm B's late mean (over its seeds) within max(10 points,
 the spread of the two seeds) of arm R's clears our loop there; the spread is the larger of R's
-and B's max-min over their seeds.
+and B's max-min over their seeds. Then the rule's second part: D against B (on the seeds both
+ran, the same tolerance) says what our defaults cost or gain; where they cost, arm F (the
+release's flags on our own pretraining and expert split) tells the flags (D - F) from the model
+(F - B).
 """
 
 import json
@@ -35,6 +38,7 @@ ARM_NAMES = {
     "R": "R: the release, end to end",
     "B": "B: {script}.py, release flags, R's model and expert trajectories",
     "D": "D: {script}.py defaults, its own pretraining",
+    "F": "F: {script}.py release flags (--release), its own pretraining",
 }
 # what each algorithm's table reads at 10k / 30k / 50k: (metric, column)
 PROBES = {
@@ -106,27 +110,78 @@ def fmt(v, digits=1):
     return "—" if v is None else f"{v:.{digits}f}"
 
 
+def seeds_text(seeds):
+    return ("seeds " if len(seeds) > 1 else "seed ") + ", ".join(map(str, sorted(seeds)))
+
+
+def finished(runs, arm):
+    return [r for r in runs if r["arm"] == arm and r["late_mean"] is not None]
+
+
+def late_means(runs, arms, seeds=None):
+    """Each arm's late mean over its finished runs (of `seeds`, if given) and the largest seed
+    spread among the arms; (None, None) while an arm has no finished run."""
+    means, spread = {}, 0.0
+    for a in arms:
+        rs = [r for r in finished(runs, a) if seeds is None or r["seed"] in seeds]
+        if not rs:
+            return None, None
+        means[a] = float(np.mean([r["late_mean"] for r in rs]))
+        spread = max(spread, max(r["late_mean"] for r in rs) - min(r["late_mean"] for r in rs))
+    return means, spread
+
+
 def verdict(runs):
     """Issue 46's rule on one task, or why it cannot be read yet."""
-    arms = {a: [r for r in runs if r["arm"] == a] for a in ("R", "B")}
-    if any(not rs or any(r["late_mean"] is None for r in rs) for rs in arms.values()):
+    means, spread = late_means(runs, ("R", "B"))
+    if means is None:
         return "pending (arms R and B not both finished)"
-    means = {a: float(np.mean([r["late_mean"] for r in rs])) for a, rs in arms.items()}
-    spread = max(
-        max(r["late_mean"] for r in rs) - min(r["late_mean"] for r in rs) for rs in arms.values()
-    )
+    count = {a: len(finished(runs, a)) for a in ("R", "B")}
     tolerance = max(10.0, spread)
     gap = means["B"] - means["R"]
     cleared = abs(gap) <= tolerance
+    unfinished = sum(r["arm"] in ("R", "B") and r["late_mean"] is None for r in runs)
     return (
-        f"B {means['B']:.1f} vs R {means['R']:.1f} (late means over {len(arms['B'])} and "
-        f"{len(arms['R'])} seeds): gap {gap:+.1f}, tolerance {tolerance:.1f} -> "
+        f"B {means['B']:.1f} vs R {means['R']:.1f} (late means over {count['B']} and "
+        f"{count['R']} seeds"
+        + (f"; {unfinished} unfinished left out" if unfinished else "")
+        + f"): gap {gap:+.1f}, tolerance {tolerance:.1f} -> "
         + (
             "**cleared**: our loop does what the release's does here"
             if cleared
             else "**not cleared**: bisect"
         )  # fmt: skip
     )
+
+
+def defaults_reading(runs):
+    """The rule's second part on one task: what our defaults (D) cost or gain against the
+    release's flags (B), on the seeds both ran; where they cost, F tells flags from model."""
+    seeds = {r["seed"] for r in finished(runs, "B")} & {r["seed"] for r in finished(runs, "D")}
+    means, spread = late_means(runs, ("B", "D"), seeds)
+    if not seeds or means is None:
+        return "pending (arms B and D not both finished on a common seed)"
+    gap, tolerance = means["D"] - means["B"], max(10.0, spread)
+    reading = (
+        "our defaults gain" if gap > tolerance
+        else "our defaults cost" if gap < -tolerance
+        else "no measurable cost"
+    )  # fmt: skip
+    text = (
+        f"D {means['D']:.1f} vs B {means['B']:.1f} ({seeds_text(seeds)}): gap {gap:+.1f}, "
+        f"tolerance {tolerance:.1f} -> {reading}"
+    )
+    f_seeds = seeds & {r["seed"] for r in finished(runs, "F")}
+    f_means, _ = late_means(runs, ("B", "D", "F"), f_seeds)
+    if f_seeds and f_means is not None:
+        text += (
+            f"; F {f_means['F']:.1f} ({seeds_text(f_seeds)}): the flags account for "
+            f"{f_means['D'] - f_means['F']:+.1f} (D - F), the model and expert split for "
+            f"{f_means['F'] - f_means['B']:+.1f} (F - B)"
+        )
+    elif gap < -tolerance:
+        text += "; run arm F (--release on our own pretraining) to tell the flags from the model"
+    return text
 
 
 def task_markdown(task, runs):
@@ -156,7 +211,15 @@ def task_markdown(task, runs):
             + " | ".join(probe(r, k) for k, _ in probes)
             + f" | {fmt(r['updates_per_second'])} |"
         )
-    lines += ["", f"Verdict: {verdict(runs)}", "", f"![{title}]({figure_name(task)})", ""]
+    lines += [
+        "",
+        f"Verdict: {verdict(runs)}",
+        "",
+        f"Defaults: {defaults_reading(runs)}",
+        "",
+        f"![{title}]({figure_name(task)})",
+        "",
+    ]
     return lines
 
 
