@@ -118,6 +118,10 @@ def finished(runs, arm):
     return [r for r in runs if r["arm"] == arm and r["late_mean"] is not None]
 
 
+def finished_seeds(runs, arm):
+    return {r["seed"] for r in finished(runs, arm)}
+
+
 def late_means(runs, arms, seeds=None):
     """Each arm's late mean over its finished runs (of `seeds`, if given) and the largest seed
     spread among the arms; (None, None) while an arm has no finished run."""
@@ -157,9 +161,9 @@ def verdict(runs):
 def defaults_reading(runs):
     """The rule's second part on one task: what our defaults (D) cost or gain against the
     release's flags (B), on the seeds both ran; where they cost, F tells flags from model."""
-    seeds = {r["seed"] for r in finished(runs, "B")} & {r["seed"] for r in finished(runs, "D")}
+    seeds = finished_seeds(runs, "B") & finished_seeds(runs, "D")
     means, spread = late_means(runs, ("B", "D"), seeds)
-    if not seeds or means is None:
+    if means is None:  # also when no seed is common: no run of an arm is left
         return "pending (arms B and D not both finished on a common seed)"
     gap, tolerance = means["D"] - means["B"], max(10.0, spread)
     reading = (
@@ -171,9 +175,9 @@ def defaults_reading(runs):
         f"D {means['D']:.1f} vs B {means['B']:.1f} ({seeds_text(seeds)}): gap {gap:+.1f}, "
         f"tolerance {tolerance:.1f} -> {reading}"
     )
-    f_seeds = seeds & {r["seed"] for r in finished(runs, "F")}
+    f_seeds = seeds & finished_seeds(runs, "F")
     f_means, _ = late_means(runs, ("B", "D", "F"), f_seeds)
-    if f_seeds and f_means is not None:
+    if f_means is not None:
         text += (
             f"; F {f_means['F']:.1f} ({seeds_text(f_seeds)}): the flags account for "
             f"{f_means['D'] - f_means['F']:+.1f} (D - F), the model and expert split for "
